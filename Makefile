@@ -1,0 +1,37 @@
+# quakeloop: `make run` (install + the main HIL job) and `make test` (install + every test).
+SHELL := /bin/bash
+VENV  := .venv
+PY    := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+
+.PHONY: install run test test-unit test-vcan lint bench clean
+
+install: $(STAMP)
+
+$(STAMP): pyproject.toml requirements.lock scripts/install_system.sh
+	bash scripts/install_system.sh
+	python3 -m venv $(VENV)
+	$(VENV)/bin/pip install -q --upgrade pip
+	$(VENV)/bin/pip install -q -c requirements.lock -e '.[dev]'
+	$(PY) scripts/check_versions.py
+	touch $(STAMP)
+
+run: install
+	$(VENV)/bin/quakeloop run --rig configs/rig.toml --record el_centro --pga-gal 100 --rerun save runs/main.rrd
+
+lint: install
+	$(VENV)/bin/ruff check runtime drivers sim_plant fis analysis tests bench scripts
+
+test-unit: install
+	$(PY) -m pytest -q -m "not vcan" tests
+
+test-vcan: install
+	bash scripts/run_vcan_tests.sh
+
+test: install lint test-unit test-vcan
+
+bench: install
+	$(PY) bench/run_all.py
+
+clean:
+	rm -rf $(VENV) runs .pytest_cache

@@ -1,0 +1,121 @@
+"""Offline closed-loop simulation: a controller against the software plant on a ground motion.
+
+The loop is the HIL loop without the bus: read the plant's sensors at tick k, evaluate the
+controller, and apply the command from tick k + command_delay_ticks on (the HIL runtime's one-tick
+delay), so a lockstep HIL run reproduces this sample for sample. Constant commands (passive) take
+the compiled path that steps a whole population without per-tick Python.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from runtime.controllers import Controller
+from sim_plant.ground_motion import GroundMotion
+from sim_plant.plant import SimulatedPlant, System, run_constant_command
+
+
+@dataclass
+class Response:
+    """Time histories of one run (tick k at t = k dt)."""
+
+    t_s: np.ndarray
+    ground_accel_mps2: np.ndarray
+    disp_m: np.ndarray        # (N, n) floor displacement relative to the ground
+    vel_mps: np.ndarray       # (N, n)
+    drift_m: np.ndarray       # (N, n) inter-story drift, story s = floor s - floor s-1
+    accel_mps2: np.ndarray    # (N, n) absolute floor acceleration (what accelerometers measure)
+    force_N: np.ndarray       # (N, nd) force each damper applies to the floor above its story
+    cmd_V: np.ndarray         # (N, nd) command acting over the step after tick k
+    damper_names: tuple[str, ...] = ()
+    controller: str = ""
+
+    def peak_drift_m(self) -> np.ndarray:
+        return np.max(np.abs(self.drift_m), axis=0)
+
+    def peak_accel_mps2(self) -> np.ndarray:
+        return np.max(np.abs(self.accel_mps2), axis=0)
+
+    def rms_drift_m(self) -> np.ndarray:
+        return np.sqrt(np.mean(self.drift_m**2, axis=0))
+
+    def rms_accel_mps2(self) -> np.ndarray:
+        return np.sqrt(np.mean(self.accel_mps2**2, axis=0))
+
+    def peak_force_N(self) -> dict[str, float]:
+        if self.force_N.shape[1] == 0:
+            return {}
+        peaks = np.max(np.abs(self.force_N), axis=0)
+        return {name: float(v) for name, v in zip(self.damper_names, peaks, strict=True)}
+
+
+def simulate(system: System, controller: Controller, motion: GroundMotion) -> Response:
+    """Run controller on system under motion (resampled to the system's step) and keep every tick."""
+    if controller.bare_frame:
+        system = system.without_dampers()
+    motion = motion.resampled(system.dt_s)
+    ag = motion.accel_mps2
+    N, n, nd = len(ag), system.n_floors, system.n_dampers
+    plant = SimulatedPlant(system)
+    controller.reset()
+    out = {k: np.zeros((N, n)) for k in ("disp", "vel", "drift", "accel")}
+    force = np.zeros((N, nd))
+    cmd_hist = np.zeros((N, nd))
+    delay = system.command_delay_ticks
+    pending = [np.zeros(nd) for _ in range(delay)]  # commands in flight; 0 V before the first arrives
+    constant = np.zeros(0) if controller.bare_frame else controller.constant_command
+    for k in range(N):
+        if constant is not None:
+            cmd = constant
+        elif delay == 0:
+            cmd = None
+        else:
+            cmd = pending.pop(0)
+        accel, drift, f = plant.outputs(cmd)
+        out["accel"][k] = accel[0]
+        if cmd is None:  # zero delay: the command of this tick uses this tick's sensors
+            cmd = controller.evaluate(accel[0]).copy()
+        elif constant is None:
+            pending.append(controller.evaluate(accel[0]).copy())
+        out["disp"][k] = plant.displacement_m[0]
+        out["vel"][k] = plant.velocity_mps[0]
+        out["drift"][k] = drift[0]
+        force[k] = f[0]
+        cmd_hist[k] = cmd
+        if k + 1 < N:
+            plant.advance(ag[k], ag[k + 1], cmd[None, :])
+    return Response(np.arange(N) * system.dt_s, ag, out["disp"], out["vel"], out["drift"], out["accel"],
+                    force, cmd_hist, system.damper_names, controller.name)
+
+
+@dataclass
+class PeakStats:
+    """Peaks and RMS per floor for a population (P, n) and peak damper force (P, nd)."""
+
+    peak_drift_m: np.ndarray
+    rms_drift_m: np.ndarray
+    peak_accel_mps2: np.ndarray
+    rms_accel_mps2: np.ndarray
+    peak_force_N: np.ndarray
+
+
+def simulate_passive_population(system: System, cmd_V: np.ndarray, motion: GroundMotion) -> PeakStats:
+    """P constant-voltage runs stepped together in the compiled kernel (cmd_V: (P,) or (P, nd))."""
+    if not all(d.is_bouc_wen for d in system.dampers):
+        raise NotImplementedError("the compiled passive path needs Bouc-Wen dampers; use simulate()")
+    cmd = np.asarray(cmd_V, dtype=float)
+    if cmd.ndim == 1:
+        cmd = np.repeat(cmd[:, None], system.n_dampers, axis=1)
+    P, n, nd = cmd.shape[0], system.n_floors, system.n_dampers
+    ag = motion.resampled(system.dt_s).accel_mps2
+    plant = SimulatedPlant(system, P)
+    dm = system.discrete()
+    pk_d, ss_d, pk_a, ss_a = (np.zeros((P, n)) for _ in range(4))
+    pk_f = np.zeros((P, nd))
+    run_constant_command(plant.x, plant.dst, plant._dpar, plant._story, dm.Ad, dm.Bg0, dm.Bg1, dm.Bf,
+                         dm.Ca, dm.Da, ag, np.ascontiguousarray(cmd), dm.dt_s, plant._nsub,
+                         pk_d, ss_d, pk_a, ss_a, pk_f)
+    N = len(ag)
+    return PeakStats(pk_d, np.sqrt(ss_d / N), pk_a, np.sqrt(ss_a / N), pk_f)

@@ -1,0 +1,337 @@
+"""The software plant: structure + MR dampers stepped together, for one or a population of rigs.
+
+``System`` is what a config under ``configs/systems/`` describes (structure, damper placement and
+models, step, holds). ``SimulatedPlant`` steps it: ``outputs()`` gives the sensor view at the current
+tick (absolute floor accelerations, drifts, damper forces) and ``advance(ag_k, ag_k1, cmd_V)`` moves
+to the next tick with the commands held over the step. The same object runs offline, in the GA
+(a population stepped in lockstep) and behind the CAN node, so they cannot disagree.
+
+Dampers are either Bouc-Wen truth models (stepped inside the compiled kernel) or stateless force
+models (``StatelessDamper``: a FIS damper model, a measured-force replay), whose forces are computed
+in Python and passed to the kernel as external forces.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+from numba import njit
+
+from runtime.errors import ConfigError
+from sim_plant.mr_damper import N_STATE, BoucWenParams, bw_advance, bw_force, load_bouc_wen
+from sim_plant.structure import DiscreteModel, ShearBuilding, load_structure
+
+CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
+SYSTEMS_DIR = CONFIG_DIR / "systems"
+
+
+class StatelessDamper(Protocol):
+    """A damper force model with no internal state (the thesis's FIS damper models)."""
+
+    name: str
+
+    def force_N(self, drift_m: np.ndarray, vel_mps: np.ndarray, cmd_V: np.ndarray) -> np.ndarray:
+        """Force on the floor above (N, +x) for arrays of drift, drift velocity and command."""
+        ...
+
+
+@dataclass(frozen=True)
+class DamperSlot:
+    name: str
+    story: int
+    model: BoucWenParams | StatelessDamper
+    source: str = ""
+
+    @property
+    def is_bouc_wen(self) -> bool:
+        return isinstance(self.model, BoucWenParams)
+
+
+@dataclass(frozen=True)
+class System:
+    """A structure with its dampers, as one configuration (``miso``, ``mimo``, or a file)."""
+
+    name: str
+    structure: ShearBuilding
+    dampers: tuple[DamperSlot, ...]
+    dt_s: float = 0.001
+    ground_hold: str = "foh"
+    command_delay_ticks: int = 1
+    source: str = ""
+    _cache: dict = field(default_factory=dict, compare=False, repr=False)
+
+    @property
+    def n_floors(self) -> int:
+        return self.structure.n_floors
+
+    @property
+    def n_dampers(self) -> int:
+        return len(self.dampers)
+
+    @property
+    def damper_names(self) -> tuple[str, ...]:
+        return tuple(d.name for d in self.dampers)
+
+    @property
+    def stories(self) -> tuple[int, ...]:
+        return tuple(d.story for d in self.dampers)
+
+    def discrete(self) -> DiscreteModel:
+        """The structure discretized at dt_s with the dampers' influence (computed once)."""
+        if "discrete" not in self._cache:
+            self._cache["discrete"] = self.structure.discretize(self.dt_s, self.stories, self.ground_hold)
+        return self._cache["discrete"]
+
+    def without_dampers(self) -> System:
+        """The bare frame (the thesis's 'uncontrolled': braces and dampers removed)."""
+        return System(f"{self.name}-bare", self.structure, (), self.dt_s, self.ground_hold,
+                      self.command_delay_ticks, self.source)
+
+    def replace(self, **changes: object) -> System:
+        data = {k: getattr(self, k) for k in ("name", "structure", "dampers", "dt_s", "ground_hold",
+                                              "command_delay_ticks", "source")}
+        data.update(changes)
+        return System(**data)  # type: ignore[arg-type]
+
+
+def load_damper_model(path: Path) -> BoucWenParams | StatelessDamper:
+    """A damper model by file type: ``.toml`` Bouc-Wen truth model, ``.json``/``.fis`` FIS model."""
+    if path.suffix == ".toml":
+        return load_bouc_wen(path)
+    if path.suffix in (".json", ".fis"):
+        from fis.damper_model import load_fis_damper  # the FIS engine is only needed for FIS dampers
+
+        return load_fis_damper(path)
+    raise ConfigError(f"damper model {path}: unknown file type {path.suffix!r}; use .toml (Bouc-Wen) "
+                      "or .json/.fis (FIS damper model)")
+
+
+def resolve_system_path(name_or_path: str | Path) -> Path:
+    p = Path(name_or_path)
+    if p.suffix == ".toml" and p.exists():
+        return p
+    candidate = SYSTEMS_DIR / f"{name_or_path}.toml"
+    if candidate.exists():
+        return candidate
+    choices = sorted(f.stem for f in SYSTEMS_DIR.glob("*.toml"))
+    raise ConfigError(f"unknown config {str(name_or_path)!r}; choose one of {choices} or give a .toml path")
+
+
+def load_system(name_or_path: str | Path, damper_models: dict[str, str] | None = None) -> System:
+    """Read a system config (``miso``, ``mimo`` or a path); damper_models overrides model files by name."""
+    path = resolve_system_path(name_or_path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML ({exc})") from None
+    known = {"name", "structure", "dt_s", "ground_hold", "command_delay_ticks", "dampers", "description"}
+    unknown = set(data) - known
+    if unknown:
+        raise ConfigError(f"{path}: unknown key(s) {sorted(unknown)}; known keys: {sorted(known)}")
+    if "structure" not in data:
+        raise ConfigError(f"{path}: missing key 'structure' (path to a structure TOML)")
+    structure = load_structure((path.parent / data["structure"]).resolve())
+    dampers = []
+    for i, entry in enumerate(data.get("dampers", [])):
+        for key in ("name", "story", "model"):
+            if key not in entry:
+                raise ConfigError(f"{path}: dampers[{i}] is missing key {key!r}")
+        model_file = (damper_models or {}).get(entry["name"], entry["model"])
+        model_path = Path(model_file) if Path(model_file).is_absolute() else (path.parent / model_file)
+        story = entry["story"]
+        if not isinstance(story, int) or not 1 <= story <= structure.n_floors:
+            raise ConfigError(f"{path}: dampers[{i}].story={story!r} must be an integer 1..{structure.n_floors}")
+        dampers.append(DamperSlot(str(entry["name"]), story, load_damper_model(model_path.resolve()),
+                                  str(model_path)))
+    dt = float(data.get("dt_s", 0.001))
+    if not 0 < dt <= 0.02:
+        raise ConfigError(f"{path}: dt_s={dt} must be in (0, 0.02] s")
+    delay = data.get("command_delay_ticks", 1)
+    if not isinstance(delay, int) or delay < 0:
+        raise ConfigError(f"{path}: command_delay_ticks={delay!r} must be a non-negative integer")
+    return System(str(data.get("name", path.stem)), structure, tuple(dampers), dt,
+                  str(data.get("ground_hold", "foh")), delay, str(path))
+
+
+# ----------------------------------------------------------------------------------------------
+# Kernels. x: (P, 2n) structure states; dst: (P, nd, 3) Bouc-Wen states; dpar: (nd, N_PARAMS);
+# story: (nd,) 1-based; bw_mask: (nd,) 1 for Bouc-Wen, 0 for external force.
+
+
+@njit(cache=True, inline="always")
+def _drift(x: np.ndarray, p: int, s: int, n: int) -> tuple[float, float]:
+    if s >= 2:
+        return x[p, s - 1] - x[p, s - 2], x[p, n + s - 1] - x[p, n + s - 2]
+    return x[p, 0], x[p, n]
+
+
+@njit(cache=True)
+def plant_outputs(x, dst, dpar, story, bw_mask, f_ext, Ca, Da, f_out, a_out, d_out):
+    """Forces, absolute accelerations and drifts at the current tick (writes f_out, a_out, d_out)."""
+    P, ns = x.shape
+    n = ns // 2
+    nd = story.shape[0]
+    for p in range(P):
+        for j in range(nd):
+            if bw_mask[j]:
+                dr, dv = _drift(x, p, story[j], n)
+                f_out[p, j] = bw_force(dst[p, j], dpar[j], dr * 100.0, dv * 100.0)
+            else:
+                f_out[p, j] = f_ext[p, j]
+        for i in range(n):
+            acc = 0.0
+            for c in range(ns):
+                acc += Ca[i, c] * x[p, c]
+            for j in range(nd):
+                acc += Da[i, j] * f_out[p, j]
+            a_out[p, i] = acc
+            d_out[p, i] = x[p, i] - x[p, i - 1] if i >= 1 else x[p, 0]
+
+
+@njit(cache=True)
+def plant_advance(x, dst, dpar, story, bw_mask, f, Ad, Bg0, Bg1, Bf, ag0, ag1, cmd, dt, nsub, work):
+    """Structure to the next tick with forces f held, then the Bouc-Wen states over the same step."""
+    P, ns = x.shape
+    n = ns // 2
+    nd = story.shape[0]
+    for p in range(P):
+        for r in range(ns):
+            acc = Bg0[r] * ag0 + Bg1[r] * ag1
+            for c in range(ns):
+                acc += Ad[r, c] * x[p, c]
+            for j in range(nd):
+                acc += Bf[r, j] * f[p, j]
+            work[r] = acc
+        for j in range(nd):
+            if bw_mask[j]:
+                d0, v0 = _drift(x, p, story[j], n)
+                s = story[j]
+                if s >= 2:
+                    d1, v1 = work[s - 1] - work[s - 2], work[n + s - 1] - work[n + s - 2]
+                else:
+                    d1, v1 = work[0], work[n]
+                bw_advance(dst[p, j], dpar[j], d0 * 100.0, v0 * 100.0, d1 * 100.0, v1 * 100.0,
+                           cmd[p, j], dt, nsub[j])
+        for r in range(ns):
+            x[p, r] = work[r]
+
+
+@njit(cache=True)
+def run_constant_command(x, dst, dpar, story, Ad, Bg0, Bg1, Bf, Ca, Da, ag, cmd, dt, nsub,
+                         peak_drift, sumsq_drift, peak_acc, sumsq_acc, peak_force):
+    """Whole record at constant commands (passive), all dampers Bouc-Wen; accumulates peaks and RMS sums.
+
+    The GA's and the sweep's fast path: no per-tick Python, a population stepped in lockstep.
+    """
+    P, ns = x.shape
+    n = ns // 2
+    nd = story.shape[0]
+    bw_mask = np.ones(nd, dtype=np.uint8)
+    f = np.zeros((P, nd))
+    a = np.zeros((P, n))
+    d = np.zeros((P, n))
+    fext = np.zeros((P, nd))
+    work = np.zeros(ns)
+    N = ag.shape[0]
+    for k in range(N):
+        plant_outputs(x, dst, dpar, story, bw_mask, fext, Ca, Da, f, a, d)
+        for p in range(P):
+            for i in range(n):
+                ad = abs(d[p, i])
+                if ad > peak_drift[p, i]:
+                    peak_drift[p, i] = ad
+                sumsq_drift[p, i] += d[p, i] * d[p, i]
+                aa = abs(a[p, i])
+                if aa > peak_acc[p, i]:
+                    peak_acc[p, i] = aa
+                sumsq_acc[p, i] += a[p, i] * a[p, i]
+            for j in range(nd):
+                af = abs(f[p, j])
+                if af > peak_force[p, j]:
+                    peak_force[p, j] = af
+        if k + 1 < N:
+            plant_advance(x, dst, dpar, story, bw_mask, f, Ad, Bg0, Bg1, Bf, ag[k], ag[k + 1], cmd, dt,
+                          nsub, work)
+
+
+class SimulatedPlant:
+    """``population`` copies of a System stepped in lockstep (population=1 for a single rig)."""
+
+    def __init__(self, system: System, population: int = 1) -> None:
+        self.system = system
+        self.population = population
+        dm = system.discrete()
+        self._dm = dm
+        nd = system.n_dampers
+        self._story = np.array(system.stories, dtype=np.int64)
+        self._bw_mask = np.array([d.is_bouc_wen for d in system.dampers], dtype=np.uint8)
+        self._dpar = np.zeros((nd, 19))
+        self._nsub = np.ones(nd, dtype=np.int64)
+        for j, slot in enumerate(system.dampers):
+            if slot.is_bouc_wen:
+                self._dpar[j] = slot.model.packed()  # type: ignore[union-attr]
+                self._nsub[j] = slot.model.substeps  # type: ignore[union-attr]
+        n = system.n_floors
+        self.x = np.zeros((population, 2 * n))
+        self.dst = np.zeros((population, nd, N_STATE))
+        self.force_N = np.zeros((population, nd))
+        self.accel_mps2 = np.zeros((population, n))
+        self.drift_m = np.zeros((population, n))
+        self._fext = np.zeros((population, nd))
+        self._work = np.zeros(2 * n)
+        self._cmd = np.zeros((population, nd))
+        self._external_forces: np.ndarray | None = None
+
+    def reset(self) -> None:
+        self.x[:] = 0.0
+        self.dst[:] = 0.0
+        self._external_forces = None
+
+    def set_external_forces(self, force_N: np.ndarray | None) -> None:
+        """Override every damper's force for the next outputs() (measured-force replay)."""
+        self._external_forces = None if force_N is None else np.asarray(force_N, dtype=float)
+
+    def outputs(self, cmd_V: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(accel_mps2, drift_m, force_N) at the current tick, each (population, ...); views, copy to keep.
+
+        cmd_V is the command held over the coming step: stateless dampers (FIS) read it as their
+        voltage input; Bouc-Wen dampers ignore it here (their voltage is internal state).
+        """
+        mask = self._bw_mask
+        if self._external_forces is not None:
+            self._fext[:] = self._external_forces
+            mask = np.zeros_like(self._bw_mask)
+        elif not mask.all():
+            cmd = self._cmd if cmd_V is None else np.broadcast_to(cmd_V, self._cmd.shape)
+            n = self.system.n_floors
+            for j, slot in enumerate(self.system.dampers):
+                if not slot.is_bouc_wen:
+                    s = slot.story
+                    lo_d = self.x[:, s - 2] if s >= 2 else 0.0
+                    lo_v = self.x[:, n + s - 2] if s >= 2 else 0.0
+                    self._fext[:, j] = slot.model.force_N(self.x[:, s - 1] - lo_d,  # type: ignore[union-attr]
+                                                          self.x[:, n + s - 1] - lo_v, cmd[:, j])
+        dm = self._dm
+        plant_outputs(self.x, self.dst, self._dpar, self._story, mask, self._fext, dm.Ca, dm.Da,
+                      self.force_N, self.accel_mps2, self.drift_m)
+        return self.accel_mps2, self.drift_m, self.force_N
+
+    def advance(self, ag_k: float, ag_k1: float, cmd_V: np.ndarray) -> None:
+        """Step to the next tick: ground acceleration ag_k -> ag_k1 (m/s^2), commands held (V)."""
+        self._cmd[:] = cmd_V
+        dm = self._dm
+        plant_advance(self.x, self.dst, self._dpar, self._story, self._bw_mask, self.force_N, dm.Ad,
+                      dm.Bg0, dm.Bg1, dm.Bf, float(ag_k), float(ag_k1), self._cmd, dm.dt_s, self._nsub,
+                      self._work)
+
+    @property
+    def displacement_m(self) -> np.ndarray:
+        return self.x[:, : self.system.n_floors]
+
+    @property
+    def velocity_mps(self) -> np.ndarray:
+        return self.x[:, self.system.n_floors:]
