@@ -1,0 +1,106 @@
+"""The running controller, and the only place it changes: at a tick boundary, in the loop thread.
+
+Other threads (the Zenoh deploy service, the CLI) *request* a swap, a shadow candidate or a rollback;
+the loop calls ``at_tick_boundary(tick)`` between ticks, which applies at most one pending request
+and resolves its future with the tick from which the new controller computes commands. Nothing here
+blocks the loop: requests are handed over through a lock-protected deque that the loop only pops.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections import deque
+from concurrent.futures import Future
+from dataclasses import dataclass, field
+
+from runtime.controllers import Controller
+
+
+@dataclass
+class Installed:
+    """A controller with its artifact facts (hash, name, who deployed it, when)."""
+
+    controller: Controller
+    meta: dict = field(default_factory=dict)
+
+    @property
+    def hash(self) -> str:
+        return str(self.meta.get("hash", ""))
+
+
+@dataclass
+class _Request:
+    kind: str  # "swap" | "shadow" | "clear_shadow" | "rollback"
+    installed: Installed | None
+    future: Future
+
+
+class ControllerSlot:
+    """Active controller, the previous one (for rollback), and an optional shadow candidate."""
+
+    def __init__(self, controller: Controller, meta: dict | None = None) -> None:
+        self.active = Installed(controller, dict(meta or {}))
+        self.previous: Installed | None = None
+        self.shadow: Installed | None = None
+        self._pending: deque[_Request] = deque()
+        self._lock = threading.Lock()
+        self.swaps = 0
+        self.last_swap_tick: int | None = None
+
+    # -- requests (any thread) ------------------------------------------------------------------
+    def request_swap(self, controller: Controller, meta: dict) -> Future:
+        """Make controller active from the next tick boundary; the future gives {'tick', 'hash', ...}."""
+        return self._push("swap", Installed(controller, dict(meta)))
+
+    def request_shadow(self, controller: Controller, meta: dict) -> Future:
+        """Evaluate controller on live data alongside the active one without applying its commands."""
+        return self._push("shadow", Installed(controller, dict(meta)))
+
+    def request_clear_shadow(self) -> Future:
+        return self._push("clear_shadow", None)
+
+    def request_rollback(self) -> Future:
+        """Swap back to the previous controller (fails if there is none)."""
+        return self._push("rollback", None)
+
+    def _push(self, kind: str, installed: Installed | None) -> Future:
+        fut: Future = Future()
+        with self._lock:
+            self._pending.append(_Request(kind, installed, fut))
+        return fut
+
+    @property
+    def pending(self) -> int:
+        return len(self._pending)
+
+    # -- the loop thread only ---------------------------------------------------------------------
+    def at_tick_boundary(self, tick: int) -> str | None:
+        """Apply at most one pending request; returns its kind (for the recording) or None."""
+        if not self._pending:
+            return None
+        with self._lock:
+            req = self._pending.popleft()
+        if not req.future.set_running_or_notify_cancel():
+            return None
+        if req.kind == "swap":
+            req.installed.controller.reset()  # type: ignore[union-attr]
+            self.previous, self.active = self.active, req.installed  # type: ignore[assignment]
+        elif req.kind == "rollback":
+            if self.previous is None:
+                req.future.set_exception(LookupError("no previous controller to roll back to"))
+                return "rollback_refused"
+            self.active.controller.reset()
+            self.previous.controller.reset()
+            self.previous, self.active = self.active, self.previous
+        elif req.kind == "shadow":
+            req.installed.controller.reset()  # type: ignore[union-attr]
+            self.shadow = req.installed
+        elif req.kind == "clear_shadow":
+            self.shadow = None
+        if req.kind in ("swap", "rollback"):
+            self.swaps += 1
+            self.last_swap_tick = tick
+        req.future.set_result({"tick": tick, "kind": req.kind, "hash": self.active.hash,
+                               "previous_hash": self.previous.hash if self.previous else None,
+                               "shadow_hash": self.shadow.hash if self.shadow else None})
+        return req.kind
