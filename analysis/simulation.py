@@ -13,8 +13,21 @@ from dataclasses import dataclass
 import numpy as np
 
 from runtime.controllers import Controller
+from runtime.errors import UsageError
 from sim_plant.ground_motion import GroundMotion
-from sim_plant.plant import SimulatedPlant, System, run_constant_command
+from sim_plant.plant import SimulatedPlant, System, run_constant_command_span, run_constant_history
+
+#: ticks between progress-bar updates (2 s of record at 1 kHz)
+PROGRESS_TICKS = 2000
+
+
+def _progress(total: int, desc: str, enabled: bool):
+    """A tqdm bar on stderr when enabled (and stderr is a terminal), else None."""
+    if not enabled:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=desc, unit="tick", unit_scale=True, disable=None, leave=False)
 
 
 @dataclass
@@ -51,8 +64,14 @@ class Response:
         return {name: float(v) for name, v in zip(self.damper_names, peaks, strict=True)}
 
 
-def simulate(system: System, controller: Controller, motion: GroundMotion) -> Response:
-    """Run controller on system under motion (resampled to the system's step) and keep every tick."""
+def simulate(system: System, controller: Controller, motion: GroundMotion, progress: bool = False,
+             compiled: bool = True) -> Response:
+    """Run controller on system under motion (resampled to the system's step) and keep every tick.
+
+    A constant command on Bouc-Wen dampers (passive, the bare frame) runs in one compiled call,
+    bit-identical to the per-tick loop that every other controller takes (compiled=False forces the
+    loop; tests compare the two). progress shows a tqdm bar on stderr (a FIS controller takes seconds).
+    """
     if controller.bare_frame:
         system = system.without_dampers()
     motion = motion.resampled(system.dt_s)
@@ -60,13 +79,18 @@ def simulate(system: System, controller: Controller, motion: GroundMotion) -> Re
     N, n, nd = len(ag), system.n_floors, system.n_dampers
     plant = SimulatedPlant(system)
     controller.reset()
+    constant = np.zeros(0) if controller.bare_frame else controller.constant_command
+    if compiled and constant is not None and all(d.is_bouc_wen for d in system.dampers):
+        return _simulate_constant(system, plant, np.asarray(constant, dtype=float), ag, controller.name)
     out = {k: np.zeros((N, n)) for k in ("disp", "vel", "drift", "accel")}
     force = np.zeros((N, nd))
     cmd_hist = np.zeros((N, nd))
     delay = system.command_delay_ticks
     pending = [np.zeros(nd) for _ in range(delay)]  # commands in flight; 0 V before the first arrives
-    constant = np.zeros(0) if controller.bare_frame else controller.constant_command
+    bar = _progress(N, f"sim {controller.name}", progress)
     for k in range(N):
+        if bar is not None and k % PROGRESS_TICKS == 0 and k:
+            bar.update(PROGRESS_TICKS)
         if constant is not None:
             cmd = constant
         elif delay == 0:
@@ -86,8 +110,24 @@ def simulate(system: System, controller: Controller, motion: GroundMotion) -> Re
         cmd_hist[k] = cmd
         if k + 1 < N:
             plant.advance(ag[k], ag[k + 1], cmd[None, :])
+    if bar is not None:
+        bar.close()
     return Response(np.arange(N) * system.dt_s, ag, out["disp"], out["vel"], out["drift"], out["accel"],
                     force, cmd_hist, system.damper_names, controller.name)
+
+
+def _simulate_constant(system: System, plant: SimulatedPlant, cmd_V: np.ndarray, ag: np.ndarray,
+                       name: str) -> Response:
+    """simulate() for a constant command: the whole record in run_constant_history."""
+    N, n, nd = len(ag), system.n_floors, system.n_dampers
+    dm = system.discrete()
+    hist = np.zeros((N, 4 * n + nd))
+    cmd = np.ascontiguousarray(np.broadcast_to(cmd_V, (nd,)), dtype=float)
+    run_constant_history(plant.x[0], plant.dst[0], plant._dpar, plant._story, dm.Ad, dm.Bg0, dm.Bg1, dm.Bf,
+                         dm.Ca, dm.Da, ag, cmd, dm.dt_s, plant._nsub, hist)
+    cols = [hist[:, i * n:(i + 1) * n].copy() for i in range(4)]
+    return Response(np.arange(N) * system.dt_s, ag, cols[0], cols[1], cols[2], cols[3], hist[:, 4 * n:].copy(),
+                    np.tile(cmd, (N, 1)), system.damper_names, name)
 
 
 @dataclass
@@ -101,8 +141,12 @@ class PeakStats:
     peak_force_N: np.ndarray
 
 
-def simulate_passive_population(system: System, cmd_V: np.ndarray, motion: GroundMotion) -> PeakStats:
-    """P constant-voltage runs stepped together in the compiled kernel (cmd_V: (P,) or (P, nd))."""
+def simulate_passive_population(system: System, cmd_V: np.ndarray, motion: GroundMotion,
+                                progress: bool = False) -> PeakStats:
+    """P constant-voltage runs stepped together in the compiled kernel (cmd_V: (P,) or (P, nd)).
+
+    Bit-identical to simulate() with a Passive controller per member; progress shows a tqdm bar.
+    """
     if not all(d.is_bouc_wen for d in system.dampers):
         raise NotImplementedError("the compiled passive path needs Bouc-Wen dampers; use simulate()")
     cmd = np.asarray(cmd_V, dtype=float)
@@ -114,8 +158,19 @@ def simulate_passive_population(system: System, cmd_V: np.ndarray, motion: Groun
     dm = system.discrete()
     pk_d, ss_d, pk_a, ss_a = (np.zeros((P, n)) for _ in range(4))
     pk_f = np.zeros((P, nd))
-    run_constant_command(plant.x, plant.dst, plant._dpar, plant._story, dm.Ad, dm.Bg0, dm.Bg1, dm.Bf,
-                         dm.Ca, dm.Da, ag, np.ascontiguousarray(cmd), dm.dt_s, plant._nsub,
-                         pk_d, ss_d, pk_a, ss_a, pk_f)
+    cmd = np.ascontiguousarray(cmd)
+    if cmd.shape[1] != nd:
+        raise UsageError(f"cmd_V has {cmd.shape[1]} columns but {system.name!r} has {nd} dampers")
     N = len(ag)
+    bar = _progress(N, f"passive x{P}", progress)
+    span = N if bar is None else PROGRESS_TICKS
+    for k0 in range(0, N, span):
+        k1 = min(N, k0 + span)
+        run_constant_command_span(plant.x, plant.dst, plant._dpar, plant._story, dm.Ad, dm.Bg0, dm.Bg1,
+                                  dm.Bf, dm.Ca, dm.Da, ag, cmd, dm.dt_s, plant._nsub,
+                                  pk_d, ss_d, pk_a, ss_a, pk_f, k0, k1)
+        if bar is not None:
+            bar.update(k1 - k0)
+    if bar is not None:
+        bar.close()
     return PeakStats(pk_d, np.sqrt(ss_d / N), pk_a, np.sqrt(ss_a / N), pk_f)

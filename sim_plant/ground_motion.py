@@ -11,7 +11,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from scipy import signal
 
 from runtime.errors import DataError, UsageError
 
@@ -113,6 +112,8 @@ def artificial_earthquake(dt_s: float = 0.001, seed: int = 2006, duration_s: flo
     (1 Hz), zg = 0.3 (the thesis's eq. 8 is garbled; this is the form we document). Envelope
     I(t) = (t/tb)^2 below tb, 1 up to tc, exp(-a (t - tc)) after; unscaled (use ``scaled_to``).
     """
+    from scipy import signal  # imported here: it costs ~1 s, and every CLI start pays it otherwise
+
     rng = np.random.default_rng(seed)
     t = np.arange(0.0, duration_s + 1e-12, dt_s)
     noise = rng.standard_normal(len(t)) / np.sqrt(dt_s)

@@ -17,9 +17,14 @@ it resists the extension.
 
 Integration: z is stiff (|dzdot/dz| reaches 1e4-1e5 1/s at 20-50 cm/s), so each step is split into
 ``substeps``; in each, u follows its exact exponential, z takes an exponential Rosenbrock-Euler step
-(exact for linear dynamics, L-stable, second order for this autonomous scalar ODE, with the z -> ydot
--> v - ydot coupling in the Jacobian) and y a midpoint step. tests/unit/test_mr_damper.py measures its
-error against scipy's Radau at rtol 1e-9; bench/bench_sim.py times it against solve_ivp.
+(exact for linear dynamics, L-stable, with the z -> ydot -> v - ydot coupling in the Jacobian)
+projected onto |z| <= (A/(beta+gamma))^(1/n), a set the exact dynamics never leave (without it one
+1 ms substep overshoots the yield surface and rings), and y a midpoint step; the motion inside the
+step is the cubic Hermite through its end points. Measured against scipy's Radau (rtol 1e-10) on a
+2 cm, 2.5 Hz sinusoid at 1 ms steps, relative RMS force error for 1/2/4/8/16 substeps:
+damper B at 1.2 V 3.1e-3 / 8.0e-4 / 2.0e-4 / 5.1e-5 / 1.2e-5 (second order), at 0 V
+7.6e-4 / 1.8e-4 / 3.4e-5 / 8.0e-6 / 2.0e-6; tests/unit/test_mr_damper.py keeps 4 substeps
+below 5e-4 and checks the order; bench/bench_sim.py times the coupled plant against solve_ivp.
 """
 
 from __future__ import annotations
@@ -162,6 +167,20 @@ def bw_force(st: np.ndarray, p: np.ndarray, x_cm: float, v_cms: float) -> float:
     return -p[P_FSCALE] * (c1 * ydot + p[P_K1] * x_cm)
 
 
+@njit(cache=True, inline="always")
+def _z_rate(z: float, w: float, gamma: float, beta: float, A: float, n: float) -> tuple[float, float, float]:
+    """zdot and its partials d/dz (w held) and d/dw; n == 2 (Spencer's value) avoids the pow calls."""
+    az = abs(z)
+    azn1 = az if n == 2.0 else az ** (n - 1.0)
+    aw = abs(w)
+    zdot = -gamma * aw * z * azn1 - beta * w * az * azn1 + A * w
+    sw = 1.0 if w >= 0.0 else -1.0
+    sz = 1.0 if z >= 0.0 else -1.0
+    dfdz = -n * azn1 * (gamma * aw + beta * w * sz)
+    dfdw = -gamma * sw * z * azn1 - beta * az * azn1 + A
+    return zdot, dfdz, dfdw
+
+
 @njit(cache=True)
 def bw_advance(st: np.ndarray, p: np.ndarray, x0_cm: float, v0_cms: float, x1_cm: float,
                v1_cms: float, cmd_V: float, dt: float, nsub: int) -> None:
@@ -169,6 +188,8 @@ def bw_advance(st: np.ndarray, p: np.ndarray, x0_cm: float, v0_cms: float, x1_cm
 
     The plant steps the structure first (it needs only the force at the start of the step), so the
     end of the step is known here and the damper sees the motion to second order, not a held v.
+    Once the filtered voltage has settled on the command (bit-exact, ~0.2 s after a change) the
+    voltage terms are evaluated once per step instead of once per substep.
     """
     h = dt / nsub
     u_target = cmd_V * p[P_VSCALE]
@@ -177,40 +198,44 @@ def bw_advance(st: np.ndarray, p: np.ndarray, x0_cm: float, v0_cms: float, x1_cm
     decay_half = math.exp(-p[P_ETA] * 0.5 * h)
     gamma, beta, A, n, k0 = p[P_GAMMA], p[P_BETA], p[P_A], p[P_N], p[P_K0]
     y, z, u = st[0], st[1], st[2]
-    dx = x1_cm - x0_cm
+    # Hermite cubic in normalized time s: x(s) = x0 + s (c1 + s (c2 + s c3)), v = dx/ds / dt.
+    c1 = dt * v0_cms
+    c2 = 3.0 * (x1_cm - x0_cm) - dt * (2.0 * v0_cms + v1_cms)
+    c3 = 2.0 * (x0_cm - x1_cm) + dt * (v0_cms + v1_cms)
+    inv_dt = 1.0 / dt
+    # |z| <= (A / (beta + gamma))^(1/n) is invariant for the exact dynamics (zdot points inward there);
+    # projecting onto it keeps a coarse substep from overshooting the yield surface and ringing.
+    bg = beta + gamma
+    z_max = (math.sqrt(A / bg) if n == 2.0 else (A / bg) ** (1.0 / n)) if bg > 0.0 else math.inf
+    settled = u == u_target
+    alpha, c0, c1v = _voltage_terms(p, u_target)
+    inv_c = 1.0 / (c0 + c1v)
     for i in range(nsub):
-        s = (i + 0.5) / nsub  # substep midpoint in step-normalized time
-        s2 = s * s
-        s3 = s2 * s
-        x_mid = ((2 * s3 - 3 * s2 + 1) * x0_cm + (s3 - 2 * s2 + s) * dt * v0_cms
-                 + (-2 * s3 + 3 * s2) * x1_cm + (s3 - s2) * dt * v1_cms)
-        v = ((6 * s2 - 6 * s) * x0_cm / dt + (3 * s2 - 4 * s + 1) * v0_cms
-             + (-6 * s2 + 6 * s) * x1_cm / dt + (3 * s2 - 2 * s) * v1_cms)
-        if dx == 0.0 and v0_cms == 0.0 and v1_cms == 0.0:
-            v = 0.0
-        u_mid = u_target + (u - u_target) * decay_half
-        alpha, c0, c1 = _voltage_terms(p, u_mid)
-        inv_c = 1.0 / (c0 + c1)
+        s = (i + 0.5) / nsub
+        x_mid = x0_cm + s * (c1 + s * (c2 + s * c3))
+        v = (c1 + s * (2.0 * c2 + 3.0 * s * c3)) * inv_dt
+        if not settled:
+            u_mid = u_target + (u - u_target) * decay_half
+            alpha, c0, c1v = _voltage_terms(p, u_mid)
+            inv_c = 1.0 / (c0 + c1v)
         ydot = (alpha * z + c0 * v + k0 * (x_mid - y)) * inv_c
         w = v - ydot
-        az = abs(z)
-        azn1 = az ** (n - 1.0)
-        zdot = -gamma * abs(w) * z * azn1 - beta * w * az * azn1 + A * w
+        zdot, dfdz, dfdw = _z_rate(z, w, gamma, beta, A, n)
         # d zdot / d z, including w's dependence on z through ydot (dw/dz = -alpha/(c0+c1)).
-        sw = 1.0 if w >= 0.0 else -1.0
-        sz = 1.0 if z >= 0.0 else -1.0
-        dfdz = -n * azn1 * (gamma * abs(w) + beta * w * sz)
-        dfdw = -gamma * sw * z * azn1 - beta * az * azn1 + A
-        jac = dfdz - dfdw * alpha * inv_c
-        hj = h * jac
+        hj = h * (dfdz - dfdw * alpha * inv_c)
         if hj > 0.0:  # growing direction (rare, |z| small): explicit, no exponential blow-up
             hj = 0.0
         phi1 = 1.0 + 0.5 * hj if hj > -1e-6 else math.expm1(hj) / hj
         z_new = z + h * phi1 * zdot
+        if z_new > z_max:
+            z_new = z_max
+        elif z_new < -z_max:
+            z_new = -z_max
         z_mid = 0.5 * (z + z_new)
         y += h * (alpha * z_mid + c0 * v + k0 * (x_mid - y)) * inv_c
         z = z_new
-        u = u_target + (u - u_target) * decay_half * decay_half
+        if not settled:
+            u = u_target + (u - u_target) * decay_half * decay_half
     st[0], st[1], st[2] = y, z, u
 
 

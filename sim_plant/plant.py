@@ -9,19 +9,27 @@ to the next tick with the commands held over the step. The same object runs offl
 Dampers are either Bouc-Wen truth models (stepped inside the compiled kernel) or stateless force
 models (``StatelessDamper``: a FIS damper model, a measured-force replay), whose forces are computed
 in Python and passed to the kernel as external forces.
+
+Constant commands (passive runs, the sweep, the GA's passive references) skip the per-tick Python:
+``run_constant_command`` steps a whole population through the record with ``prange`` over members
+(peaks and RMS sums only), ``run_constant_history`` one rig with every tick recorded. Both are the
+same arithmetic as ``plant_outputs`` + ``plant_advance``, so every path agrees bit for bit.
 """
 
 from __future__ import annotations
 
+import hashlib
+import sys
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Protocol
 
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
 from runtime.errors import ConfigError
+from sim_plant import mr_damper
 from sim_plant.mr_damper import N_STATE, BoucWenParams, bw_advance, bw_force, load_bouc_wen
 from sim_plant.structure import DiscreteModel, ShearBuilding, load_structure
 
@@ -221,41 +229,135 @@ def plant_advance(x, dst, dpar, story, bw_mask, f, Ad, Bg0, Bg1, Bf, ag0, ag1, c
 
 
 @njit(cache=True)
+def _run_one_constant(x, dst, dpar, story, Ad, Bg0, Bg1, Bf, Ca, Da, ag, cmd, dt, nsub,
+                      peak_drift, sumsq_drift, peak_acc, sumsq_acc, peak_force, k_start, k_stop, hist):
+    """One member of run_constant_command over ticks k_start..k_stop-1 (1-D views of the population arrays).
+
+    Same arithmetic, in the same order, as plant_outputs + plant_advance, so the compiled passive
+    path and the per-tick path agree bit for bit (tests/unit/test_simulation.py checks it).
+    hist (N, 4n + nd) records [disp, vel, drift, accel, force] per tick when it has rows.
+    """
+    ns = x.shape[0]
+    n = ns // 2
+    nd = story.shape[0]
+    f = np.zeros(nd)
+    work = np.zeros(ns)
+    N = ag.shape[0]
+    record = hist.shape[0] > 0
+    for k in range(k_start, k_stop):
+        if record:
+            for c in range(ns):
+                hist[k, c] = x[c]
+        for j in range(nd):
+            s = story[j]
+            if s >= 2:
+                dr, dv = x[s - 1] - x[s - 2], x[n + s - 1] - x[n + s - 2]
+            else:
+                dr, dv = x[0], x[n]
+            f[j] = bw_force(dst[j], dpar[j], dr * 100.0, dv * 100.0)
+            af = abs(f[j])
+            if af > peak_force[j]:
+                peak_force[j] = af
+            if record:
+                hist[k, 4 * n + j] = f[j]
+        for i in range(n):
+            acc = 0.0
+            for c in range(ns):
+                acc += Ca[i, c] * x[c]
+            for j in range(nd):
+                acc += Da[i, j] * f[j]
+            aa = abs(acc)
+            if aa > peak_acc[i]:
+                peak_acc[i] = aa
+            sumsq_acc[i] += acc * acc
+            d = x[i] - x[i - 1] if i >= 1 else x[0]
+            ad = abs(d)
+            if ad > peak_drift[i]:
+                peak_drift[i] = ad
+            sumsq_drift[i] += d * d
+            if record:
+                hist[k, 2 * n + i] = d
+                hist[k, 3 * n + i] = acc
+        if k + 1 == N:
+            break
+        ag0, ag1 = ag[k], ag[k + 1]
+        for r in range(ns):
+            acc = Bg0[r] * ag0 + Bg1[r] * ag1
+            for c in range(ns):
+                acc += Ad[r, c] * x[c]
+            for j in range(nd):
+                acc += Bf[r, j] * f[j]
+            work[r] = acc
+        for j in range(nd):
+            s = story[j]
+            if s >= 2:
+                d0, v0 = x[s - 1] - x[s - 2], x[n + s - 1] - x[n + s - 2]
+                d1, v1 = work[s - 1] - work[s - 2], work[n + s - 1] - work[n + s - 2]
+            else:
+                d0, v0, d1, v1 = x[0], x[n], work[0], work[n]
+            bw_advance(dst[j], dpar[j], d0 * 100.0, v0 * 100.0, d1 * 100.0, v1 * 100.0, cmd[j], dt, nsub[j])
+        for r in range(ns):
+            x[r] = work[r]
+
+
+@njit(cache=True, parallel=True)
+def run_constant_command_span(x, dst, dpar, story, Ad, Bg0, Bg1, Bf, Ca, Da, ag, cmd, dt, nsub,
+                              peak_drift, sumsq_drift, peak_acc, sumsq_acc, peak_force, k_start, k_stop):
+    """Ticks k_start..k_stop-1 of run_constant_command (lets a caller show progress between spans).
+
+    Members are independent, so each runs its span in its own cache-resident loop and the
+    population is spread over the cores with prange; results do not depend on the thread count.
+    """
+    P = x.shape[0]
+    no_hist = np.zeros((0, 0))
+    for p in prange(P):
+        _run_one_constant(x[p], dst[p], dpar, story, Ad, Bg0, Bg1, Bf, Ca, Da, ag, cmd[p], dt, nsub,
+                          peak_drift[p], sumsq_drift[p], peak_acc[p], sumsq_acc[p], peak_force[p],
+                          k_start, k_stop, no_hist)
+
+
+@njit(cache=True)
+def run_constant_history(x, dst, dpar, story, Ad, Bg0, Bg1, Bf, Ca, Da, ag, cmd, dt, nsub, hist):
+    """One rig (x: (2n,), dst: (nd, 3), cmd: (nd,)) over the whole record at constant commands,
+    recording every tick into hist (N, 4n + nd): [disp, vel, drift, accel, force] (simulate()'s fast path).
+    """
+    n, nd = x.shape[0] // 2, story.shape[0]
+    peaks = np.zeros((5, max(n, nd)))
+    _run_one_constant(x, dst, dpar, story, Ad, Bg0, Bg1, Bf, Ca, Da, ag, cmd, dt, nsub, peaks[0, :n], peaks[1, :n],
+                      peaks[2, :n], peaks[3, :n], peaks[4, :nd], 0, ag.shape[0], hist)
+
+
+@njit(cache=True)
 def run_constant_command(x, dst, dpar, story, Ad, Bg0, Bg1, Bf, Ca, Da, ag, cmd, dt, nsub,
                          peak_drift, sumsq_drift, peak_acc, sumsq_acc, peak_force):
     """Whole record at constant commands (passive), all dampers Bouc-Wen; accumulates peaks and RMS sums.
 
-    The GA's and the sweep's fast path: no per-tick Python, a population stepped in lockstep.
+    The GA's and the sweep's fast path: no per-tick Python, a population stepped on all cores.
     """
-    P, ns = x.shape
-    n = ns // 2
-    nd = story.shape[0]
-    bw_mask = np.ones(nd, dtype=np.uint8)
-    f = np.zeros((P, nd))
-    a = np.zeros((P, n))
-    d = np.zeros((P, n))
-    fext = np.zeros((P, nd))
-    work = np.zeros(ns)
-    N = ag.shape[0]
-    for k in range(N):
-        plant_outputs(x, dst, dpar, story, bw_mask, fext, Ca, Da, f, a, d)
-        for p in range(P):
-            for i in range(n):
-                ad = abs(d[p, i])
-                if ad > peak_drift[p, i]:
-                    peak_drift[p, i] = ad
-                sumsq_drift[p, i] += d[p, i] * d[p, i]
-                aa = abs(a[p, i])
-                if aa > peak_acc[p, i]:
-                    peak_acc[p, i] = aa
-                sumsq_acc[p, i] += a[p, i] * a[p, i]
-            for j in range(nd):
-                af = abs(f[p, j])
-                if af > peak_force[p, j]:
-                    peak_force[p, j] = af
-        if k + 1 < N:
-            plant_advance(x, dst, dpar, story, bw_mask, f, Ad, Bg0, Bg1, Bf, ag[k], ag[k + 1], cmd, dt,
-                          nsub, work)
+    run_constant_command_span(x, dst, dpar, story, Ad, Bg0, Bg1, Bf, Ca, Da, ag, cmd, dt, nsub,
+                              peak_drift, sumsq_drift, peak_acc, sumsq_acc, peak_force, 0, ag.shape[0])
+
+
+def tie_cache_to_sources(kernels: tuple, modules: tuple) -> bytes:
+    """Key the numba disk cache of kernels on the source of every module they compile in.
+
+    numba stamps a cache with the content hash of the kernel's own file only, so after an edit to
+    mr_damper.py the plant's cached kernels would keep running the old, inlined damper step (it
+    happened while the kernels were tuned). Setting the stamp to a hash over all the sources makes any edit recompile.
+    Uses numba's cache internals (pinned numba 0.68); a kernel without them is left as it is.
+    """
+    digest = hashlib.sha256(b"".join(Path(m.__file__).read_bytes() for m in modules)).digest()
+    for kernel in kernels:
+        cache_file = getattr(getattr(kernel, "_cache", None), "_cache_file", None)
+        if cache_file is not None and hasattr(cache_file, "_source_stamp"):
+            cache_file._source_stamp = digest
+    return digest
+
+
+KERNELS = (plant_outputs, plant_advance, _run_one_constant, run_constant_command_span, run_constant_command,
+           run_constant_history)
+KERNEL_SOURCES = (sys.modules[__name__], mr_damper)
+tie_cache_to_sources(KERNELS, KERNEL_SOURCES)
 
 
 class SimulatedPlant:
