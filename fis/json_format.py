@@ -1,0 +1,164 @@
+"""The native FIS file: versioned JSON (``{"format": "quakeloop-fis", "version": 1, ...}``).
+
+Why a native format next to MATLAB's: JSON carries a description, is diffable and needs no custom
+parser. The fields mirror ``fis.model`` one to one (rule indices keep MATLAB's signed 1-based
+convention, 0 = don't care); every error names the JSON path at fault.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+from fis.model import FIS, MF, Rule, Variable
+from runtime.errors import FISFileError
+
+FORMAT_NAME = "quakeloop-fis"
+FORMAT_VERSION = 1
+_CONNECTIONS = {"and": 1, "or": 2}
+
+
+def to_dict(fis: FIS) -> dict[str, Any]:
+    """The JSON document of a FIS (plain lists and numbers)."""
+    return {
+        "format": FORMAT_NAME,
+        "version": FORMAT_VERSION,
+        "name": fis.name,
+        "type": fis.type,
+        "description": fis.description,
+        "and_method": fis.and_method,
+        "or_method": fis.or_method,
+        "imp_method": fis.imp_method,
+        "agg_method": fis.agg_method,
+        "defuzz_method": fis.defuzz_method,
+        "inputs": [_variable_dict(v) for v in fis.inputs],
+        "outputs": [_variable_dict(v) for v in fis.outputs],
+        "rules": [{"if": list(r.antecedent), "then": list(r.consequent), "weight": r.weight,
+                   "connection": "and" if r.connection == 1 else "or"} for r in fis.rules],
+    }
+
+
+def _variable_dict(var: Variable) -> dict[str, Any]:
+    return {"name": var.name, "range": list(var.range),
+            "mfs": [{"name": mf.name, "type": mf.type, "params": list(mf.params)} for mf in var.mfs]}
+
+
+def dumps_json(fis: FIS) -> str:
+    """JSON text, one rule per line kept readable by a 2-space indent."""
+    return json.dumps(to_dict(fis), indent=2) + "\n"
+
+
+def save_json(fis: FIS, path: str | Path) -> None:
+    fis.validate()
+    Path(path).write_text(dumps_json(fis), encoding="utf-8")
+
+
+def load_json(path: str | Path) -> FIS:
+    """Read and validate a quakeloop-fis JSON file."""
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except OSError as exc:
+        raise FISFileError(f"{path}: cannot read ({exc.strerror}); check the path") from exc
+    return loads_json(text, source=str(path))
+
+
+def loads_json(text: str, source: str = "<json>") -> FIS:
+    try:
+        doc = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise FISFileError(f"{source}:{exc.lineno}:{exc.colno}: invalid JSON ({exc.msg})") from exc
+    return from_dict(doc, source)
+
+
+def from_dict(doc: Any, source: str = "<json>") -> FIS:
+    """Build and validate a FIS from a parsed JSON document; errors name the JSON path."""
+    if not isinstance(doc, dict):
+        raise FISFileError(f"{source}: top level must be an object with \"format\": \"{FORMAT_NAME}\"")
+    if doc.get("format") != FORMAT_NAME:
+        raise FISFileError(f"{source}: \"format\" is {doc.get('format')!r}; expected \"{FORMAT_NAME}\" "
+                           "(MATLAB files use the .fis extension)")
+    if doc.get("version") != FORMAT_VERSION:
+        raise FISFileError(f"{source}: \"version\" {doc.get('version')!r} is not supported; this reader knows "
+                           f"version {FORMAT_VERSION}")
+    reader = _Reader(source)
+    fis = FIS(
+        name=reader.string(doc, "name", "fis"),
+        type=reader.string(doc, "type"),  # type: ignore[arg-type]
+        inputs=[reader.variable(v, f"inputs[{i}]") for i, v in enumerate(reader.array(doc, "inputs"))],
+        outputs=[reader.variable(v, f"outputs[{i}]") for i, v in enumerate(reader.array(doc, "outputs"))],
+        rules=[reader.rule(r, f"rules[{i}]") for i, r in enumerate(reader.array(doc, "rules"))],
+        and_method=reader.string(doc, "and_method", "min"),
+        or_method=reader.string(doc, "or_method", "max"),
+        imp_method=reader.string(doc, "imp_method", "min"),
+        agg_method=reader.string(doc, "agg_method", "max"),
+        defuzz_method=reader.string(doc, "defuzz_method", "centroid" if doc.get("type") == "mamdani" else "wtaver"),
+        description=reader.string(doc, "description", ""),
+    )
+    try:
+        return fis.validate()
+    except FISFileError as exc:
+        raise FISFileError(f"{source}: {exc}") from None
+
+
+class _Reader:
+    """Typed field access that names the JSON path on error."""
+
+    def __init__(self, source: str) -> None:
+        self.source = source
+
+    def fail(self, where: str, what: str) -> FISFileError:
+        return FISFileError(f"{self.source}: {where}: {what}")
+
+    def field(self, obj: Any, key: str, where: str) -> Any:
+        if not isinstance(obj, dict):
+            raise self.fail(where, "must be an object")
+        if key not in obj:
+            raise self.fail(f"{where}.{key}" if where else key, "missing; add it")
+        return obj[key]
+
+    def string(self, obj: dict[str, Any], key: str, default: str | None = None, where: str = "") -> str:
+        if default is not None and key not in obj:
+            return default
+        value = self.field(obj, key, where)
+        if not isinstance(value, str):
+            raise self.fail(f"{where}.{key}" if where else key, f"must be a string, got {value!r}")
+        return value
+
+    def array(self, obj: dict[str, Any], key: str, where: str = "") -> list[Any]:
+        value = self.field(obj, key, where)
+        if not isinstance(value, list):
+            raise self.fail(f"{where}.{key}" if where else key, "must be a list")
+        return value
+
+    def numbers(self, obj: dict[str, Any], key: str, where: str, integer: bool = False) -> list[float]:
+        values = self.array(obj, key, where)
+        for j, v in enumerate(values):
+            ok = isinstance(v, int) if integer else isinstance(v, int | float)
+            if isinstance(v, bool) or not ok or (not integer and not math.isfinite(v)):
+                kind = "an integer" if integer else "a finite number"
+                raise self.fail(f"{where}.{key}[{j}]", f"must be {kind}, got {v!r}")
+        return values
+
+    def variable(self, obj: Any, where: str) -> Variable:
+        rng = self.numbers(obj, "range", where)
+        if len(rng) != 2:
+            raise self.fail(f"{where}.range", f"must be [lo, hi], got {rng}")
+        mfs = []
+        for k, m in enumerate(self.array(obj, "mfs", where)):
+            w = f"{where}.mfs[{k}]"
+            mfs.append(MF(self.string(m, "name", f"mf{k + 1}", w) if isinstance(m, dict) else "",
+                          self.string(m, "type", where=w), tuple(self.numbers(m, "params", w))))
+        return Variable(self.string(obj, "name", where=where), (rng[0], rng[1]), mfs)
+
+    def rule(self, obj: Any, where: str) -> Rule:
+        antecedent = self.numbers(obj, "if", where, integer=True)
+        consequent = self.numbers(obj, "then", where, integer=True)
+        weight = obj.get("weight", 1.0)
+        if isinstance(weight, bool) or not isinstance(weight, int | float):
+            raise self.fail(f"{where}.weight", f"must be a number in [0, 1], got {weight!r}")
+        connection = obj.get("connection", "and")
+        if connection not in _CONNECTIONS:
+            raise self.fail(f"{where}.connection", f"must be \"and\" or \"or\", got {connection!r}")
+        return Rule(tuple(antecedent), tuple(consequent), float(weight), _CONNECTIONS[connection])
