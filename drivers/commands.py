@@ -1,0 +1,51 @@
+"""Writing the damper current-driver commands: one frame per damper per tick.
+
+A failed send is counted and raised as BusError so the runtime goes to its safe state; the writer
+never retries on the tick path (a retry would make the next tick late too).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import can
+import numpy as np
+
+from drivers.codec import MODE_NORMAL, RigCodec
+from drivers.rig_config import RigConfig
+from runtime.errors import BusError
+
+
+class CommandWriter:
+    """Encodes cmd_V (one value per damper, already clamped by the guard) and sends it."""
+
+    def __init__(self, bus: can.BusABC, codec: RigCodec, rig: RigConfig, *,
+                 on_failure: Callable[[BaseException], None] | None = None) -> None:
+        self.bus = bus
+        self.codec = codec
+        self.rig = rig
+        self._n = rig.n_dampers
+        self.sent = 0
+        self.send_errors = 0
+        self.last_error = ""
+        self._on_failure = on_failure
+
+    def rebind(self, bus: can.BusABC) -> None:
+        """Use a reopened bus (BusHealth.reopen); counters are kept."""
+        self.bus = bus
+
+    def write(self, cmd_V: np.ndarray, counter: int, mode: int = MODE_NORMAL) -> None:
+        """Send one command frame per damper with this counter (the tick whose sensors produced it)."""
+        encode, send = self.codec.encode_command, self.bus.send
+        for i in range(self._n):
+            msg = encode(i, float(cmd_V[i]), counter, mode)
+            try:
+                send(msg)
+            except (can.CanError, OSError) as exc:
+                self.send_errors += 1
+                self.last_error = str(exc)
+                if self._on_failure is not None:
+                    self._on_failure(exc)
+                raise BusError(f"sending DAMPER_CMD_{self.rig.dampers[i].name} on {self.rig.can_channel} failed: "
+                               f"{exc}; check `ip link show {self.rig.can_channel}` (the runtime goes safe)") from exc
+            self.sent += 1

@@ -1,0 +1,27 @@
+"""Loading the DBC (the wire format's definition) once per process, with errors that name the file."""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from pathlib import Path
+
+import cantools
+
+from runtime.errors import ConfigError
+
+DEFAULT_DBC = Path(__file__).resolve().parent.parent / "configs" / "quakeloop.dbc"
+
+
+@lru_cache(maxsize=8)
+def _load(path: Path) -> cantools.database.can.Database:
+    if not path.exists():
+        raise ConfigError(f"DBC file {path} not found; the rig config's `dbc` key names it (default quakeloop.dbc)")
+    try:
+        return cantools.database.load_file(str(path), database_format="dbc", strict=True)
+    except (cantools.database.UnsupportedDatabaseFormatError, ValueError) as exc:
+        raise ConfigError(f"{path}: not a valid DBC file ({exc})") from None
+
+
+def load_dbc(path: str | Path = DEFAULT_DBC) -> cantools.database.can.Database:
+    """The parsed DBC (cached: the rig loader and the codec both read it)."""
+    return _load(Path(path).resolve())
