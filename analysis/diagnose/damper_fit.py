@@ -1,0 +1,125 @@
+"""Damper models for the diagnosis: a static stand-in for the FIS model, and a Bouc-Wen replacement.
+
+The thesis simulated with a static FIS damper model (force from displacement, velocity and voltage:
+no current-driver dynamics, hysteresis only through the velocity input) trained on data from the
+real, hysteretic damper. Until the project's FIS model lands, ``ViscousCoulombDamper`` stands in for
+it: a static model of the same kind, fitted by linear least squares to characterization data from
+the Bouc-Wen truth damper. The ``damper_model`` extension of a static model replaces it by a
+Spencer-form Bouc-Wen model (hysteresis + first-order voltage dynamics) fitted to the measured force.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import numpy as np
+
+from analysis.diagnose.model import Context, Variant, damper_force, simulated_motion
+from sim_plant.mr_damper import BoucWenParams, bw_prescribed
+from sim_plant.plant import DamperSlot, System
+
+
+@dataclass(frozen=True)
+class ViscousCoulombDamper:
+    """F = -[(c0 + c1 u) v + (f0 + f1 u) tanh(v / v0) + k x]  (on the floor above, N; u the command, V)."""
+
+    c0_Ns_per_m: float
+    c1_Ns_per_mV: float
+    f0_N: float
+    f1_N_per_V: float
+    k_N_per_m: float
+    v0_mps: float
+    name: str = "viscous+Coulomb (static)"
+
+    def force_N(self, drift_m: np.ndarray, vel_mps: np.ndarray, cmd_V: np.ndarray) -> np.ndarray:
+        u = np.clip(cmd_V, 0.0, None)
+        return -((self.c0_Ns_per_m + self.c1_Ns_per_mV * u) * vel_mps
+                 + (self.f0_N + self.f1_N_per_V * u) * np.tanh(vel_mps / self.v0_mps) + self.k_N_per_m * drift_m)
+
+
+def characterization_data(model: BoucWenParams, dt_s: float = 0.001, seconds: float = 20.0, seed: int = 3):
+    """Random-displacement tests at constant commands 0, 0.2, ..., 1.2 V (the thesis's RD1 protocol)."""
+    rng = np.random.default_rng(seed)
+    xs, vs, us, fs = [], [], [], []
+    n = int(seconds / dt_s)
+    t = np.arange(n) * dt_s
+    for volts in np.linspace(0.0, model.cmd_max_V, 7):
+        x = np.zeros(n)
+        for f_hz in rng.uniform(0.3, 6.0, 8):
+            x += rng.uniform(0.5, 2.0) * np.sin(2 * np.pi * f_hz * t + rng.uniform(0, 2 * np.pi))
+        x *= 0.02 / np.max(np.abs(x)) * np.minimum(1.0, t / 1.0)
+        v = np.gradient(x, dt_s)
+        u = np.full(n, volts)
+        f = bw_prescribed(model.packed(), x * 100, v * 100, u, dt_s, model.substeps)
+        keep = t > 2.0  # the voltage and hysteresis transients of the test start
+        xs.append(x[keep]), vs.append(v[keep]), us.append(u[keep]), fs.append(f[keep])
+    return np.concatenate(xs), np.concatenate(vs), np.concatenate(us), np.concatenate(fs)
+
+
+def fit_viscous_coulomb(model: BoucWenParams) -> ViscousCoulombDamper:
+    """Least-squares static model of a Bouc-Wen damper (grid over v0, linear in the rest)."""
+    x, v, u, f = characterization_data(model)
+    best = None
+    for v0 in (0.002, 0.005, 0.01, 0.02, 0.04):
+        A = -np.column_stack([v, u * v, np.tanh(v / v0), u * np.tanh(v / v0), x])
+        coef, *_ = np.linalg.lstsq(A, f, rcond=None)
+        err = float(np.sum((A @ coef - f) ** 2))
+        if best is None or err < best[0]:
+            best = (err, coef, v0)
+    _, c, v0 = best
+    return ViscousCoulombDamper(*(float(ci) for ci in c), v0_mps=v0)
+
+
+def standin_static_system(system: System) -> System:
+    """system with every Bouc-Wen damper replaced by a fitted static model (the FIS stand-in)."""
+    slots = tuple(DamperSlot(s.name, s.story, fit_viscous_coulomb(s.model), "fitted viscous+Coulomb (FIS stand-in)")
+                  if s.is_bouc_wen else s for s in system.dampers)
+    return system.replace(dampers=slots, name=f"{system.name}_static")
+
+
+# ----------------------------------------------------------------------------------------------
+
+#: Bouc-Wen parameters the replacement fits (log scale around Spencer's values)
+REPLACEMENT_PARAMS = ("force_scale", "alpha_a", "alpha_b", "c0a", "c0b", "c1a", "k0", "eta")
+
+
+def spencer_start(ctx: Context, j: int) -> BoucWenParams:
+    """Spencer's published shape, force scale matched to the measured force on the simulated motion."""
+    base = BoucWenParams(cmd_max_V=1.2, model_voltage_max_V=2.25, controllable_fraction=1.0, name="fitted")
+    drift, vel = simulated_motion(ctx, ctx.nominal(), None)[j]
+    cmd = ctx.cmd_arriving[:, j]
+    f_unit = damper_force(base, drift, vel, cmd, ctx.dt_s)
+    f_meas = ctx.data.force_N[ctx.system.damper_names[j]]
+    scale = float(np.dot(f_unit, f_meas) / max(np.dot(f_unit, f_unit), 1e-12))
+    return dataclasses.replace(base, force_scale=max(scale, 1e-3))
+
+
+def bouc_wen_replacement_candidate(ctx: Context, nom: Variant, j: int, name: str):
+    """damper_model for a static damper: a fitted Bouc-Wen model (hysteresis + voltage dynamics)."""
+    from analysis.diagnose.candidates import Candidate
+
+    if not ctx.forced:
+        start = BoucWenParams(cmd_max_V=1.2, force_scale=10.0, name="fitted")
+    else:
+        start = spencer_start(ctx, j)
+
+    def params(x: np.ndarray) -> BoucWenParams:
+        return dataclasses.replace(start, **{p: getattr(start, p) * float(np.exp(v))
+                                             for p, v in zip(REPLACEMENT_PARAMS, x, strict=True)})
+
+    def build(x: np.ndarray) -> Variant:
+        d = list(nom.dampers)
+        d[j] = params(x)
+        return nom.with_(dampers=tuple(d))
+
+    def report(x: np.ndarray) -> dict:
+        p = params(x)
+        return {"model": "bouc_wen", **{k: float(getattr(p, k)) for k in REPLACEMENT_PARAMS}}
+
+    k = len(REPLACEMENT_PARAMS)
+    cand = Candidate("damper_model", f"damper {name}", tuple(f"log_{p}" for p in REPLACEMENT_PARAMS),
+                     np.zeros(k), np.full(k, np.log(0.1)), np.full(k, np.log(10.0)), build, report,
+                     lambda x: [])
+    cand.extra["replacement"] = params
+    return cand

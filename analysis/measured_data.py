@@ -1,0 +1,291 @@
+"""The measured-data contract: one CSV per run, the format recordings export and ``diagnose`` reads.
+
+A header row, then one row per sample at a uniform step; lines starting with ``#`` are comments.
+Required columns: ``time_s``, ``ground_accel_mps2``, ``accel_1_mps2`` .. ``accel_3_mps2`` (absolute
+floor accelerations, what accelerometers measure). Optional: ``disp_1_m`` .. ``disp_3_m`` (floor
+displacement relative to the ground) and, per damper X (A, B), ``damper_X_force_N`` (load cell: the
+force the damper applies to the floor above its story, +x; the floor below takes the reaction) and
+``damper_X_cmd_V`` (the command *sent* at that tick; the system's ``command_delay_ticks`` says when it
+acts). Loading checks what a lab gets wrong (missing columns, jittery or backwards time, NaN gaps,
+accelerations in g or gal, displacements in mm) and either fails with a DataError that names the
+column and the fix, or repairs short gaps and records a warning.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from runtime.errors import DataError
+
+G_MPS2 = 9.80665
+N_FLOORS_DEFAULT = 3
+#: longest NaN run (samples) that is interpolated with a warning instead of an error
+MAX_GAP_SAMPLES = 5
+#: relative jitter of the time step above which the data are refused (resample them first)
+MAX_STEP_JITTER = 1e-3
+
+_ACCEL_RE = re.compile(r"^accel_(\d+)_mps2$")
+_DISP_RE = re.compile(r"^disp_(\d+)_m$")
+_FORCE_RE = re.compile(r"^damper_([A-Za-z0-9]+)_force_N$")
+_CMD_RE = re.compile(r"^damper_([A-Za-z0-9]+)_cmd_V$")
+
+
+@dataclass
+class MeasuredData:
+    """One run's measured channels on a uniform step (arrays share the first axis: samples)."""
+
+    time_s: np.ndarray
+    ground_accel_mps2: np.ndarray
+    accel_mps2: np.ndarray                      # (N, n_floors)
+    disp_m: np.ndarray | None = None            # (N, n_floors) or None
+    force_N: dict[str, np.ndarray] = field(default_factory=dict)
+    cmd_V: dict[str, np.ndarray] = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)
+    comments: list[str] = field(default_factory=list)
+    source: str = ""
+
+    @property
+    def n_samples(self) -> int:
+        return len(self.time_s)
+
+    @property
+    def n_floors(self) -> int:
+        return self.accel_mps2.shape[1]
+
+    @property
+    def dt_s(self) -> float:
+        return float((self.time_s[-1] - self.time_s[0]) / (len(self.time_s) - 1))
+
+    @property
+    def damper_names(self) -> tuple[str, ...]:
+        return tuple(sorted(set(self.force_N) | set(self.cmd_V)))
+
+    def columns(self) -> dict[str, np.ndarray]:
+        """Every channel by its CSV column name, in the contract's order."""
+        cols = {"time_s": self.time_s, "ground_accel_mps2": self.ground_accel_mps2}
+        for j in range(self.n_floors):
+            cols[f"accel_{j + 1}_mps2"] = self.accel_mps2[:, j]
+        if self.disp_m is not None:
+            for j in range(self.n_floors):
+                cols[f"disp_{j + 1}_m"] = self.disp_m[:, j]
+        for name in self.damper_names:
+            if name in self.force_N:
+                cols[f"damper_{name}_force_N"] = self.force_N[name]
+            if name in self.cmd_V:
+                cols[f"damper_{name}_cmd_V"] = self.cmd_V[name]
+        return cols
+
+    def column(self, name: str) -> np.ndarray:
+        cols = self.columns()
+        if name not in cols:
+            raise DataError(f"column {name!r} is not in the data; present: {', '.join(cols)}")
+        return cols[name]
+
+    def with_column(self, name: str, values: np.ndarray) -> MeasuredData:
+        """A copy with one channel replaced (used by effects and by tests that corrupt data)."""
+        cols = {k: v.copy() for k, v in self.columns().items()}
+        if name not in cols:
+            raise DataError(f"column {name!r} is not in the data; present: {', '.join(cols)}")
+        cols[name] = np.asarray(values, dtype=float)
+        return from_columns(cols, list(self.warnings), list(self.comments), self.source)
+
+    def segment(self, i0: int, i1: int) -> MeasuredData:
+        """Samples i0..i1-1 (time kept as recorded)."""
+        return MeasuredData(self.time_s[i0:i1], self.ground_accel_mps2[i0:i1], self.accel_mps2[i0:i1],
+                            None if self.disp_m is None else self.disp_m[i0:i1],
+                            {k: v[i0:i1] for k, v in self.force_N.items()},
+                            {k: v[i0:i1] for k, v in self.cmd_V.items()},
+                            list(self.warnings), list(self.comments), self.source)
+
+
+def from_columns(cols: dict[str, np.ndarray], warnings: list[str] | None = None,
+                 comments: list[str] | None = None, source: str = "") -> MeasuredData:
+    """Build MeasuredData from named columns (names as in the CSV contract); no validation."""
+    floors = sorted(int(m.group(1)) for c in cols if (m := _ACCEL_RE.match(c)))
+    accel = np.column_stack([cols[f"accel_{j}_mps2"] for j in floors])
+    disp_floors = [j for j in floors if f"disp_{j}_m" in cols]
+    disp = np.column_stack([cols[f"disp_{j}_m"] for j in floors]) if disp_floors == floors else None
+    force = {m.group(1): np.asarray(v, float) for c, v in cols.items() if (m := _FORCE_RE.match(c))}
+    cmd = {m.group(1): np.asarray(v, float) for c, v in cols.items() if (m := _CMD_RE.match(c))}
+    return MeasuredData(np.asarray(cols["time_s"], float), np.asarray(cols["ground_accel_mps2"], float),
+                        accel, disp, force, cmd, warnings or [], comments or [], source)
+
+
+def write_measured_csv(path: str | Path, data: MeasuredData, comments: list[str] | None = None) -> Path:
+    """Write data in the contract's layout (``# `` comment lines first, then header and rows)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    cols = data.columns()
+    names = list(cols)
+    table = np.column_stack([cols[n] for n in names])
+    lines = [f"# {c}" for c in (comments if comments is not None else data.comments)]
+    lines.append(",".join(names))
+    body = "\n".join(",".join(f"{v:.9g}" for v in row) for row in table)
+    path.write_text("\n".join(lines) + "\n" + body + "\n")
+    return path
+
+
+def load_measured_csv(path: str | Path, n_floors: int = N_FLOORS_DEFAULT) -> MeasuredData:
+    """Read and check a measured-data CSV; DataError names the column and the fix."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise DataError(f"measured data {path} not found") from None
+    except UnicodeDecodeError:
+        raise DataError(f"{path}: not a text CSV file") from None
+    comments, rows = [], []
+    for line in text.splitlines():
+        if line.startswith("#"):
+            comments.append(line[1:].strip())
+        elif line.strip():
+            rows.append(line)
+    if len(rows) < 2:
+        raise DataError(f"{path}: needs a header row and at least one data row")
+    header = [h.strip().strip('"') for h in rows[0].rstrip(",").split(",")]
+    table = _parse_rows(rows[1:], len(header), path)
+    cols = {name: table[:, i] for i, name in enumerate(header) if name}
+    return validate_columns(cols, n_floors, comments, str(path))
+
+
+def _parse_rows(rows: list[str], n_cols: int, path: Path) -> np.ndarray:
+    out = np.empty((len(rows), n_cols))
+    for i, line in enumerate(rows):
+        fields = line.rstrip().rstrip(",").split(",")
+        if len(fields) != n_cols:
+            raise DataError(f"{path}: row {i + 2} has {len(fields)} fields but the header has {n_cols}")
+        for j, f in enumerate(fields):
+            f = f.strip()
+            try:
+                out[i, j] = float(f) if f and f.lower() not in ("nan", "na") else np.nan
+            except ValueError:
+                raise DataError(f"{path}: row {i + 2}, field {j + 1} ({f!r}) is not a number") from None
+    return out
+
+
+def validate_columns(cols: dict[str, np.ndarray], n_floors: int = N_FLOORS_DEFAULT,
+                     comments: list[str] | None = None, source: str = "data") -> MeasuredData:
+    """The checks of the contract, shared by the CSV reader and by in-memory producers."""
+    warnings: list[str] = []
+    required = ["time_s", "ground_accel_mps2", *[f"accel_{j}_mps2" for j in range(1, n_floors + 1)]]
+    missing = [c for c in required if c not in cols]
+    if missing:
+        raise DataError(f"{source}: missing required column(s) {', '.join(missing)}; the contract needs "
+                        f"{', '.join(required)} (found: {', '.join(cols) or 'none'})")
+    known = set(required) | {f"disp_{j}_m" for j in range(1, n_floors + 1)}
+    for c in list(cols):
+        if c not in known and not (_FORCE_RE.match(c) or _CMD_RE.match(c)):
+            warnings.append(f"column {c!r} is not part of the contract and was ignored")
+            del cols[c]
+    _check_time(cols["time_s"], source)
+    for c in list(cols):
+        if c == "time_s":
+            continue
+        repaired = _repair_nans(cols[c], c, c in required, source, warnings)
+        if repaired is None:
+            del cols[c]
+        else:
+            cols[c] = repaired
+    disp_present = [c for c in cols if _DISP_RE.match(c)]
+    if disp_present and len(disp_present) != n_floors:
+        warnings.append(f"only {', '.join(disp_present)} of the displacement columns present; displacements "
+                        "are ignored (give disp_1_m..disp_{n}_m)".replace("{n}", str(n_floors)))
+        for c in disp_present:
+            del cols[c]
+    _check_units(cols, n_floors, source, warnings)
+    return from_columns(cols, warnings, comments or [], source)
+
+
+def _check_time(t: np.ndarray, source: str) -> None:
+    if len(t) < 16:
+        raise DataError(f"{source}: only {len(t)} samples; a diagnosis needs at least a few seconds of data")
+    if not np.all(np.isfinite(t)):
+        bad = int(np.flatnonzero(~np.isfinite(t))[0])
+        raise DataError(f"{source}: time_s is NaN at sample {bad}; every row needs a time")
+    dt = np.diff(t)
+    if np.any(dt <= 0):
+        i = int(np.flatnonzero(dt <= 0)[0])
+        raise DataError(f"{source}: time_s is not increasing at sample {i + 1} (t={t[i]:.6g} -> {t[i + 1]:.6g} s);"
+                        " sort the rows and remove duplicates")
+    step = float(np.median(dt))
+    jitter = np.max(np.abs(dt - step)) / step
+    if jitter > MAX_STEP_JITTER:
+        i = int(np.argmax(np.abs(dt - step)))
+        raise DataError(f"{source}: time_s is not uniform (step {dt[i]:.6g} s at sample {i + 1} vs median "
+                        f"{step:.6g} s); resample the data onto a uniform step first")
+
+
+def _nan_runs(x: np.ndarray) -> list[tuple[int, int]]:
+    bad = np.isnan(x).astype(int)
+    edges = np.diff(np.concatenate([[0], bad, [0]]))
+    return list(zip(np.flatnonzero(edges == 1), np.flatnonzero(edges == -1), strict=True))
+
+
+def _repair_nans(x: np.ndarray, name: str, required: bool, source: str,
+                 warnings: list[str]) -> np.ndarray | None:
+    """Interpolate short NaN gaps (warning); a long stretch is an error (required) or drops the column."""
+    x = np.asarray(x, dtype=float)
+    if np.all(np.isfinite(x)):
+        return x
+    if np.any(np.isinf(x)):
+        raise DataError(f"{source}: column {name} contains inf at sample {int(np.flatnonzero(np.isinf(x))[0])}")
+    runs = _nan_runs(x)
+    longest = max(b - a for a, b in runs)
+    if longest > MAX_GAP_SAMPLES or np.isnan(x[0]) and np.isnan(x[-1]) and len(runs) == 1:
+        a, b = max(runs, key=lambda r: r[1] - r[0])
+        msg = (f"column {name} has a NaN stretch of {b - a} samples (samples {a}..{b - 1}); gaps up to "
+               f"{MAX_GAP_SAMPLES} samples are interpolated")
+        if required:
+            raise DataError(f"{source}: {msg}; cut the record around it or fill it")
+        warnings.append(f"{msg}; the column was dropped")
+        return None
+    good = np.isfinite(x)
+    idx = np.arange(len(x))
+    warnings.append(f"column {name}: {int((~good).sum())} NaN sample(s) in {len(runs)} gap(s) interpolated")
+    return np.interp(idx, idx[good], x[good])
+
+
+def _peak(x: np.ndarray) -> float:
+    return float(np.max(np.abs(x))) if len(x) else 0.0
+
+
+def _check_units(cols: dict[str, np.ndarray], n_floors: int, source: str, warnings: list[str]) -> None:
+    """Heuristics for the usual unit slips; impossible values are errors, doubtful ones warnings."""
+    acc_names = ["ground_accel_mps2", *[f"accel_{j}_mps2" for j in range(1, n_floors + 1)]]
+    peaks = {c: _peak(cols[c]) for c in acc_names}
+    for c, p in peaks.items():
+        if p > 50.0:
+            raise DataError(f"{source}: column {c} peaks at {p:.4g} m/s^2 (> 5 g): it looks like cm/s^2 (gal) or "
+                            "mm/s^2; convert to m/s^2 (gal / 100)")
+    if 0 < max(peaks.values()) < 0.2:
+        warnings.append(f"every acceleration column peaks below 0.2 m/s^2 (max {max(peaks.values()):.3g}): the "
+                        "columns ground_accel_mps2, accel_*_mps2 look like g; multiply by 9.80665 if so")
+    floor_peaks = [peaks[f"accel_{j}_mps2"] for j in range(1, n_floors + 1)]
+    for j, p in enumerate(floor_peaks, start=1):
+        others = [q for i, q in enumerate(floor_peaks, start=1) if i != j]
+        ref = float(np.median(others)) if others else 0.0
+        if ref > 0 and 0 < p < ref / 5.0:
+            warnings.append(f"column accel_{j}_mps2 peaks at {p:.3g} m/s^2, about 1/{ref / p:.1f} of the other "
+                            "floors: is it in g? (multiply by 9.80665)")
+    for j in range(1, n_floors + 1):
+        c = f"disp_{j}_m"
+        if c in cols and _peak(cols[c]) > 1.0:
+            raise DataError(f"{source}: column {c} peaks at {_peak(cols[c]):.4g} m: it looks like mm or cm; "
+                            "convert to m (mm / 1000)")
+    for c in cols:
+        if _FORCE_RE.match(c):
+            p = _peak(cols[c])
+            if p > 1e6:
+                raise DataError(f"{source}: column {c} peaks at {p:.4g} N (> 1 MN): check the load-cell unit (N)")
+            if 0 < p < 50.0 and max(peaks.values()) > 0.3:
+                warnings.append(f"column {c} peaks at only {p:.3g} N while the floors move: is it in kN? "
+                                "(multiply by 1000)")
+        if _CMD_RE.match(c):
+            lo, hi = float(np.min(cols[c])), float(np.max(cols[c]))
+            if hi > 15.0 or lo < -1.0:
+                warnings.append(f"column {c} spans {lo:.3g}..{hi:.3g} V, outside a current driver's command range"
+                                " (0..1.2 V at NCREE): check its unit (V)")
