@@ -1,0 +1,77 @@
+"""The deploying machine's side: one Zenoh client session to the rig, one query per request.
+
+A refused TLS handshake (no or foreign certificate) fails at ``open``; a certificate the rig's ACL
+does not allow on a key gets no reply at all (Zenoh drops the query silently), so "no reply" is
+reported as "not reachable or not authorized", naming the key and the certificate used.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+import time
+from pathlib import Path
+
+import zenoh
+
+from runtime.deploy.artifact import encode, who_am_i
+from runtime.deploy.service import ROLLBACK_SCHEMA
+from runtime.deploy.signing import sign_artifact
+from runtime.deploy.zenoh_config import client_config, key
+from runtime.errors import DeployRejected
+
+
+class DeployClient:
+    """Talks to one rig; use as a context manager."""
+
+    def __init__(self, endpoint: str, rig_name: str, ca: str | Path, cert: str | Path | None,
+                 cert_key: str | Path | None, timeout_s: float = 30.0) -> None:
+        self.endpoint, self.rig_name, self.cert = endpoint, rig_name, cert
+        self.timeout_s = timeout_s
+        try:
+            self.session = zenoh.open(client_config(endpoint, ca, cert, cert_key))
+        except zenoh.ZError as exc:
+            raise DeployRejected(f"cannot open a TLS session to rig {rig_name!r} at {endpoint}: {exc}. The rig refuses "
+                                 "peers without a client certificate signed by the lab CA; pass --cert/--cert-key "
+                                 "(or [deploy.client]) and check the rig is running") from None
+
+    def close(self) -> None:
+        self.session.close()
+
+    def __enter__(self) -> DeployClient:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def request(self, what: str, payload: bytes | None = None, timeout_s: float | None = None) -> dict:
+        """One query on quakeloop/rig/<rig>/<what>; the rig's JSON reply (``ok`` false for a refusal)."""
+        ke = key(self.rig_name, what)
+        replies = self.session.get(ke, payload=payload, timeout=timeout_s or self.timeout_s)
+        for reply in replies:
+            if reply.ok is not None:
+                return json.loads(reply.ok.payload.to_bytes())
+            raise DeployRejected(f"rig {self.rig_name!r} answered {ke} with an error: "
+                                 f"{reply.err.payload.to_bytes().decode(errors='replace')}")
+        raise DeployRejected(f"no answer on {ke} from rig {self.rig_name!r} at {self.endpoint}: the rig is not "
+                             f"running a deploy service, or certificate {str(self.cert)!r} is not authorized for "
+                             "this key by the rig's access control ([deploy] deployers / monitors)")
+
+    def deploy(self, signed_artifact: dict) -> dict:
+        t0 = time.perf_counter()
+        ack = self.request("deploy", encode(signed_artifact))
+        ack["round_trip_ms"] = round((time.perf_counter() - t0) * 1e3, 2)
+        return ack
+
+    def rollback(self, signing_key: object, expect_hash: str | None = None) -> dict:
+        req = {"schema": ROLLBACK_SCHEMA, "rig": self.rig_name, "requested_by": who_am_i(),
+               "requested_at": dt.datetime.now(dt.UTC).isoformat(timespec="milliseconds")}
+        if expect_hash:
+            req["expect_hash"] = expect_hash
+        t0 = time.perf_counter()
+        ack = self.request("rollback", encode(sign_artifact(req, signing_key)))  # type: ignore[arg-type]
+        ack["round_trip_ms"] = round((time.perf_counter() - t0) * 1e3, 2)
+        return ack
+
+    def status(self) -> dict:
+        return self.request("status", timeout_s=min(self.timeout_s, 5.0))

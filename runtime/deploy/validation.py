@@ -1,0 +1,301 @@
+"""Is this controller fit for this rig? Structure, units and ranges, worst-case timing, pre-flight.
+
+The same checks run on the deploying machine (``quakeloop deploy``, before anything is sent) and on
+the rig (deploy service, before the swap is requested), because the rig must not trust the laptop.
+Every problem is collected and reported at once, each naming the field and the fix.
+"""
+
+from __future__ import annotations
+
+import re
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from fis.model import FIS
+from runtime.controllers import Controller, Passive
+from runtime.deploy.fisview import all_numbers_finite, build_controller, parse_fis, units
+from runtime.errors import ConfigError, DeployRejected
+
+ACCEL_UNITS = {"m/s^2", "m/s2", "m s^-2", "mps2", "m/s/s"}
+VOLT_UNITS = {"v", "volt", "volts"}
+DEFAULT_SENSORS = (("a1", "m/s^2"), ("a2", "m/s^2"), ("a3", "m/s^2"))
+
+
+@dataclass(frozen=True)
+class RigFacts:
+    """What a controller must fit: the rig's sensor channels, dampers, voltage limit and tick rate."""
+
+    name: str
+    sensors: tuple[tuple[str, str], ...] = DEFAULT_SENSORS
+    dampers: tuple[str, ...] = ("A",)
+    v_max_V: float = 1.2
+    rate_hz: float = 1000.0
+    budget_fraction: float = 0.2
+    system: str = ""  # software-plant config for the pre-flight ("" = miso for 1 damper, mimo for 2)
+    preflight_record: str = "el_centro"
+    preflight_pga_gal: float = 100.0
+    drift_limit_m: float = 0.03  # the frame's linear range (NCREE: 30 mm)
+
+    @property
+    def budget_us(self) -> float:
+        return self.budget_fraction * 1e6 / self.rate_hz
+
+    @property
+    def system_name(self) -> str:
+        """A system config name or path for the pre-flight: the rig's own, else by damper count."""
+        return self.system or ("mimo" if len(self.dampers) == 2 else "miso")
+
+    def as_dict(self) -> dict:
+        return {"rig": self.name, "sensors": [list(s) for s in self.sensors], "dampers": list(self.dampers),
+                "v_max_V": self.v_max_V, "rate_hz": self.rate_hz}
+
+
+def _get(obj: object, *names: str, default: object = None) -> object:
+    for n in names:
+        if isinstance(obj, dict) and n in obj:
+            return obj[n]
+        if not isinstance(obj, dict) and hasattr(obj, n):
+            return getattr(obj, n)
+    return default
+
+
+def _item_name(item: object) -> str:
+    return item if isinstance(item, str) else str(_get(item, "name", default=""))
+
+
+def _sensors(rig: object, deploy: dict) -> tuple[tuple[str, str], ...]:
+    raw = deploy.get("sensors") or _get(rig, "sensors", "sensor_channels")
+    if raw:
+        return tuple((_item_name(x), "m/s^2" if isinstance(x, str) else str(_get(x, "unit", default="m/s^2")))
+                     for x in raw)
+    floors = _get(rig, "floors")  # drivers.rig_config: one accelerometer node per floor, m/s^2
+    if floors:
+        return tuple((f"a{int(_get(f, 'floor', default=i + 1))}", "m/s^2") for i, f in enumerate(floors))
+    return DEFAULT_SENSORS
+
+
+def _v_max(rig: object, deploy: dict, dampers_raw: list) -> float:
+    """The lowest damper voltage limit: an output universe must fit every damper it may drive."""
+    if deploy.get("v_max_V") is not None:
+        return float(deploy["v_max_V"])
+    value = _get(rig, "v_max_V", "v_max")
+    if isinstance(value, list | tuple) and value:
+        return float(min(value))
+    if isinstance(value, int | float):
+        return float(value)
+    per_damper = [float(v) for d in dampers_raw if not isinstance(d, str)
+                  for v in [_get(d, "v_max_V", "v_max", "cmd_max_V")] if v is not None]
+    return min(per_damper or [1.2])
+
+
+def _system(rig: object, deploy: dict) -> str:
+    if deploy.get("preflight_system"):
+        return str(deploy["preflight_system"])
+    path = getattr(rig, "system_path", None)
+    if path is not None and Path(path).exists():
+        return str(path)
+    return str(_get(rig, "system", default="") or "")
+
+
+def rig_facts(rig: object, deploy: dict) -> RigFacts:
+    """RigFacts from drivers.rig_config's RigConfig (or a plain dict), overridden by [deploy] keys."""
+    name = str(deploy.get("rig_name") or _get(rig, "name", default="") or "")
+    if not name or not re.fullmatch(r"[A-Za-z0-9_-]+", name):
+        raise ConfigError(f"rig name {name!r} must be letters, digits, '-' or '_' (it is part of the Zenoh key "
+                          "quakeloop/rig/<name>/...); set `name` in the rig config or [deploy] rig_name")
+    dampers_raw = list(deploy.get("dampers") or _get(rig, "dampers", "damper_names") or ["A"])
+    rate = float(deploy.get("rate_hz") or _get(rig, "rate_hz", "tick_hz", default=None) or 1000.0)
+    return RigFacts(name, _sensors(rig, deploy), tuple(_item_name(d) for d in dampers_raw),
+                    _v_max(rig, deploy, dampers_raw), rate, float(deploy.get("tick_budget_fraction", 0.2)),
+                    _system(rig, deploy), str(deploy.get("preflight_record", "el_centro")),
+                    float(deploy.get("preflight_pga_gal", 100.0)))
+
+
+# -- structure -------------------------------------------------------------------------------------
+
+def _trailing_int(name: str) -> int | None:
+    """The floor number in a channel or input name: a1, acc3, accel_floor2, accel_1_mps2 (the 2 of mps2
+    and s^2 is a unit exponent, not a floor)."""
+    numbers = re.findall(r"(?<![s^\d])(\d+)", name)
+    return int(numbers[-1]) if numbers else None
+
+
+def _check_inputs(fis: FIS, in_units: list[str], rig: RigFacts) -> list[str]:
+    problems = []
+    if fis.n_inputs != len(rig.sensors):
+        problems.append(f"FIS has {fis.n_inputs} inputs but rig {rig.name!r} has {len(rig.sensors)} sensor "
+                        f"channels {[s[0] for s in rig.sensors]}; the controller must take one input per channel")
+    for i, (var, (ch, ch_unit)) in enumerate(zip(fis.inputs, rig.sensors, strict=False)):
+        unit = in_units[i] if i < len(in_units) else ""
+        if unit and unit.strip().lower() not in ACCEL_UNITS:
+            problems.append(f"input {i + 1} {var.name!r} has unit {unit!r} but channel {ch!r} measures "
+                            f"{ch_unit} (absolute floor acceleration)")
+        floor, ch_floor = _trailing_int(var.name), _trailing_int(ch)
+        if var.name != ch and floor is not None and ch_floor is not None and floor != ch_floor:
+            problems.append(f"input {i + 1} {var.name!r} names floor {floor} but position {i + 1} is channel {ch!r}; "
+                            "reorder the FIS inputs to the rig's channel order")
+    return problems
+
+
+def _check_outputs(fis: FIS, out_units: list[str], rig: RigFacts) -> list[str]:
+    problems = []
+    if fis.n_outputs != len(rig.dampers):
+        problems.append(f"FIS has {fis.n_outputs} outputs but rig {rig.name!r} has {len(rig.dampers)} dampers "
+                        f"{list(rig.dampers)}; the controller must give one voltage per damper")
+    for o, var in enumerate(fis.outputs):
+        unit = out_units[o] if o < len(out_units) else ""
+        if unit and unit.strip().lower() not in VOLT_UNITS:
+            problems.append(f"output {o + 1} {var.name!r} has unit {unit!r}; damper commands are in V")
+        lo, hi = var.range
+        if lo < 0 or hi > rig.v_max_V + 1e-9:
+            problems.append(f"output {o + 1} {var.name!r}: universe [{lo:g}, {hi:g}] V leaves the damper's range "
+                            f"0..{rig.v_max_V:g} V; rescale the output universe (max {rig.v_max_V:g} V)")
+    return problems
+
+
+def validate_structure(doc: object, rig: RigFacts) -> FIS:
+    """The engine's validated model of doc, checked against rig; one DeployRejected lists every problem."""
+    bad = all_numbers_finite(doc)
+    if bad:
+        raise DeployRejected(f"FIS has NaN/inf parameters at {', '.join(bad[:8])}{' ...' if len(bad) > 8 else ''}; "
+                             "every centre, width and range must be a finite number")
+    fis = parse_fis(doc)  # schema, MF types/params, rules referring to existing MFs (the engine's checks)
+    problems = (_check_inputs(fis, units(doc, "inputs"), rig)  # type: ignore[arg-type]
+                + _check_outputs(fis, units(doc, "outputs"), rig))  # type: ignore[arg-type]
+    if problems:
+        raise DeployRejected(f"controller {fis.name!r} does not fit rig {rig.name!r}: " + "; ".join(problems))
+    return fis
+
+
+# -- timing ----------------------------------------------------------------------------------------
+
+def timing_inputs(fis: FIS, n_random: int = 2000, seed: int = 0) -> np.ndarray:
+    """Random inputs inside the universe, every corner, the centre and values past the edges."""
+    lo = np.array([v.range[0] for v in fis.inputs])
+    hi = np.array([v.range[1] for v in fis.inputs])
+    rng = np.random.default_rng(seed)
+    n = len(lo)
+    corners = np.array([[hi[i] if (k >> i) & 1 else lo[i] for i in range(n)] for k in range(2 ** n)])
+    span = hi - lo
+    extra = np.stack([(lo + hi) / 2, lo - span, hi + span, np.zeros(n)])
+    return np.vstack([rng.uniform(lo, hi, size=(n_random, n)), corners, extra])
+
+
+@dataclass
+class TimingReport:
+    max_us: float
+    p99_us: float
+    mean_us: float
+    budget_us: float
+    n_inputs: int
+    out_of_range: list[str] = field(default_factory=list)
+
+    @property
+    def ok(self) -> bool:
+        return self.max_us <= self.budget_us and not self.out_of_range
+
+    def as_dict(self) -> dict:
+        return {"max_us": round(self.max_us, 2), "p99_us": round(self.p99_us, 2), "mean_us": round(self.mean_us, 2),
+                "budget_us": self.budget_us, "n_inputs": self.n_inputs, "ok": self.ok}
+
+
+def measure_timing(controller: Controller, fis: FIS, rig: RigFacts, repeats: int = 3) -> TimingReport:
+    """Worst-case evaluation time over inputs; each input's time is the min of `repeats` calls.
+
+    The min removes preemption by other processes (a shared machine), so max/p99 describe the
+    controller's input-dependent cost, which is what can make the loop miss its deadline.
+    Outputs are checked too: finite and inside 0..v_max for every input.
+    """
+    xs = timing_inputs(fis)
+    times = np.empty(len(xs))
+    bad: list[str] = []
+    for k, x in enumerate(xs):
+        best = float("inf")
+        for _ in range(repeats):
+            t0 = time.perf_counter_ns()
+            y = controller.evaluate(x)
+            best = min(best, time.perf_counter_ns() - t0)
+        times[k] = best / 1e3
+        if len(bad) < 3 and (not np.all(np.isfinite(y)) or np.any(y < -1e-9) or np.any(y > rig.v_max_V + 1e-9)):
+            bad.append(f"input {np.round(x, 3).tolist()} -> {np.round(y, 4).tolist()} V")
+    return TimingReport(float(times.max()), float(np.percentile(times, 99)), float(times.mean()), rig.budget_us,
+                        len(xs), bad)
+
+
+def check_timing(controller: Controller, fis: FIS, rig: RigFacts) -> TimingReport:
+    rep = measure_timing(controller, fis, rig)
+    if rep.out_of_range:
+        raise DeployRejected(f"controller {fis.name!r} commands outside 0..{rig.v_max_V} V or NaN: "
+                             + "; ".join(rep.out_of_range))
+    if not rep.ok:
+        raise DeployRejected(f"controller {fis.name!r} takes up to {rep.max_us:.0f} us per evaluation "
+                             f"(p99 {rep.p99_us:.0f} us), over the {rep.budget_us:.0f} us budget "
+                             f"({rig.budget_fraction:.0%} of a {1e3 / rig.rate_hz:.2f} ms tick); "
+                             "use fewer rules or a coarser output grid")
+    return rep
+
+
+# -- pre-flight ------------------------------------------------------------------------------------
+
+def preflight(controller: Controller, rig: RigFacts) -> dict:
+    """Simulate on the software plant; J1-J4 vs passive-off; DeployRejected if the response is unbounded."""
+    from analysis.evaluation import score
+    from analysis.simulation import simulate
+    from sim_plant.ground_motion import load_record
+    from sim_plant.plant import load_system
+
+    system = load_system(rig.system_name)
+    if system.n_dampers != len(rig.dampers):
+        raise ConfigError(f"pre-flight system {rig.system_name!r} has {system.n_dampers} dampers, rig {rig.name!r} "
+                          f"{len(rig.dampers)}; set [deploy] preflight_system")
+    motion = load_record(rig.preflight_record, system.dt_s, rig.preflight_pga_gal)
+    t0 = time.perf_counter()
+    controlled = simulate(system, controller, motion)
+    off = simulate(system, Passive(system.n_dampers, 0.0), motion)
+    scores = score(controlled, off)
+    peak = float(np.max(np.abs(controlled.drift_m))) if controlled.drift_m.size else 0.0
+    finite = bool(np.all(np.isfinite(controlled.drift_m)) and np.all(np.isfinite(controlled.cmd_V)))
+    result = {"system": system.name, "record": rig.preflight_record, "pga_gal": rig.preflight_pga_gal,
+              "J1": scores.J1, "J2": scores.J2, "J3": scores.J3, "J4": scores.J4, "peak_drift_m": peak,
+              "drift_limit_m": rig.drift_limit_m, "sim_s": round(time.perf_counter() - t0, 2)}
+    if not finite or peak > rig.drift_limit_m:
+        raise DeployRejected(f"pre-flight on {system.name} / {rig.preflight_record} {rig.preflight_pga_gal:g} gal: "
+                             f"response unbounded (peak drift {peak * 1e3:.1f} mm, limit "
+                             f"{rig.drift_limit_m * 1e3:.0f} mm, finite={finite}); do not deploy this controller")
+    controller.reset()
+    return result
+
+
+@dataclass
+class Verdict:
+    """Everything the checks found: what goes into the artifact's compat facts and the report."""
+
+    fis: FIS
+    controller: Controller
+    timing: TimingReport
+    preflight: dict | None
+
+    def compat(self, rig: RigFacts) -> dict:
+        return {**rig.as_dict(), "inputs": [v.name for v in self.fis.inputs],
+                "outputs": [v.name for v in self.fis.outputs], "timing": self.timing.as_dict(),
+                "preflight": self.preflight}
+
+
+def validate(fis: object, rig: RigFacts, run_preflight: bool = True) -> Verdict:
+    """All checks in order (structure, compile, timing, pre-flight); the first failing stage raises."""
+    model = validate_structure(fis, rig)
+    controller = build_controller(fis, len(rig.dampers))  # type: ignore[arg-type]
+    controller.evaluate(np.zeros(model.n_inputs))  # first call: numba dispatch warm-up, not timed
+    timing = check_timing(controller, model, rig)
+    pre = preflight(controller, rig) if run_preflight else None
+    controller.reset()
+    return Verdict(model, controller, timing, pre)
+
+
+def verify_remote(fis: object, rig: RigFacts, run_preflight: bool) -> dict:
+    """validate() reduced to picklable facts: what the rig's verifier process sends back."""
+    verdict = validate(fis, rig, run_preflight)
+    return {"timing": verdict.timing.as_dict(), "preflight": verdict.preflight, "name": verdict.fis.name}

@@ -1,0 +1,99 @@
+"""Rig-fit validation of controller FIS documents, worst-case timing and the pre-flight simulation."""
+
+from __future__ import annotations
+
+import copy
+
+import pytest
+
+from runtime.deploy.standin import example_fis
+from runtime.deploy.validation import RigFacts, rig_facts, timing_inputs, validate, validate_structure
+from runtime.errors import ConfigError, DeployRejected
+
+RIG = RigFacts("lab")
+MIMO = RigFacts("lab2", dampers=("A", "B"))
+
+
+def test_a_thesis_shaped_controller_fits():
+    model = validate_structure(example_fis(), RIG)
+    assert model.n_inputs == 3 and model.n_outputs == 1
+    validate_structure(example_fis(n_outputs=2), MIMO)
+
+
+def _edit(fn):
+    doc = copy.deepcopy(example_fis())
+    fn(doc)
+    return doc
+
+
+@pytest.mark.parametrize("doc,message", [
+    (example_fis(input_names=("a1", "a2")), "2 inputs but rig 'lab' has 3 sensor channels"),
+    (example_fis(input_names=("a2", "a1", "a3")), "names floor 2 but position 1"),
+    (_edit(lambda d: d["inputs"][0].update(unit="mm")), "unit 'mm'"),
+    (example_fis(n_outputs=2), "2 outputs but rig 'lab' has 1 dampers"),
+    (example_fis(v_hi=1.5), "universe [0, 1.5] V leaves the damper's range 0..1.2 V"),
+    (_edit(lambda d: d["outputs"][0].update(range=[-0.2, 1.2])), "leaves the damper's range"),
+    (_edit(lambda d: d["outputs"][0].update(unit="A")), "commands are in V"),
+    (_edit(lambda d: d["inputs"][2]["mfs"][0]["params"].__setitem__(0, float("nan"))),
+     "NaN/inf parameters at inputs[2].mfs[0].params[0]"),
+    (_edit(lambda d: d["rules"][3]["then"].__setitem__(0, 11)), "refers to MF 11"),
+    (_edit(lambda d: d["inputs"][0]["mfs"][0]["params"].__setitem__(0, -0.1)), "sigma > 0"),
+    (_edit(lambda d: d.pop("rules")), "rules"),
+])
+def test_misfits_are_rejected_naming_the_field(doc, message):
+    with pytest.raises(DeployRejected) as err:
+        validate_structure(doc, RIG)
+    assert message in str(err.value)
+
+
+def test_all_problems_are_reported_at_once():
+    doc = example_fis(n_outputs=2, v_hi=2.0)
+    with pytest.raises(DeployRejected) as err:
+        validate_structure(doc, RIG)
+    assert "2 outputs" in str(err.value) and "leaves the damper's range" in str(err.value)
+
+
+@pytest.mark.parametrize("names", [("accel_1_mps2", "accel_2_mps2", "accel_3_mps2"), ("acc1", "acc2", "acc3"),
+                                   ("accel_floor1", "accel_floor2", "accel_floor3"), ("x", "y", "z")])
+def test_input_names_map_to_floors_by_their_number(names):
+    validate_structure(example_fis(input_names=names), RIG)
+
+
+def test_timing_inputs_cover_corners_and_edges():
+    xs = timing_inputs(validate_structure(example_fis(), RIG), n_random=10)
+    assert len(xs) == 10 + 8 + 4
+    assert (xs.min(axis=0) < -1).all() and (xs.max(axis=0) > 1).all()
+
+
+def test_timing_is_measured_against_the_tick_budget():
+    verdict = validate(example_fis(), RIG, run_preflight=False)
+    t = verdict.timing
+    assert t.budget_us == pytest.approx(200.0) and 0 < t.p99_us <= t.max_us <= t.budget_us
+    with pytest.raises(DeployRejected, match="over the .* us budget"):
+        validate(example_fis(), RigFacts("fast", rate_hz=1e6, budget_fraction=0.01), run_preflight=False)
+
+
+@pytest.mark.slow
+def test_preflight_reports_j1_to_j4_on_el_centro():
+    pre = validate(example_fis(level_V=1.0), RIG).preflight
+    assert pre["record"] == "el_centro" and pre["pga_gal"] == 100
+    assert all(0 < pre[j] < 1.5 for j in ("J1", "J2", "J3", "J4"))
+    assert pre["peak_drift_m"] < pre["drift_limit_m"]
+
+
+def test_rig_facts_from_a_rig_object_and_the_deploy_section():
+    class Damper:
+        def __init__(self, name):
+            self.name, self.v_max_V = name, 1.0
+
+    class Rig:
+        name = "ncree"
+        dampers = [Damper("A"), Damper("B")]
+        rate_hz = 500
+
+    f = rig_facts(Rig(), {})
+    assert (f.name, f.dampers, f.v_max_V, f.rate_hz, f.system_name) == ("ncree", ("A", "B"), 1.0, 500.0, "mimo")
+    assert f.budget_us == pytest.approx(400.0)
+    assert rig_facts({"name": "x"}, {"rig_name": "y", "v_max_V": 1.2}).name == "y"
+    with pytest.raises(ConfigError, match="rig name"):
+        rig_facts({"name": "bad name/with slash"}, {})
