@@ -25,6 +25,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "deploy": ("runtime.cli_deploy", "validate a controller and deploy it to a running rig over Zenoh"),
     "rollback": ("runtime.cli_deploy", "restore the rig's previous controller"),
     "status": ("runtime.cli_deploy", "show a running rig's controller, faults and timing"),
+    "tune": ("analysis.cli_tune", "design a FIS controller with NSGA-II CE on J1-J4; write it as FIS JSON"),
+    "identify": ("analysis.cli_identify", "GA system identification of k1..k3 and zeta from measured data"),
 }
 
 

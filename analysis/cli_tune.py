@@ -1,0 +1,160 @@
+"""``quakeloop tune``: design a Mamdani FIS controller with NSGA-II CE on J1-J4 (thesis sections 4 and 6).
+
+Genes: 10 rules x (3 inputs + n_dampers outputs) Gaussian MFs x (center, sigma); inputs are the
+absolute floor accelerations on [-1, 1] m/s^2 (saturated), outputs the damper commands on [0, 1.2] V.
+Objectives J1..J4 (peak/RMS drift and acceleration, max over floors, over passive-off) on the training
+record, the whole population simulated in lockstep. The compromise controller (``--compromise
+minmax``: smallest worst J; ``sum``: smallest sum) of the final first front is re-simulated with the
+deployed evaluator on the system's own step and written as a FIS JSON (``--out``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from analysis.design.controller_problem import OBJECTIVE_NAMES, ControllerDesignProblem
+from analysis.design.nsga2 import CROSSOVERS, NSGA2CE
+from analysis.design.tuning import (
+    ChromosomeController,
+    DesignResult,
+    deployed_controller,
+    objective_table,
+    run_design,
+    validate,
+    write_fis_json,
+)
+from runtime.errors import UsageError
+from sim_plant.ground_motion import RECORD_NAMES, GroundMotion, load_record
+from sim_plant.plant import System, load_system
+
+DEFAULT_OUT = Path("configs/controllers/miso_designed.fis.json")
+
+
+def parse_args(argv: list[str]) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="quakeloop tune", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--config", default="miso", help="system config: miso, mimo or a .toml path")
+    p.add_argument("--record", default="artificial", help=f"training motion: {', '.join(RECORD_NAMES)}")
+    p.add_argument("--pga-gal", type=float, default=100.0, help="training PGA (gal); the thesis trains at 100")
+    p.add_argument("--pop", type=int, default=20, help="population size N (even, >= 4)")
+    p.add_argument("--gen", type=int, default=20, help="number of generations")
+    p.add_argument("--seed", type=int, default=None, help="GA seed (omit for a random run)")
+    p.add_argument("--record-seed", type=int, default=2006, help="seed of the artificial earthquake")
+    p.add_argument("--duration-s", type=float, default=None,
+                   help="train on the first DURATION seconds only (the validation uses the full record)")
+    p.add_argument("--ga-dt-s", type=float, default=None,
+                   help="GA simulation step (e.g. 0.002); the pick is validated on the system's own step")
+    p.add_argument("--crossover", choices=CROSSOVERS, default="blend", help="crossover operator (default blend)")
+    p.add_argument("--mutation-rate", type=float, default=0.3, help="fraction of children mutated (one gene each)")
+    p.add_argument("--mutation-shape", type=float, default=1.0, help="shape b of the dynamic mutation")
+    p.add_argument("--compromise", choices=("minmax", "sum"), default="minmax",
+                   help="how the controller is picked from the final first front")
+    p.add_argument("--out", type=Path, default=DEFAULT_OUT, help="FIS JSON to write")
+    p.add_argument("--plots", type=Path, metavar="DIR", help="write Pareto-front PNGs into DIR")
+    p.add_argument("--no-validate", action="store_true", help="skip the re-simulation of the pick")
+    p.add_argument("--json", action="store_true", help="print a JSON summary instead of text")
+    return p.parse_args(argv)
+
+
+def training_setup(args: argparse.Namespace) -> tuple[System, System, GroundMotion, GroundMotion]:
+    """(system, GA system, full motion at the system's step, training motion at the GA step)."""
+    system = load_system(args.config)
+    if args.pop < 4 or args.pop % 2:
+        raise UsageError(f"--pop {args.pop}: use an even population of at least 4")
+    if args.gen < 1:
+        raise UsageError(f"--gen {args.gen}: need at least one generation")
+    full = load_record(args.record, system.dt_s, args.pga_gal, seed=args.record_seed)
+    train = full
+    if args.duration_s is not None:
+        if args.duration_s <= 0:
+            raise UsageError(f"--duration-s {args.duration_s} must be positive")
+        n = min(len(full.accel_mps2), int(round(args.duration_s / full.dt_s)) + 1)
+        train = GroundMotion(full.name, full.dt_s, full.accel_mps2[:n].copy(), full.source)
+    ga_system = system
+    if args.ga_dt_s is not None:
+        if not 0 < args.ga_dt_s <= 0.01:
+            raise UsageError(f"--ga-dt-s {args.ga_dt_s} must be in (0, 0.01] s")
+        ga_system = system.replace(dt_s=args.ga_dt_s)
+        train = train.resampled(args.ga_dt_s)  # the same earthquake, sampled coarser
+    return system, ga_system, full, train
+
+
+def _progress_bar(n_gen: int, enabled: bool):  # noqa: ANN202 - returns a callback or None
+    if not enabled:
+        return None, None
+    from tqdm import tqdm
+
+    bar = tqdm(total=n_gen + 1, desc="tune", unit="gen", file=sys.stderr)
+
+    def step(algo: NSGA2CE) -> None:
+        front = algo.pop.F[algo.pop.rank == 0] if algo.pop is not None else np.zeros((1, 4))
+        bar.set_postfix(front=len(front), best_maxJ=f"{front.max(axis=1).min():.3f}")
+        bar.update(1)
+
+    return step, bar
+
+
+def _plots(args: argparse.Namespace, result: DesignResult, title: str) -> list[str]:
+    from analysis.design.plots import pareto_pairs
+
+    path = pareto_pairs(result.population.F, result.population.rank, OBJECTIVE_NAMES,
+                        args.plots / "pareto_J.png", title, result.chosen, result.history[:-1])
+    return [str(path)]
+
+
+def main(argv: list[str]) -> int:
+    args = parse_args(argv)
+    system, ga_system, full, train = training_setup(args)
+    problem = ControllerDesignProblem(ga_system, train)
+    step, bar = _progress_bar(args.gen, not args.json)
+    result = run_design(problem, args.pop, args.gen, args.seed, args.compromise, step,
+                        crossover=args.crossover, mutation_rate=args.mutation_rate,
+                        mutation_shape_b=args.mutation_shape)
+    if bar is not None:
+        bar.close()
+    description = (f"NSGA-II CE design: config {system.name}, record {args.record} at {args.pga_gal:g} gal, "
+                   f"pop {args.pop}, gen {args.gen}, seed {args.seed}, compromise {args.compromise}; "
+                   f"GA objectives J1-J4 = {np.round(result.chosen_F, 4).tolist()}")
+    out = write_fis_json(problem.layout, result.chosen_x, args.out, description, system.damper_names)
+    summary: dict = {
+        "config": system.name, "record": args.record, "pga_gal": args.pga_gal, "pop": args.pop, "gen": args.gen,
+        "seed": args.seed, "ga_dt_s": ga_system.dt_s, "training_duration_s": train.duration_s,
+        "seconds_total": result.seconds_total,
+        "seconds_per_generation": float(np.mean(result.seconds_per_generation)),
+        "pareto_size": int((result.population.rank == 0).sum()),
+        "pareto_J": result.population.F[result.population.rank == 0].tolist(),
+        "chosen": {"index": result.chosen, "compromise": args.compromise, "J_ga": objective_table(result.chosen_F)},
+        "out": str(out),
+    }
+    if not args.no_validate:
+        controller = deployed_controller(out, system.n_dampers) or ChromosomeController(
+            problem.layout, result.chosen_x, problem.n_grid)
+        summary["validation"] = {"record": args.record, "dt_s": system.dt_s, "duration_s": full.duration_s,
+                                 "evaluator": type(controller).__name__, **validate(system, controller, full)}
+    if args.plots is not None:
+        summary["plots"] = _plots(args, result, f"quakeloop tune: {system.name}, {args.record} {args.pga_gal:g} gal")
+    if args.json:
+        print(json.dumps(summary, indent=2))
+    else:
+        print(_text(summary))
+    return 0
+
+
+def _text(s: dict) -> str:
+    lines = [f"tune {s['config']}: {s['record']} at {s['pga_gal']:g} gal, pop {s['pop']} x gen {s['gen']}, "
+             f"{s['seconds_total']:.1f} s ({s['seconds_per_generation']:.2f} s per generation)",
+             f"first front: {s['pareto_size']} controllers; chosen ({s['chosen']['compromise']}): "
+             + ", ".join(f"{k} {v:.3f}" for k, v in s["chosen"]["J_ga"].items())]
+    if "validation" in s:
+        v = s["validation"]
+        for name in ("controller", "passive_on"):
+            lines.append(f"validated {name:<10} ({v['evaluator']}, dt {v['dt_s'] * 1e3:g} ms, {v['duration_s']:g} s): "
+                         + ", ".join(f"{k} {x:.3f}" for k, x in v[name].items()))
+    lines.append(f"wrote {s['out']}")
+    lines += [f"plot {p}" for p in s.get("plots", [])]
+    return "\n".join(lines)

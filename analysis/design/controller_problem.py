@@ -1,0 +1,107 @@
+"""The controller-design problem: J1..J4 of a population of FIS controllers on one ground motion.
+
+Every individual is one controller (``population_fis`` layout); the population is simulated in
+lockstep on ``SimulatedPlant(system, population=P)``: each tick the population kernel turns each
+rig's own floor accelerations into its command, and the command acts from tick k + delay on, exactly
+as ``analysis.simulation.simulate`` runs one controller (so the GA's J's and a later ``simulate`` of
+the exported controller agree up to the output grid). J1..J4 are the thesis's (eqs. 16-19, calcpi.m):
+max over floors first, then divided by the passive-off (0 V) response to the same motion.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+from numba import njit
+
+from analysis.design.population_fis import GA_GRID_POINTS, ControllerLayout, PopulationFIS
+from analysis.design.problem import Problem
+from analysis.evaluation import raw_measures
+from analysis.simulation import simulate_passive_population
+from runtime.errors import ConfigError
+from sim_plant.ground_motion import GroundMotion
+from sim_plant.plant import SimulatedPlant, System
+
+OBJECTIVE_NAMES = ("J1 peak drift", "J2 peak accel", "J3 RMS drift", "J4 RMS accel")
+
+
+@njit(cache=True)
+def accumulate_stats(drift: np.ndarray, accel: np.ndarray, peak_d: np.ndarray, ss_d: np.ndarray,
+                     peak_a: np.ndarray, ss_a: np.ndarray) -> None:
+    """Running peaks and sums of squares per rig and floor (no per-tick history is kept)."""
+    P, n = drift.shape
+    for p in range(P):
+        for i in range(n):
+            d = abs(drift[p, i])
+            if d > peak_d[p, i]:
+                peak_d[p, i] = d
+            ss_d[p, i] += drift[p, i] * drift[p, i]
+            a = abs(accel[p, i])
+            if a > peak_a[p, i]:
+                peak_a[p, i] = a
+            ss_a[p, i] += accel[p, i] * accel[p, i]
+
+
+def simulate_fis_population(system: System, pfis: PopulationFIS, ag_mps2: np.ndarray) -> np.ndarray:
+    """Raw measures (P, 4): max over floors of peak drift, peak accel, RMS drift, RMS accel.
+
+    Commands follow ``analysis.simulation.simulate``: the command computed from tick k's sensors is
+    applied from tick k + command_delay_ticks on, 0 V until the first one arrives.
+    """
+    P, n, nd = pfis.population, system.n_floors, system.n_dampers
+    plant = SimulatedPlant(system, population=P)
+    delay = system.command_delay_ticks
+    ring = np.zeros((max(delay, 1), P, nd))  # commands in flight
+    peak_d, ss_d, peak_a, ss_a = (np.zeros((P, n)) for _ in range(4))
+    N = len(ag_mps2)
+    for k in range(N):
+        if delay == 0:
+            accel, drift, _ = plant.outputs(None)
+            cmd = pfis.evaluate(accel)
+        else:
+            slot = k % delay
+            cmd = ring[slot].copy()
+            accel, drift, _ = plant.outputs(cmd)
+            ring[slot] = pfis.evaluate(accel)
+        accumulate_stats(drift, accel, peak_d, ss_d, peak_a, ss_a)
+        if k + 1 < N:
+            plant.advance(ag_mps2[k], ag_mps2[k + 1], cmd)
+    return np.column_stack([peak_d.max(1), peak_a.max(1), np.sqrt(ss_d / N).max(1), np.sqrt(ss_a / N).max(1)])
+
+
+def passive_off_measures(system: System, motion: GroundMotion) -> tuple[float, float, float, float]:
+    """The J denominators: the 0 V response's max-over-floors peak/RMS drift and acceleration."""
+    stats = simulate_passive_population(system, np.zeros(1), motion)
+    return raw_measures(stats, 0)
+
+
+class ControllerDesignProblem(Problem):
+    """Minimize J1..J4 over the controller chromosome (80 genes MISO, 100 MIMO)."""
+
+    name = "FIS controller design (J1-J4)"
+
+    def __init__(self, system: System, motion: GroundMotion, layout: ControllerLayout | None = None,
+                 n_grid: int = GA_GRID_POINTS) -> None:
+        self.system = system
+        self.layout = layout or ControllerLayout(n_outputs=system.n_dampers)
+        if self.layout.n_outputs != system.n_dampers or self.layout.n_inputs != system.n_floors:
+            raise ConfigError(f"layout {self.layout.n_inputs} in / {self.layout.n_outputs} out does not fit "
+                             f"{system.name} ({system.n_floors} floors, {system.n_dampers} dampers)")
+        self.motion = motion.resampled(system.dt_s)
+        self.n_grid = n_grid
+        self.passive_off = passive_off_measures(system, self.motion)
+        self.eval_seconds: list[float] = []
+        xl, xu = self.layout.bounds()
+        super().__init__(self.layout.n_genes, 4, xl, xu)
+
+    @property
+    def objective_names(self) -> tuple[str, ...]:
+        return OBJECTIVE_NAMES
+
+    def _evaluate(self, X: np.ndarray) -> np.ndarray:
+        t0 = time.perf_counter()
+        raw = simulate_fis_population(self.system, PopulationFIS(self.layout, X, self.n_grid),
+                                      self.motion.accel_mps2)
+        self.eval_seconds.append(time.perf_counter() - t0)
+        return raw / np.asarray(self.passive_off)[None, :]

@@ -1,0 +1,115 @@
+"""Controller design end to end: GA run, compromise pick, validation, export (used by ``quakeloop tune``).
+
+Kept apart from the CLI so tests and notebooks can run a design without argv. The validation step
+re-simulates the chosen controller with ``analysis.simulation.simulate`` on the system's own step and
+the full record, through the deployed evaluator (``fis.controller.FISController`` when the FIS
+engine provides it), so the J's reported are the ones the HIL job will see, not the GA's estimate.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from analysis.design.controller_problem import OBJECTIVE_NAMES, ControllerDesignProblem
+from analysis.design.nsga2 import NSGA2CE, Population, compromise_index
+from analysis.design.population_fis import ControllerLayout, PopulationFIS, individual_to_fis
+from analysis.evaluation import score
+from analysis.simulation import simulate
+from runtime.controllers import Controller, Passive
+from runtime.errors import UsageError
+from sim_plant.ground_motion import GroundMotion
+from sim_plant.plant import System
+
+
+class ChromosomeController(Controller):
+    """One chromosome behind the Controller interface, evaluated by the GA's own kernel.
+
+    Lets a design be simulated (and checked against the GA's objectives) without the FIS engine.
+    """
+
+    def __init__(self, layout: ControllerLayout, x: np.ndarray, n_grid: int) -> None:
+        super().__init__(layout.n_outputs)
+        self.name = "GA chromosome"
+        self._pfis = PopulationFIS(layout, np.atleast_2d(x), n_grid)
+        self._in = np.zeros((1, layout.n_inputs))
+
+    def evaluate(self, accel_mps2: np.ndarray) -> np.ndarray:
+        self._in[0] = accel_mps2
+        return self._pfis.evaluate(self._in)[0]
+
+
+@dataclass
+class DesignResult:
+    """Everything a tuning run produced (arrays are the final population)."""
+
+    population: Population
+    chosen: int
+    compromise: str
+    seconds_total: float
+    seconds_per_generation: list[float]
+    history: list[np.ndarray] = field(default_factory=list)
+
+    @property
+    def chosen_x(self) -> np.ndarray:
+        return self.population.X[self.chosen]
+
+    @property
+    def chosen_F(self) -> np.ndarray:
+        return self.population.F[self.chosen]
+
+
+def run_design(problem: ControllerDesignProblem, pop_size: int, n_gen: int, seed: int | None,
+               compromise: str = "minmax", progress: Callable[[NSGA2CE], None] | None = None,
+               **algo_options: object) -> DesignResult:
+    """NSGA-II CE on the problem; the compromise is picked from the final first front."""
+    algo = NSGA2CE(problem, pop_size=pop_size, n_gen=n_gen, seed=seed, **algo_options)  # type: ignore[arg-type]
+    t0 = time.perf_counter()
+    pop = algo.run(progress)
+    total = time.perf_counter() - t0
+    front = np.flatnonzero(pop.rank == 0)
+    chosen = int(front[compromise_index(pop.F[front], compromise)])
+    return DesignResult(pop, chosen, compromise, total, list(problem.eval_seconds), algo.history)
+
+
+def deployed_controller(fis_path: Path, n_dampers: int) -> Controller | None:
+    """The FIS engine's controller for a written file, or None when the engine does not provide it."""
+    try:
+        from fis.controller import FISController
+    except ImportError:
+        return None
+    return FISController.from_file(str(fis_path), n_dampers)
+
+
+def validate(system: System, controller: Controller, motion: GroundMotion) -> dict[str, dict[str, float]]:
+    """J1-J4 of the controller and of passive-on (1.2 V), both against passive-off, via simulate()."""
+    off = simulate(system, Passive(system.n_dampers, 0.0), motion)
+    on = simulate(system, Passive(system.n_dampers, 1.2), motion)
+    ctrl = simulate(system, controller, motion)
+    out = {}
+    for name, resp in (("controller", ctrl), ("passive_on", on)):
+        s = score(resp, off)
+        out[name] = {"J1": s.J1, "J2": s.J2, "J3": s.J3, "J4": s.J4}
+    return out
+
+
+def write_fis_json(layout: ControllerLayout, x: np.ndarray, path: Path, description: str,
+                   damper_names: tuple[str, ...] = ()) -> Path:
+    """Export a chromosome as a fis.model FIS through the FIS engine's JSON writer."""
+    fis = individual_to_fis(layout, x, name=path.name.split(".")[0], description=description,
+                            damper_names=damper_names)
+    from fis.json_format import save_json
+
+    if path.suffix != ".json":
+        raise UsageError(f"--out {path}: the design is written as quakeloop FIS JSON; use a .json name")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    save_json(fis, path)
+    return path
+
+
+def objective_table(F: np.ndarray) -> dict[str, float]:
+    return {name.split()[0]: float(v) for name, v in zip(OBJECTIVE_NAMES, F, strict=True)}
