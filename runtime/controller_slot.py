@@ -9,11 +9,25 @@ blocks the loop: requests are handed over through a lock-protected deque that th
 from __future__ import annotations
 
 import threading
+import time
 from collections import deque
 from concurrent.futures import Future
 from dataclasses import dataclass, field
 
+import numpy as np
+
 from runtime.controllers import Controller
+
+
+def warm_up(controller: Controller, n_inputs: int, calls: int = 3) -> float:
+    """Evaluate a few times on zeros and reset: JIT compilation and first-call caches happen here, off the
+    tick path (a numba FIS compiles on its first call: seconds). Returns the seconds it took."""
+    t0 = time.perf_counter()
+    x = np.zeros(n_inputs)
+    for _ in range(calls):
+        controller.evaluate(x)
+    controller.reset()
+    return time.perf_counter() - t0
 
 
 @dataclass
@@ -38,7 +52,10 @@ class _Request:
 class ControllerSlot:
     """Active controller, the previous one (for rollback), and an optional shadow candidate."""
 
-    def __init__(self, controller: Controller, meta: dict | None = None) -> None:
+    def __init__(self, controller: Controller, meta: dict | None = None, n_inputs: int | None = None) -> None:
+        """n_inputs: when given, controllers requested for swap/shadow are warmed up (warm_up) in the
+        requesting thread before they are queued, so their first tick in the loop is not a compile."""
+        self.n_inputs = n_inputs
         self.active = Installed(controller, dict(meta or {}))
         self.previous: Installed | None = None
         self.shadow: Installed | None = None
@@ -64,6 +81,8 @@ class ControllerSlot:
         return self._push("rollback", None)
 
     def _push(self, kind: str, installed: Installed | None) -> Future:
+        if installed is not None and self.n_inputs is not None:
+            warm_up(installed.controller, self.n_inputs)
         fut: Future = Future()
         with self._lock:
             self._pending.append(_Request(kind, installed, fut))

@@ -1,0 +1,155 @@
+"""The HIL loop at 1 kHz for 60 s (python-can virtual bus, software plant in-process, telemetry to a Rerun
+file and to the recording), and the same controller evaluated the naive way with ``skfuzzy.control``.
+
+Reported: overruns (share of ticks), lateness p50/p99/max, the tick's work (read -> update -> guard ->
+write -> publish) and the controller's evaluate time, against skfuzzy's per-tick compute on the same
+FIS and the same recorded inputs (skfuzzy cannot keep 1 kHz: it runs a few hundred ticks after the
+loop, and its outputs are compared with the compiled FIS's on those inputs).
+
+Targets: overruns <= 0.1 % of ticks, lateness p99 < 100 us, tick work median < 50 us.
+Caveat printed with the result: the machine's load average (a shared 2-core box shows it in every
+number here; rerun on an idle machine for the loop's own figures).
+
+    python bench/bench_loop.py [--seconds 60] [--naive-ticks 300] [--controller FILE]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+STARTER = ROOT / "configs" / "controllers" / "miso_starter.fis.json"
+
+
+def skfuzzy_system(fis: object) -> object:
+    """The FIS built the naive way with skfuzzy.control (MATLAB-default operators: min, min, max, centroid)."""
+    import skfuzzy as fuzz
+    from skfuzzy import control as ctrl
+
+    from fis.compiled import DEFAULT_GRID_POINTS
+
+    ants = []
+    for v in fis.inputs:
+        a = ctrl.Antecedent(np.linspace(v.range[0], v.range[1], DEFAULT_GRID_POINTS), v.name)
+        for k, mf in enumerate(v.mfs):
+            sigma, c = mf.params
+            a[f"m{k + 1}"] = fuzz.gaussmf(a.universe, c, sigma)
+        ants.append(a)
+    cons = []
+    for v in fis.outputs:
+        c_ = ctrl.Consequent(np.linspace(v.range[0], v.range[1], DEFAULT_GRID_POINTS), v.name,
+                             defuzzify_method="centroid")
+        for k, mf in enumerate(v.mfs):
+            sigma, c = mf.params
+            c_[f"m{k + 1}"] = fuzz.gaussmf(c_.universe, c, sigma)
+        cons.append(c_)
+    rules = []
+    for r in fis.rules:
+        term = None
+        for a, k in zip(ants, r.antecedent, strict=True):
+            if k == 0:
+                continue
+            t = a[f"m{abs(k)}"] if k > 0 else ~a[f"m{-k}"]
+            term = t if term is None else (term & t)
+        rules.append(ctrl.Rule(term, tuple(c_[f"m{k}"] for c_, k in zip(cons, r.consequent, strict=True) if k)))
+    sim = ctrl.ControlSystemSimulation(ctrl.ControlSystem(rules), cache=False)  # no memo: every tick computes
+    return sim, [a.label for a in ants], [c.label for c in cons]
+
+
+def naive_per_tick_us(fis: object, inputs: np.ndarray, compiled: object) -> tuple[float, float, int]:
+    """Median skfuzzy compute per tick (us), max |skfuzzy - compiled| (V), ticks evaluated."""
+    sim, in_names, out_names = skfuzzy_system(fis)
+    times, diffs = [], []
+    for x in inputs:
+        xs = np.clip(x, [v.range[0] for v in fis.inputs], [v.range[1] for v in fis.inputs])
+        t0 = time.perf_counter_ns()
+        for name, value in zip(in_names, xs, strict=True):
+            sim.input[name] = float(value)
+        sim.compute()
+        y = sim.output[out_names[0]]
+        times.append(time.perf_counter_ns() - t0)
+        diffs.append(abs(y - float(compiled.evaluate(x)[0])))
+    return float(np.median(times) / 1e3), float(np.max(diffs)), len(times)
+
+
+def compiled_per_call_us(controller: object, inputs: np.ndarray) -> float:
+    for x in inputs[:100]:
+        controller.evaluate(x)
+    t = []
+    for x in inputs:
+        t0 = time.perf_counter_ns()
+        controller.evaluate(x)
+        t.append(time.perf_counter_ns() - t0)
+    return float(np.median(t) / 1e3)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--seconds", type=float, default=60.0)
+    ap.add_argument("--naive-ticks", type=int, default=300)
+    ap.add_argument("--controller", default=str(STARTER) if STARTER.exists() else None)
+    args = ap.parse_args()
+
+    import fis as fis_files
+    from fis.controller import FISController
+    from runtime.cli_run import RunOptions, run_hil
+    from runtime.recording import read_recording
+    from sim_plant.ground_motion import artificial_earthquake
+
+    if args.controller is None:
+        print("bench_loop: no configs/controllers/miso_starter.fis.json; pass --controller FILE", file=sys.stderr)
+        return 2
+    fis = fis_files.load(args.controller)
+    controller = FISController(fis, 1, source=args.controller)
+    motion = artificial_earthquake(dt_s=0.001, duration_s=args.seconds).scaled_to(100.0)
+    load_before = os.getloadavg()[0]
+    with tempfile.TemporaryDirectory() as tmp:
+        opts = RunOptions(rig=str(ROOT / "configs" / "rig.toml"), bus=f"virtual:bench-{os.getpid()}",
+                          controller_object=controller, record="artificial",
+                          rerun=["save", str(Path(tmp) / "bench.rrd")], record_dir=str(Path(tmp) / "rec"),
+                          quiet=True, motion_object=motion)
+        result = run_hil(opts, out=lambda _line: None)
+        rec = read_recording(Path(tmp) / "rec")
+        rrd_mb = (Path(tmp) / "bench.rrd").stat().st_size / 1e6
+    s = result.summary
+    load_after = os.getloadavg()[0]
+    inputs = rec["accel_mps2"][np.isfinite(rec["accel_mps2"]).all(axis=1)]
+    pick = inputs[np.linspace(0, len(inputs) - 1, args.naive_ticks).astype(int)]
+    naive_us, naive_diff, naive_n = naive_per_tick_us(fis, pick, FISController(fis, 1).compiled)
+    compiled_us = compiled_per_call_us(controller, pick)
+    ticks = s["ticks"]
+    slots = ticks + s["skipped_slots"]
+    overrun_pct = 100.0 * s["overruns"] / max(ticks, 1)
+    late, work, ev = s["lateness_us"], s["tick_us"], s["controller_us"]
+    report = {
+        "seconds": args.seconds, "ticks": ticks, "slots": slots, "overruns": s["overruns"],
+        "overrun_pct": round(overrun_pct, 3), "skipped_slots": s["skipped_slots"], "lateness_us": late,
+        "tick_work_us": work, "controller_in_loop_us": ev, "compiled_fis_us_isolated": round(compiled_us, 2),
+        "skfuzzy_us_per_tick": round(naive_us, 1), "skfuzzy_ticks": naive_n,
+        "skfuzzy_vs_compiled_max_abs_V": naive_diff, "speedup_vs_skfuzzy": round(naive_us / max(ev["p50"], 1e-9), 1),
+        "telemetry_dropped": s["telemetry_dropped"], "safe_state_entries": s["safe_state_entries"],
+        "rerun_file_MB": round(rrd_mb, 1), "loadavg_1min": [round(load_before, 2), round(load_after, 2)],
+        "controller": controller.name, "realtime": s["realtime"],
+    }
+    print(json.dumps(report, indent=1))
+    ok = overrun_pct <= 0.1 and late["p99"] < 100 and work["p50"] < 50
+    print(f"bench_loop: {ticks} ticks/{args.seconds:g} s, overruns {s['overruns']} ({overrun_pct:.2f} %), "
+          f"lateness p50/p99/max {late['p50']}/{late['p99']}/{late['max']} us, tick work p50 {work['p50']} us, "
+          f"controller p50 {ev['p50']} us vs skfuzzy {naive_us:.0f} us per tick ({report['speedup_vs_skfuzzy']}x), "
+          f"targets {'met' if ok else 'NOT met'} (load avg {load_before:.1f}->{load_after:.1f} on "
+          f"{os.cpu_count()} cores)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,529 @@
+"""``quakeloop run``: the HIL job. The runtime against the rig, or against the software plant on CAN.
+
+Where the kernel has SocketCAN (vcan0 exists, or can be created because we run as root) the plant is a
+separate process (``quakeloop plant``) and the two talk over vcan0 exactly as the rig would. Elsewhere
+both ends use python-can's in-process virtual bus and the plant runs as a thread of this process
+(said in one line). The record (default El Centro at 100 gal) runs under the designed controller
+(``configs/controllers/<system>_designed.fis.json`` when it exists, else passive-on: said in the
+output); the run is recorded (``--record-dir``) and optionally sent to Rerun; at the end J1-J4 (against
+an offline passive-off simulation of the same record, drift from the plant's truth frames) and the
+loop timing are printed (``--json`` for one machine-readable line).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import logging
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from runtime.controller_slot import ControllerSlot, warm_up
+from runtime.controllers import Controller, make_controller
+from runtime.errors import BusError, UsageError
+from runtime.guard import GuardConfig, SafetyGuard
+from runtime.hil_loop import HILLoop, record_schema
+from runtime.recording import RecordingWriter, export_csv, read_recording
+from runtime.ring import TickRing
+from runtime.telemetry import Telemetry
+
+log = logging.getLogger("quakeloop.runtime")
+
+ROOT = Path(__file__).resolve().parent.parent
+CONTROLLERS_DIR = ROOT / "configs" / "controllers"
+#: GIL switch interval while the loop runs: a thread that wants the GIL (the tick thread waking from its
+#: sleep) waits at most about this long for another thread to drop it (CPython's default is 5 ms)
+SWITCH_INTERVAL_S = 5e-5
+
+
+@dataclass
+class RunOptions:
+    rig: str = "configs/rig.toml"
+    bus: str | None = None                 # None: the rig's channel (vcan0), falling back to virtual
+    controller: str | None = None          # None: the designed controller if present, else passive-on
+    record: str = "el_centro"
+    pga_gal: float = 100.0
+    duration_s: float | None = None
+    lockstep: bool = False
+    lockstep_timeout_s: float = 0.5         # lockstep: wait this long for a tick's frames, then run it stale
+    rerun: list[str] | None = None         # ["save", "runs/main.rrd"], ["serve"], ["connect", URL], ["spawn"]
+    record_dir: str | None = "runs/latest"
+    export_csv: str | None = None
+    rt: bool = False
+    plant: str = "auto"                    # auto | thread | process | none (a real rig)
+    quiet: bool = False
+    deploy_service_factory: Callable | None = None
+    #: a ready ground motion instead of --record/--pga-gal (benchmarks: a 60 s artificial quake)
+    motion_object: object | None = None
+    #: a ready Controller instead of a spec (tests, benchmarks); meta from controller_meta
+    controller_object: Controller | None = None
+    controller_meta: dict | None = None
+    #: tests: build the plant yourself, (rig, bus_spec, system, motion, lockstep) -> PlantHandle
+    plant_factory: Callable | None = None
+
+
+@dataclass
+class RunResult:
+    summary: dict
+    loop: HILLoop
+    record_dir: Path | None
+    notices: list[str] = field(default_factory=list)
+
+
+# -- choices made before the run ----------------------------------------------------------------------
+def default_controller_spec(system_name: str) -> tuple[str, str]:
+    """(spec, notice): the designed FIS for this system if it exists, else passive-on."""
+    designed = CONTROLLERS_DIR / f"{system_name}_designed.fis.json"
+    if designed.exists():
+        return str(designed), f"controller: {designed.relative_to(ROOT)} (the designed {system_name.upper()} FIS)"
+    return "passive-on", (f"controller: passive-on ({designed.relative_to(ROOT)} does not exist yet; "
+                          "pass --controller FILE to run a FIS)")
+
+
+def _ensure_vcan(channel: str) -> bool:
+    """Create and bring up a vcan interface when we are root and the kernel has the module."""
+    if os.geteuid() != 0 or not channel.startswith("vcan") or shutil.which("ip") is None:
+        return False
+    cmds = [["modprobe", "vcan"], ["ip", "link", "add", "dev", channel, "type", "vcan"],
+            ["ip", "link", "set", "up", channel]]
+    for cmd in cmds:
+        if shutil.which(cmd[0]) is None:
+            return False
+        subprocess.run(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, check=False, timeout=10)
+    from drivers.bus import socketcan_available
+
+    return socketcan_available(channel)
+
+
+def choose_bus(requested: str | None, rig: object) -> tuple[str, str]:
+    """(bus spec, notice). SocketCAN when available (or creatable), else an in-process virtual bus."""
+    from drivers.bus import is_virtual, kernel_has_can, socketcan_available
+
+    spec = requested or rig.can_channel  # type: ignore[attr-defined]
+    if is_virtual(spec):
+        return (spec if ":" in spec else f"virtual:quakeloop-{os.getpid()}"), ""
+    if socketcan_available(spec) or _ensure_vcan(spec):
+        return spec, ""
+    if requested is not None and not spec.startswith("vcan"):
+        raise BusError(f"CAN interface {spec!r} is not available; check `ip link show {spec}`")
+    why = "this kernel has no CAN support" if not kernel_has_can() else f"no interface {spec}"
+    return (f"virtual:quakeloop-{os.getpid()}",
+            f"notice: {why}: runtime and plant run over python-can's virtual bus, in one process")
+
+
+# -- the plant ------------------------------------------------------------------------------------------
+class PlantHandle:
+    """The software plant, as a thread of this process (virtual bus) or a child process (vcan)."""
+
+    def __init__(self, node: object | None = None, proc: subprocess.Popen | None = None,
+                 bus: object | None = None) -> None:
+        self.node, self.proc, self.bus = node, proc, bus
+
+    @classmethod
+    def thread(cls, rig: object, bus_spec: str, system: object, motion: object, lockstep: bool) -> PlantHandle:
+        from drivers.bus import open_bus
+        from sim_plant.can_node import PlantNode
+
+        bus = open_bus(bus_spec, rig)
+        node = PlantNode(rig, bus, system, motion, lockstep=lockstep, wait_start=True)
+        node.start_thread()
+        return cls(node=node, bus=bus)
+
+    @classmethod
+    def process(cls, opts: RunOptions, bus_spec: str) -> PlantHandle:
+        args = [sys.executable, "-c", "import sys; from runtime.cli import dispatch; sys.exit(dispatch(sys.argv[1:]))",
+                "plant", "--rig", opts.rig, "--bus", bus_spec, "--record", opts.record, "--pga-gal", str(opts.pga_gal)]
+        if opts.duration_s is not None:
+            args += ["--duration", str(opts.duration_s)]
+        args.append("--lockstep" if opts.lockstep else "--wait-start")
+        if opts.quiet:
+            args.append("--quiet")
+        # the plant's own report goes to our stderr: stdout carries only our results (--json)
+        proc = subprocess.Popen(args, cwd=ROOT, stdin=subprocess.DEVNULL,
+                                stdout=subprocess.DEVNULL if opts.quiet else sys.stderr)
+        return cls(proc=proc)
+
+    @property
+    def pid(self) -> int | None:
+        return None if self.proc is None else self.proc.pid
+
+    def stop(self) -> None:
+        if self.node is not None:
+            self.node.stop()  # type: ignore[attr-defined]
+        if self.bus is not None:
+            self.bus.shutdown()  # type: ignore[attr-defined]
+            self.bus = None
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+
+
+# -- building and running --------------------------------------------------------------------------------
+def guard_config(rig: object) -> GuardConfig:
+    rt = rig.runtime  # type: ignore[attr-defined]
+    return GuardConfig(v_max_V=tuple(rig.v_max_V), dt_s=rig.dt_s,  # type: ignore[attr-defined]
+                       slew_V_per_s=rt.slew_V_per_s, safe_state=rt.safe_state, hold_ramp_s=rt.hold_ramp_s,
+                       stale_ticks=rt.stale_ticks, overrun_streak=rt.overrun_streak)
+
+
+def _controller(spec: str | None, system: object, rig: object) -> tuple[Controller, dict, str]:
+    notice = ""
+    if spec is None:
+        spec, notice = default_controller_spec(system.name)  # type: ignore[attr-defined]
+    ctrl = make_controller(spec, rig.n_dampers, max(rig.v_max_V))  # type: ignore[attr-defined]
+    meta = {"name": ctrl.name, "source": spec, "deployed_by": "quakeloop run"}
+    if Path(spec).exists():
+        import hashlib
+
+        meta["hash"] = hashlib.sha256(Path(spec).read_bytes()).hexdigest()[:16]
+    else:
+        meta["hash"] = spec
+    return ctrl, meta, notice
+
+
+def _truncate(motion: object, duration_s: float | None) -> object:
+    if duration_s is None:
+        return motion
+    if duration_s <= 0:
+        raise UsageError(f"--duration {duration_s}: must be > 0 s")
+    n = int(round(duration_s / motion.dt_s)) + 1  # type: ignore[attr-defined]
+    return motion.__class__(motion.name, motion.dt_s, motion.accel_mps2[:n], motion.source)  # type: ignore[attr-defined]
+
+
+def run_hil(opts: RunOptions, *, out: Callable[[str], None] = print,
+            on_start: Callable[[HILLoop, PlantHandle | None], None] | None = None) -> RunResult:
+    """The whole job; returns the summary (also written to the recording's summary.json)."""
+    from drivers.codec import RigCodec
+    from drivers.commands import CommandWriter
+    from drivers.health import BusHealth
+    from drivers.rig_config import load_rig
+    from drivers.sensors import SensorReader
+    from sim_plant.ground_motion import load_record
+    from sim_plant.plant import load_system
+
+    t_start = time.monotonic()
+    walls: dict[str, float] = {}
+    notices: list[str] = []
+    rig = load_rig(opts.rig)
+    system = load_system(rig.system_path)
+    motion = opts.motion_object if opts.motion_object is not None else load_record(opts.record, system.dt_s,
+                                                                                   opts.pga_gal)
+    motion = _truncate(motion, opts.duration_s)
+    n_ticks = len(motion.accel_mps2)
+    if opts.controller_object is not None:
+        controller, notice = opts.controller_object, ""
+        meta = {"name": controller.name, "hash": controller.name, **(opts.controller_meta or {})}
+    else:
+        controller, meta, notice = _controller(opts.controller, system, rig)
+    if notice:
+        notices.append(notice)
+    bus_spec, notice = choose_bus(opts.bus, rig)
+    if notice:
+        notices.append(notice)
+    for line in notices:
+        out(line)
+
+    with contextlib.ExitStack() as stack:  # cleanup in reverse order of creation, also on errors
+        codec = RigCodec(rig)
+        health = BusHealth(bus_spec, rig)
+        stack.callback(lambda: health.bus.shutdown())
+        reader = SensorReader(health.bus, codec, rig, on_error_frame=health.note_error_frame,
+                              on_failure=health.note_failure)
+        writer = CommandWriter(health.bus, codec, rig, on_failure=health.note_failure)
+        health.attach(reader, writer)
+
+        firing = getattr(controller, "firing", None)
+        n_rules = 0 if firing is None else len(firing)
+        schema = record_schema(rig.n_floors, rig.n_dampers, n_rules)
+        ring = TickRing(schema, capacity=rig.runtime.telemetry_queue)
+        warm_s = warm_up(controller, rig.n_floors)  # JIT / first-call work now, not in tick 0
+        if warm_s > 0.5:
+            out(f"controller: compiled in {warm_s:.1f} s (before the loop)")
+        slot = ControllerSlot(controller, meta, n_inputs=rig.n_floors)
+
+        def heartbeat(tick: int, safe: bool, faults: int) -> None:
+            writer.bus.send(codec.encode_heartbeat(tick, "safe" if safe else "ok", faults))
+
+        # real time starts before the first frame arrives: begin safe, arm after healthy ticks (not an entry)
+        guard = SafetyGuard(guard_config(rig), start_safe=not opts.lockstep)
+        loop = HILLoop(reader, writer, slot, guard, ring, rate_hz=rig.rate_hz,
+                       n_floors=rig.n_floors, n_dampers=rig.n_dampers, lockstep=opts.lockstep,
+                       lockstep_timeout_s=opts.lockstep_timeout_s, health=health,
+                       heartbeat=heartbeat, heartbeat_every_ticks=rig.heartbeat_every_ticks)
+
+        record_dir = Path(opts.record_dir) if opts.record_dir else None
+        run_meta = {"rig": rig.name, "system": system.name, "record": opts.record, "pga_gal": opts.pga_gal,
+                    "rate_hz": rig.rate_hz, "bus": bus_spec, "lockstep": opts.lockstep,
+                    "controller": controller.name, "controller_hash": meta["hash"],
+                    "damper_names": list(rig.damper_names),
+                    "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+        recorder = RecordingWriter(record_dir, schema, run_meta) if record_dir else None
+        sink = None
+        if opts.rerun:
+            from runtime.rerun_view import RerunSink
+
+            sink = RerunSink(opts.rerun[0], opts.rerun[1] if len(opts.rerun) > 1 else None,
+                             n_floors=rig.n_floors, damper_names=rig.damper_names, n_rules=n_rules,
+                             recording_name=f"{opts.record} {opts.pga_gal:g} gal, {controller.name}")
+            stack.callback(sink.close)
+            if sink.mode in ("serve", "spawn"):
+                out(f"rerun: {sink.mode} at {sink.url}")
+        telemetry = Telemetry(ring, events=loop.events, recorder=recorder, rerun=sink,
+                              period_s=0.1 if sink is not None else 0.05, flush_s=rig.runtime.recording_flush_s)
+        deploy = _start_deploy(opts, rig, slot, loop, telemetry, notices, out)
+        if deploy is not None:
+            stack.callback(deploy.close)
+        telemetry.start()
+        stack.callback(telemetry.stop)
+
+        mode = opts.plant
+        if mode == "auto":
+            mode = "thread" if bus_spec.startswith("virtual") else "process"
+        plant: PlantHandle | None = None
+        if opts.plant_factory is not None:
+            plant = opts.plant_factory(rig, bus_spec, system, motion, opts.lockstep)
+        elif mode == "thread":
+            plant = PlantHandle.thread(rig, bus_spec, system, motion, opts.lockstep)
+        elif mode == "process":
+            plant = PlantHandle.process(opts, bus_spec)
+        if plant is not None:
+            stack.callback(plant.stop)
+            _await_plant(reader, plant, timeout_s=180.0)  # a plant process imports numba, scipy: slow in a VM
+        stack.callback(_send_stopped, writer, codec, loop)
+        stack.callback(_restore_signal_handlers, _install_signal_handlers(loop))
+        stack.callback(sys.setswitchinterval, sys.getswitchinterval())
+        if opts.lockstep:
+            heartbeat(0, False, 0)  # start handshake: the plant's sample 0 is our tick 0
+        if on_start is not None:
+            on_start(loop, plant)
+        sys.setswitchinterval(SWITCH_INTERVAL_S)
+        walls["setup_s"] = time.monotonic() - t_start
+        # with a software plant the run ends on its "done" (a plant running late still plays the whole record);
+        # the tick limit is a backstop. Against a rig (no plant) it is the record length.
+        limit = n_ticks if plant is None or opts.lockstep else 3 * n_ticks + 10 * rig.rate_hz
+        if plant is not None and plant.proc is not None:  # a plant process that dies never says "done"
+            threading.Thread(target=lambda: (plant.proc.wait(), loop.limit_to(n_ticks)), daemon=True,
+                             name="quakeloop-plant-watch").start()
+        loop.run(limit, fifo_priority=50 if opts.rt else None, lock_memory=opts.rt)
+        walls["loop_s"] = time.monotonic() - t_start - walls["setup_s"]
+    summary = _summary(loop, telemetry, system, motion, recorder, notices)
+    walls["total_s"] = time.monotonic() - t_start
+    summary["wall_s"] = {k: round(v, 2) for k, v in walls.items()}
+    if recorder is not None:
+        recorder.close(summary)
+        if opts.export_csv:
+            export_csv(record_dir, opts.export_csv)  # type: ignore[arg-type]
+    return RunResult(summary, loop, record_dir, notices)
+
+
+def _await_plant(reader: object, plant: PlantHandle, timeout_s: float) -> None:
+    """Before the loop starts: wait until the software plant announces 'waiting' (it starts on our heartbeat)."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        try:
+            reader.poll(0)  # type: ignore[attr-defined]
+        except BusError as exc:
+            raise BusError(f"waiting for the software plant: {exc}") from exc
+        status = getattr(reader, "plant_status", None)
+        if status is not None and status.state == "waiting":
+            return
+        if plant.proc is not None and plant.proc.poll() is not None:
+            raise BusError(f"the plant process exited with code {plant.proc.returncode} before the run started")
+        time.sleep(0.01)
+    raise BusError(f"the software plant did not announce itself within {timeout_s:.0f} s")
+
+
+def _send_stopped(writer: object, codec: object, loop: HILLoop) -> None:
+    """Tell the plant (and the drivers) the runtime stopped; best effort, the bus may be gone."""
+    try:
+        writer.bus.send(codec.encode_heartbeat(max(loop.tick, 0), "stopped", 0))  # type: ignore[attr-defined]
+    except (OSError, BusError) as exc:
+        log.info("could not send the 'stopped' heartbeat: %s", exc)
+    except Exception as exc:  # noqa: BLE001 - python-can's CanError on a dead bus; shutting down anyway
+        log.info("could not send the 'stopped' heartbeat: %s", exc)
+
+
+def _start_deploy(opts: RunOptions, rig: object, slot: ControllerSlot, loop: HILLoop, telemetry: Telemetry,
+                  notices: list[str], out: Callable[[str], None]) -> object | None:
+    """The deploy engineer's Zenoh service, when the rig has an enabled [deploy] section."""
+    section = getattr(rig, "deploy", {}) or {}
+    if not section.get("enabled", False):
+        return None
+    factory = opts.deploy_service_factory
+    if factory is None:
+        from runtime.deploy.service import start_deploy_service as factory  # lazily: Zenoh only when enabled
+
+    def audit(event: dict) -> None:
+        loop.events.append((loop.tick, "audit", json.dumps(event, default=str)))
+
+    handle = factory(rig, slot, loop.status, lambda fn: telemetry.add_tap(fn, 10), audit)
+    out("deploy: Zenoh service started ([deploy] enabled)")
+    notices.append("deploy service started")
+    return handle
+
+
+def _install_signal_handlers(loop: HILLoop) -> dict:
+    if threading.current_thread() is not threading.main_thread():
+        return {}
+    old = {}
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        old[sig] = signal.signal(sig, lambda signum, frame: loop.stop(f"signal {signum}"))
+    return old
+
+
+def _restore_signal_handlers(old: dict) -> None:
+    for sig, handler in old.items():
+        signal.signal(sig, handler)
+
+
+# -- results -----------------------------------------------------------------------------------------------
+def scores_from_recording(rec_dir: Path, system: object, motion: object, whole_record: bool = False) -> dict:
+    """J1-J4 of the run (truth drift, measured accelerations) against offline passive-off (compiled path).
+
+    whole_record: the plant played the whole motion (it said "done"), so passive-off runs on all of it;
+    otherwise on as many samples as the run had ticks. In real time the recorded ticks sample the plant's
+    trajectory (a skipped slot is a missing sample), so peaks can be missed by a sample: J1/J2 are then
+    slightly optimistic; lockstep runs have every sample.
+    """
+    from analysis.evaluation import raw_measures
+    from analysis.simulation import simulate_passive_population
+
+    rec = read_recording(rec_dir)
+    drift, accel = rec["truth_drift_m"], rec["accel_mps2"]
+    ok = np.isfinite(drift).all(axis=1) & np.isfinite(accel).all(axis=1)
+    if not ok.any():
+        return {"J1": None, "J2": None, "J3": None, "J4": None, "scored_ticks": 0}
+    n = len(motion.accel_mps2) if whole_record else int(rec["tick"][ok, 0].max()) + 1  # type: ignore[attr-defined]
+    ref_motion = motion.__class__(motion.name, motion.dt_s, motion.accel_mps2[:n], motion.source)  # type: ignore
+    off = raw_measures(simulate_passive_population(system, np.zeros(1), ref_motion))  # type: ignore[arg-type]
+    d, a = np.abs(drift[ok]), accel[ok]
+    run = (float(d.max()), float(np.abs(a).max()), float(np.sqrt((drift[ok] ** 2).mean(axis=0)).max()),
+           float(np.sqrt((a ** 2).mean(axis=0)).max()))
+    out = {f"J{i + 1}": (round(r / o, 4) if o > 0 else None) for i, (r, o) in enumerate(zip(run, off, strict=True))}
+    force = rec["truth_force_N"][ok]
+    out.update({"scored_ticks": int(ok.sum()), "peak_drift_mm": round(run[0] * 1e3, 3),
+                "peak_accel_mps2": round(run[1], 3),
+                "peak_force_kN": {name: round(float(np.nanmax(np.abs(force[:, j]))) / 1e3, 2)
+                                  for j, name in enumerate(system.damper_names)}})  # type: ignore[attr-defined]
+    return out
+
+
+def _summary(loop: HILLoop, telemetry: Telemetry, system: object, motion: object,
+             recorder: RecordingWriter | None, notices: list[str]) -> dict:
+    if recorder is not None:
+        recorder.flush()
+    timing = loop.timing()
+    st = loop.status()
+    summary = {
+        "ticks": loop.ticks_run,
+        "overruns": timing["overruns"],
+        "skipped_slots": timing["skipped_slots"],
+        "lateness_us": {k: round(v, 1) for k, v in timing["lateness_us"].items() if k in ("p50", "p99", "max")},
+        "tick_us": {k: round(v, 1) for k, v in timing["tick_us"].items() if k in ("p50", "p99", "max")},
+        "controller_us": {k: round(v, 1) for k, v in timing["eval_us"].items() if k in ("p50", "p99", "max")},
+        "frames_rejected": st["faults"]["frames_rejected"],
+        "frames_rejected_by_reason": st["faults"]["frames_rejected_by_reason"],
+        "safe_state_entries": st["guard"]["safe_state_entries"],
+        "safe_state_entries_by_reason": st["guard"]["entries_by_reason"],
+        "nan_commands": st["guard"]["nan_commands"],
+        "controller_errors": st["faults"]["controller_errors"],
+        "write_errors": st["faults"]["write_errors"],
+        "lockstep_timeouts": st["faults"]["lockstep_timeouts"],
+        "telemetry_dropped": loop.ring.dropped,
+        "telemetry": telemetry.stats(),
+        "stop_reason": loop.stop_reason,
+        "controller": st["controller"]["name"],
+        "realtime": loop.realtime,
+        "notices": notices,
+    }
+    if recorder is not None:
+        summary.update(scores_from_recording(recorder.dir, system, motion,
+                                             whole_record=loop.stop_reason == "plant done"))
+    else:
+        summary.update({"J1": None, "J2": None, "J3": None, "J4": None})
+    return summary
+
+
+def _print_summary(s: dict, out: Callable[[str], None]) -> None:
+    late, tick = s["lateness_us"], s["tick_us"]
+    w = s.get("wall_s", {})
+    out(f"run: {s['ticks']} ticks, stop: {s['stop_reason']}; controller {s['controller']}; wall: setup "
+        f"{w.get('setup_s')} s, loop {w.get('loop_s')} s, total {w.get('total_s')} s")
+    out(f"timing: overruns {s['overruns']} (skipped {s['skipped_slots']} slots), lateness p50 {late['p50']} us "
+        f"p99 {late['p99']} us max {late['max']} us; tick work p50 {tick['p50']} us p99 {tick['p99']} us")
+    out(f"faults: frames rejected {s['frames_rejected']} {s['frames_rejected_by_reason']}, safe-state entries "
+        f"{s['safe_state_entries']}, telemetry dropped {s['telemetry_dropped']}")
+    if s.get("J1") is not None:
+        out(f"J1 {s['J1']:.3f}  J2 {s['J2']:.3f}  J3 {s['J3']:.3f}  J4 {s['J4']:.3f}   (vs offline passive-off; "
+            f"peak drift {s['peak_drift_mm']} mm, peak accel {s['peak_accel_mps2']} m/s^2)")
+
+
+def _no_nan(value: object) -> object:
+    """NaN (e.g. lateness in lockstep, where there is no clock) as null: strict JSON has no NaN."""
+    if isinstance(value, float) and value != value:
+        return None
+    if isinstance(value, dict):
+        return {k: _no_nan(v) for k, v in value.items()}
+    return value
+
+
+def json_line(s: dict) -> str:
+    keys = ("ticks", "overruns", "lateness_us", "frames_rejected", "safe_state_entries", "J1", "J2", "J3", "J4")
+    return json.dumps({k: _no_nan(s.get(k)) for k in keys})
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="quakeloop run", description=__doc__.split("\n\n")[0])
+    p.add_argument("--rig", default="configs/rig.toml", help="rig config (default configs/rig.toml)")
+    p.add_argument("--bus", default=None, help="vcan0 / can0 (socketcan) or virtual[:NAME]; default: the rig's "
+                                               "channel, falling back to the virtual bus where there is no vcan")
+    p.add_argument("--controller", default=None, help="FIS file, passive-on, passive-off, a voltage; default: "
+                                                      "configs/controllers/<system>_designed.fis.json or passive-on")
+    p.add_argument("--record", default="el_centro", help="ground motion (el_centro, kobe, tcu076, tcu082, artificial)")
+    p.add_argument("--pga-gal", type=float, default=100.0, help="peak ground acceleration (gal, default 100)")
+    p.add_argument("--duration", type=float, default=None, help="seconds of the record to run (default: all)")
+    p.add_argument("--lockstep", action="store_true", help="pace the loop by the plant's frames, not the clock")
+    p.add_argument("--rerun", nargs="+", metavar=("MODE", "ARG"), default=None,
+                   help="spawn [PORT] | connect [URL] | serve [PORT] | save FILE.rrd (servers bind 127.0.0.1)")
+    p.add_argument("--record-dir", default="runs/latest", help="durable recording directory ('' for none)")
+    p.add_argument("--export-csv", default=None, help="also write the measured-data CSV of the run here")
+    p.add_argument("--plant", choices=("auto", "thread", "process", "none"), default="auto",
+                   help="where the software plant runs (none: a real rig is on the bus)")
+    p.add_argument("--rt", action="store_true", help="try SCHED_FIFO and mlockall for the loop thread")
+    p.add_argument("--json", action="store_true", help="print one JSON line of results")
+    return p
+
+
+def main(argv: list[str]) -> int:
+    args = build_parser().parse_args(argv)
+    if args.rerun and args.rerun[0] not in ("spawn", "connect", "serve", "save"):
+        raise UsageError(f"--rerun {args.rerun[0]}: choose spawn, connect, serve or save")
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    opts = RunOptions(rig=args.rig, bus=args.bus, controller=args.controller, record=args.record,
+                      pga_gal=args.pga_gal, duration_s=args.duration, lockstep=args.lockstep, rerun=args.rerun,
+                      record_dir=args.record_dir or None, export_csv=args.export_csv, rt=args.rt, plant=args.plant)
+    out = (lambda line: print(line, file=sys.stderr)) if args.json else print
+    result = run_hil(opts, out=out)
+    if args.json:
+        print(json_line(result.summary))
+    else:
+        _print_summary(result.summary, out)
+        if result.record_dir is not None:
+            out(f"recording: {result.record_dir}" + (f"; rerun: {opts.rerun[1]}" if opts.rerun and
+                                                     len(opts.rerun) > 1 and opts.rerun[0] == "save" else ""))
+    return 0

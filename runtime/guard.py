@@ -1,0 +1,177 @@
+"""The safety guard between the controller and the bus: limits, NaN handling, safe states.
+
+Every tick the guard turns the controller's request into the command written to the dampers:
+
+* normal: clamp to 0..V_max per damper, then limit the change per tick to ``slew_V_per_s * dt``
+  (a current driver and an MR coil cannot follow a step anyway, and a bad controller should not be
+  able to bang the dampers);
+* safe state, entered on any fault of this tick (a stale sensor: no valid frame for more than
+  ``stale_ticks``; a bus fault; ``overrun_streak`` overruns in a row; a NaN/inf command; a controller
+  that raised): ``passive-off`` (0 V, the fail-safe state of an MR damper), ``passive-on`` (V_max), or
+  ``hold-ramp`` (hold the last command written, ramping it linearly to 0 V over ``hold_ramp_s``). The
+  safe output is applied at once, without the slew limit: it is the state we trust;
+* the guard leaves the safe state only after ``recover_ticks`` consecutive fault-free ticks, and then
+  slews from the safe output to the controller's command (bumpless).
+
+The per-damper loop is plain Python on floats: for one or two dampers that is faster than NumPy
+and allocates nothing.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from runtime.errors import ConfigError
+
+SAFE_STATES = ("passive-off", "passive-on", "hold-ramp")
+
+# Fault bits: why the guard is (or went) safe this tick. Recorded per tick as a float column.
+F_STALE = 1
+F_BUS = 2
+F_OVERRUN = 4
+F_NAN = 8
+F_CONTROLLER = 16
+FAULT_NAMES = {F_STALE: "stale_sensor", F_BUS: "bus_fault", F_OVERRUN: "overrun_streak", F_NAN: "nan_command",
+               F_CONTROLLER: "controller_error"}
+
+
+@dataclass(frozen=True)
+class GuardConfig:
+    v_max_V: tuple[float, ...]
+    dt_s: float = 0.001
+    slew_V_per_s: float = math.inf
+    safe_state: str = "passive-off"
+    hold_ramp_s: float = 0.5
+    stale_ticks: int = 10
+    overrun_streak: int = 5
+    recover_ticks: int = 50
+
+    def __post_init__(self) -> None:
+        if self.safe_state not in SAFE_STATES:
+            raise ConfigError(f"safe_state {self.safe_state!r}: choose one of {', '.join(SAFE_STATES)}")
+        if not self.v_max_V or any(not (v > 0 and math.isfinite(v)) for v in self.v_max_V):
+            raise ConfigError(f"v_max_V {self.v_max_V}: need one positive finite limit per damper")
+        if not self.slew_V_per_s > 0:
+            raise ConfigError(f"slew_V_per_s {self.slew_V_per_s} must be > 0 (use inf for no slew limit)")
+        if self.hold_ramp_s < 0 or self.stale_ticks < 1 or self.overrun_streak < 1 or self.recover_ticks < 1:
+            raise ConfigError("hold_ramp_s must be >= 0; stale_ticks, overrun_streak, recover_ticks >= 1")
+
+
+class SafetyGuard:
+    """Stateful: remembers the last command written, whether it is safe, and fault counters."""
+
+    def __init__(self, cfg: GuardConfig, start_safe: bool = False) -> None:
+        """start_safe: begin in the safe state (not counted as an entry) and arm after recover_ticks healthy
+        ticks; a real-time run starts before the first sensor frame, which would otherwise read as stale."""
+        self.cfg = cfg
+        self.n = len(cfg.v_max_V)
+        self._vmax = [float(v) for v in cfg.v_max_V]
+        self._step = cfg.slew_V_per_s * cfg.dt_s
+        self._ramp_ticks = max(1, round(cfg.hold_ramp_s / cfg.dt_s)) if cfg.hold_ramp_s > 0 else 0
+        self.out = np.zeros(self.n)  # the command written last (reused every tick)
+        self._hold = [0.0] * self.n
+        self.safe = False
+        self.faults = 0           # fault bits of the latest tick
+        self.safe_reason = 0      # bits that caused the current/last safe-state entry
+        self.entries = 0
+        self.entries_by_reason = {name: 0 for name in FAULT_NAMES.values()}
+        self.fault_ticks = 0
+        self.nan_commands = 0
+        self.clamped_ticks = 0
+        self.slew_limited_ticks = 0
+        self.safe_ticks = 0
+        self._healthy = 0
+        self._ramp_k = 0
+        if start_safe:
+            self.safe = True
+
+    def fault_bits(self, age_ticks: int, bus_ok: bool, overrun_streak: int) -> int:
+        """Faults from the tick's inputs (the NaN check happens in apply)."""
+        bits = 0
+        if age_ticks > self.cfg.stale_ticks:
+            bits |= F_STALE
+        if not bus_ok:
+            bits |= F_BUS
+        if overrun_streak >= self.cfg.overrun_streak:
+            bits |= F_OVERRUN
+        return bits
+
+    def apply(self, cmd_V: np.ndarray | None, faults: int) -> np.ndarray:
+        """The command to write this tick (``self.out``, reused); cmd_V None means the controller failed."""
+        if cmd_V is None:
+            faults |= F_CONTROLLER
+        else:
+            for j in range(self.n):
+                if not math.isfinite(cmd_V[j]):
+                    faults |= F_NAN
+                    self.nan_commands += 1
+                    break
+        self.faults = faults
+        if faults:
+            self.fault_ticks += 1
+            self._healthy = 0
+            if not self.safe:
+                self._enter(faults)
+        elif self.safe:
+            self._healthy += 1
+            if self._healthy >= self.cfg.recover_ticks:
+                self.safe = False
+        if self.safe:
+            self.safe_ticks += 1
+            self._safe_output()
+        else:
+            self._limit(cmd_V)  # type: ignore[arg-type]
+        return self.out
+
+    def _enter(self, faults: int) -> None:
+        self.safe = True
+        self.entries += 1
+        self.safe_reason = faults
+        for bit, name in FAULT_NAMES.items():
+            if faults & bit:
+                self.entries_by_reason[name] += 1
+        for j in range(self.n):
+            self._hold[j] = float(self.out[j])
+        self._ramp_k = 0
+
+    def _safe_output(self) -> None:
+        state = self.cfg.safe_state
+        out = self.out
+        if state == "passive-off":
+            out[:] = 0.0
+        elif state == "passive-on":
+            for j in range(self.n):
+                out[j] = self._vmax[j]
+        else:  # hold-ramp: hold the last command, ramp to 0 V over hold_ramp_s
+            self._ramp_k += 1
+            frac = 0.0 if self._ramp_ticks == 0 else max(0.0, 1.0 - self._ramp_k / self._ramp_ticks)
+            for j in range(self.n):
+                out[j] = self._hold[j] * frac
+
+    def _limit(self, cmd_V: np.ndarray) -> None:
+        out = self.out
+        step = self._step
+        clamped = slewed = False
+        for j in range(self.n):
+            c = float(cmd_V[j])
+            if c < 0.0:
+                c, clamped = 0.0, True
+            elif c > self._vmax[j]:
+                c, clamped = self._vmax[j], True
+            prev = out[j]
+            if c - prev > step:
+                c, slewed = prev + step, True
+            elif prev - c > step:
+                c, slewed = prev - step, True
+            out[j] = c
+        self.clamped_ticks += clamped
+        self.slew_limited_ticks += slewed
+
+    def counters(self) -> dict:
+        return {"safe": self.safe, "safe_state": self.cfg.safe_state, "safe_state_entries": self.entries,
+                "entries_by_reason": dict(self.entries_by_reason), "fault_ticks": self.fault_ticks,
+                "safe_ticks": self.safe_ticks, "nan_commands": self.nan_commands,
+                "clamped_ticks": self.clamped_ticks, "slew_limited_ticks": self.slew_limited_ticks}

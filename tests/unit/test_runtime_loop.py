@@ -1,0 +1,298 @@
+"""The HIL loop's tick logic against an in-process plant with no bus (the bus runs are in integration).
+
+``DirectPlant`` is a reader and a writer backed by ``SimulatedPlant``, with the lockstep semantics of the
+CAN plant node and of ``simulate()`` (command_delay_ticks=1): the command written with counter k acts
+from tick k+1, i.e. over the step k+1 -> k+2; polling tick k advances the plant over k-1 -> k first.
+With no quantization the loop must reproduce ``simulate()`` exactly.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+
+from analysis.simulation import simulate
+from runtime.controller_slot import ControllerSlot
+from runtime.controllers import Controller, Passive
+from runtime.errors import BusError
+from runtime.guard import GuardConfig, SafetyGuard
+from runtime.hil_loop import HILLoop, record_schema
+from runtime.ring import TickRing
+from sim_plant.ground_motion import load_record
+from sim_plant.plant import SimulatedPlant, load_system
+
+
+@dataclass
+class Snap:
+    accel_mps2: np.ndarray
+    age_ticks: int
+    fresh: bool
+    truth: dict
+
+
+class DirectPlant:
+    def __init__(self, system, motion) -> None:
+        self.plant = SimulatedPlant(system)
+        self.ag = motion.resampled(system.dt_s).accel_mps2
+        self.cmd = np.zeros(system.n_dampers)        # latest command written
+        self.in_effect = np.zeros(system.n_dampers)  # command held over the step that starts at the plant tick
+        self.silent: set[int] = set()
+        self.bus_down: set[int] = set()
+        self.age = 0
+        self.last_accel = np.zeros(system.n_floors)
+        self.written: list[tuple[int, np.ndarray]] = []
+
+    def poll_lockstep(self, tick: int, counter: int, timeout_s: float) -> Snap:
+        if tick > 0:
+            self.plant.advance(self.ag[tick - 1], self.ag[tick], self.in_effect[None, :])
+            self.in_effect[:] = self.cmd  # written at tick-1: acts from this tick on
+        accel, drift, force = self.plant.outputs(self.in_effect)
+        if tick in self.silent:
+            self.age += 1
+        else:
+            self.age = 0
+            self.last_accel = accel[0].copy()
+        return Snap(self.last_accel, self.age, tick not in self.silent,
+                    {"drift_m": drift[0].copy(), "force_N": force[0].copy(), "ground_accel_mps2": self.ag[tick]})
+
+    def poll(self, tick: int) -> Snap:
+        return self.poll_lockstep(tick, tick, 0.0)
+
+    def write(self, cmd_V: np.ndarray, counter: int, mode: int = 0) -> None:
+        if counter in self.bus_down:
+            raise BusError("vcan0 is down (test)")
+        self.cmd[:] = cmd_V
+        self.written.append((counter, cmd_V.copy()))
+
+
+class Proportional(Controller):
+    """Voltage proportional to |floor-1 acceleration|: sensitive to every input sample."""
+
+    name = "proportional"
+
+    def __init__(self, n_dampers: int, gain: float = 0.6) -> None:
+        super().__init__(n_dampers)
+        self.gain = gain
+
+    def evaluate(self, accel_mps2: np.ndarray) -> np.ndarray:
+        self._out[:] = self.gain * abs(float(accel_mps2[0]))
+        return self._out
+
+
+class Faulty(Proportional):
+    """NaN on some ticks, an exception on others."""
+
+    def __init__(self, n_dampers: int, nan_at: set[int], raise_at: set[int]) -> None:
+        super().__init__(n_dampers)
+        self.k = -1
+        self.nan_at, self.raise_at = nan_at, raise_at
+
+    def evaluate(self, accel_mps2: np.ndarray) -> np.ndarray:
+        self.k += 1
+        if self.k in self.raise_at:
+            raise ZeroDivisionError("boom")
+        out = super().evaluate(accel_mps2)
+        if self.k in self.nan_at:
+            out[:] = np.nan
+        return out
+
+
+@pytest.fixture(scope="module")
+def system():
+    return load_system("miso")
+
+
+@pytest.fixture(scope="module")
+def motion(system):
+    return load_record("el_centro", system.dt_s, 100.0)
+
+
+def _loop(system, plant, controller, n_ticks: int, **guard_kw) -> HILLoop:
+    cfg = {"v_max_V": (1.2,), "dt_s": system.dt_s, "slew_V_per_s": math.inf, "safe_state": "passive-off",
+           "stale_ticks": 10, "overrun_streak": 5, "recover_ticks": 20}
+    cfg.update(guard_kw)
+    ring = TickRing(record_schema(system.n_floors, system.n_dampers, 0), capacity=n_ticks + 10)
+    return HILLoop(plant, plant, ControllerSlot(controller, {"hash": "abc"}), SafetyGuard(GuardConfig(**cfg)), ring,
+                   rate_hz=1.0 / system.dt_s, n_floors=system.n_floors, n_dampers=system.n_dampers, lockstep=True)
+
+
+def test_lockstep_loop_equals_offline_simulation(system, motion) -> None:
+    n = 3000
+    short = motion.__class__(motion.name, motion.dt_s, motion.resampled(system.dt_s).accel_mps2[:n], motion.source)
+    ref = simulate(system, Proportional(1), short)
+    plant = DirectPlant(system, short)
+    loop = _loop(system, plant, Proportional(1), n)
+    loop.run(n)
+    rec = loop.ring.drain()
+    assert loop.ticks_run == n and rec["tick"][:, 0].tolist() == list(range(n))
+    # command written at tick k == command simulate() applies over step k -> k+1
+    np.testing.assert_array_equal(rec["cmd_V"][:-1], ref.cmd_V[1:])
+    np.testing.assert_array_equal(rec["truth_drift_m"], ref.drift_m)
+    np.testing.assert_array_equal(rec["accel_mps2"], ref.accel_mps2)
+    np.testing.assert_allclose(rec["truth_disp_m"], ref.disp_m, atol=1e-15)
+    assert loop.guard.entries == 0 and ref.cmd_V.max() > 0.1
+
+
+def test_silent_sensor_goes_safe_and_comes_back(system, motion) -> None:
+    plant = DirectPlant(system, motion)
+    plant.silent = set(range(500, 600))
+    loop = _loop(system, plant, Passive(1, 1.0), 1000, safe_state="passive-off", stale_ticks=10, recover_ticks=20)
+    loop.run(1000)
+    rec = loop.ring.drain()
+    safe = rec["safe"][:, 0]
+    assert len(safe) == 1000
+    # lockstep: a tick whose frames did not all arrive waited the full timeout, so it is stale at once
+    assert safe[:500].sum() == 0
+    assert safe[500:619].all()  # the node is back at 600; 20 healthy ticks (600..619) later the controller is
+    assert not safe[619:].any()
+    assert (rec["cmd_V"][500:619] == 0).all() and (rec["cmd_V"][619:] == 1.0).all()
+    assert loop.guard.entries == 1 and loop.guard.entries_by_reason["stale_sensor"] == 1
+    kinds = [e[1] for e in loop.events]
+    assert kinds == ["safe_enter", "safe_leave"]
+
+
+def test_nan_and_exceptions_are_counted_and_the_loop_keeps_running(system, motion) -> None:
+    plant = DirectPlant(system, motion)
+    loop = _loop(system, plant, Faulty(1, nan_at={100}, raise_at={300, 301}), 600, recover_ticks=10)
+    loop.run(600)
+    assert loop.ticks_run == 600
+    assert loop.guard.nan_commands == 1 and loop.counters.controller_errors == 2
+    assert loop.guard.entries == 2
+    assert loop.counters.errors_by_type == {"controller:ZeroDivisionError": 2}
+    rec = loop.ring.drain()
+    assert rec["safe"][100:110, 0].all() and not rec["safe"][110, 0]
+    assert np.isnan(rec["cmd_raw_V"][300]).all()
+
+
+def test_bus_fault_goes_safe_until_writes_succeed(system, motion) -> None:
+    plant = DirectPlant(system, motion)
+    plant.bus_down = set(range(200, 250))
+    loop = _loop(system, plant, Passive(1, 1.2), 400, recover_ticks=10)
+    loop.run(400)
+    assert loop.counters.write_errors == 50
+    rec = loop.ring.drain()
+    # the failed write at tick 200 is seen at tick 201: safe from 201 to 250 + 10 healthy ticks
+    assert not rec["safe"][200, 0] and rec["safe"][201:260, 0].all() and not rec["safe"][261:, 0].any()
+    assert loop.guard.entries_by_reason["bus_fault"] == 1
+    assert "bus_fault" in [e[1] for e in loop.events]
+
+
+def test_swap_applies_at_a_tick_boundary_and_shadow_is_recorded_not_applied(system, motion) -> None:
+    plant = DirectPlant(system, motion)
+    loop = _loop(system, plant, Passive(1, 0.3), 300)
+    fut = loop.slot.request_shadow(Passive(1, 0.9), {"hash": "shadow"})
+    calls = {"n": 0}
+
+    def on_tick(tick: int) -> None:
+        calls["n"] += 1
+        if tick == 99:
+            loop.slot.request_swap(Passive(1, 0.6), {"hash": "new"})
+
+    loop._on_tick_done = on_tick
+    loop.run(300)
+    rec = loop.ring.drain()
+    assert fut.result()["tick"] == 0
+    assert (rec["cmd_V"][:100] == 0.3).all() and (rec["cmd_V"][100:] == 0.6).all()
+    assert (rec["shadow_cmd_V"] == 0.9).all()
+    assert loop.slot.last_swap_tick == 100
+    st = loop.status()
+    assert st["controller"]["hash"] == "new" and st["shadow"]["hash"] == "shadow" and st["swaps"] == 1
+
+
+def test_lockstep_gives_up_when_the_plant_is_silent(system, motion) -> None:
+    class Dead(DirectPlant):
+        def poll_lockstep(self, tick, counter, timeout_s):
+            if tick >= 50:
+                raise TimeoutError("no frames")
+            return super().poll_lockstep(tick, counter, timeout_s)
+
+    plant = Dead(system, motion)
+    loop = _loop(system, plant, Passive(1, 1.0), 1000)
+    loop.lockstep_give_up_s = 0.0
+    loop.run(1000)
+    assert loop.stop_reason.startswith("lockstep") and loop.counters.lockstep_timeouts == 2
+    assert loop.guard.safe  # the ticks without frames went to the safe state
+
+
+class _Clock:
+    """Fake monotonic clock: sleeping jumps to the deadline; `stall_at` adds a delay after a given tick."""
+
+    def __init__(self) -> None:
+        self.t = 0
+        self.stalls: dict[int, int] = {}
+        self.calls = 0
+
+    def now_ns(self) -> int:
+        return self.t
+
+    def sleep_until_ns(self, deadline_ns: int) -> None:
+        self.calls += 1
+        self.t = max(self.t, deadline_ns) + self.stalls.pop(self.calls, 0)
+
+
+class AgeReader:
+    """Real-time reader semantics: the last value and its age in ticks; silent between given ticks."""
+
+    def __init__(self, silent: range) -> None:
+        self.silent = silent
+        self.last = -1
+
+    def poll(self, tick: int) -> Snap:
+        if tick not in self.silent:
+            self.last = tick
+        return Snap(np.array([0.1, 0.2, 0.3]), tick - self.last, tick == self.last, {})
+
+    def write(self, cmd_V: np.ndarray, counter: int, mode: int = 0) -> None:
+        pass
+
+
+def test_real_time_loop_with_a_fake_clock_stale_by_age_and_overrun_streak() -> None:
+    from runtime.fixed_rate import FixedRateScheduler
+
+    clock = _Clock()
+    clock.stalls = {700 + k: 2_500_000 for k in range(5)}  # five 2.5 ms stalls in a row around tick ~700
+    sched = FixedRateScheduler(1_000_000, clock)
+    reader = AgeReader(silent=range(300, 400))
+    cfg = GuardConfig(v_max_V=(1.2,), stale_ticks=10, overrun_streak=5, recover_ticks=20)
+    ring = TickRing(record_schema(3, 1, 0), capacity=5000)
+    loop = HILLoop(reader, reader, ControllerSlot(Passive(1, 1.0)), SafetyGuard(cfg), ring, rate_hz=1000.0,
+                   n_floors=3, n_dampers=1, scheduler=sched)
+    loop.run(1500)
+    rec = ring.drain()
+    ticks = rec["tick"][:, 0].astype(int)
+    safe = dict(zip(ticks, rec["safe"][:, 0].astype(bool), strict=True))
+    # last frame at 299: age 10 at 309 is tolerated, 11 at 310 is stale; back at 400, 20 healthy ticks to 419
+    assert not safe[309] and safe[310] and safe[399] and safe[418] and not safe[419]
+    assert sched.overruns == 5 and sched.max_overrun_streak == 5 and sched.skipped_slots == 10
+    assert loop.guard.entries_by_reason == {"stale_sensor": 1, "bus_fault": 0, "overrun_streak": 1,
+                                            "nan_command": 0, "controller_error": 0}
+    assert ticks[-1] == 1499 and len(ticks) == 1500 - 10  # skipped slots are not ticks
+    assert loop.stop_reason == "done"
+
+
+def test_slot_warms_requested_controllers_up_in_the_requesting_thread() -> None:
+    class Counting(Passive):
+        def __init__(self) -> None:
+            super().__init__(1, 0.5)
+            self.calls, self.resets = 0, 0
+
+        def evaluate(self, accel_mps2: np.ndarray) -> np.ndarray:
+            self.calls += 1
+            assert accel_mps2.shape == (3,)
+            return super().evaluate(accel_mps2)
+
+        def reset(self) -> None:
+            self.resets += 1
+
+    slot = ControllerSlot(Passive(1, 0.1), {"hash": "a"}, n_inputs=3)
+    new = Counting()
+    fut = slot.request_swap(new, {"hash": "b"})
+    assert new.calls == 3 and new.resets == 1 and not fut.done()  # compiled/warmed before it is queued
+    assert slot.at_tick_boundary(42) == "swap" and fut.result()["tick"] == 42 and new.resets == 2
+    plain = ControllerSlot(Passive(1, 0.1))  # without n_inputs: the original behaviour, no warm-up
+    other = Counting()
+    plain.request_shadow(other, {})
+    assert other.calls == 0
