@@ -3,6 +3,9 @@ SHELL := /bin/bash
 VENV  := .venv
 PY    := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
+# Small matrices everywhere (6x6 plant, 8x8 expm): a multi-threaded BLAS only adds hand-off cost on a
+# 2-core machine (measured 5.3 ms vs 0.018 ms for one 8x8 expm under load).
+export OPENBLAS_NUM_THREADS := 1
 
 .PHONY: install run test test-unit test-vcan lint bench clean
 
