@@ -28,6 +28,7 @@ from scipy import signal
 from analysis.design.problem import Problem
 from analysis.measured_data import MeasuredData
 from runtime.errors import DataError
+from sim_plant.small_expm import small_expm
 from sim_plant.structure import ShearBuilding
 
 OBJECTIVE_NAMES = ("displacement RMS error", "velocity RMS error", "acceleration RMS error")
@@ -91,51 +92,6 @@ def measured_velocity(disp_m: np.ndarray, dt_s: float, cutoff_Hz: float = 20.0) 
     return v
 
 
-@njit(cache=True)
-def _matmul(A: np.ndarray, B: np.ndarray) -> np.ndarray:
-    n, m, q = A.shape[0], A.shape[1], B.shape[1]
-    C = np.zeros((n, q))
-    for i in range(n):
-        for k in range(m):
-            a = A[i, k]
-            if a != 0.0:
-                for j in range(q):
-                    C[i, j] += a * B[k, j]
-    return C
-
-
-@njit(cache=True)
-def expm_small(A: np.ndarray) -> np.ndarray:
-    """Matrix exponential of a small matrix by scaling and squaring of a Taylor series, in plain loops.
-
-    Why not scipy.linalg.expm: for 8 x 8 matrices its BLAS calls dominate, and with a threaded BLAS on
-    a loaded machine one call was measured at 5 ms against 0.02 ms single-threaded; a population of
-    structures needs one per individual per generation.
-    """
-    n = A.shape[0]
-    norm = 0.0
-    for i in range(n):
-        row = 0.0
-        for j in range(n):
-            row += abs(A[i, j])
-        norm = max(norm, row)
-    squarings = 0
-    while norm > 0.5:
-        norm *= 0.5
-        squarings += 1
-    As = A / (2.0 ** squarings)
-    E = np.eye(n)
-    term = np.eye(n)
-    for k in range(1, 30):
-        term = _matmul(term, As) / k
-        E += term
-        if np.max(np.abs(term)) < 1e-17:
-            break
-    for _ in range(squarings):
-        E = _matmul(E, E)
-    return E
-
-
 def discretize_bare(structure: ShearBuilding, dt_s: float, ground_hold: str = "foh") -> tuple[np.ndarray, ...]:
     """(Ad, Bg0, Bg1, Ca) of the bare frame, the same Van Loan construction as sim_plant.structure."""
     cm = structure.continuous(())
@@ -144,7 +100,7 @@ def discretize_bare(structure: ShearBuilding, dt_s: float, ground_hold: str = "f
     big[:ns, :ns] = cm.A * dt_s
     big[:ns, ns] = cm.Bg[:, 0] * dt_s
     big[ns, ns + 1] = 1.0
-    E = expm_small(big)
+    E = small_expm(big)
     G0, G1 = E[:ns, ns], E[:ns, ns + 1]
     if ground_hold == "foh":
         return E[:ns, :ns], G0 - G1, G1, cm.Ca

@@ -27,6 +27,7 @@ from runtime.errors import DataError
 from sim_plant.effects import n_main_floors
 from sim_plant.mr_damper import BoucWenParams, bw_prescribed
 from sim_plant.plant import StatelessDamper, System, plant_advance, plant_outputs, tie_cache_to_sources
+from sim_plant.small_expm import small_expm
 from sim_plant.structure import ShearBuilding
 
 
@@ -129,48 +130,6 @@ def discretize(structure: ShearBuilding, stories: tuple[int, ...], dt_s: float, 
         B1 = np.hstack([B1[:, :1], np.zeros((ns, nu - 1))])
     return (np.ascontiguousarray(Ad), B0[:, 0].copy(), B1[:, 0].copy(), np.ascontiguousarray(B0[:, 1:]),
             np.ascontiguousarray(B1[:, 1:]), np.ascontiguousarray(cm.Ca), np.ascontiguousarray(cm.Da))
-
-
-@njit(cache=True)
-def _matmul(A, B):
-    n, m, p = A.shape[0], A.shape[1], B.shape[1]
-    C = np.zeros((n, p))
-    for i in range(n):
-        for k in range(m):
-            a = A[i, k]
-            if a != 0.0:
-                for j in range(p):
-                    C[i, j] += a * B[k, j]
-    return C
-
-
-@njit(cache=True)
-def small_expm(M):
-    """Matrix exponential by scaling and squaring with a 16-term Taylor series (small matrices only).
-
-    scipy's expm goes through multithreaded BLAS, which on a shared 2-core machine costs ~30 ms per
-    call for a 10 x 10 matrix; this costs ~50 us, and the fits call it thousands of times.
-    """
-    n = M.shape[0]
-    norm = 0.0
-    for i in range(n):
-        row = 0.0
-        for j in range(n):
-            row += abs(M[i, j])
-        norm = max(norm, row)
-    s = 0
-    while norm > 0.5:
-        norm *= 0.5
-        s += 1
-    A = M / (2.0 ** s)
-    E = np.eye(n)
-    term = np.eye(n)
-    for k in range(1, 17):
-        term = _matmul(term, A) / k
-        E += term
-    for _ in range(s):
-        E = _matmul(E, E)
-    return E
 
 
 @njit(cache=True)
