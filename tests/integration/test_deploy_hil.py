@@ -115,8 +115,13 @@ def test_deploy_into_a_running_hil_run_on_the_virtual_bus(tmp_path):
     _check(_run_and_deploy(tmp_path, "virtual:deploy-hil-test", "thread"))
 
 
-@pytest.mark.vcan
+@pytest.mark.vcan_deploy
 def test_deploy_into_a_running_hil_run_on_vcan(tmp_path):
+    """Not in the default VM run: Zenoh + a plant process + numba in the emulated VM exceed its budget.
+
+    Run it where the kernel has vcan (`pytest -m vcan_deploy`), or in the VM with
+    `QUAKELOOP_VCAN_TESTS=tests/integration/test_deploy_hil.py scripts/run_vcan_tests.sh -m vcan_deploy`.
+    """
     from drivers.bus import socketcan_available
 
     if not socketcan_available("vcan0"):
