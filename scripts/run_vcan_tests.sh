@@ -47,7 +47,7 @@ run_pytest() {  # the tests themselves, wherever we are; exit code 5 (nothing co
   if [ -n "${QUAKELOOP_VCAN_TESTS:-}" ]; then
     read -r -a files <<<"$QUAKELOOP_VCAN_TESTS"
   else
-    mapfile -t files < <(grep -rlE 'mark\.vcan' tests --include='test_*.py' | sort)
+    mapfile -t files < <(grep -rlE 'mark\.vcan\b' tests --include='test_*.py' | sort)
   fi
   if [ "${#files[@]}" -eq 0 ]; then note "no test file uses the vcan marker: nothing to run, failing"; return 1; fi
   note "pytest -m vcan on ${#files[@]} file(s): ${files[*]}"

@@ -149,8 +149,10 @@ def lockstep_equals_simulate(tmp_path: Path, bus: str, duration_s: float, plant:
     ref = simulate(system, wire, short)
     written = np.array(wire.written)
 
+    # lockstep_timeout_s: this compares samples, not timing; a loaded machine (or a cold numba cache in the
+    # plant thread) can stall a tick past the 0.5 s default, which would run it stale and go safe.
     opts = _opts(tmp_path, bus=bus, lockstep=True, duration_s=duration_s, plant=plant,
-                 controller_object=Proportional(1))
+                 controller_object=Proportional(1), lockstep_timeout_s=10.0)
     stop_inject = threading.Event()
 
     def on_start(loop, handle):  # noqa: ANN001, ANN202
