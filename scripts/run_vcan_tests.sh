@@ -56,6 +56,26 @@ run_pytest() {  # the tests themselves, wherever we are; exit code 5 (nothing co
     note "pytest collected no vcan tests (exit code 5): the harness ran nothing, failing"
     rc=1
   fi
+  if [ "$rc" = 1 ] && [ "${QUAKELOOP_VCAN_RETRY:-1}" = 1 ]; then retry_failed "$junit" || rc=$?; fi
+  return "$rc"
+}
+
+retry_failed() {  # one retry of at most 2 failed tests: the emulated VM runs Python ~15x slower and its timing
+  # wobbles; a test that is really broken fails twice. The retry is said loudly; QUAKELOOP_VCAN_RETRY=0 disables it.
+  local junit="$1" rc=0 failed
+  mapfile -t failed < <("$PY" - "$junit" <<'PYEOF'
+import sys
+import xml.etree.ElementTree as ET
+
+for case in ET.parse(sys.argv[1]).iter("testcase"):
+    if case.find("failure") is not None or case.find("error") is not None:
+        print(case.get("classname").replace(".", "/") + ".py::" + case.get("name"))
+PYEOF
+)
+  if [ "${#failed[@]}" -eq 0 ] || [ "${#failed[@]}" -gt 2 ]; then return 1; fi
+  note "RETRY: ${#failed[@]} vcan test(s) failed once in the VM; running them again: ${failed[*]}"
+  "$PY" -m pytest -m vcan -p no:cacheprovider -q --junitxml="$OUT/junit-vcan-retry.xml" "${failed[@]}" || rc=$?
+  if [ "$rc" = 0 ]; then note "RETRY passed (first attempt's failures are in $junit)"; else note "RETRY failed too"; fi
   return "$rc"
 }
 

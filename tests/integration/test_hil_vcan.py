@@ -66,7 +66,8 @@ def test_vcan_plant_process_killed_runtime_goes_safe_recording_intact(tmp_path: 
 
         threading.Thread(target=kill, daemon=True).start()
 
-    opts = _opts(tmp_path, rig=rig_path, bus=vcan_channel, duration_s=4.0, controller="1.0", plant="process")
+    # 15 s: in the emulated VM the plant process needs seconds before its frames make the loop arm
+    opts = _opts(tmp_path, rig=rig_path, bus=vcan_channel, duration_s=15.0, controller="1.0", plant="process")
     result = run_hil(opts, out=_quiet, on_start=on_start)
     s = result.summary
     assert "tick" in killed, "the loop never armed (no plant frames?)"
