@@ -21,8 +21,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from fis.compiled import CompiledFIS, evaluate_reference  # noqa: E402
-from fis.membership import evaluate_mf  # noqa: E402
 from fis.model import FIS, thesis_shape  # noqa: E402
+from fis.skfuzzy_reference import skfuzzy_simulation  # noqa: E402
 
 SINGLE_TARGET_US = 5.0
 BATCH_ROWS = 10_000
@@ -36,27 +36,6 @@ def thesis_controller(seed: int = 2006) -> FIS:
     rng = np.random.default_rng(seed)
     return thesis_shape(rng.uniform(-1, 1, (10, 3)), rng.uniform(0.05, 0.4, (10, 3)),
                         rng.uniform(0, 1.2, (10, 1)), rng.uniform(0.05, 0.24, (10, 1)))
-
-
-def skfuzzy_simulation(fis: FIS):
-    from skfuzzy import control as ctrl
-
-    x = np.linspace(-1, 1, 201)
-    y = np.linspace(0, 1.2, 1001)
-    ants = []
-    for var in fis.inputs:
-        ant = ctrl.Antecedent(x, var.name)
-        for mf in var.mfs:
-            ant[mf.name] = evaluate_mf(mf.type, mf.params, x)
-        ants.append(ant)
-    con = ctrl.Consequent(y, fis.outputs[0].name)
-    for mf in fis.outputs[0].mfs:
-        con[mf.name] = evaluate_mf(mf.type, mf.params, y)
-    rules = []
-    for r, rule in enumerate(fis.rules):
-        a = [ants[i][fis.inputs[i].mfs[k - 1].name] for i, k in enumerate(rule.antecedent)]
-        rules.append(ctrl.Rule(a[0] & a[1] & a[2], con[fis.outputs[0].mfs[rule.consequent[0] - 1].name], label=f"r{r}"))
-    return ctrl.ControlSystemSimulation(ctrl.ControlSystem(rules), cache=True)
 
 
 def best_of(fn, repeats: int = REPEATS, clock=time.thread_time) -> float:

@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
+from fis.compiled import trapezoid_weights
 from runtime.errors import ConfigError
 
 GA_GRID_POINTS = 101
@@ -131,15 +132,6 @@ def population_fis_eval(params: np.ndarray, table: np.ndarray, grid: np.ndarray,
                 num += wy[o, g] * agg
                 den += w[o, g] * agg
             out[p, o] = num / den if den > 0.0 else out_mid[o]
-
-
-def trapezoid_weights(y: np.ndarray) -> np.ndarray:
-    """w with sum(w f) = trapezoid integral of f sampled at y."""
-    dy = np.diff(y)
-    w = np.zeros_like(y)
-    w[:-1] += 0.5 * dy
-    w[1:] += 0.5 * dy
-    return w
 
 
 class PopulationFIS:

@@ -18,8 +18,8 @@ import numpy as np
 import pytest
 
 from fis.compiled import CompiledFIS
-from fis.membership import evaluate_mf
 from fis.model import FIS, MF, Rule, Variable, thesis_shape
+from fis.skfuzzy_reference import skfuzzy_simulation
 
 ctrl = pytest.importorskip("skfuzzy.control")
 # skfuzzy 0.5 calls np.maximum with a positional out argument, deprecated in NumPy 2.4: its warning, not ours
@@ -66,39 +66,9 @@ def random_fis(rng: np.random.Generator) -> FIS:
     return FIS("random", "mamdani", inputs, outputs, rules, and_method=and_method, or_method=or_method)
 
 
-def _probor(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    return a + b - a * b
-
-
 def skfuzzy_system(fis: FIS) -> ctrl.ControlSystemSimulation:
     """The same FIS as a skfuzzy ControlSystem on the test grids."""
-    x = np.linspace(-1.0, 1.0, IN_GRID)
-    y = np.linspace(0.0, 1.2, OUT_GRID)
-    ants = []
-    for var in fis.inputs:
-        ant = ctrl.Antecedent(x, var.name)
-        for mf in var.mfs:
-            ant[mf.name] = evaluate_mf(mf.type, mf.params, x)
-        ants.append(ant)
-    con = ctrl.Consequent(y, fis.outputs[0].name)
-    for mf in fis.outputs[0].mfs:
-        con[mf.name] = evaluate_mf(mf.type, mf.params, y)
-    and_func = np.fmin if fis.and_method == "min" else np.multiply
-    or_func = np.fmax if fis.or_method == "max" else _probor
-    rules = []
-    for r, rule in enumerate(fis.rules):
-        terms = []
-        for i, k in enumerate(rule.antecedent):
-            if k == 0:
-                continue
-            term = ants[i][fis.inputs[i].mfs[abs(k) - 1].name]
-            terms.append(~term if k < 0 else term)
-        antecedent = terms[0]
-        for term in terms[1:]:
-            antecedent = (antecedent & term) if rule.connection == 1 else (antecedent | term)
-        consequent = con[fis.outputs[0].mfs[rule.consequent[0] - 1].name] % rule.weight
-        rules.append(ctrl.Rule(antecedent, consequent, label=f"r{r}", and_func=and_func, or_func=or_func))
-    return ctrl.ControlSystemSimulation(ctrl.ControlSystem(rules), cache=True)
+    return skfuzzy_simulation(fis, in_grid=IN_GRID, out_grid=OUT_GRID)
 
 
 def _differences(make_fis, rng: np.random.Generator, n_fis: int) -> np.ndarray:
