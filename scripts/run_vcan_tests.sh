@@ -56,7 +56,7 @@ run_pytest() {  # the tests themselves, wherever we are; exit code 5 (nothing co
     note "pytest collected no vcan tests (exit code 5): the harness ran nothing, failing"
     rc=1
   fi
-  if [ "$rc" = 1 ] && [ "${QUAKELOOP_VCAN_RETRY:-1}" = 1 ]; then retry_failed "$junit" || rc=$?; fi
+  if [ "$rc" = 1 ] && [ "${QUAKELOOP_VCAN_RETRY:-1}" = 1 ]; then retry_failed "$junit" && rc=0; fi
   return "$rc"
 }
 

@@ -140,7 +140,8 @@ def test_vcan_interface_down_and_up(tmp_path: Path, vcan_channel: str) -> None:
 
         threading.Thread(target=flap, daemon=True).start()
 
-    opts = _opts(tmp_path, rig=rig_path, bus=vcan_channel, duration_s=8.0, controller="1.0",
+    # 20 s: in the emulated VM the loop can need seconds to arm (it once never armed within 8 s)
+    opts = _opts(tmp_path, rig=rig_path, bus=vcan_channel, duration_s=20.0, controller="1.0",
                  plant_factory=factory)
     try:
         result = run_hil(opts, out=_quiet, on_start=on_start)
