@@ -1,20 +1,28 @@
-"""Benchmark: deploy round trip (command to ack) and the loop's lateness with vs without deploys.
+"""Benchmark: deploy round trip (command to ack) and the HIL loop's timing while deploys arrive.
 
-One process runs the 1 kHz loop (runtime.deploy.standin until runtime.hil_loop lands) and the deploy
-service (mutual TLS on 127.0.0.1); a second process plays the deploying laptop, so its work does not
-count against the loop's GIL. Quiet and deploy windows alternate (the machine is shared: alternating
-cancels slow drifts in background load); the ratio compares them measured in the same run.
+The real run (``runtime.cli_run.run_hil``: the 1 kHz loop, the software plant on the virtual bus, the
+recording in the telemetry process, the deploy service from the rig's ``[deploy]``, mutual TLS on
+127.0.0.1), with ``--rt`` as ``make run`` uses it. A second process plays the deploying laptop (its work
+does not count against the loop's GIL): it alternates quiet windows and windows of back-to-back
+deploys of two signed controllers (the machine is shared: alternating cancels slow drifts in background
+load, and both kinds of window are measured in the same run).
 
-    .venv/bin/python bench/bench_deploy.py [--windows 3] [--window-s 3] [--json]
+Read from the recording afterwards: every swap's tick (the ack's), whether that tick or the next one
+overran (an overrun caused by a swap would show there), the swap tick's own work, and lateness / overrun
+rate in deploy windows vs quiet windows.
+
+    .venv/bin/python bench/bench_deploy.py [--windows 3] [--window-s 3] [--no-rt] [--json]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -23,105 +31,135 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from runtime.controller_slot import ControllerSlot  # noqa: E402
-from runtime.controllers import Passive  # noqa: E402
-from runtime.deploy.service import start_deploy_service  # noqa: E402
-from runtime.deploy.standin import StandInLoop, make_lab  # noqa: E402
-
 CLIENT = r"""
 import json, sys, time
+from drivers.rig_config import load_rig
 from runtime.deploy.artifact import build_artifact
 from runtime.deploy.client import DeployClient
 from runtime.deploy.signing import load_private_key, sign_artifact
 from runtime.deploy.standin import example_fis
 from runtime.deploy.validation import rig_facts, validate
-lab = json.loads(sys.argv[1]); seconds = float(sys.argv[2])
+lab = json.loads(sys.argv[1]); windows = int(sys.argv[2]); window_s = float(sys.argv[3])
+rig = load_rig(lab["rig_toml"])
 dep = lab["pki"]["deployers"]["deployer"]
-facts = rig_facts(lab["rig"], lab["rig"]["deploy"])
+facts = rig_facts(rig, rig.deploy)
 key = load_private_key(dep["signing_key"])
 arts = []
 for i, level in enumerate((0.3, 0.9)):
     fis = example_fis(level_V=level, name=f"bench{i}", seed=i)
     arts.append(sign_artifact(build_artifact(fis, validate(fis, facts, run_preflight=False).compat(facts)), key))
-with DeployClient(lab["rig"]["deploy"]["endpoint"], lab["rig"]["name"], lab["pki"]["ca"], dep["cert"], dep["key"]) as c:
-    for line in sys.stdin:
-        if line.strip() == "quit":
-            break
-        out, t_end, i = [], time.monotonic() + seconds, 0
+out = []
+with DeployClient(rig.deploy["endpoint"], rig.name, lab["pki"]["ca"], dep["cert"], dep["key"]) as c:
+    print(json.dumps({"ready": True}), flush=True)
+    sys.stdin.readline()  # go: the loop is armed
+    for w in range(windows):
+        quiet_tick = c.status()["runtime"]["tick"]
+        time.sleep(window_s)
+        acks, t_end, i = [], time.monotonic() + window_s, 0
+        start_tick = c.status()["runtime"]["tick"]
         while time.monotonic() < t_end:
             ack = c.deploy(arts[i % 2]); i += 1
-            out.append({"rtt_ms": ack["round_trip_ms"], "service_ms": ack["service_ms"], "ok": ack["ok"],
-                        "tick": ack.get("tick"), "inproc_ms": ack.get("cost", {}).get("inproc_ms", float("nan"))})
-        print(json.dumps(out), flush=True)
+            acks.append({"rtt_ms": ack["round_trip_ms"], "ok": ack["ok"], "tick": ack.get("tick"),
+                         "inproc_ms": ack.get("cost", {}).get("inproc_ms", float("nan"))})
+        end_tick = c.status()["runtime"]["tick"]
+        out.append({"quiet": [quiet_tick, start_tick], "deploy": [start_tick, end_tick], "acks": acks})
+print(json.dumps(out), flush=True)
 """
 
 
-def _window(loop: StandInLoop, fn) -> dict:  # noqa: ANN001
-    k0 = len(loop.lateness_s)
-    o0 = loop.overruns
-    extra = fn()
-    late = np.array(loop.lateness_s[k0:]) * 1e6
-    return {"ticks": len(late), "overruns": loop.overruns - o0, "p50_us": float(np.percentile(late, 50)),
-            "p99_us": float(np.percentile(late, 99)), "max_us": float(late.max()), "extra": extra}
+def _window_stats(ticks: np.ndarray, late_us: np.ndarray, overrun: np.ndarray, spans: list[list[int]]) -> dict:
+    sel = np.zeros(len(ticks), dtype=bool)
+    for a, b in spans:
+        sel |= (ticks >= a) & (ticks < b)
+    n = int(sel.sum())
+    return {"ticks": n, "overruns": int(overrun[sel].sum()), "overrun_rate": float(overrun[sel].mean()) if n else 0.0,
+            "p99_us": float(np.percentile(late_us[sel], 99)) if n else float("nan"),
+            "max_us": float(late_us[sel].max()) if n else float("nan")}
 
 
 def main(argv: list[str] | None = None) -> int:
+    from runtime.cli_run import RunOptions, run_hil
+    from runtime.deploy.standin import make_lab
+    from runtime.recording import read_recording
+
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--windows", type=int, default=3)
     ap.add_argument("--window-s", type=float, default=3.0)
+    ap.add_argument("--no-rt", action="store_true")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
+    duration_s = 4.0 + 2 * args.windows * args.window_s + 6.0  # arming, the windows, slack for slow acks
     with tempfile.TemporaryDirectory() as tmp:
-        lab = make_lab(tmp, rig_name="benchrig")
-        slot = ControllerSlot(Passive(1, 0.0), {"hash": "builtin:passive-off"})
-        loop = StandInLoop(slot).start()
-        service = start_deploy_service(lab["rig"], slot, loop.status, loop.add_tap, None)
-        client = subprocess.Popen([sys.executable, "-c", CLIENT, json.dumps(lab), str(args.window_s)], cwd=ROOT,
-                                  stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
-        quiet, busy = [], []
+        lab = make_lab(Path(tmp) / "lab", rig_name="benchrig", base_rig=str(ROOT / "configs" / "rig.toml"))
+        opts = RunOptions(rig=lab["rig_toml"], bus=f"virtual:bench-deploy-{os.getpid()}", controller="passive-off",
+                          record="artificial", duration_s=duration_s, plant="thread", record_dir=str(Path(tmp) / "rec"),
+                          quiet=True, rt=not args.no_rt, telemetry="process")
+        started = threading.Event()
+        holder: dict = {}
+
+        def run() -> None:
+            holder["result"] = run_hil(opts, out=lambda _line: None, on_start=lambda loop, _p: (
+                holder.setdefault("loop", loop), started.set()))
+
+        runner = threading.Thread(target=run, name="hil-run")
+        runner.start()
+        client = None
         try:
-            time.sleep(1.0)
-            for _ in range(args.windows):
-                quiet.append(_window(loop, lambda: time.sleep(args.window_s)))
-
-                def deploys() -> list:
-                    client.stdin.write("go\n")  # type: ignore[union-attr]
-                    client.stdin.flush()  # type: ignore[union-attr]
-                    return json.loads(client.stdout.readline())  # type: ignore[union-attr]
-
-                busy.append(_window(loop, deploys))
-            client.stdin.write("quit\n")  # type: ignore[union-attr]
+            if not started.wait(120):
+                raise SystemExit("bench_deploy: the HIL run did not start")
+            # the deploying laptop connects once the rig's service is up (it starts with the run)
+            client = subprocess.Popen([sys.executable, "-c", CLIENT, json.dumps(lab), str(args.windows),
+                                       str(args.window_s)], cwd=ROOT, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                      text=True)
+            if not json.loads(client.stdout.readline() or "{}").get("ready"):  # type: ignore[union-attr]
+                raise SystemExit("bench_deploy: the deploying client did not connect")
+            while holder["loop"].tick < 2000 and runner.is_alive():  # armed, plant shaking
+                time.sleep(0.05)
+            client.stdin.write("go\n")  # type: ignore[union-attr]
             client.stdin.flush()  # type: ignore[union-attr]
+            windows = json.loads(client.stdout.readline())  # type: ignore[union-attr]
             client.wait(timeout=30)
+            runner.join(timeout=duration_s + 120)
         finally:
-            if client.poll() is None:
+            if client is not None and client.poll() is None:
                 client.kill()
-            service.close()
-            loop.stop()
-    acks = [a for w in busy for a in w["extra"]]
+            if runner.is_alive():
+                holder["loop"].stop("bench aborted")
+                runner.join(60)
+        rec = read_recording(Path(tmp) / "rec")
+        summary = holder["result"].summary
+    ticks = rec["tick"][:, 0].astype(int)
+    late = rec["lateness_us"][:, 0]
+    overrun = rec["overrun"][:, 0] > 0
+    tick_us = rec["tick_us"][:, 0]
+    acks = [a for w in windows for a in w["acks"]]
+    swaps = []
+    for a in acks:
+        i = int(np.searchsorted(ticks, a["tick"]))
+        if i + 1 < len(ticks) and ticks[i] == a["tick"]:
+            swaps.append({"tick": a["tick"], "overrun_at_or_after": bool(overrun[i] or overrun[i + 1]),
+                          "tick_us": float(tick_us[i])})
+    quiet = _window_stats(ticks, late, overrun, [w["quiet"] for w in windows])
+    busy = _window_stats(ticks, late, overrun, [w["deploy"] for w in windows])
     rtt = np.array([a["rtt_ms"] for a in acks])
-    svc = np.array([a["service_ms"] for a in acks])
     inproc = np.array([a["inproc_ms"] for a in acks])
-
-    def agg(ws: list[dict]) -> dict:
-        ticks = sum(w["ticks"] for w in ws)
-        return {"ticks": ticks, "overrun_rate": sum(w["overruns"] for w in ws) / ticks,
-                "p99_us": float(np.median([w["p99_us"] for w in ws])), "max_us": max(w["max_us"] for w in ws)}
-
-    q, b = agg(quiet), agg(busy)
-    result = {"deploys": len(acks), "all_ok": all(a["ok"] for a in acks),
-              "rtt_ms_p50": float(np.median(rtt)), "rtt_ms_max": float(rtt.max()),
-              "service_ms_p50": float(np.median(svc)), "inproc_ms_p50": float(np.median(inproc)),
-              "inproc_ms_max": float(inproc.max()), "quiet": q, "deploying": b,
-              "lateness_p99_ratio": b["p99_us"] / max(q["p99_us"], 1e-9),
-              "overrun_rate_ratio": b["overrun_rate"] / q["overrun_rate"] if q["overrun_rate"] else float("inf")}
+    swap_overruns = sum(s["overrun_at_or_after"] for s in swaps)
+    result = {"deploys": len(acks), "all_ok": all(a["ok"] for a in acks), "swaps_in_recording": len(swaps),
+              "swaps_with_an_overrun_at_or_after": swap_overruns,
+              "swap_tick_work_us_max": max((s["tick_us"] for s in swaps), default=float("nan")),
+              "swaps": swaps, "rtt_ms_p50": float(np.median(rtt)), "rtt_ms_max": float(rtt.max()),
+              "inproc_ms_p50": float(np.nanmedian(inproc)), "quiet": quiet, "deploying": busy,
+              "lateness_p99_ratio": busy["p99_us"] / max(quiet["p99_us"], 1e-9),
+              "run": {k: summary[k] for k in ("ticks", "overruns", "lateness_us", "realtime")},
+              "loadavg_1min": round(os.getloadavg()[0], 2)}
     if args.json:
         print(json.dumps(result))
-    print(f"bench_deploy: {len(acks)} deploys, round trip p50 {result['rtt_ms_p50']:.0f} ms (max "
-          f"{result['rtt_ms_max']:.0f}); loop lateness p99 {b['p99_us']:.0f} us deploying vs "
-          f"{q['p99_us']:.0f} us quiet "
-          f"(ratio {result['lateness_p99_ratio']:.2f}); overruns {b['overrun_rate']:.2%} vs {q['overrun_rate']:.2%}; "
-          f"GIL-side work per deploy p50 {result['inproc_ms_p50']:.2f} ms (max {result['inproc_ms_max']:.2f})")
+    print(f"bench_deploy: {len(acks)} deploys into a running HIL run, round trip p50 {result['rtt_ms_p50']:.0f} ms "
+          f"(max {result['rtt_ms_max']:.0f}); swaps with an overrun at the swap tick or the next: {swap_overruns} of "
+          f"{len(swaps)} (swap tick work max {result['swap_tick_work_us_max']:.0f} us); lateness p99 "
+          f"{busy['p99_us']:.0f} us deploying vs {quiet['p99_us']:.0f} us quiet (ratio "
+          f"{result['lateness_p99_ratio']:.2f}); overruns {busy['overruns']}/{busy['ticks']} vs "
+          f"{quiet['overruns']}/{quiet['ticks']} ticks; load {result['loadavg_1min']}")
     return 0
 
 

@@ -6,11 +6,18 @@ write -> publish) and the controller's evaluate time, against skfuzzy's per-tick
 FIS and the same recorded inputs (skfuzzy cannot keep 1 kHz: it runs a few hundred ticks after the
 loop, and its outputs are compared with the compiled FIS's on those inputs).
 
-Targets: overruns <= 0.1 % of ticks, lateness p99 < 100 us, tick work median < 50 us.
-Caveat printed with the result: the machine's load average (a shared 2-core box shows it in every
-number here; rerun on an idle machine for the loop's own figures).
+Set-up measured (the run's defaults where permitted): the tick thread SCHED_FIFO 50 and the in-process plant
+thread SCHED_FIFO 40 (``--rt``; the bench says when the kernel refused), the plant sampling half a period
+after the loop's tick (``PlantNode.phase_s``), the recording and Rerun sinks in the telemetry process
+(shared-memory ring; ``--telemetry thread`` puts them back on a thread, as peer: ``--compare-thread``).
 
-    python bench/bench_loop.py [--seconds 60] [--naive-ticks 300] [--controller FILE]
+Targets: overruns <= 0.1 % of ticks, lateness p99 < 100 us, tick work median < 50 us; the controller's
+compute per tick against skfuzzy's on the same inputs. Caveat printed with the result: the machine's load
+average (a shared 2-core box shows it in every number here; rerun on an idle machine for the loop's own
+figures).
+
+    python bench/bench_loop.py [--seconds 60] [--naive-ticks 300] [--controller FILE] [--no-rt]
+                               [--telemetry process|thread] [--compare-thread]
 """
 
 from __future__ import annotations
@@ -98,7 +105,23 @@ def main() -> int:
     ap.add_argument("--seconds", type=float, default=60.0)
     ap.add_argument("--naive-ticks", type=int, default=300)
     ap.add_argument("--controller", default=str(STARTER) if STARTER.exists() else None)
+    ap.add_argument("--no-rt", action="store_true", help="no SCHED_FIFO (the loop and the plant at normal priority)")
+    ap.add_argument("--telemetry", choices=("process", "thread"), default="process")
+    ap.add_argument("--compare-thread", action="store_true",
+                    help="also run the same bench with the sinks on a thread (the session-1 layout), same run")
     args = ap.parse_args()
+    rows = [run_once(args, args.telemetry)]
+    if args.compare_thread and args.telemetry != "thread":
+        rows.append(run_once(args, "thread"))
+    if len(rows) == 2:
+        a, b = rows
+        print(f"bench_loop: same run, sinks in a process vs on a thread: overruns {a['overruns']} vs {b['overruns']}, "
+              f"lateness p99 {a['lateness_us']['p99']} vs {b['lateness_us']['p99']} us, tick work p50 "
+              f"{a['tick_work_us']['p50']} vs {b['tick_work_us']['p50']} us")
+    return 0
+
+
+def run_once(args: argparse.Namespace, telemetry: str) -> dict:
 
     import fis as fis_files
     from fis.controller import FISController
@@ -107,8 +130,7 @@ def main() -> int:
     from sim_plant.ground_motion import artificial_earthquake
 
     if args.controller is None:
-        print("bench_loop: no configs/controllers/miso_starter.fis.json; pass --controller FILE", file=sys.stderr)
-        return 2
+        raise SystemExit("bench_loop: no configs/controllers/miso_starter.fis.json; pass --controller FILE")
     fis = fis_files.load(args.controller)
     controller = FISController(fis, 1, source=args.controller)
     motion = artificial_earthquake(dt_s=0.001, duration_s=args.seconds).scaled_to(100.0)
@@ -117,7 +139,7 @@ def main() -> int:
         opts = RunOptions(rig=str(ROOT / "configs" / "rig.toml"), bus=f"virtual:bench-{os.getpid()}",
                           controller_object=controller, record="artificial",
                           rerun=["save", str(Path(tmp) / "bench.rrd")], record_dir=str(Path(tmp) / "rec"),
-                          quiet=True, motion_object=motion)
+                          quiet=True, motion_object=motion, rt=not args.no_rt, telemetry=telemetry)
         result = run_hil(opts, out=lambda _line: None)
         rec = read_recording(Path(tmp) / "rec")
         rrd_mb = (Path(tmp) / "bench.rrd").stat().st_size / 1e6
@@ -139,16 +161,21 @@ def main() -> int:
         "skfuzzy_vs_compiled_max_abs_V": naive_diff, "speedup_vs_skfuzzy": round(naive_us / max(ev["p50"], 1e-9), 1),
         "telemetry_dropped": s["telemetry_dropped"], "safe_state_entries": s["safe_state_entries"],
         "rerun_file_MB": round(rrd_mb, 1), "loadavg_1min": [round(load_before, 2), round(load_after, 2)],
-        "controller": controller.name, "realtime": s["realtime"],
+        "controller": controller.name, "realtime": s["realtime"], "telemetry": s["telemetry"].get("where"),
+        "telemetry_stats": s["telemetry"],
     }
     print(json.dumps(report, indent=1))
-    ok = overrun_pct <= 0.1 and late["p99"] < 100 and work["p50"] < 50
-    print(f"bench_loop: {ticks} ticks/{args.seconds:g} s, overruns {s['overruns']} ({overrun_pct:.2f} %), "
+    verdict = " ".join(f"{name}={'PASS' if ok else 'MISS'}" for name, ok in (
+        ("overruns", overrun_pct <= 0.1), ("lateness_p99", late["p99"] < 100), ("tick_work_p50", work["p50"] < 50),
+        ("controller_p50", ev["p50"] < 50)))
+    ok = "MISS" not in verdict
+    print(f"bench_loop [{telemetry} sinks, {s['realtime'].get('sched', '?')}]: {ticks} ticks/{args.seconds:g} s, "
+          f"overruns {s['overruns']} ({overrun_pct:.2f} %), "
           f"lateness p50/p99/max {late['p50']}/{late['p99']}/{late['max']} us, tick work p50 {work['p50']} us, "
           f"controller p50 {ev['p50']} us vs skfuzzy {naive_us:.0f} us per tick ({report['speedup_vs_skfuzzy']}x), "
           f"targets {'met' if ok else 'NOT met'} (load avg {load_before:.1f}->{load_after:.1f} on "
-          f"{os.cpu_count()} cores)")
-    return 0
+          f"{os.cpu_count()} cores); {verdict}")
+    return report
 
 
 if __name__ == "__main__":

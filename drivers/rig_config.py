@@ -66,6 +66,13 @@ class RuntimeSettings:
     overrun_streak: int = 5
     telemetry_queue: int = 4096
     recording_flush_s: float = 0.2
+    #: where the recording and Rerun sinks run: "process" (a child draining shared memory: no GIL shared
+    #: with the tick thread), "thread" (in the runtime's process), "auto" (process in real time, thread
+    #: in lockstep, where timing does not matter and a child's start-up would only cost time)
+    telemetry: str = "auto"
+
+
+TELEMETRY_MODES = ("auto", "process", "thread")
 
 
 @dataclass(frozen=True)
@@ -214,7 +221,10 @@ def _runtime(section: dict, where: str) -> RuntimeSettings:
         telemetry_queue=_get(section, "telemetry_queue", int, w, defaults.telemetry_queue),
         recording_flush_s=_positive(_get(section, "recording_flush_s", float, w, defaults.recording_flush_s),
                                     f"{w}.recording_flush_s"),
+        telemetry=_get(section, "telemetry", str, w, defaults.telemetry),
     )
+    if settings.telemetry not in TELEMETRY_MODES:
+        raise ConfigError(f"{w}.telemetry={settings.telemetry!r}: choose one of {', '.join(TELEMETRY_MODES)}")
     for key in ("stale_ticks", "overrun_streak", "telemetry_queue"):
         if getattr(settings, key) < 1:
             raise ConfigError(f"{w}.{key}={getattr(settings, key)} must be >= 1")

@@ -29,12 +29,13 @@ from pathlib import Path
 
 import numpy as np
 
+from drivers.rig_config import TELEMETRY_MODES
 from runtime.controller_slot import ControllerSlot, warm_up
 from runtime.controllers import Controller, make_controller
 from runtime.errors import BusError, UsageError
 from runtime.guard import GuardConfig, SafetyGuard
 from runtime.hil_loop import HILLoop, record_schema
-from runtime.recording import RecordingWriter, export_csv, read_recording
+from runtime.recording import RecordingWriter, export_csv, read_recording, write_summary
 from runtime.ring import TickRing
 from runtime.telemetry import Telemetry
 
@@ -42,6 +43,14 @@ log = logging.getLogger("quakeloop.runtime")
 
 ROOT = Path(__file__).resolve().parent.parent
 CONTROLLERS_DIR = ROOT / "configs" / "controllers"
+#: --rt: SCHED_FIFO priorities of the tick thread and of an in-process plant thread (below the loop, above
+#: everything else: a plant thread preempted by other work while it holds the GIL would stall the loop)
+LOOP_FIFO_PRIORITY, PLANT_FIFO_PRIORITY = 50, 40
+#: --rt: the policy the runtime's other threads inherit (telemetry relay, Zenoh's, the deploy worker): a thread
+#: that holds the GIL must never be preempted by unrelated work while the loop waits for it (priority
+#: inversion through the GIL: measured 1-3 ms stalls of swap ticks at load 3.7 without it). Child processes
+#: (telemetry sinks, deploy verifier) reset themselves to normal scheduling.
+RUNTIME_FIFO_PRIORITY = 30
 #: GIL switch interval while the loop runs: a thread that wants the GIL (the tick thread waking from its
 #: sleep) waits at most about this long for another thread to drop it (CPython's default is 5 ms)
 SWITCH_INTERVAL_S = 5e-5
@@ -62,6 +71,7 @@ class RunOptions:
     export_csv: str | None = None
     rt: bool = False
     plant: str = "auto"                    # auto | thread | process | none (a real rig)
+    telemetry: str | None = None           # None: the rig's [runtime] telemetry (auto | process | thread)
     quiet: bool = False
     deploy_service_factory: Callable | None = None
     #: a ready ground motion instead of --record/--pga-gal (benchmarks: a 60 s artificial quake)
@@ -131,12 +141,13 @@ class PlantHandle:
         self.node, self.proc, self.bus = node, proc, bus
 
     @classmethod
-    def thread(cls, rig: object, bus_spec: str, system: object, motion: object, lockstep: bool) -> PlantHandle:
+    def thread(cls, rig: object, bus_spec: str, system: object, motion: object, lockstep: bool,
+               fifo_priority: int | None = None) -> PlantHandle:
         from drivers.bus import open_bus
         from sim_plant.can_node import PlantNode
 
         bus = open_bus(bus_spec, rig)
-        node = PlantNode(rig, bus, system, motion, lockstep=lockstep, wait_start=True)
+        node = PlantNode(rig, bus, system, motion, lockstep=lockstep, wait_start=True, fifo_priority=fifo_priority)
         node.start_thread()
         return cls(node=node, bus=bus)
 
@@ -239,6 +250,8 @@ def run_hil(opts: RunOptions, *, out: Callable[[str], None] = print,
         out(line)
 
     with contextlib.ExitStack() as stack:  # cleanup in reverse order of creation, also on errors
+        if opts.rt:  # every thread created from here on (telemetry relay, Zenoh, deploy worker) inherits FIFO
+            notices.append(f"rt: runtime threads {_runtime_threads_realtime(stack)}")
         codec = RigCodec(rig)
         health = BusHealth(bus_spec, rig)
         stack.callback(lambda: health.bus.shutdown())
@@ -250,7 +263,6 @@ def run_hil(opts: RunOptions, *, out: Callable[[str], None] = print,
         firing = getattr(controller, "firing", None)
         n_rules = 0 if firing is None else len(firing)
         schema = record_schema(rig.n_floors, rig.n_dampers, n_rules)
-        ring = TickRing(schema, capacity=rig.runtime.telemetry_queue)
         warm_s = warm_up(controller, rig.n_floors)  # JIT / first-call work now, not in tick 0
         if warm_s > 0.5:
             out(f"controller: compiled in {warm_s:.1f} s (before the loop)")
@@ -261,30 +273,22 @@ def run_hil(opts: RunOptions, *, out: Callable[[str], None] = print,
 
         # real time starts before the first frame arrives: begin safe, arm after healthy ticks (not an entry)
         guard = SafetyGuard(guard_config(rig), start_safe=not opts.lockstep)
-        loop = HILLoop(reader, writer, slot, guard, ring, rate_hz=rig.rate_hz,
-                       n_floors=rig.n_floors, n_dampers=rig.n_dampers, lockstep=opts.lockstep,
-                       lockstep_timeout_s=opts.lockstep_timeout_s, health=health,
-                       heartbeat=heartbeat, heartbeat_every_ticks=rig.heartbeat_every_ticks)
-
         record_dir = Path(opts.record_dir) if opts.record_dir else None
         run_meta = {"rig": rig.name, "system": system.name, "record": opts.record, "pga_gal": opts.pga_gal,
                     "rate_hz": rig.rate_hz, "bus": bus_spec, "lockstep": opts.lockstep,
                     "controller": controller.name, "controller_hash": meta["hash"],
                     "damper_names": list(rig.damper_names),
                     "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
-        recorder = RecordingWriter(record_dir, schema, run_meta) if record_dir else None
-        sink = None
-        if opts.rerun:
-            from runtime.rerun_view import RerunSink
-
-            sink = RerunSink(opts.rerun[0], opts.rerun[1] if len(opts.rerun) > 1 else None,
-                             n_floors=rig.n_floors, damper_names=rig.damper_names, n_rules=n_rules,
-                             recording_name=f"{opts.record} {opts.pga_gal:g} gal, {controller.name}")
-            stack.callback(sink.close)
-            if sink.mode in ("serve", "spawn"):
-                out(f"rerun: {sink.mode} at {sink.url}")
-        telemetry = Telemetry(ring, events=loop.events, recorder=recorder, rerun=sink,
-                              period_s=0.1 if sink is not None else 0.05, flush_s=rig.runtime.recording_flush_s)
+        rerun_kwargs = {"n_floors": rig.n_floors, "damper_names": tuple(rig.damper_names), "n_rules": n_rules,
+                        "recording_name": f"{opts.record} {opts.pga_gal:g} gal, {controller.name}"}
+        period_s = 0.1 if opts.rerun else 0.05
+        telemetry = _open_telemetry(opts, rig, schema, record_dir, run_meta, rerun_kwargs, period_s, stack, out)
+        ring = telemetry.ring
+        loop = HILLoop(reader, writer, slot, guard, ring, rate_hz=rig.rate_hz,
+                       n_floors=rig.n_floors, n_dampers=rig.n_dampers, lockstep=opts.lockstep,
+                       lockstep_timeout_s=opts.lockstep_timeout_s, health=health,
+                       heartbeat=heartbeat, heartbeat_every_ticks=rig.heartbeat_every_ticks)
+        telemetry.events = loop.events
         deploy = _start_deploy(opts, rig, slot, loop, telemetry, notices, out)
         if deploy is not None:
             stack.callback(deploy.close)
@@ -298,7 +302,8 @@ def run_hil(opts: RunOptions, *, out: Callable[[str], None] = print,
         if opts.plant_factory is not None:
             plant = opts.plant_factory(rig, bus_spec, system, motion, opts.lockstep)
         elif mode == "thread":
-            plant = PlantHandle.thread(rig, bus_spec, system, motion, opts.lockstep)
+            plant = PlantHandle.thread(rig, bus_spec, system, motion, opts.lockstep,
+                                       fifo_priority=PLANT_FIFO_PRIORITY if opts.rt else None)
         elif mode == "process":
             plant = PlantHandle.process(opts, bus_spec)
         if plant is not None:
@@ -319,16 +324,66 @@ def run_hil(opts: RunOptions, *, out: Callable[[str], None] = print,
         if plant is not None and plant.proc is not None:  # a plant process that dies never says "done"
             threading.Thread(target=lambda: (plant.proc.wait(), loop.limit_to(n_ticks)), daemon=True,
                              name="quakeloop-plant-watch").start()
-        loop.run(limit, fifo_priority=50 if opts.rt else None, lock_memory=opts.rt)
+        loop.run(limit, fifo_priority=LOOP_FIFO_PRIORITY if opts.rt else None, lock_memory=opts.rt)
         walls["loop_s"] = time.monotonic() - t_start - walls["setup_s"]
-    summary = _summary(loop, telemetry, system, motion, recorder, notices)
+    summary = _summary(loop, telemetry, system, motion, record_dir, notices)
     walls["total_s"] = time.monotonic() - t_start
     summary["wall_s"] = {k: round(v, 2) for k, v in walls.items()}
-    if recorder is not None:
-        recorder.close(summary)
+    if telemetry.recorder is not None:
+        telemetry.recorder.close(summary)
+    elif record_dir is not None:
+        write_summary(record_dir, summary)
+    if record_dir is not None:
         if opts.export_csv:
             export_csv(record_dir, opts.export_csv)  # type: ignore[arg-type]
     return RunResult(summary, loop, record_dir, notices)
+
+
+def _runtime_threads_realtime(stack: contextlib.ExitStack) -> str:
+    """SCHED_FIFO RUNTIME_FIFO_PRIORITY for the calling thread (its new threads inherit it), undone at exit."""
+    try:
+        old = (os.sched_getscheduler(0), os.sched_getparam(0))
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(RUNTIME_FIFO_PRIORITY))
+    except (OSError, AttributeError) as exc:
+        return f"SCHED_OTHER (SCHED_FIFO refused: {exc})"
+    stack.callback(lambda: os.sched_setscheduler(0, old[0], old[1]))
+    return f"SCHED_FIFO priority {RUNTIME_FIFO_PRIORITY} (inherited by the relay, Zenoh and deploy threads)"
+
+
+def _open_telemetry(opts: RunOptions, rig: object, schema: dict, record_dir: Path | None, run_meta: dict,
+                    rerun_kwargs: dict, period_s: float, stack: contextlib.ExitStack,
+                    out: Callable[[str], None]) -> Telemetry:
+    """The ring and its sinks: in a child process (shared-memory ring) or on a thread of this process."""
+    mode = opts.telemetry or rig.runtime.telemetry  # type: ignore[attr-defined]
+    if mode not in TELEMETRY_MODES:
+        raise UsageError(f"--telemetry {mode}: choose one of {', '.join(TELEMETRY_MODES)}")
+    if mode == "auto":
+        mode = "thread" if opts.lockstep else "process"
+    capacity = rig.runtime.telemetry_queue  # type: ignore[attr-defined]
+    flush_s = rig.runtime.recording_flush_s  # type: ignore[attr-defined]
+    if mode == "process" and (record_dir is not None or opts.rerun):
+        from runtime.telemetry_process import SinkConfig, TelemetryProcess
+
+        proc = TelemetryProcess(schema, capacity, SinkConfig(
+            record_dir=str(record_dir) if record_dir else None, run_meta=run_meta, rerun=opts.rerun,
+            rerun_kwargs=rerun_kwargs, period_s=period_s, flush_s=flush_s))
+        proc.start()
+        if opts.rerun and opts.rerun[0] in ("serve", "spawn"):
+            out(f"rerun: {opts.rerun[0]} at {proc.rerun_url}")
+        telemetry = Telemetry(proc.ring, period_s=period_s, flush_s=flush_s, process=proc)
+        stack.callback(lambda: proc.stop() if not proc.closed else None)  # after telemetry.stop: a no-op
+        return telemetry
+    recorder = RecordingWriter(record_dir, schema, run_meta) if record_dir else None
+    sink = None
+    if opts.rerun:
+        from runtime.rerun_view import RerunSink
+
+        sink = RerunSink(opts.rerun[0], opts.rerun[1] if len(opts.rerun) > 1 else None, **rerun_kwargs)
+        stack.callback(sink.close)
+        if sink.mode in ("serve", "spawn"):
+            out(f"rerun: {sink.mode} at {sink.url}")
+    ring = TickRing(schema, capacity=capacity)
+    return Telemetry(ring, recorder=recorder, rerun=sink, period_s=period_s, flush_s=flush_s)
 
 
 def _await_plant(reader: object, plant: PlantHandle, timeout_s: float) -> None:
@@ -424,9 +479,10 @@ def scores_from_recording(rec_dir: Path, system: object, motion: object, whole_r
 
 
 def _summary(loop: HILLoop, telemetry: Telemetry, system: object, motion: object,
-             recorder: RecordingWriter | None, notices: list[str]) -> dict:
-    if recorder is not None:
-        recorder.flush()
+             record_dir: Path | None, notices: list[str]) -> dict:
+    """The run's counters and timing, and J1-J4 from the recording (closed or flushed by now)."""
+    if telemetry.recorder is not None:
+        telemetry.recorder.flush()
     timing = loop.timing()
     st = loop.status()
     summary = {
@@ -451,8 +507,8 @@ def _summary(loop: HILLoop, telemetry: Telemetry, system: object, motion: object
         "realtime": loop.realtime,
         "notices": notices,
     }
-    if recorder is not None:
-        summary.update(scores_from_recording(recorder.dir, system, motion,
+    if record_dir is not None:
+        summary.update(scores_from_recording(record_dir, system, motion,
                                              whole_record=loop.stop_reason == "plant done"))
     else:
         summary.update({"J1": None, "J2": None, "J3": None, "J4": None})
@@ -504,7 +560,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--export-csv", default=None, help="also write the measured-data CSV of the run here")
     p.add_argument("--plant", choices=("auto", "thread", "process", "none"), default="auto",
                    help="where the software plant runs (none: a real rig is on the bus)")
-    p.add_argument("--rt", action="store_true", help="try SCHED_FIFO and mlockall for the loop thread")
+    p.add_argument("--telemetry", choices=TELEMETRY_MODES, default=None,
+                   help="where the recording and Rerun sinks run (default: the rig's [runtime] telemetry; "
+                        "process keeps them off the loop's GIL)")
+    p.add_argument("--rt", action="store_true",
+                   help="SCHED_FIFO (and mlockall) for the loop thread and an in-process plant thread")
     p.add_argument("--json", action="store_true", help="print one JSON line of results")
     return p
 
@@ -516,7 +576,8 @@ def main(argv: list[str]) -> int:
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     opts = RunOptions(rig=args.rig, bus=args.bus, controller=args.controller, record=args.record,
                       pga_gal=args.pga_gal, duration_s=args.duration, lockstep=args.lockstep, rerun=args.rerun,
-                      record_dir=args.record_dir or None, export_csv=args.export_csv, rt=args.rt, plant=args.plant)
+                      record_dir=args.record_dir or None, export_csv=args.export_csv, rt=args.rt, plant=args.plant,
+                      telemetry=args.telemetry)
     out = (lambda line: print(line, file=sys.stderr)) if args.json else print
     result = run_hil(opts, out=out)
     if args.json:

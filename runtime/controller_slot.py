@@ -63,6 +63,8 @@ class ControllerSlot:
         self._lock = threading.Lock()
         self.swaps = 0
         self.last_swap_tick: int | None = None
+        self._deferred: list[tuple[Future, object, bool]] = []  # (future, result or exception, is_error)
+        self._defer = False
 
     # -- requests (any thread) ------------------------------------------------------------------
     def request_swap(self, controller: Controller, meta: dict) -> Future:
@@ -93,10 +95,17 @@ class ControllerSlot:
         return len(self._pending)
 
     # -- the loop thread only ---------------------------------------------------------------------
-    def at_tick_boundary(self, tick: int) -> str | None:
-        """Apply at most one pending request; returns its kind (for the recording) or None."""
+    def at_tick_boundary(self, tick: int, defer: bool = False) -> str | None:
+        """Apply at most one pending request; returns its kind (for the recording) or None.
+
+        defer=True (the HIL loop): the request's future is resolved only by ``resolve_deferred()``, which
+        the loop calls after the tick's write. Resolving wakes the requesting thread (the deploy
+        service), whose audit and reply work then competes for the GIL while the loop sleeps, not
+        in the middle of the swap tick (measured: up to 2.6 ms of swap-tick work otherwise).
+        """
         if not self._pending:
             return None
+        self._defer = defer
         with self._lock:
             req = self._pending.popleft()
         if not req.future.set_running_or_notify_cancel():
@@ -106,7 +115,7 @@ class ControllerSlot:
             self.previous, self.active = self.active, req.installed  # type: ignore[assignment]
         elif req.kind == "rollback":
             if self.previous is None:
-                req.future.set_exception(LookupError("no previous controller to roll back to"))
+                self._settle(req.future, LookupError("no previous controller to roll back to"), True)
                 return "rollback_refused"
             self.active.controller.reset()
             self.previous.controller.reset()
@@ -119,7 +128,24 @@ class ControllerSlot:
         if req.kind in ("swap", "rollback"):
             self.swaps += 1
             self.last_swap_tick = tick
-        req.future.set_result({"tick": tick, "kind": req.kind, "hash": self.active.hash,
-                               "previous_hash": self.previous.hash if self.previous else None,
-                               "shadow_hash": self.shadow.hash if self.shadow else None})
+        self._settle(req.future, {"tick": tick, "kind": req.kind, "hash": self.active.hash,
+                                  "previous_hash": self.previous.hash if self.previous else None,
+                                  "shadow_hash": self.shadow.hash if self.shadow else None}, False)
         return req.kind
+
+    def _settle(self, future: Future, value: object, is_error: bool) -> None:
+        if self._defer:
+            self._deferred.append((future, value, is_error))
+        elif is_error:
+            future.set_exception(value)  # type: ignore[arg-type]
+        else:
+            future.set_result(value)
+
+    def resolve_deferred(self) -> None:
+        """Resolve the futures of requests applied with defer=True (the loop, after its tick's write)."""
+        while self._deferred:
+            future, value, is_error = self._deferred.pop()
+            if is_error:
+                future.set_exception(value)  # type: ignore[arg-type]
+            else:
+                future.set_result(value)

@@ -207,6 +207,22 @@ def set_timer_slack_ns(slack_ns: int = 1) -> bool:
     return libc.prctl(PR_SET_TIMERSLACK, ctypes.c_ulong(slack_ns), 0, 0, 0) == 0
 
 
+def normal_scheduling() -> bool:
+    """Put the calling thread back to SCHED_OTHER if it inherited a real-time policy; True if it changed.
+
+    Children started by a SCHED_FIFO runtime thread inherit its policy: the telemetry process and the
+    deploy verifier call this first, so that their (long, GIL-free but CPU-heavy) work never competes with
+    the loop at real-time priority.
+    """
+    try:
+        if os.sched_getscheduler(0) == os.SCHED_OTHER:
+            return False
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        return True
+    except (OSError, AttributeError):
+        return False
+
+
 def configure_realtime(fifo_priority: int | None = None, lock_memory: bool = False) -> dict[str, str]:
     """Best-effort real-time setup of the calling thread; returns what happened, item by item.
 

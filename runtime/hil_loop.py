@@ -263,7 +263,7 @@ class HILLoop:
     def _tick(self, tick: int, snap: object | None, lateness_ns: int, overrun: bool, start_ns: int) -> None:
         """read (done by the caller) -> update -> guard -> write -> publish."""
         self.tick = tick
-        kind = self.slot.at_tick_boundary(tick)
+        kind = self.slot.at_tick_boundary(tick, defer=True)
         if kind is not None:
             self._event(tick, kind, self.slot.active.hash or self.slot.active.controller.name)
         guard = self.guard
@@ -296,6 +296,8 @@ class HILLoop:
         shadow = self._evaluate_shadow(tick, accel)
         tick_ns = time.monotonic_ns() - start_ns
         self._publish(tick, snap, age, lateness_ns, overrun, eval_ns, tick_ns, cmd, out, shadow, faults | guard.faults)
+        if kind is not None:
+            self.slot.resolve_deferred()  # the swap's ack: after the tick's write, so its waiter runs while we sleep
         self.eval_hist_ns.add(eval_ns)
         self.tick_hist_ns.add(tick_ns)
         self.ticks_run += 1

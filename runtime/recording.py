@@ -85,9 +85,15 @@ class RecordingWriter:
         self._f.close()
         self._events.close()
         if summary is not None:
-            tmp = self.dir / (SUMMARY_FILE + ".tmp")
-            tmp.write_text(json.dumps(summary, indent=2, default=str))
-            tmp.replace(self.dir / SUMMARY_FILE)
+            write_summary(self.dir, summary)
+
+
+def write_summary(directory: str | Path, summary: dict) -> None:
+    """summary.json of a recording, atomically (its presence marks a run that ended cleanly)."""
+    d = Path(directory)
+    tmp = d / (SUMMARY_FILE + ".tmp")
+    tmp.write_text(json.dumps(summary, indent=2, default=str))
+    tmp.replace(d / SUMMARY_FILE)
 
 
 @dataclass

@@ -6,6 +6,10 @@ batch, small enough that the live view is smooth). The recording gets a chunk ev
 Taps (the deploy service's decimated tick stream, ``add_tap(callback, every_n_ticks)``) are called
 here with one small dict per selected tick, never from the tick thread. A sink that raises is counted
 and reported, and the thread keeps draining, so the ring never backs up because of a broken viewer.
+
+With ``process=`` (a ``runtime.telemetry_process.TelemetryProcess``, the default of real-time runs)
+the recording and Rerun live in a child process that drains the shared ring; this thread then only
+forwards events to it and *peeks* at the ring for the taps (a second reader that consumes nothing).
 """
 
 from __future__ import annotations
@@ -36,8 +40,14 @@ class Telemetry:
     """Owns the consumer side of the ring; start() / stop() around the loop's run."""
 
     def __init__(self, ring: TickRing, *, events: deque | None = None, recorder: RecordingWriter | None = None,
-                 rerun: object | None = None, period_s: float = 0.02, flush_s: float = 0.2) -> None:
+                 rerun: object | None = None, period_s: float = 0.02, flush_s: float = 0.2,
+                 process: object | None = None) -> None:
+        if process is not None and (recorder is not None or rerun is not None):
+            raise ValueError("with a telemetry process the recording and Rerun belong to the process")
         self.ring = ring
+        self.process = process
+        self.process_stats: dict = {}
+        self._peek_from = 0
         self.events = events
         self.recorder = recorder
         self.rerun = rerun
@@ -65,16 +75,21 @@ class Telemetry:
         self._thread.start()
 
     def stop(self, timeout_s: float = 30.0) -> None:
-        """End the thread after it drained what is left and flushed (taps stay on the telemetry thread)."""
+        """End the thread after it drained what is left and flushed (taps stay on the telemetry thread);
+        then end the telemetry process, if any (it drains the rest of the ring and closes its sinks)."""
         self._stop.set()
         if self._thread is not None and self._thread.is_alive():
             self._thread.join(timeout_s)
-            if not self._thread.is_alive():
-                return
-            log.warning("telemetry thread did not finish within %.0f s; draining from %s", timeout_s,
-                        threading.current_thread().name)
-        self._drain_once()
-        self._flush_recording()
+            if self._thread.is_alive():
+                log.warning("telemetry thread did not finish within %.0f s; draining from %s", timeout_s,
+                            threading.current_thread().name)
+                self._drain_once()
+                self._flush_recording()
+        else:
+            self._drain_once()
+            self._flush_recording()
+        if self.process is not None and not self.process.closed:  # type: ignore[attr-defined]
+            self.process_stats = self.process.stop()  # type: ignore[attr-defined]
 
     def _run(self) -> None:
         next_flush = time.monotonic() + self.flush_s
@@ -89,6 +104,16 @@ class Telemetry:
     def _drain_once(self) -> None:
         t0 = time.perf_counter()
         events = self._pop_events()
+        if self.process is not None:  # the child drains the ring; here: its events, and the taps
+            self.process.send_events(events)  # type: ignore[attr-defined]
+            with self._taps_lock:
+                tapped = bool(self._taps)
+            if tapped:
+                self._peek_from, batch = self.ring.peek_since(self._peek_from, self.ring.capacity // 2)
+                if batch is not None:
+                    self._call_taps(batch)
+            self.busy_s += time.perf_counter() - t0
+            return
         batch = self.ring.drain()
         if self.recorder is not None and events:
             self._guarded("recording", self.recorder.append_events, events)
@@ -142,5 +167,12 @@ class Telemetry:
             self._guarded("recording", lambda _: self.recorder.flush(), None)  # type: ignore[union-attr]
 
     def stats(self) -> dict:
-        return {"rows": self.rows, "batches": self.batches, "dropped": self.ring.dropped,
+        if self.process is not None:
+            child = dict(self.process_stats)
+            return {"where": "process", "rows": child.get("rows", 0), "batches": child.get("batches", 0),
+                    "dropped": self.ring.dropped, "sink_errors": {**child.get("sink_errors", {}),
+                                                                  "tap": self.sink_errors["tap"]},
+                    "busy_s": child.get("busy_s", 0.0), "relay_busy_s": round(self.busy_s, 3),
+                    **({"error": child["error"]} if "error" in child else {})}
+        return {"where": "thread", "rows": self.rows, "batches": self.batches, "dropped": self.ring.dropped,
                 "sink_errors": dict(self.sink_errors), "busy_s": round(self.busy_s, 3)}

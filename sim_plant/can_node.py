@@ -26,6 +26,7 @@ status frames carry T + k. The run ends with SIM_PLANT_STATUS "done" (tick of th
 from __future__ import annotations
 
 import logging
+import os
 import threading
 import time
 from dataclasses import dataclass, field
@@ -75,7 +76,8 @@ class PlantNode:
                  motion: GroundMotion | None = None, *, lockstep: bool = True, effects: object | None = None,
                  codec: RigCodec | None = None, lockstep_timeout_s: float = 2.0, max_cmd_timeouts: int = 3,
                  start_timeout_s: float = 60.0, wait_start: bool | None = None,
-                 duration_s: float | None = None) -> None:
+                 duration_s: float | None = None, phase_s: float | None = None,
+                 fifo_priority: int | None = None) -> None:
         if motion is None:
             raise ConfigError("PlantNode needs a ground motion (sim_plant.ground_motion.load_record(...))")
         self.rig = rig
@@ -108,6 +110,16 @@ class PlantNode:
         self._nd = rig.n_dampers
         self._nf = rig.n_floors
         self._flags = PLANT_FLAG_LOCKSTEP if lockstep else 0
+        period_s = 1.0 / rig.rate_hz
+        #: real time: the plant samples this long after the runtime's start heartbeat arrived, every period
+        #: (half a period by default): its frames land while the loop sleeps, not while it works, so the two
+        #: never contend (for the GIL in one process, for a core in two) and the sensor-to-tick delay is steady
+        self.phase_s = 0.5 * period_s if phase_s is None else float(phase_s)
+        if not 0.0 <= self.phase_s < period_s:
+            raise ConfigError(f"plant phase {self.phase_s} s must be in [0, {period_s}) (one period at "
+                              f"{rig.rate_hz} Hz)")
+        self.fifo_priority = fifo_priority
+        self.realtime = ""
 
     @property
     def n_samples(self) -> int:
@@ -157,8 +169,10 @@ class PlantNode:
         """Wait for the start (if configured), play the whole motion, send the final status."""
         res = self.result
         t_start = time.monotonic()
+        self._configure_realtime()
         try:
             plant = self._prepare()  # before announcing 'waiting': the first tick must not stall on numba
+            self._start_ns = time.monotonic_ns()
             start = self._wait_for_start() if self.wait_start else 0
             if start is None:
                 return self._finish("aborted" if not self._stop.is_set() else "stopped",
@@ -173,6 +187,18 @@ class PlantNode:
             return res
         finally:
             res.wall_s = time.monotonic() - t_start
+
+    def _configure_realtime(self) -> None:
+        """SCHED_FIFO for this thread when asked (in-process HIL under --rt: below the loop's priority, but
+        above everything else, so the plant is never preempted by other work while it holds the GIL)."""
+        if self.fifo_priority is None:
+            self.realtime = "SCHED_OTHER (not requested)"
+            return
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.fifo_priority))
+            self.realtime = f"SCHED_FIFO priority {self.fifo_priority}"
+        except (OSError, AttributeError) as exc:
+            self.realtime = f"SCHED_OTHER (SCHED_FIFO refused: {exc})"
 
     def _finish(self, state: str, reason: str, tick: int) -> PlantRunResult:
         self.result.state, self.result.reason = state, reason
@@ -194,6 +220,7 @@ class PlantNode:
             msg = self._recv(min(next_status, deadline) - now)
             frame = None if msg is None else self._decode(msg)
             if isinstance(frame, HeartbeatFrame) and frame.state != "stopped":
+                self._start_ns = time.monotonic_ns()  # the runtime's tick `frame.tick` began just before
                 return frame.tick
         return None
 
@@ -212,7 +239,7 @@ class PlantNode:
         ag, ag_true = self._ag, self._ag_true
         n_samples = len(ag)
         period_ns = round(1e9 / self.rig.rate_hz)
-        t0 = time.monotonic_ns()
+        t0 = self._start_ns + round(self.phase_s * 1e9)
         res = self.result
         for k in range(n_samples):
             if self._stop.is_set():
@@ -260,8 +287,9 @@ class PlantNode:
     def _sleep_until(self, deadline_ns: int, period_ns: int) -> int:
         """Sleep to an absolute deadline; returns the shift (ns) to apply to the schedule.
 
-        More than a period late (an overrun) the schedule is re-anchored instead of bursting
-        through the missed ticks: the plant's time must not run faster than the wall clock.
+        More than a period late (an overrun) the schedule is re-anchored by whole periods instead of
+        bursting through the missed ticks: the plant's time must not run faster than the wall clock, and
+        its phase to the runtime's ticks (``phase_s``) is kept.
         """
         now = time.monotonic_ns()
         if deadline_ns > now:
@@ -271,7 +299,7 @@ class PlantNode:
         self.result.max_late_us = max(self.result.max_late_us, late_ns / 1e3)
         if late_ns > period_ns:
             self.result.overruns += 1
-            return late_ns
+            return (late_ns // period_ns) * period_ns  # whole periods: the phase to the runtime's ticks stays
         return 0
 
     def _apply(self, frame: CommandFrame, pending: np.ndarray) -> None:

@@ -202,11 +202,17 @@ class TimingReport:
                 "budget_us": self.budget_us, "n_inputs": self.n_inputs, "ok": self.ok}
 
 
+#: rounds of re-timing the inputs that came out over budget (5 ms apart)
+RETIME_ROUNDS = 3
+
+
 def measure_timing(controller: Controller, fis: FIS, rig: RigFacts, repeats: int = 3) -> TimingReport:
     """Worst-case evaluation time over inputs; each input's time is the min of `repeats` calls.
 
     The min removes preemption by other processes (a shared machine), so max/p99 describe the
-    controller's input-dependent cost, which is what can make the loop miss its deadline.
+    controller's input-dependent cost, which is what can make the loop miss its deadline. Inputs over
+    budget are timed again in up to RETIME_ROUNDS later rounds: a preemption that covered all
+    `repeats` calls (seen at load 3.6 on 2 cores: 365 us for a 10 us FIS) does not last, a real cost does.
     Outputs are checked too: finite and inside 0..v_max for every input.
     """
     xs = timing_inputs(fis)
@@ -221,6 +227,16 @@ def measure_timing(controller: Controller, fis: FIS, rig: RigFacts, repeats: int
         times[k] = best / 1e3
         if len(bad) < 3 and (not np.all(np.isfinite(y)) or np.any(y < -1e-9) or np.any(y > rig.v_max_V + 1e-9)):
             bad.append(f"input {np.round(x, 3).tolist()} -> {np.round(y, 4).tolist()} V")
+    for _ in range(RETIME_ROUNDS):  # an input over budget is timed again later: preemption passes, cost stays
+        slow = np.flatnonzero(times > rig.budget_us)
+        if not len(slow):
+            break
+        time.sleep(0.005)
+        for k in slow:
+            for _ in range(repeats):
+                t0 = time.perf_counter_ns()
+                controller.evaluate(xs[k])
+                times[k] = min(times[k], (time.perf_counter_ns() - t0) / 1e3)
     return TimingReport(float(times.max()), float(np.percentile(times, 99)), float(times.mean()), rig.budget_us,
                         len(xs), bad)
 

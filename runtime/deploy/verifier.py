@@ -64,7 +64,9 @@ def _serve() -> None:
     """Reply to requests until stdin closes; runs niced so the loop's process keeps the CPU first."""
     from runtime.deploy.fisview import warm_up
     from runtime.deploy.validation import RigFacts, verify_remote
+    from runtime.fixed_rate import normal_scheduling
 
+    normal_scheduling()  # started from a SCHED_FIFO runtime thread under --rt: back to normal, then niced
     os.nice(NICE)
 
     for line in sys.stdin:

@@ -33,13 +33,16 @@ def _scalars(chunks: list, entity: str) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(ticks)[order], np.asarray(values, dtype=float)[order]
 
 
-def test_rerun_recording_reads_back_with_the_run_values(tmp_path: Path) -> None:
+@pytest.mark.parametrize("telemetry", ["thread", "process"])
+def test_rerun_recording_reads_back_with_the_run_values(tmp_path: Path, telemetry: str) -> None:
+    """Same values whether the sinks run on a thread of the runtime or in the telemetry process."""
     rrd = tmp_path / "run.rrd"
     opts = RunOptions(rig=str(CONFIG_DIR / "rig.toml"), bus=f"virtual:rr-{tmp_path.name}", controller="0.7",
                       duration_s=1.0, lockstep=True, rerun=["save", str(rrd)], record_dir=str(tmp_path / "rec"),
-                      quiet=True)
+                      quiet=True, telemetry=telemetry)
     result = run_hil(opts, out=lambda _line: None)
     assert result.summary["ticks"] == 1001
+    assert result.summary["telemetry"]["where"] == telemetry and result.summary["telemetry"]["rows"] == 1001
     rec = read_recording(tmp_path / "rec")
 
     reader = RrdReader(rrd)

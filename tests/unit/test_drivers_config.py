@@ -48,6 +48,7 @@ def test_mimo_rig_has_damper_b(rig_mimo) -> None:
     ("rate_hz = 1000", "rate_hz = 500", "dt_s"),
     ("heartbeat_id = 0x130", "heartbeat_id = 0x230", "outside the receive filter"),
     ("[runtime]", "[runtime]\nbogus = 1", "bogus"),
+    ('telemetry = "auto"', 'telemetry = "cloud"', "[runtime].telemetry='cloud'"),
 ])
 def test_errors_name_the_key(tmp_path: Path, old: str, new: str, needle: str) -> None:
     path = _write_variant(tmp_path, old, new)

@@ -202,6 +202,30 @@ def test_swap_applies_at_a_tick_boundary_and_shadow_is_recorded_not_applied(syst
     assert st["controller"]["hash"] == "new" and st["shadow"]["hash"] == "shadow" and st["swaps"] == 1
 
 
+def test_the_swap_ack_is_resolved_after_the_swap_ticks_write(system, motion) -> None:
+    """The deploy service's waiter must not wake in the middle of the swap tick (it would compete for the
+    GIL with the rest of that tick): the future is unresolved while the tick writes, resolved after."""
+    plant = DirectPlant(system, motion)
+    loop = _loop(system, plant, Passive(1, 0.3), 50)
+    seen: dict = {}
+    fut = loop.slot.request_swap(Passive(1, 0.6), {"hash": "new"})
+    write = loop.writer.write
+
+    def spy(cmd, tick, mode=0):  # noqa: ANN001, ANN202
+        if float(cmd[0]) == 0.6 and "at_write" not in seen:
+            seen["at_write"] = fut.done()
+        return write(cmd, tick, mode)
+
+    loop.writer.write = spy
+    loop.run(50)
+    assert seen == {"at_write": False} and fut.result()["tick"] == 0
+    back = loop.slot.request_rollback()  # the swap left a previous: a rollback, deferred the same way
+    loop.slot.at_tick_boundary(60, defer=True)
+    assert not back.done()
+    loop.slot.resolve_deferred()
+    assert back.result()["kind"] == "rollback"
+
+
 def test_lockstep_gives_up_when_the_plant_is_silent(system, motion) -> None:
     class Dead(DirectPlant):
         def poll_lockstep(self, tick, counter, timeout_s):

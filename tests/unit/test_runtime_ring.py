@@ -89,3 +89,50 @@ def test_bad_sizes() -> None:
         TickRing({"tick": 1}, capacity=1)
     with pytest.raises(ConfigError):
         TickRing({}, capacity=8)
+
+
+def test_shared_ring_is_one_ring_seen_from_two_attachments_and_peek_consumes_nothing() -> None:
+    """The telemetry process attaches the same block: rows and counters written on one side are read on
+    the other; a peeking reader (the in-process taps) sees rows without taking them from the drainer."""
+    from multiprocessing.shared_memory import SharedMemory
+
+    from runtime.ring import shared_size_bytes
+
+    schema = {"tick": 1, "v": 2}
+    shm = SharedMemory(create=True, size=shared_size_bytes(schema, 8))
+    try:
+        producer = TickRing(schema, 8, shared=shm, fresh=True)
+        consumer = TickRing(schema, 8, shared=shm, fresh=False)
+        for k in range(5):
+            assert _push(producer, k)
+        nxt, peeked = consumer.peek_since(3, 100)
+        assert nxt == 5 and peeked["tick"][:, 0].tolist() == [3, 4]
+        assert consumer.peek_since(nxt, 100) == (5, None)
+        out = consumer.drain()
+        assert out["tick"][:, 0].tolist() == [0, 1, 2, 3, 4] and out["v"][:, 1].tolist() == [0, -1, -2, -3, -4]
+        assert producer.tail == 5 and len(producer) == 0  # the drain freed the rows for the producer
+        for k in range(5, 13):  # 8 more fill it (wrapping); the 9th is dropped and counted on both sides
+            assert _push(producer, k)
+        assert not _push(producer, 13)
+        assert consumer.dropped == producer.dropped == 1 and consumer.pushed == 13
+        # a peek never returns rows the producer may be reusing: at most half the capacity, the newest
+        _, peeked = consumer.peek_since(0, 100)
+        assert peeked["tick"][:, 0].tolist() == [9, 10, 11, 12]
+        assert consumer.drain()["tick"][:, 0].tolist() == list(range(5, 13))
+        producer.release()
+        consumer.release()
+    finally:
+        shm.close()
+        shm.unlink()
+
+
+def test_shared_block_too_small_is_refused() -> None:
+    from multiprocessing.shared_memory import SharedMemory
+
+    shm = SharedMemory(create=True, size=64)
+    try:
+        with pytest.raises(ConfigError, match="needs"):
+            TickRing({"tick": 1, "v": 2}, 8, shared=shm)
+    finally:
+        shm.close()
+        shm.unlink()
