@@ -357,22 +357,29 @@ def _open_telemetry(opts: RunOptions, rig: object, schema: dict, record_dir: Pat
     mode = opts.telemetry or rig.runtime.telemetry  # type: ignore[attr-defined]
     if mode not in TELEMETRY_MODES:
         raise UsageError(f"--telemetry {mode}: choose one of {', '.join(TELEMETRY_MODES)}")
-    if mode == "auto":
+    auto = mode == "auto"
+    if auto:
         mode = "thread" if opts.lockstep else "process"
     capacity = rig.runtime.telemetry_queue  # type: ignore[attr-defined]
     flush_s = rig.runtime.recording_flush_s  # type: ignore[attr-defined]
     if mode == "process" and (record_dir is not None or opts.rerun):
-        from runtime.telemetry_process import SinkConfig, TelemetryProcess
+        from runtime.telemetry_process import SinkConfig, TelemetryProcess, TelemetryProcessError
 
-        proc = TelemetryProcess(schema, capacity, SinkConfig(
-            record_dir=str(record_dir) if record_dir else None, run_meta=run_meta, rerun=opts.rerun,
-            rerun_kwargs=rerun_kwargs, period_s=period_s, flush_s=flush_s))
-        proc.start()
-        if opts.rerun and opts.rerun[0] in ("serve", "spawn"):
-            out(f"rerun: {opts.rerun[0]} at {proc.rerun_url}")
-        telemetry = Telemetry(proc.ring, period_s=period_s, flush_s=flush_s, process=proc)
-        stack.callback(lambda: proc.stop() if not proc.closed else None)  # after telemetry.stop: a no-op
-        return telemetry
+        try:
+            proc = TelemetryProcess(schema, capacity, SinkConfig(
+                record_dir=str(record_dir) if record_dir else None, run_meta=run_meta, rerun=opts.rerun,
+                rerun_kwargs=rerun_kwargs, period_s=period_s, flush_s=flush_s))
+            proc.start()
+        except (TelemetryProcessError, OSError) as exc:  # no /dev/shm, a child that cannot start
+            if not auto:
+                raise
+            out(f"notice: telemetry process unavailable ({exc}); recording and Rerun run on a thread")
+        else:
+            if opts.rerun and opts.rerun[0] in ("serve", "spawn"):
+                out(f"rerun: {opts.rerun[0]} at {proc.rerun_url}")
+            telemetry = Telemetry(proc.ring, period_s=period_s, flush_s=flush_s, process=proc)
+            stack.callback(lambda: proc.stop() if not proc.closed else None)  # after telemetry.stop: a no-op
+            return telemetry
     recorder = RecordingWriter(record_dir, schema, run_meta) if record_dir else None
     sink = None
     if opts.rerun:

@@ -141,3 +141,27 @@ def test_killing_the_runtime_leaves_the_recording_drained_and_readable(tmp_path:
     back = read_recording(rec)
     assert back["tick"][:, 0].tolist() == list(range(5000)) and back.truncated_bytes == 0
     assert back.summary is None  # no clean end: the runtime never wrote its summary
+
+
+def test_auto_falls_back_to_a_thread_when_the_process_cannot_start_and_explicit_process_fails(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """E.g. no /dev/shm in a minimal VM: `auto` records on a thread (and says so); `process` refuses."""
+    from drivers.rig_config import CONFIG_DIR
+    from runtime.cli_run import RunOptions, run_hil
+    from runtime.telemetry_process import TelemetryProcessError
+
+    def broken(self, timeout_s: float = 0.0) -> None:  # noqa: ARG001
+        self._cleanup()
+        raise TelemetryProcessError("shared memory unavailable (test)")
+
+    monkeypatch.setattr(TelemetryProcess, "start", broken)
+    lines: list[str] = []
+    opts = RunOptions(rig=str(CONFIG_DIR / "rig.toml"), bus=f"virtual:fb-{tmp_path.name}", controller="0.5",
+                      duration_s=1.0, record_dir=str(tmp_path / "rec"), quiet=True)
+    result = run_hil(opts, out=lines.append)
+    assert result.summary["telemetry"]["where"] == "thread"
+    assert any("telemetry process unavailable" in line for line in lines), lines
+    assert read_recording(tmp_path / "rec").n_ticks == result.summary["ticks"] > 500
+    opts.telemetry, opts.record_dir = "process", str(tmp_path / "rec2")
+    with pytest.raises(TelemetryProcessError, match="shared memory unavailable"):
+        run_hil(opts, out=lines.append)
