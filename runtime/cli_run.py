@@ -354,7 +354,9 @@ def _open_telemetry(opts: RunOptions, rig: object, schema: dict, record_dir: Pat
                     rerun_kwargs: dict, period_s: float, stack: contextlib.ExitStack,
                     out: Callable[[str], None]) -> Telemetry:
     """The ring and its sinks: in a child process (shared-memory ring) or on a thread of this process."""
-    mode = opts.telemetry or rig.runtime.telemetry  # type: ignore[attr-defined]
+    # QUAKELOOP_TELEMETRY overrides the rig's default where a whole environment wants it (the emulated vcan VM:
+    # timing means nothing there and a second interpreter per run costs minutes)
+    mode = opts.telemetry or os.environ.get("QUAKELOOP_TELEMETRY") or rig.runtime.telemetry  # type: ignore[attr-defined]
     if mode not in TELEMETRY_MODES:
         raise UsageError(f"--telemetry {mode}: choose one of {', '.join(TELEMETRY_MODES)}")
     auto = mode == "auto"
