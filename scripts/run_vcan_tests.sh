@@ -19,7 +19,7 @@
 #      default: every tests/**/test_*.py that uses the vcan marker), QUAKELOOP_VCAN_STAGES ("main deploy";
 #      only "main" when extra arguments or QUAKELOOP_VCAN_TESTS select tests; `QUAKELOOP_VCAN_STAGES=deploy`
 #      runs the deploy test alone), QUAKELOOP_VM_MEMORY (2G), QUAKELOOP_VM_CPUS (2),
-#      QUAKELOOP_VM_TIMEOUT_S (main stage's VM, 900), QUAKELOOP_VM_DEPLOY_TIMEOUT_S (deploy stage's VM, 2400),
+#      QUAKELOOP_VM_TIMEOUT_S (main stage's VM, 1800), QUAKELOOP_VM_DEPLOY_TIMEOUT_S (deploy stage's VM, 2400),
 #      QUAKELOOP_VM_KVM=1 to use KVM (default off: it hangs on some hosts),
 #      QUAKELOOP_VCAN_FORCE_VM=1 to take the VM path even where the kernel has vcan.
 set -euo pipefail
@@ -199,7 +199,7 @@ boot_stage() {  # STAGE [pytest args]: one VM boot running that stage; 0 when it
   local stage="$1" timeout_s rcfile log guest_args="" vm_rc=0 guest_rc t0=$SECONDS
   shift
   if [ "$stage" = deploy ]; then timeout_s="${QUAKELOOP_VM_DEPLOY_TIMEOUT_S:-2400}"
-  else timeout_s="${QUAKELOOP_VM_TIMEOUT_S:-900}"; fi
+  else timeout_s="${QUAKELOOP_VM_TIMEOUT_S:-1800}"; fi
   rcfile="$(stage_rc "$stage")"
   log="$(stage_log "$stage")"
   # The guest command: the extra pytest args are quoted for the guest shell.

@@ -140,8 +140,10 @@ def test_vcan_interface_down_and_up(tmp_path: Path, vcan_channel: str) -> None:
 
         threading.Thread(target=flap, daemon=True).start()
 
-    # 20 s: in the emulated VM the loop can need seconds to arm (it once never armed within 8 s)
-    opts = _opts(tmp_path, rig=rig_path, bus=vcan_channel, duration_s=20.0, controller="1.0",
+    # in the emulated VM the loop can need tens of seconds to arm (it once never armed within 8 s, and under
+    # a host loaded by two VMs and valgrind not within the 70 s wall of a 20 s record): 40 s there
+    emulated = os.environ.get("QUAKELOOP_VCAN_EMULATED", "") not in ("", "0")
+    opts = _opts(tmp_path, rig=rig_path, bus=vcan_channel, duration_s=40.0 if emulated else 20.0, controller="1.0",
                  plant_factory=factory)
     try:
         result = run_hil(opts, out=_quiet, on_start=on_start)
