@@ -25,11 +25,13 @@ class DeployClient:
     """Talks to one rig; use as a context manager."""
 
     def __init__(self, endpoint: str, rig_name: str, ca: str | Path, cert: str | Path | None,
-                 cert_key: str | Path | None, timeout_s: float = 30.0) -> None:
+                 cert_key: str | Path | None, timeout_s: float = 30.0, connect_timeout_s: float = 3.0) -> None:
+        """timeout_s: per query; connect_timeout_s: the TLS session's open (an emulated VM needs tens of s)."""
         self.endpoint, self.rig_name, self.cert = endpoint, rig_name, cert
         self.timeout_s = timeout_s
         try:
-            self.session = zenoh.open(client_config(endpoint, ca, cert, cert_key))
+            self.session = zenoh.open(client_config(endpoint, ca, cert, cert_key,
+                                                    timeout_ms=round(connect_timeout_s * 1000)))
         except zenoh.ZError as exc:
             raise DeployRejected(f"cannot open a TLS session to rig {rig_name!r} at {endpoint}: {exc}. The rig refuses "
                                  "peers without a client certificate signed by the lab CA; pass --cert/--cert-key "

@@ -55,6 +55,7 @@ class Budget:
     active_ticks: int = 0              # the deployed FIS runs at least this many ticks before the rollback
     stop_after_ticks: int | None = None  # stop the run this many ticks after the rollback (None: its end)
     client_timeout_s: float = 30.0     # Zenoh queries: deploy (verify + swap) and rollback
+    connect_timeout_s: float = 3.0     # the client's TLS session open
     status_timeout_s: float = 5.0
     join_s: float = 120.0              # the run's end and clean-up (J1-J4 against an offline simulation)
     lockstep_timeout_s: float | None = None  # lockstep: runtime's wait for a tick's frames, plant's for a command
@@ -68,7 +69,7 @@ EMULATED_BUDGET = Budget(
     duration_s=30.0,                   # never played to its end: the test stops the run after the rollback
     start_s=1200.0,                    # the verifier and the plant process import numba & co: 85-525 s here
     deploy_after_tick=500, active_ticks=400, stop_after_ticks=400,
-    client_timeout_s=300.0, status_timeout_s=120.0, join_s=600.0,
+    client_timeout_s=300.0, connect_timeout_s=120.0, status_timeout_s=120.0, join_s=600.0,
     lockstep_timeout_s=30.0,           # stalls of seconds happen in the guest
     # the verifier's worst-case evaluation time (20 % of a tick) is a host figure (7 us here): in the guest
     # it was 0.4 ms and, under load, 11 ms. The check still runs and its figure is printed; a budget of a
@@ -138,7 +139,7 @@ def _run_and_deploy(tmp_path: Path, bus: str, plant: str, budget: Budget) -> dic
     t_deploy = time.monotonic()
     telemetry: list[dict] = []
     with DeployClient(rig.deploy["endpoint"], rig.name, lab["pki"]["ca"], dep["cert"], dep["key"],
-                      timeout_s=budget.client_timeout_s) as client:
+                      timeout_s=budget.client_timeout_s, connect_timeout_s=budget.connect_timeout_s) as client:
         sub = client.session.declare_subscriber(zkey(rig.name, "telemetry"),
                                                 lambda s: telemetry.append(json.loads(s.payload.to_bytes())))
         ack = client.deploy(artifact)
