@@ -7,11 +7,14 @@ CAN). Never anything that leaves the machine (python-can's udp_multicast is deli
 
 from __future__ import annotations
 
+import queue
 import socket
-from collections.abc import Sequence
+import time
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import can
+from can.interfaces.virtual import VirtualBus
 
 from drivers.rig_config import RigConfig
 from runtime.errors import BusError, ConfigError
@@ -24,6 +27,72 @@ _FIX_NO_IF = ("create it: sudo modprobe vcan && sudo ip link add dev {ch} type v
               "or pass --bus virtual for an in-process bus")
 _FIX_NO_CAN = ("SocketCAN needs a kernel with CONFIG_CAN (a lab machine); here run the vcan tests through "
                "scripts/run_vcan_tests.sh (it boots a VM), or pass --bus virtual for an in-process bus")
+
+
+class InProcessBus(VirtualBus):
+    """python-can's virtual bus with a drain for the 1 kHz tick and a send without deepcopy.
+
+    The per-frame path of ``recv(0)`` here is a locked queue get, the software filter, a log call and,
+    after the last frame, a ``queue.Empty`` raised and caught: about 4 us a frame hot and three times that
+    with the caches cold after the loop's sleep. (It also returns None at the first frame the software
+    filter drops, leaving the frames behind it for the next tick.) ``drain()`` takes everything under one lock (measured on
+    five frames: 21 -> 10 us hot, 63 -> 34 us cold, decoding included). ``send`` builds one new Message per
+    receiver (what python-can's deepcopy does, without the copy machinery). Same channels, filters and
+    semantics: a python-can VirtualBus on the same channel sees the same traffic.
+    """
+
+    def drain(self) -> list[can.Message]:
+        """Every frame received since the last call that passes the bus filters (never blocks)."""
+        self._check_if_open()
+        q = self.queue
+        with q.mutex:
+            if not q.queue:
+                return []
+            frames = list(q.queue)
+            q.queue.clear()
+            q.not_full.notify_all()
+        if self.filters is None:
+            return frames
+        match = self._matches_filters
+        return [m for m in frames if match(m)]
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        self._check_if_open()
+        timestamp = msg.timestamp if self.preserve_timestamps else time.time()
+        all_sent = True
+        own = self.queue
+        for bus_queue in self.channel:
+            if bus_queue is own and not self.receive_own_messages:
+                continue
+            copy = can.Message(timestamp=timestamp, arbitration_id=msg.arbitration_id,
+                               is_extended_id=msg.is_extended_id, is_remote_frame=msg.is_remote_frame,
+                               is_error_frame=msg.is_error_frame, channel=self.channel_id, dlc=msg.dlc,
+                               data=bytearray(msg.data), is_fd=msg.is_fd, is_rx=bus_queue is not own,
+                               bitrate_switch=msg.bitrate_switch, error_state_indicator=msg.error_state_indicator)
+            try:
+                bus_queue.put(copy, block=True, timeout=timeout)
+            except queue.Full:
+                all_sent = False
+        if not all_sent:
+            raise can.CanOperationError("Could not send message to one or more recipients")
+
+
+def receiver(bus: can.BusABC) -> Callable[[], list[can.Message]]:
+    """A function returning the frames received since its last call, without blocking: the bus's drain()
+    where it has one (InProcessBus), else recv(0) until nothing is left (socketcan: one read per frame)."""
+    drain = getattr(bus, "drain", None)
+    if drain is not None:
+        return drain
+
+    def recv_all() -> list[can.Message]:
+        frames = []
+        msg = bus.recv(0.0)
+        while msg is not None:
+            frames.append(msg)
+            msg = bus.recv(0.0)
+        return frames
+
+    return recv_all
 
 
 def is_virtual(spec: str) -> bool:
@@ -73,8 +142,7 @@ def open_bus(spec: str, rig: RigConfig | None = None, *, ids: Sequence[int] | No
                           "(network transports such as udp_multicast would leave this machine)")
     if is_virtual(spec):
         channel = spec.partition(":")[2] or VIRTUAL_DEFAULT_CHANNEL
-        return can.Bus(interface="virtual", channel=channel, receive_own_messages=receive_own_messages,
-                       can_filters=filters)
+        return InProcessBus(channel=channel, receive_own_messages=receive_own_messages, can_filters=filters)
     if not socketcan_available(spec):
         if not kernel_has_can():
             raise BusError(f"cannot open CAN bus {spec!r}: this kernel has no CAN support; {_FIX_NO_CAN}")

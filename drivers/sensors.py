@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import can
 import numpy as np
 
+from drivers.bus import receiver
 from drivers.codec import AccelFrame, HeartbeatFrame, PlantStatusFrame, RigCodec, TruthFrame
 from drivers.rig_config import RigConfig
 from runtime.errors import BusError, FrameError
@@ -56,6 +57,7 @@ class SensorReader:
                  on_error_frame: Callable[[can.Message], None] | None = None,
                  on_failure: Callable[[BaseException], None] | None = None) -> None:
         self.bus = bus
+        self._pending = receiver(bus)
         self.codec = codec
         self.rig = rig
         n = rig.n_floors
@@ -82,6 +84,7 @@ class SensorReader:
     def rebind(self, bus: can.BusABC) -> None:
         """Use a reopened bus (BusHealth.reopen); counters and last values are kept."""
         self.bus = bus
+        self._pending = receiver(bus)
 
     @property
     def rejected_total(self) -> int:
@@ -91,6 +94,15 @@ class SensorReader:
     def _recv(self, timeout: float) -> can.Message | None:
         try:
             return self.bus.recv(timeout=timeout)
+        except (can.CanOperationError, OSError) as exc:
+            if self._on_failure is not None:
+                self._on_failure(exc)
+            raise BusError(f"CAN receive on {self.rig.can_channel} failed: {exc}; the runtime goes safe until "
+                           "the bus is back (BusHealth.try_reopen)") from exc
+
+    def _drain(self) -> list[can.Message]:
+        try:
+            return self._pending()
         except (can.CanOperationError, OSError) as exc:
             if self._on_failure is not None:
                 self._on_failure(exc)
@@ -156,14 +168,12 @@ class SensorReader:
                               self.plant_status)
 
     def poll(self, tick: int) -> SensorSnapshot:
-        """Drain rx without blocking (recv(timeout=0) until None) and snapshot the sensors at tick."""
+        """Drain rx without blocking (drivers.bus.receiver) and snapshot the sensors at tick."""
         self._tick = tick
         self._fresh[:] = False
-        recv, handle = self._recv, self._handle
-        msg = recv(0.0)
-        while msg is not None:
+        handle = self._handle
+        for msg in self._drain():
             handle(msg)
-            msg = recv(0.0)
         return self._snapshot(tick)
 
     def poll_lockstep(self, tick: int, counter: int, timeout_s: float) -> SensorSnapshot:

@@ -10,7 +10,7 @@ import can
 import numpy as np
 import pytest
 
-from drivers.bus import open_bus, rig_filters, socketcan_available
+from drivers.bus import InProcessBus, open_bus, receiver, rig_filters, socketcan_available
 from drivers.codec import RigCodec
 from drivers.commands import CommandWriter
 from drivers.health import CAN_ERR_BUSOFF, CAN_ERR_RESTARTED, BusHealth
@@ -148,3 +148,53 @@ def test_open_bus_specs(rig) -> None:
     if not socketcan_available("vcan0"):
         with pytest.raises(BusError, match="vcan0"):
             open_bus("vcan0", rig)
+
+
+def test_in_process_bus_drain_matches_python_can_recv(rig) -> None:
+    """drain() gives what python-can's recv gives: the same frames, in order, through the same filters.
+
+    (python-can's recv(0) returns None at the first frame its software filter drops, leaving the rest queued
+    for the next tick; the reference here is recv with a timeout, which goes on past it.)"""
+    channel = f"test-drain-{next(_names)}"
+    node = can.Bus(interface="virtual", channel=channel)  # python-can's own bus as the peer
+    fast = open_bus(f"virtual:{channel}", rig)
+    plain = can.Bus(interface="virtual", channel=channel, can_filters=rig_filters(rig))
+    assert isinstance(fast, InProcessBus) and fast.drain() == []
+    ids = [0x101, 0x7FF, 0x102, 0x123, 0x250, 0x103]  # 0x7FF and 0x250 are outside the rig's id block
+    for k, can_id in enumerate(ids):
+        node.send(can.Message(arbitration_id=can_id, data=bytes([k, 2, 3]), is_extended_id=False))
+    got = fast.drain()
+    want = list(iter(lambda: plain.recv(0.05), None))
+    assert [(m.arbitration_id, bytes(m.data)) for m in got] == [(m.arbitration_id, bytes(m.data)) for m in want]
+    assert [m.arbitration_id for m in got] == [0x101, 0x102, 0x123, 0x103]
+    assert fast.drain() == [] and receiver(plain)() == []  # the recv(0) fallback on an empty queue
+    fast.shutdown()
+    with pytest.raises(can.CanOperationError):
+        fast.drain()
+    node.shutdown()
+    plain.shutdown()
+
+
+def test_in_process_bus_send_delivers_independent_copies(rig) -> None:
+    channel = f"test-send-{next(_names)}"
+    fast = open_bus(f"virtual:{channel}", rig)
+    peer = can.Bus(interface="virtual", channel=channel)
+    msg = RigCodec(rig).encode_command(0, 0.75, 9)
+    fast.send(msg)
+    msg.data[0] ^= 0xFF  # the sender reusing its message must not change what was sent
+    got = peer.recv(1.0)
+    assert got is not None and got.is_rx and got.channel == channel and got.timestamp > 0
+    assert RigCodec(rig).decode(got).cmd_V == pytest.approx(0.75)
+    assert fast.drain() == []  # receive_own_messages is off
+    fast.shutdown()
+    peer.shutdown()
+
+
+def test_reader_turns_a_failed_drain_into_bus_error(pair) -> None:
+    _, runtime, _, reader = pair
+    failures = []
+    reader._on_failure = failures.append
+    runtime.shutdown()
+    with pytest.raises(BusError, match="receive"):
+        reader.poll(0)
+    assert len(failures) == 1
