@@ -11,6 +11,11 @@ thread SCHED_FIFO 40 (``--rt``; the bench says when the kernel refused), the pla
 after the loop's tick (``PlantNode.phase_s``), the recording and Rerun sinks in the telemetry process
 (shared-memory ring; ``--telemetry thread`` puts them back on a thread, as peer: ``--compare-thread``).
 
+Peer for the timing numbers, in the same run: a *bare* loop (the same FixedRateScheduler and priority,
+an empty tick) for ``--bare-seconds`` before and after the HIL run. It is what this machine's timer wake-ups
+allow: on a VM whose host is busy even the bare loop is tens of microseconds late at the median, and the
+ratio of the HIL loop's lateness to the bare loop's says how much of it is the loop's own.
+
 Targets: overruns <= 0.1 % of ticks, lateness p99 < 100 us, tick work median < 50 us; the controller's
 compute per tick against skfuzzy's on the same inputs. Caveat printed with the result: the machine's load
 average (a shared 2-core box shows it in every number here; rerun on an idle machine for the loop's own
@@ -100,6 +105,86 @@ def compiled_per_call_us(controller: object, inputs: np.ndarray) -> float:
     return float(np.median(t) / 1e3)
 
 
+def bare_loop(seconds: float, fifo_priority: int | None) -> dict:
+    """Lateness of an empty fixed-rate loop at 1 kHz on a thread of its own (the platform's floor)."""
+    import threading
+
+    from runtime.fixed_rate import FixedRateScheduler, configure_realtime, normal_scheduling
+
+    out: dict = {}
+
+    def run() -> None:
+        out["realtime"] = configure_realtime(fifo_priority, False)
+        sched = FixedRateScheduler(1_000_000)
+        sched.start()
+        for _ in range(int(seconds * 1000)):
+            sched.wait_next()
+        out.update(sched.stats())
+        out["lateness_us"] = sched.lateness.summary_us()
+        normal_scheduling()
+
+    t = threading.Thread(target=run, name="bare-loop")
+    t.start()
+    t.join()
+    return out
+
+
+def tick_work_peer(controller: object, ticks: int = 3000, gap_s: float = 0.0009) -> dict:
+    """The loop's own tick (HILLoop's read -> update -> guard -> write -> publish, the real reader, writer and
+    ring on an in-process bus, a node side sending the plant's five frames) timed back to back and after a
+    sleep of most of a period, as in the real loop: the difference is what cold caches cost on this machine."""
+    from drivers.bus import open_bus
+    from drivers.codec import RigCodec
+    from drivers.commands import CommandWriter
+    from drivers.rig_config import load_rig
+    from drivers.sensors import SensorReader
+    from runtime.cli_run import guard_config
+    from runtime.controller_slot import ControllerSlot
+    from runtime.guard import SafetyGuard
+    from runtime.hil_loop import HILLoop, record_schema
+    from runtime.ring import TickRing
+
+    rig = load_rig(ROOT / "configs" / "rig.toml")
+    codec = RigCodec(rig)
+    channel = f"virtual:tick-peer-{os.getpid()}"
+    runtime_bus, node = open_bus(channel, rig), open_bus(channel)
+    reader, writer = SensorReader(runtime_bus, codec, rig), CommandWriter(runtime_bus, codec, rig)
+    ring = TickRing(record_schema(rig.n_floors, rig.n_dampers, len(controller.firing)), capacity=8192)
+    loop = HILLoop(reader, writer, ControllerSlot(controller, {"name": controller.name}), SafetyGuard(
+        guard_config(rig), start_safe=False), ring, rate_hz=rig.rate_hz, n_floors=rig.n_floors,
+        n_dampers=rig.n_dampers, heartbeat=lambda tick, safe, faults: runtime_bus.send(
+            codec.encode_heartbeat(tick, "safe" if safe else "ok", faults)))
+    result = {}
+    try:
+        for name, gap in (("back_to_back", 0.0), ("after_sleep", gap_s)):
+            work = []
+            for t in range(ticks):
+                for i in range(rig.n_floors):
+                    node.send(codec.encode_accel(i, 0.1 * (i + 1), t))
+                for m in codec.encode_truth(t, [1e-3] * rig.n_floors, [10.0] * rig.n_dampers, 0.2):
+                    node.send(m)
+                if gap:
+                    time.sleep(gap)
+                t0 = time.monotonic_ns()
+                loop._tick(t, loop._poll(t), 0, False, t0)  # noqa: SLF001 - the loop's tick, without its scheduler
+                work.append(time.monotonic_ns() - t0)
+                node.drain()
+                if len(ring) > 4096:
+                    ring.drain()
+            result[name] = round(float(np.median(work[ticks // 10:])) / 1e3, 1)
+    finally:
+        runtime_bus.shutdown()
+        node.shutdown()
+    return result
+
+
+def _merge_bare(a: dict, b: dict) -> dict:
+    """Two bare runs (before and after): ticks and overruns summed, the worse of each lateness figure."""
+    return {"ticks": a["ticks"] + b["ticks"], "overruns": a["overruns"] + b["overruns"],
+            "lateness_us": {k: max(a["lateness_us"][k], b["lateness_us"][k]) for k in ("p50", "p99", "max")},
+            "sched": a["realtime"].get("sched")}
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seconds", type=float, default=60.0)
@@ -107,6 +192,8 @@ def main() -> int:
     ap.add_argument("--controller", default=str(STARTER) if STARTER.exists() else None)
     ap.add_argument("--no-rt", action="store_true", help="no SCHED_FIFO (the loop and the plant at normal priority)")
     ap.add_argument("--telemetry", choices=("process", "thread"), default="process")
+    ap.add_argument("--bare-seconds", type=float, default=5.0,
+                    help="seconds of the bare-loop peer before and after the HIL run (0: none)")
     ap.add_argument("--compare-thread", action="store_true",
                     help="also run the same bench with the sinks on a thread (the session-1 layout), same run")
     args = ap.parse_args()
@@ -135,6 +222,8 @@ def run_once(args: argparse.Namespace, telemetry: str) -> dict:
     controller = FISController(fis, 1, source=args.controller)
     motion = artificial_earthquake(dt_s=0.001, duration_s=args.seconds).scaled_to(100.0)
     load_before = os.getloadavg()[0]
+    fifo = None if args.no_rt else 50
+    bare_before = bare_loop(args.bare_seconds, fifo) if args.bare_seconds > 0 else None
     with tempfile.TemporaryDirectory() as tmp:
         opts = RunOptions(rig=str(ROOT / "configs" / "rig.toml"), bus=f"virtual:bench-{os.getpid()}",
                           controller_object=controller, record="artificial",
@@ -143,12 +232,14 @@ def run_once(args: argparse.Namespace, telemetry: str) -> dict:
         result = run_hil(opts, out=lambda _line: None)
         rec = read_recording(Path(tmp) / "rec")
         rrd_mb = (Path(tmp) / "bench.rrd").stat().st_size / 1e6
+    bare = _merge_bare(bare_before, bare_loop(args.bare_seconds, fifo)) if bare_before is not None else None
     s = result.summary
     load_after = os.getloadavg()[0]
     inputs = rec["accel_mps2"][np.isfinite(rec["accel_mps2"]).all(axis=1)]
     pick = inputs[np.linspace(0, len(inputs) - 1, args.naive_ticks).astype(int)]
     naive_us, naive_diff, naive_n = naive_per_tick_us(fis, pick, FISController(fis, 1).compiled)
     compiled_us = compiled_per_call_us(controller, pick)
+    peer_work = tick_work_peer(controller)
     ticks = s["ticks"]
     slots = ticks + s["skipped_slots"]
     overrun_pct = 100.0 * s["overruns"] / max(ticks, 1)
@@ -162,19 +253,28 @@ def run_once(args: argparse.Namespace, telemetry: str) -> dict:
         "telemetry_dropped": s["telemetry_dropped"], "safe_state_entries": s["safe_state_entries"],
         "rerun_file_MB": round(rrd_mb, 1), "loadavg_1min": [round(load_before, 2), round(load_after, 2)],
         "controller": controller.name, "realtime": s["realtime"], "telemetry": s["telemetry"].get("where"),
-        "telemetry_stats": s["telemetry"],
+        "telemetry_stats": s["telemetry"], "bare_loop": bare, "tick_work_peer_us_p50": peer_work,
     }
     print(json.dumps(report, indent=1))
     verdict = " ".join(f"{name}={'PASS' if ok else 'MISS'}" for name, ok in (
         ("overruns", overrun_pct <= 0.1), ("lateness_p99", late["p99"] < 100), ("tick_work_p50", work["p50"] < 50),
         ("controller_p50", ev["p50"] < 50)))
     ok = "MISS" not in verdict
-    print(f"bench_loop [{telemetry} sinks, {s['realtime'].get('sched', '?')}]: {ticks} ticks/{args.seconds:g} s, "
+    print(f"bench_loop: [{telemetry} sinks, {s['realtime'].get('sched', '?')}]: {ticks} ticks/{args.seconds:g} s, "
           f"overruns {s['overruns']} ({overrun_pct:.2f} %), "
           f"lateness p50/p99/max {late['p50']}/{late['p99']}/{late['max']} us, tick work p50 {work['p50']} us, "
           f"controller p50 {ev['p50']} us vs skfuzzy {naive_us:.0f} us per tick ({report['speedup_vs_skfuzzy']}x), "
           f"targets {'met' if ok else 'NOT met'} (load avg {load_before:.1f}->{load_after:.1f} on "
           f"{os.cpu_count()} cores); {verdict}")
+    if bare is not None:
+        b = bare["lateness_us"]
+        bare_pct = 100.0 * bare["overruns"] / max(bare["ticks"], 1)
+        print(f"bench_loop: peer, a bare fixed-rate loop ({bare['sched']}, empty tick, {bare['ticks']} ticks before "
+              f"and after): overruns {bare['overruns']} ({bare_pct:.2f} %), lateness p50/p99/max {b['p50']}/{b['p99']}/"
+              f"{b['max']} us; HIL/bare lateness p50 {late['p50'] / max(b['p50'], 1e-9):.2f}x, p99 "
+              f"{late['p99'] / max(b['p99'], 1e-9):.2f}x")
+    print(f"bench_loop: peer, the same tick outside the run: work p50 {peer_work['back_to_back']} us back to back, "
+          f"{peer_work['after_sleep']} us after a 0.9 ms sleep (the run's tick: {work['p50']} us)")
     return report
 
 
