@@ -60,7 +60,8 @@ with DeployClient(rig.deploy["endpoint"], rig.name, lab["pki"]["ca"], dep["cert"
         while time.monotonic() < t_end:
             ack = c.deploy(arts[i % 2]); i += 1
             acks.append({"rtt_ms": ack["round_trip_ms"], "ok": ack["ok"], "tick": ack.get("tick"),
-                         "inproc_ms": ack.get("cost", {}).get("inproc_ms", float("nan"))})
+                         "inproc_ms": ack.get("cost", {}).get("inproc_ms", float("nan")),
+                         "inproc_cpu_ms": ack.get("cost", {}).get("inproc_cpu_ms", float("nan"))})
         end_tick = c.status()["runtime"]["tick"]
         out.append({"quiet": [quiet_tick, start_tick], "deploy": [start_tick, end_tick], "acks": acks})
 print(json.dumps(out), flush=True)
@@ -143,12 +144,16 @@ def main(argv: list[str] | None = None) -> int:
     busy = _window_stats(ticks, late, overrun, [w["deploy"] for w in windows])
     rtt = np.array([a["rtt_ms"] for a in acks])
     inproc = np.array([a["inproc_ms"] for a in acks])
+    inproc_cpu = np.array([a["inproc_cpu_ms"] for a in acks])
+    normal_work = np.median(tick_us[~np.isin(ticks, [s["tick"] for s in swaps])])
     swap_overruns = sum(s["overrun_at_or_after"] for s in swaps)
     result = {"deploys": len(acks), "all_ok": all(a["ok"] for a in acks), "swaps_in_recording": len(swaps),
               "swaps_with_an_overrun_at_or_after": swap_overruns,
               "swap_tick_work_us_max": max((s["tick_us"] for s in swaps), default=float("nan")),
               "swaps": swaps, "rtt_ms_p50": float(np.median(rtt)), "rtt_ms_max": float(rtt.max()),
-              "inproc_ms_p50": float(np.nanmedian(inproc)), "quiet": quiet, "deploying": busy,
+              "inproc_ms_p50": float(np.nanmedian(inproc)), "inproc_cpu_ms_p50": float(np.nanmedian(inproc_cpu)),
+              "swap_tick_work_us_p50": float(np.median([s["tick_us"] for s in swaps])) if swaps else float("nan"),
+              "other_tick_work_us_p50": float(normal_work), "quiet": quiet, "deploying": busy,
               "lateness_p99_ratio": busy["p99_us"] / max(quiet["p99_us"], 1e-9),
               "run": {k: summary[k] for k in ("ticks", "overruns", "lateness_us", "realtime")},
               "loadavg_1min": round(os.getloadavg()[0], 2)}
@@ -156,7 +161,9 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(result))
     print(f"bench_deploy: {len(acks)} deploys into a running HIL run, round trip p50 {result['rtt_ms_p50']:.0f} ms "
           f"(max {result['rtt_ms_max']:.0f}); swaps with an overrun at the swap tick or the next: {swap_overruns} of "
-          f"{len(swaps)} (swap tick work max {result['swap_tick_work_us_max']:.0f} us); lateness p99 "
+          f"{len(swaps)} (swap tick work p50 {result['swap_tick_work_us_p50']:.0f} us vs {normal_work:.0f} us for "
+          f"the other ticks, max {result['swap_tick_work_us_max']:.0f} us); rig-side work per deploy in the runtime "
+          f"process p50 {result['inproc_ms_p50']:.1f} ms wall, {result['inproc_cpu_ms_p50']:.1f} ms CPU; lateness p99 "
           f"{busy['p99_us']:.0f} us deploying vs {quiet['p99_us']:.0f} us quiet (ratio "
           f"{result['lateness_p99_ratio']:.2f}); overruns {busy['overruns']}/{busy['ticks']} vs "
           f"{quiet['overruns']}/{quiet['ticks']} ticks; load {result['loadavg_1min']}")

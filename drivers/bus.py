@@ -35,10 +35,10 @@ class InProcessBus(VirtualBus):
     The per-frame path of ``recv(0)`` here is a locked queue get, the software filter, a log call and,
     after the last frame, a ``queue.Empty`` raised and caught: about 4 us a frame hot and three times that
     with the caches cold after the loop's sleep. (It also returns None at the first frame the software
-    filter drops, leaving the frames behind it for the next tick.) ``drain()`` takes everything under one lock (measured on
-    five frames: 21 -> 10 us hot, 63 -> 34 us cold, decoding included). ``send`` builds one new Message per
-    receiver (what python-can's deepcopy does, without the copy machinery). Same channels, filters and
-    semantics: a python-can VirtualBus on the same channel sees the same traffic.
+    filter drops, leaving the frames behind it for the next tick.) ``drain()`` takes everything under one
+    lock (measured on five frames: 21 -> 10 us hot, 63 -> 34 us cold, decoding included). ``send`` builds
+    one new Message per receiver (what python-can's deepcopy does, without the copy machinery). Same
+    channels, filters and semantics: a python-can VirtualBus on the same channel sees the same traffic.
     """
 
     def drain(self) -> list[can.Message]:

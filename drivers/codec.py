@@ -2,7 +2,8 @@
 
 The DBC is the definition: at construction ``RigCodec`` reads each message's signal layout (start
 bit, length, sign, factor) from cantools and precomputes shifts, masks and scales, so a call is a
-few integer operations instead of a cantools encode (~10x slower). Tests check every frame against
+few integer operations (measured against cantools on the same frames in ``bench/bench_codec.py``: 1.2-1.6x
+faster to decode, with the crc checked, and 3.2-3.8x to encode). Tests check every frame against
 ``cantools`` decoding independently.
 
 Checksum (the ``crc`` byte, the last byte of a frame): CRC-8/SAE-J1850 (poly 0x1D, init 0xFF,

@@ -214,20 +214,23 @@ class DeployService:
 
     def _deploy(self, payload: bytes) -> dict:
         t0 = time.perf_counter()
+        c0 = time.thread_time()
         artifact = art.decode(payload)
         kid = verify_artifact(artifact, self.trusted)
         built_for = artifact["compat"].get("rig")
         if built_for != self.facts.name:
             raise DeployRejected(f"artifact was validated for rig {built_for!r}, this is rig {self.facts.name!r}; "
                                  "run quakeloop deploy with this rig's config")
-        t1 = time.perf_counter()
+        t1, c1 = time.perf_counter(), time.thread_time()
         checks = self._verify(artifact["fis"])
-        t2 = time.perf_counter()
+        t2, c2 = time.perf_counter(), time.thread_time()
         controller = build_controller(artifact["fis"], len(self.facts.dampers))
         controller.evaluate(np.zeros(len(self.facts.sensors)))  # first call off the tick thread (cold caches)
         controller.reset()
-        # in-process (GIL-holding) work vs the verifier process's share, reported in the ack
+        # in-process work (wall, and this thread's CPU: the rest of the wall time is waiting for the GIL while the
+        # loop and the plant run) vs the verifier process's share, reported in the ack
         cost = {"inproc_ms": round((t1 - t0 + time.perf_counter() - t2) * 1e3, 2),
+                "inproc_cpu_ms": round((c1 - c0 + time.thread_time() - c2) * 1e3, 2),
                 "verifier_ms": round((t2 - t1) * 1e3, 2)}
         meta = {"hash": artifact["hash"], "name": checks["name"], "deployed_by": artifact["deployed_by"],
                 "deployed_at": artifact["deployed_at"], "key_id": kid, "mode": artifact["mode"]}

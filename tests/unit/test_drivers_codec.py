@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import time
-
 import can
 import cantools
 import numpy as np
@@ -129,22 +127,3 @@ def test_quantize_matches_the_wire(codec: RigCodec) -> None:
     for a in (0.123456, -0.98765):
         assert codec.decode(codec.encode_accel(2, a, 0)).accel_mps2 == codec.quantize_accel(2, a)
     assert codec.decode(codec.encode_command(0, 0.33333, 0)).cmd_V == codec.quantize_command(0, 0.33333)
-
-
-def test_hot_path_cost(codec: RigCodec, capsys: pytest.CaptureFixture[str]) -> None:
-    """Reported, loosely bounded: encode/decode must stay a few microseconds (1 kHz, ~6 frames a tick)."""
-    msg = codec.encode_accel(1, 0.5, 3)
-    cmd = codec.encode_command(0, 0.5, 3)
-    n = 5000
-    costs = {}
-    for name, fn in (("encode_accel", lambda: codec.encode_accel(1, 0.5, 3)),
-                     ("decode_accel", lambda: codec.decode(msg)),
-                     ("encode_command", lambda: codec.encode_command(0, 0.5, 3)),
-                     ("decode_command", lambda: codec.decode(cmd))):
-        t0 = time.perf_counter()
-        for _ in range(n):
-            fn()
-        costs[name] = (time.perf_counter() - t0) / n * 1e6
-    with capsys.disabled():
-        print("\ncodec us/call: " + ", ".join(f"{k} {v:.2f}" for k, v in costs.items()))
-    assert max(costs.values()) < 100.0  # generous: shared CI cores; the measured value is ~2-3 us
