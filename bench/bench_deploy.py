@@ -155,7 +155,7 @@ def main(argv: list[str] | None = None) -> int:
               "swap_tick_work_us_p50": float(np.median([s["tick_us"] for s in swaps])) if swaps else float("nan"),
               "other_tick_work_us_p50": float(normal_work), "quiet": quiet, "deploying": busy,
               "lateness_p99_ratio": busy["p99_us"] / max(quiet["p99_us"], 1e-9),
-              "run": {k: summary[k] for k in ("ticks", "overruns", "lateness_us", "realtime")},
+              "run": {k: summary[k] for k in ("ticks", "overruns", "lateness_us", "realtime", "gc")},
               "loadavg_1min": round(os.getloadavg()[0], 2)}
     if args.json:
         print(json.dumps(result))
@@ -166,7 +166,9 @@ def main(argv: list[str] | None = None) -> int:
           f"process p50 {result['inproc_ms_p50']:.1f} ms wall, {result['inproc_cpu_ms_p50']:.1f} ms CPU; lateness p99 "
           f"{busy['p99_us']:.0f} us deploying vs {quiet['p99_us']:.0f} us quiet (ratio "
           f"{result['lateness_p99_ratio']:.2f}); overruns {busy['overruns']}/{busy['ticks']} vs "
-          f"{quiet['overruns']}/{quiet['ticks']} ticks; load {result['loadavg_1min']}")
+          f"{quiet['overruns']}/{quiet['ticks']} ticks; garbage collections in the run "
+          f"{summary['gc']['collections']} (longest {max(summary['gc']['max_us']):.0f} us); "
+          f"load {result['loadavg_1min']}")
     return 0
 
 

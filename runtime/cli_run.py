@@ -33,6 +33,7 @@ from drivers.rig_config import TELEMETRY_MODES
 from runtime.controller_slot import ControllerSlot, warm_up
 from runtime.controllers import Controller, make_controller
 from runtime.errors import BusError, UsageError
+from runtime.gc_pauses import frozen_heap
 from runtime.guard import GuardConfig, SafetyGuard
 from runtime.hil_loop import HILLoop, record_schema
 from runtime.recording import RecordingWriter, export_csv, read_recording, write_summary
@@ -324,9 +325,11 @@ def run_hil(opts: RunOptions, *, out: Callable[[str], None] = print,
         if plant is not None and plant.proc is not None:  # a plant process that dies never says "done"
             threading.Thread(target=lambda: (plant.proc.wait(), loop.limit_to(n_ticks)), daemon=True,
                              name="quakeloop-plant-watch").start()
-        loop.run(limit, fifo_priority=LOOP_FIFO_PRIORITY if opts.rt else None, lock_memory=opts.rt)
+        with frozen_heap() as gc_pauses:  # the imports' and set-up's objects are never scanned during the run
+            loop.run(limit, fifo_priority=LOOP_FIFO_PRIORITY if opts.rt else None, lock_memory=opts.rt)
         walls["loop_s"] = time.monotonic() - t_start - walls["setup_s"]
     summary = _summary(loop, telemetry, system, motion, record_dir, notices)
+    summary["gc"] = gc_pauses.summary()
     walls["total_s"] = time.monotonic() - t_start
     summary["wall_s"] = {k: round(v, 2) for k, v in walls.items()}
     if telemetry.recorder is not None:
@@ -435,7 +438,7 @@ def _start_deploy(opts: RunOptions, rig: object, slot: ControllerSlot, loop: HIL
     def audit(event: dict) -> None:
         loop.events.append((loop.tick, "audit", json.dumps(event, default=str)))
 
-    handle = factory(rig, slot, loop.status, lambda fn: telemetry.add_tap(fn, 10), audit)
+    handle = factory(rig, slot, loop.status, lambda fn: telemetry.add_tap(fn, 10), audit, idle_wait=loop.wait_idle)
     out("deploy: Zenoh service started ([deploy] enabled)")
     notices.append("deploy service started")
     return handle

@@ -36,6 +36,9 @@ log = logging.getLogger("quakeloop.runtime")
 
 #: ticks between two throttled warnings of the same kind
 WARN_EVERY_TICKS = 5000
+#: other threads' GIL work (a deploy) starts this long after a tick's deadline: the tick's work (p50 ~0.1 ms,
+#: p99 ~0.3 ms here) is done, and the loop sleeps for the rest of the period
+IDLE_AFTER_NS = 300_000
 #: command frame modes (drivers.codec MODE_NORMAL / MODE_SAFE; repeated to keep the loop free of CAN imports)
 MODE_NORMAL, MODE_SAFE = 0, 1
 
@@ -193,6 +196,22 @@ class HILLoop:
         finally:
             self.running = False
             self.stop_reason = self.stop_reason or "stopped"
+
+    def wait_idle(self) -> None:
+        """Sleep the calling thread (any but the loop's) until IDLE_AFTER_NS after the loop's next deadline.
+
+        Python work in another thread of this process takes the GIL from the loop: measured with 10 deploys
+        a second into a run, ticks overran 5-7x more often during the deploy service's own steps (decoding,
+        the signature check, building the controller) than elsewhere. Started right after a tick, a step of
+        under ~0.6 ms is done before the loop wakes again. Returns at once when the loop is not running in
+        real time (lockstep is paced by the plant, not the clock).
+        """
+        if self.lockstep or not self.running:
+            return
+        period = self.sched.period_ns
+        now = time.monotonic_ns()
+        since = (now - self.sched.t0_ns - IDLE_AFTER_NS) % period
+        time.sleep((period - since) / 1e9)
 
     def limit_to(self, n_ticks: int) -> None:
         """End the run at tick n_ticks (any thread), e.g. when the plant process died and will never say done."""

@@ -69,6 +69,7 @@ def main(argv: list[str]) -> int:
 
 def _run(args: argparse.Namespace, rig: RigConfig, effects: object | None, bus: can.BusABC) -> PlantRunResult:
     # numba kernels are imported only once the arguments and the bus are known to be good
+    from runtime.gc_pauses import frozen_heap
     from sim_plant.can_node import PlantNode
     from sim_plant.ground_motion import load_record
     from sim_plant.plant import load_system
@@ -82,4 +83,5 @@ def _run(args: argparse.Namespace, rig: RigConfig, effects: object | None, bus: 
         mode = "lockstep" if args.lockstep else "real time"
         print(f"plant: {system.name} on {args.bus or rig.can_channel}, {motion.name} {args.pga_gal:g} gal, "
               f"{node.n_samples} samples, {mode}", flush=True)
-    return node.run()
+    with frozen_heap():  # as the runtime does: collections during the run scan only what the run allocates
+        return node.run()

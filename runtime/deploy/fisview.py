@@ -50,9 +50,13 @@ def units(doc: dict, side: str) -> list[str]:
 
 def build_controller(doc: dict, n_dampers: int) -> Controller:
     """The FIS compiled into the engine's controller; called off the tick thread, never inside the loop."""
+    return compile_controller(parse_fis(doc), n_dampers)
+
+
+def compile_controller(model: FIS, n_dampers: int) -> Controller:
+    """The engine's controller for a parsed FIS (the second half of build_controller)."""
     from fis.controller import FISController
 
-    model = parse_fis(doc)
     try:
         return FISController(model, n_dampers, source=f"FIS {model.name!r}")
     except ConfigError as exc:

@@ -43,7 +43,7 @@ import zenoh
 from runtime.controller_slot import ControllerSlot
 from runtime.deploy import artifact as art
 from runtime.deploy.audit import AuditLog
-from runtime.deploy.fisview import build_controller, warm_up
+from runtime.deploy.fisview import compile_controller, parse_fis, warm_up
 from runtime.deploy.signing import load_trusted_keys, verify_artifact
 from runtime.deploy.validation import RigFacts, rig_facts, verify_remote
 from runtime.deploy.verifier import VerifierProcess
@@ -82,8 +82,12 @@ class DeployService:
     """Owns the Zenoh router session, the verifier process and the deploy worker thread."""
 
     def __init__(self, cfg: DeployConfig, facts: RigFacts, slot: ControllerSlot,
-                 status_fn: Callable[[], dict] | None, audit: AuditLog) -> None:
+                 status_fn: Callable[[], dict] | None, audit: AuditLog,
+                 idle_wait: Callable[[], None] | None = None) -> None:
+        """idle_wait: sleeps until the loop has just finished a tick (HILLoop.wait_idle); each GIL-holding step
+        of a deploy starts after it, so it runs while the loop sleeps."""
         self.cfg, self.facts, self.slot, self.status_fn, self.audit = cfg, facts, slot, status_fn, audit
+        self._idle = idle_wait or (lambda: None)
         self.trusted = load_trusted_keys(cfg.trusted_keys)  # type: ignore[arg-type]
         self.counters = {"deploys": 0, "shadows": 0, "rollbacks": 0, "rejected": 0, "telemetry_sent": 0}
         self._work: queue.Queue = queue.Queue()
@@ -215,7 +219,9 @@ class DeployService:
     def _deploy(self, payload: bytes) -> dict:
         t0 = time.perf_counter()
         c0 = time.thread_time()
+        self._idle()
         artifact = art.decode(payload)
+        self._idle()
         kid = verify_artifact(artifact, self.trusted)
         built_for = artifact["compat"].get("rig")
         if built_for != self.facts.name:
@@ -224,7 +230,11 @@ class DeployService:
         t1, c1 = time.perf_counter(), time.thread_time()
         checks = self._verify(artifact["fis"])
         t2, c2 = time.perf_counter(), time.thread_time()
-        controller = build_controller(artifact["fis"], len(self.facts.dampers))
+        self._idle()  # parsing and compiling are a GIL-holding half-millisecond each: one after each tick
+        model = parse_fis(artifact["fis"])
+        self._idle()
+        controller = compile_controller(model, len(self.facts.dampers))
+        self._idle()
         controller.evaluate(np.zeros(len(self.facts.sensors)))  # first call off the tick thread (cold caches)
         controller.reset()
         # in-process work (wall, and this thread's CPU: the rest of the wall time is waiting for the GIL while the
@@ -235,6 +245,7 @@ class DeployService:
         meta = {"hash": artifact["hash"], "name": checks["name"], "deployed_by": artifact["deployed_by"],
                 "deployed_at": artifact["deployed_at"], "key_id": kid, "mode": artifact["mode"]}
         shadow = artifact["mode"] == "shadow"
+        self._idle()
         fut = self.slot.request_shadow(controller, meta) if shadow else self.slot.request_swap(controller, meta)
         result = self._await(fut, "shadow" if shadow else "swap")
         self.counters["shadows" if shadow else "deploys"] += 1
@@ -255,6 +266,7 @@ class DeployService:
                                  f"{what} was withdrawn; is the run active?") from None
 
     def _rollback(self, payload: bytes) -> dict:
+        self._idle()
         request = self._verify_rollback(payload)
         expected = self.slot.previous.hash if self.slot.previous else None
         if expected is None:
@@ -293,10 +305,11 @@ class DeployService:
 
 def start_deploy_service(rig: object, slot: ControllerSlot, status_fn: Callable[[], dict] | None = None,
                          add_tap: Callable[[Callable[[object], None]], object] | None = None,
-                         audit: Callable[[dict], None] | None = None) -> DeployService:
+                         audit: Callable[[dict], None] | None = None,
+                         idle_wait: Callable[[], None] | None = None) -> DeployService:
     """Validate ``rig.deploy``, open the TLS router, serve deploy/rollback/status and publish telemetry."""
     section = rig.get("deploy") if isinstance(rig, dict) else getattr(rig, "deploy", None)
     cfg = DeployConfig.from_section(section, _base_dir(rig))  # type: ignore[arg-type]
     facts = rig_facts(rig, cfg.raw)
     log = AuditLog(cfg.audit_log, facts.name, audit)
-    return DeployService(cfg, facts, slot, status_fn, log).start(add_tap)
+    return DeployService(cfg, facts, slot, status_fn, log, idle_wait).start(add_tap)

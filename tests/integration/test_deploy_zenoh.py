@@ -34,13 +34,16 @@ def rig(tmp_path_factory):
     slot = ControllerSlot(Passive(1, 0.0), {"hash": "builtin:passive-off", "name": "passive-off"})
     loop = StandInLoop(slot)
     recorded: list[dict] = []
-    service = start_deploy_service(lab["rig"], slot, loop.status, loop.add_tap, recorded.append)
+    idle_waits: list[str] = []  # HILLoop.wait_idle in the runtime; counted here
+    service = start_deploy_service(lab["rig"], slot, loop.status, loop.add_tap, recorded.append,
+                                   idle_wait=lambda: idle_waits.append(threading.current_thread().name))
     loop.start()  # as the runtime does: the service (and its FIS-engine warm-up) first, then the ticks
     time.sleep(0.3)
     dep = lab["pki"]["deployers"]["deployer"]
     client = DeployClient(lab["rig"]["deploy"]["endpoint"], "testrig", lab["pki"]["ca"], dep["cert"], dep["key"])
     facts = rig_facts(lab["rig"], lab["rig"]["deploy"])
     yield {"lab": lab, "slot": slot, "loop": loop, "service": service, "client": client, "recorded": recorded,
+           "idle_waits": idle_waits,
            "facts": facts, "signing_key": load_private_key(dep["signing_key"])}
     client.close()
     service.close()
@@ -61,7 +64,10 @@ def test_deploy_lands_at_a_tick_boundary_and_the_recording_shows_it(rig):
     loop = rig["loop"]
     before = rig["slot"].active.hash
     overruns_before = loop.overruns
+    waits_before = len(rig["idle_waits"])
     ack = _deploy(rig, fis)
+    # each GIL-holding step (decode, signature, parse, compile, first call, hand-over) waited for the loop's idle time
+    assert len(rig["idle_waits"]) - waits_before == 6 and set(rig["idle_waits"]) == {"deploy-worker"}
     overruns_during = loop.overruns - overruns_before
     assert ack["ok"], ack
     assert ack["hash"] == content_hash(fis) and ack["previous_hash"] == before

@@ -27,8 +27,9 @@ def test_deploy_factory_status_taps_swap_and_audit(tmp_path: Path) -> None:
         def close(self) -> None:
             seen["closed"] = True
 
-    def factory(rig, slot, status_fn, add_tap, audit):  # noqa: ANN001, ANN202
+    def factory(rig, slot, status_fn, add_tap, audit, idle_wait):  # noqa: ANN001, ANN202
         assert rig.deploy["enabled"] is True
+        idle_wait()  # lockstep: returns at once
 
         def tap(record: dict) -> None:
             seen["records"].append(record)

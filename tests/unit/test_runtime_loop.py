@@ -320,3 +320,29 @@ def test_slot_warms_requested_controllers_up_in_the_requesting_thread() -> None:
     other = Counting()
     plain.request_shadow(other, {})
     assert other.calls == 0
+
+
+def test_wait_idle_sleeps_to_just_after_the_next_deadline(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A deploy step waits for the loop's quiet part of the period: IDLE_AFTER_NS past a deadline."""
+    import runtime.hil_loop as hl
+    from runtime.fixed_rate import FixedRateScheduler
+
+    sched = FixedRateScheduler(1_000_000)
+    ring = TickRing(record_schema(3, 1, 0), capacity=16)
+    loop = HILLoop(None, None, ControllerSlot(Passive(1, 1.0)), SafetyGuard(GuardConfig(v_max_V=(1.2,))), ring,
+                   rate_hz=1000.0, n_floors=3, n_dampers=1, scheduler=sched)
+    slept: list[float] = []
+    monkeypatch.setattr(hl.time, "sleep", slept.append)
+    loop.wait_idle()
+    assert slept == []  # not running: nothing to wait for
+    sched.start(t0_ns=5_000_000_000)
+    loop.running = True
+    for now_ns, want_s in ((5_000_000_000, 300e-6), (5_000_100_000, 200e-6), (5_000_300_000, 1e-3),
+                           (5_000_900_000, 400e-6), (5_007_350_000, 950e-6)):
+        monkeypatch.setattr(hl.time, "monotonic_ns", lambda now=now_ns: now)
+        loop.wait_idle()
+        assert slept.pop() == pytest.approx(want_s, abs=1e-12)
+        assert (now_ns + round(want_s * 1e9) - sched.t0_ns) % 1_000_000 == hl.IDLE_AFTER_NS
+    loop.lockstep = True
+    loop.wait_idle()
+    assert slept == []
