@@ -534,6 +534,10 @@ def _print_summary(s: dict, out: Callable[[str], None]) -> None:
         f"{w.get('setup_s')} s, loop {w.get('loop_s')} s, total {w.get('total_s')} s")
     out(f"timing: overruns {s['overruns']} (skipped {s['skipped_slots']} slots), lateness p50 {late['p50']} us "
         f"p99 {late['p99']} us max {late['max']} us; tick work p50 {tick['p50']} us p99 {tick['p99']} us")
+    gc = s.get("gc")
+    if gc:
+        out(f"gc: {gc['frozen_objects']} objects frozen before the loop; collections during it (gen 0/1/2) "
+            f"{'/'.join(map(str, gc['collections']))}, longest {max(gc['max_us'])} us")
     out(f"faults: frames rejected {s['frames_rejected']} {s['frames_rejected_by_reason']}, safe-state entries "
         f"{s['safe_state_entries']}, telemetry dropped {s['telemetry_dropped']}")
     if s.get("J1") is not None:

@@ -12,6 +12,7 @@ so commands must be *equal* and the truth drift equal up to its 1e-6 m frame qua
 
 from __future__ import annotations
 
+import gc
 import threading
 import time
 from pathlib import Path
@@ -165,6 +166,9 @@ def lockstep_equals_simulate(tmp_path: Path, bus: str, duration_s: float, plant:
     s = result.summary
     assert s["ticks"] == n, s
     assert rec["tick"][:, 0].tolist() == list(range(n))
+    # the heap was frozen before the loop (imports, kernels, plant) and the run's collections were counted
+    assert s["gc"]["frozen_objects"] > 10_000 and len(s["gc"]["collections"]) == 3
+    assert gc.get_freeze_count() == 0  # unfrozen after the run
     assert s["safe_state_entries"] == 0, s
     # commands: the guard output at tick k (recorded) is what simulate's wire controller produced at tick k
     np.testing.assert_array_equal(rec["cmd_V"], written)
