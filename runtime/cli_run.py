@@ -33,6 +33,7 @@ from drivers.rig_config import TELEMETRY_MODES
 from runtime.controller_slot import ControllerSlot, warm_up
 from runtime.controllers import Controller, make_controller
 from runtime.errors import BusError, UsageError
+from runtime.fixed_rate import children_at_normal_priority
 from runtime.gc_pauses import frozen_heap
 from runtime.guard import GuardConfig, SafetyGuard
 from runtime.hil_loop import HILLoop, record_schema
@@ -162,8 +163,9 @@ class PlantHandle:
         if opts.quiet:
             args.append("--quiet")
         # the plant's own report goes to our stderr: stdout carries only our results (--json)
-        proc = subprocess.Popen(args, cwd=ROOT, stdin=subprocess.DEVNULL,
-                                stdout=subprocess.DEVNULL if opts.quiet else sys.stderr)
+        with children_at_normal_priority():  # the plant process sets its own priority
+            proc = subprocess.Popen(args, cwd=ROOT, stdin=subprocess.DEVNULL,
+                                    stdout=subprocess.DEVNULL if opts.quiet else sys.stderr)
         return cls(proc=proc)
 
     @property

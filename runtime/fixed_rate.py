@@ -19,6 +19,8 @@ import ctypes.util
 import logging
 import os
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -205,6 +207,34 @@ def set_timer_slack_ns(slack_ns: int = 1) -> bool:
     if libc is None or not hasattr(libc, "prctl"):
         return False
     return libc.prctl(PR_SET_TIMERSLACK, ctypes.c_ulong(slack_ns), 0, 0, 0) == 0
+
+
+@contextmanager
+def children_at_normal_priority() -> Iterator[None]:
+    """Processes started inside this block begin at SCHED_OTHER, and so does every thread they create.
+
+    A child inherits its policy from the thread that forks it. Under ``--rt`` that is a SCHED_FIFO 30 runtime
+    thread, and ``normal_scheduling()`` in the child comes too late for the threads its imports start
+    (seen: a FIFO thread in the verifier and in the telemetry process, and multiprocessing's resource tracker
+    running whole at FIFO 30). So the forking thread drops to SCHED_OTHER for the fork and returns to its
+    policy after it. Does nothing for a thread that is not real-time or where the kernel refuses.
+    """
+    try:
+        policy, param = os.sched_getscheduler(0), os.sched_getparam(0)
+    except (OSError, AttributeError):
+        policy, param = None, None
+    changed = False
+    if policy is not None and policy != os.SCHED_OTHER:
+        try:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+            changed = True
+        except OSError:
+            changed = False
+    try:
+        yield
+    finally:
+        if changed:
+            os.sched_setscheduler(0, policy, param)
 
 
 def normal_scheduling() -> bool:

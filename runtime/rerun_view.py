@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from runtime.errors import UsageError
+from runtime.fixed_rate import children_at_normal_priority
 
 RERUN_MODES = ("spawn", "connect", "serve", "save")
 STORY_HEIGHT_M = 3.0
@@ -115,8 +116,9 @@ class RerunSink:
             if mode == "serve":
                 args.insert(1, "--serve-grpc")
             # own process group: .venv/bin/rerun is a wrapper that starts the real binary as its child
-            self._proc = subprocess.Popen(args, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                                          stderr=subprocess.DEVNULL, start_new_session=True)
+            with children_at_normal_priority():  # a viewer must never render at the runtime's priority
+                self._proc = subprocess.Popen(args, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                                              stderr=subprocess.DEVNULL, start_new_session=True)
             try:
                 _wait_listening(port)
             except UsageError:

@@ -34,6 +34,7 @@ from multiprocessing.shared_memory import SharedMemory
 from pathlib import Path
 
 from runtime.errors import QuakeloopError, UsageError
+from runtime.fixed_rate import children_at_normal_priority
 from runtime.ring import TickRing, shared_size_bytes
 
 log = logging.getLogger("quakeloop.runtime")
@@ -66,7 +67,8 @@ class TelemetryProcess:
         self.schema = {k: int(v) for k, v in schema.items()}
         self.capacity = int(capacity)
         self.sinks = sinks
-        self._shm = SharedMemory(create=True, size=shared_size_bytes(self.schema, self.capacity))
+        with children_at_normal_priority():  # the first SharedMemory starts multiprocessing's resource tracker
+            self._shm = SharedMemory(create=True, size=shared_size_bytes(self.schema, self.capacity))
         self.ring = TickRing(self.schema, self.capacity, shared=self._shm, fresh=True)
         self._proc: subprocess.Popen | None = None
         self._conn: Connection | None = None
@@ -86,8 +88,10 @@ class TelemetryProcess:
         """Start the child and wait until its sinks are open; raises the child's error."""
         ours, theirs = socket.socketpair()
         try:
-            self._proc = subprocess.Popen([sys.executable, "-m", "runtime.telemetry_process", str(theirs.fileno())],
-                                          pass_fds=(theirs.fileno(),), stdin=subprocess.DEVNULL)
+            with children_at_normal_priority():
+                self._proc = subprocess.Popen([sys.executable, "-m", "runtime.telemetry_process",
+                                               str(theirs.fileno())], pass_fds=(theirs.fileno(),),
+                                              stdin=subprocess.DEVNULL)
         except OSError as exc:
             ours.close()
             self._cleanup()

@@ -17,6 +17,7 @@ import threading
 from pathlib import Path
 
 from runtime.errors import DeployRejected, QuakeloopError
+from runtime.fixed_rate import children_at_normal_priority
 
 _ROOT = Path(__file__).resolve().parent.parent.parent
 NICE = 10
@@ -28,8 +29,9 @@ class VerifierProcess:
     def __init__(self, n_dampers: int = 1) -> None:
         env = dict(os.environ)
         env["PYTHONPATH"] = os.pathsep.join([str(_ROOT), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
-        self._proc = subprocess.Popen([sys.executable, "-m", "runtime.deploy.verifier"], stdin=subprocess.PIPE,
-                                      stdout=subprocess.PIPE, text=True, env=env, bufsize=1)
+        with children_at_normal_priority():
+            self._proc = subprocess.Popen([sys.executable, "-m", "runtime.deploy.verifier"], stdin=subprocess.PIPE,
+                                          stdout=subprocess.PIPE, text=True, env=env, bufsize=1)
         self._lock = threading.Lock()
         self._call({"ping": True, "n_dampers": n_dampers})
 

@@ -28,6 +28,28 @@ def _fifo_permitted() -> bool:
     return True
 
 
+def _realtime_tasks_of_children() -> list[tuple[int, int, str]]:
+    """(pid, tid, name) of every thread of this process's children that is not SCHED_OTHER."""
+    found = []
+    for proc in Path("/proc").iterdir():
+        if not proc.name.isdigit():
+            continue
+        try:
+            ppid = int((proc / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            tasks = list((proc / "task").iterdir())
+        except (OSError, ValueError, IndexError):
+            continue
+        if ppid != os.getpid():
+            continue
+        for task in tasks:
+            try:
+                if os.sched_getscheduler(int(task.name)) != os.SCHED_OTHER:
+                    found.append((int(proc.name), int(task.name), (task / "comm").read_text().strip()))
+            except OSError:
+                continue
+    return found
+
+
 def _policy(tid: int) -> tuple[int, int]:
     return os.sched_getscheduler(tid), os.sched_getparam(tid).sched_priority
 
@@ -69,6 +91,7 @@ def test_rt_priorities_by_role_and_restored_after_the_run(tmp_path: Path) -> Non
             on_start(loop, plant)
             loop._on_tick_done = tick_probe
             seen["child_policy"] = os.sched_getscheduler(seen["telemetry_pid"])
+            seen["rt_child_threads"] = _realtime_tasks_of_children()
 
         result = run_hil(opts, out=lambda _line: None, on_start=on_start_with_probe)
     finally:
@@ -78,5 +101,8 @@ def test_rt_priorities_by_role_and_restored_after_the_run(tmp_path: Path) -> Non
     assert plant_policy == [(os.SCHED_FIFO, PLANT_FIFO_PRIORITY)]
     assert seen["relay"] == (os.SCHED_FIFO, RUNTIME_FIFO_PRIORITY)
     assert seen["child_policy"] == os.SCHED_OTHER  # the sinks' process reset itself
+    # and no thread of any child (telemetry process, multiprocessing's resource tracker) is real-time: they are
+    # forked at SCHED_OTHER, so threads their imports start before normal_scheduling() are not FIFO either
+    assert seen["rt_child_threads"] == []
     assert _policy(0) == (os.SCHED_OTHER, 0)  # nothing left real-time in the caller
     assert result.summary["ticks"] > 2000 and result.summary["telemetry"]["where"] == "process"
