@@ -199,6 +199,7 @@ class DeployService:
                 reply = {"ok": False, "error": f"internal error on the rig: {exc!r}", "event": "error"}
                 self.audit.record({"event": "deploy_error", "reason": repr(exc)})
             reply["service_ms"] = round((time.perf_counter() - t_recv) * 1e3, 2)
+            self._idle()
             query.reply(query.key_expr, to_json_bytes(reply))
             del query  # finalizes the query: the client sees the end of the replies now
 
@@ -228,6 +229,7 @@ class DeployService:
             raise DeployRejected(f"artifact was validated for rig {built_for!r}, this is rig {self.facts.name!r}; "
                                  "run quakeloop deploy with this rig's config")
         t1, c1 = time.perf_counter(), time.thread_time()
+        self._idle()  # the request to the verifier is a JSON dump of the FIS
         checks = self._verify(artifact["fis"])
         t2, c2 = time.perf_counter(), time.thread_time()
         self._idle()  # parsing and compiling are a GIL-holding half-millisecond each: one after each tick

@@ -66,8 +66,9 @@ def test_deploy_lands_at_a_tick_boundary_and_the_recording_shows_it(rig):
     overruns_before = loop.overruns
     waits_before = len(rig["idle_waits"])
     ack = _deploy(rig, fis)
-    # each GIL-holding step (decode, signature, parse, compile, first call, hand-over) waited for the loop's idle time
-    assert len(rig["idle_waits"]) - waits_before == 6 and set(rig["idle_waits"]) == {"deploy-worker"}
+    # each GIL-holding step (decode, signature, the verifier request, parse, compile, first call, hand-over, the
+    # reply) waited for the loop's idle time
+    assert len(rig["idle_waits"]) - waits_before == 8 and set(rig["idle_waits"]) == {"deploy-worker"}
     overruns_during = loop.overruns - overruns_before
     assert ack["ok"], ack
     assert ack["hash"] == content_hash(fis) and ack["previous_hash"] == before
