@@ -11,7 +11,10 @@ Read from the recording afterwards: every swap's tick (the ack's), whether that 
 overran (an overrun caused by a swap would show there), the swap tick's own work, and lateness / overrun
 rate in deploy windows vs quiet windows.
 
-    .venv/bin/python bench/bench_deploy.py [--windows 3] [--window-s 3] [--no-rt] [--json]
+Idle CPUs halting vs polling (``--idle-poll``, runtime/idle_poll.py): by default the whole bench runs
+both ways in the same run, halting first.
+
+    .venv/bin/python bench/bench_deploy.py [--windows 3] [--window-s 3] [--no-rt] [--idle-poll off|on|both] [--json]
 """
 
 from __future__ import annotations
@@ -79,22 +82,31 @@ def _window_stats(ticks: np.ndarray, late_us: np.ndarray, overrun: np.ndarray, s
 
 
 def main(argv: list[str] | None = None) -> int:
-    from runtime.cli_run import RunOptions, run_hil
-    from runtime.deploy.standin import make_lab
-    from runtime.recording import read_recording
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--windows", type=int, default=3)
     ap.add_argument("--window-s", type=float, default=3.0)
     ap.add_argument("--no-rt", action="store_true")
+    ap.add_argument("--idle-poll", choices=("off", "on", "both"), default="both")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
+    for idle_poll in {"off": [False], "on": [True], "both": [False, True]}[args.idle_poll]:
+        bench_once(args, idle_poll)
+    return 0
+
+
+def bench_once(args: argparse.Namespace, idle_poll: bool) -> dict:
+    from runtime.cli_run import RunOptions, run_hil
+    from runtime.deploy.standin import make_lab
+    from runtime.recording import read_recording
+
     duration_s = 4.0 + 2 * args.windows * args.window_s + 6.0  # arming, the windows, slack for slow acks
     with tempfile.TemporaryDirectory() as tmp:
         lab = make_lab(Path(tmp) / "lab", rig_name="benchrig", base_rig=str(ROOT / "configs" / "rig.toml"))
         opts = RunOptions(rig=lab["rig_toml"], bus=f"virtual:bench-deploy-{os.getpid()}", controller="passive-off",
                           record="artificial", duration_s=duration_s, plant="thread", record_dir=str(Path(tmp) / "rec"),
-                          quiet=True, rt=not args.no_rt, telemetry="process")
+                          quiet=True, rt=not args.no_rt, telemetry="process",
+                          idle_poll=idle_poll)
         started = threading.Event()
         holder: dict = {}
 
@@ -155,11 +167,12 @@ def main(argv: list[str] | None = None) -> int:
               "swap_tick_work_us_p50": float(np.median([s["tick_us"] for s in swaps])) if swaps else float("nan"),
               "other_tick_work_us_p50": float(normal_work), "quiet": quiet, "deploying": busy,
               "lateness_p99_ratio": busy["p99_us"] / max(quiet["p99_us"], 1e-9),
-              "run": {k: summary[k] for k in ("ticks", "overruns", "lateness_us", "realtime", "gc")},
+              "run": {k: summary[k] for k in ("ticks", "overruns", "lateness_us", "realtime", "gc", "idle_poll")},
               "loadavg_1min": round(os.getloadavg()[0], 2)}
     if args.json:
         print(json.dumps(result))
-    print(f"bench_deploy: {len(acks)} deploys into a running HIL run, round trip p50 {result['rtt_ms_p50']:.0f} ms "
+    print(f"bench_deploy [idle CPUs {'polling' if idle_poll else 'halting'}]: {len(acks)} deploys into a running "
+          f"HIL run, round trip p50 {result['rtt_ms_p50']:.0f} ms "
           f"(max {result['rtt_ms_max']:.0f}); swaps with an overrun at the swap tick or the next: {swap_overruns} of "
           f"{len(swaps)} (swap tick work p50 {result['swap_tick_work_us_p50']:.0f} us vs {normal_work:.0f} us for "
           f"the other ticks, max {result['swap_tick_work_us_max']:.0f} us); rig-side work per deploy in the runtime "
@@ -169,7 +182,7 @@ def main(argv: list[str] | None = None) -> int:
           f"{quiet['overruns']}/{quiet['ticks']} ticks; garbage collections in the run "
           f"{summary['gc']['collections']} (longest {max(summary['gc']['max_us']):.0f} us); "
           f"load {result['loadavg_1min']}")
-    return 0
+    return result
 
 
 if __name__ == "__main__":

@@ -4,9 +4,10 @@ Controller: the thesis's shape (10-rule Mamdani, 3 inputs on [-1, 1] m/s^2, one 
 a Gaussian per rule on every variable, min/min/max/centroid), random genes with a fixed seed.
 Peer: ``skfuzzy.control.ControlSystemSimulation`` (cache on, its default) on a 1001-point output
 universe and 201-point input universes. Targets: single call <= 5 us, a batch of 10,000 rows < 5 ms,
-centroid within 1e-4 V of a continuous reference (1e6-point grid). Times are the best of several runs of
-this thread's CPU time (the machine is shared); the threaded batch is wall time. Run as a script; the last
-line is the summary bench/run_all.py collects.
+centroid within 1e-4 V of a continuous reference (1e6-point grid); the time targets are also checked
+scaled by this run's skfuzzy time over 6 ms (the middle of the 4-8 ms where they were set). Times are the
+best of several runs of this thread's CPU time (the machine is shared); the threaded batch is wall time.
+Run as a script; the last line is the summary bench/run_all.py collects.
 """
 
 from __future__ import annotations
@@ -28,6 +29,9 @@ SINGLE_TARGET_US = 5.0
 BATCH_ROWS = 10_000
 BATCH_TARGET_MS = 5.0
 ACCURACY_TARGET_V = 1e-4
+#: scikit-fuzzy's time per call where the targets were set (the issue: 4-8 ms "measured here"); the targets
+#: are also checked scaled by this run's skfuzzy time over it, so a slower day on a shared host reads as such
+SKFUZZY_REFERENCE_MS = 6.0
 SKFUZZY_CALLS = 200
 REPEATS = 7
 
@@ -98,8 +102,15 @@ def main() -> int:
     ok_single = single_s * 1e6 <= SINGLE_TARGET_US
     ok_batch = min(batch_s, batch2_s) * 1e3 < BATCH_TARGET_MS
     ok_acc = max_err < ACCURACY_TARGET_V
+    scale = sk_s * 1e3 / SKFUZZY_REFERENCE_MS
+    ok_single_scaled = single_s * 1e6 <= SINGLE_TARGET_US * scale
+    ok_batch_scaled = min(batch_s, batch2_s) * 1e3 < BATCH_TARGET_MS * scale
+    print(f"machine speed: skfuzzy {sk_s * 1e3:.2f} ms here vs {SKFUZZY_REFERENCE_MS:g} ms where the targets were set "
+          f"(x{scale:.2f}): scaled targets single <= {SINGLE_TARGET_US * scale:.1f} us, batch < "
+          f"{BATCH_TARGET_MS * scale:.1f} ms")
     verdict = " ".join(f"{name}={'PASS' if ok else 'MISS'}" for name, ok in
-                       (("single", ok_single), ("batch", ok_batch), ("accuracy", ok_acc)))
+                       (("single", ok_single), ("batch", ok_batch), ("accuracy", ok_acc),
+                        ("single_scaled", ok_single_scaled), ("batch_scaled", ok_batch_scaled)))
     print(f"bench_fis: single {single_s * 1e6:.2f} us ({sk_s / single_s:,.0f}x skfuzzy {sk_s * 1e3:.2f} ms), "
           f"batch10k {batch_s * 1e3:.2f} ms (2 threads {batch2_s * 1e3:.2f} ms), max err {max_err:.1e} V; {verdict}")
     return 0

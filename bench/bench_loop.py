@@ -16,13 +16,17 @@ an empty tick) for ``--bare-seconds`` before and after the HIL run. It is what t
 allow: on a VM whose host is busy even the bare loop is tens of microseconds late at the median, and the
 ratio of the HIL loop's lateness to the bare loop's says how much of it is the loop's own.
 
+Idle CPUs halting vs polling (``--idle-poll both``, the default: the whole bench twice in the same run,
+peers included): with ``--idle-poll`` the runtime keeps idle CPUs polling at SCHED_IDLE for the run
+(runtime/idle_poll.py), so the loop's wake-up does not wait for a halted vCPU to be scheduled by the host.
+
 Targets: overruns <= 0.1 % of ticks, lateness p99 < 100 us, tick work median < 50 us; the controller's
 compute per tick against skfuzzy's on the same inputs. Caveat printed with the result: the machine's load
 average (a shared 2-core box shows it in every number here; rerun on an idle machine for the loop's own
 figures).
 
     python bench/bench_loop.py [--seconds 60] [--naive-ticks 300] [--controller FILE] [--no-rt]
-                               [--telemetry process|thread] [--compare-thread]
+                               [--telemetry process|thread] [--compare-thread] [--idle-poll off|on|both]
 """
 
 from __future__ import annotations
@@ -194,12 +198,23 @@ def main() -> int:
     ap.add_argument("--telemetry", choices=("process", "thread"), default="process")
     ap.add_argument("--bare-seconds", type=float, default=5.0,
                     help="seconds of the bare-loop peer before and after the HIL run (0: none)")
+    ap.add_argument("--idle-poll", choices=("off", "on", "both"), default="both",
+                    help="idle CPUs halting (off), polling (on), or both in the same run (default)")
     ap.add_argument("--compare-thread", action="store_true",
                     help="also run the same bench with the sinks on a thread (the session-1 layout), same run")
     args = ap.parse_args()
-    rows = [run_once(args, args.telemetry)]
+    polls = {"off": [False], "on": [True], "both": [False, True]}[args.idle_poll]
+    by_poll = [run_once(args, args.telemetry, poll) for poll in polls]
+    if len(by_poll) == 2:
+        a, b = by_poll
+        print(f"bench_loop: same run, idle CPUs halting vs polling: overruns {a['overruns']} vs {b['overruns']} "
+              f"({a['overrun_pct']} vs {b['overrun_pct']} %), lateness p50/p99 {a['lateness_us']['p50']}/"
+              f"{a['lateness_us']['p99']} vs {b['lateness_us']['p50']}/{b['lateness_us']['p99']} us, tick work p50 "
+              f"{a['tick_work_us']['p50']} vs {b['tick_work_us']['p50']} us; bare loop p99 "
+              f"{_bare_p99(a)} vs {_bare_p99(b)} us")
+    rows = [by_poll[-1]]
     if args.compare_thread and args.telemetry != "thread":
-        rows.append(run_once(args, "thread"))
+        rows.append(run_once(args, "thread", polls[-1]))
     if len(rows) == 2:
         a, b = rows
         print(f"bench_loop: same run, sinks in a process vs on a thread: overruns {a['overruns']} vs {b['overruns']}, "
@@ -208,11 +223,16 @@ def main() -> int:
     return 0
 
 
-def run_once(args: argparse.Namespace, telemetry: str) -> dict:
+def _bare_p99(report: dict) -> object:
+    return report["bare_loop"]["lateness_us"]["p99"] if report["bare_loop"] else "-"
+
+
+def run_once(args: argparse.Namespace, telemetry: str, idle_poll: bool) -> dict:
 
     import fis as fis_files
     from fis.controller import FISController
     from runtime.cli_run import RunOptions, run_hil
+    from runtime.idle_poll import idle_polling
     from runtime.recording import read_recording
     from sim_plant.ground_motion import artificial_earthquake
 
@@ -223,23 +243,26 @@ def run_once(args: argparse.Namespace, telemetry: str) -> dict:
     motion = artificial_earthquake(dt_s=0.001, duration_s=args.seconds).scaled_to(100.0)
     load_before = os.getloadavg()[0]
     fifo = None if args.no_rt else 50
-    bare_before = bare_loop(args.bare_seconds, fifo) if args.bare_seconds > 0 else None
+    with idle_polling(idle_poll):
+        bare_before = bare_loop(args.bare_seconds, fifo) if args.bare_seconds > 0 else None
     with tempfile.TemporaryDirectory() as tmp:
         opts = RunOptions(rig=str(ROOT / "configs" / "rig.toml"), bus=f"virtual:bench-{os.getpid()}",
                           controller_object=controller, record="artificial",
                           rerun=["save", str(Path(tmp) / "bench.rrd")], record_dir=str(Path(tmp) / "rec"),
-                          quiet=True, motion_object=motion, rt=not args.no_rt, telemetry=telemetry)
+                          quiet=True, motion_object=motion, rt=not args.no_rt, telemetry=telemetry,
+                          idle_poll=idle_poll)
         result = run_hil(opts, out=lambda _line: None)
         rec = read_recording(Path(tmp) / "rec")
         rrd_mb = (Path(tmp) / "bench.rrd").stat().st_size / 1e6
-    bare = _merge_bare(bare_before, bare_loop(args.bare_seconds, fifo)) if bare_before is not None else None
+    with idle_polling(idle_poll):
+        bare = _merge_bare(bare_before, bare_loop(args.bare_seconds, fifo)) if bare_before is not None else None
+        peer_work = tick_work_peer(controller)
     s = result.summary
     load_after = os.getloadavg()[0]
     inputs = rec["accel_mps2"][np.isfinite(rec["accel_mps2"]).all(axis=1)]
     pick = inputs[np.linspace(0, len(inputs) - 1, args.naive_ticks).astype(int)]
     naive_us, naive_diff, naive_n = naive_per_tick_us(fis, pick, FISController(fis, 1).compiled)
     compiled_us = compiled_per_call_us(controller, pick)
-    peer_work = tick_work_peer(controller)
     ticks = s["ticks"]
     slots = ticks + s["skipped_slots"]
     overrun_pct = 100.0 * s["overruns"] / max(ticks, 1)
@@ -254,13 +277,15 @@ def run_once(args: argparse.Namespace, telemetry: str) -> dict:
         "rerun_file_MB": round(rrd_mb, 1), "loadavg_1min": [round(load_before, 2), round(load_after, 2)],
         "controller": controller.name, "realtime": s["realtime"], "telemetry": s["telemetry"].get("where"),
         "telemetry_stats": s["telemetry"], "bare_loop": bare, "tick_work_peer_us_p50": peer_work,
+        "idle_poll": s["idle_poll"],
     }
     print(json.dumps(report, indent=1))
     verdict = " ".join(f"{name}={'PASS' if ok else 'MISS'}" for name, ok in (
         ("overruns", overrun_pct <= 0.1), ("lateness_p99", late["p99"] < 100), ("tick_work_p50", work["p50"] < 50),
         ("controller_p50", ev["p50"] < 50)))
     ok = "MISS" not in verdict
-    print(f"bench_loop: [{telemetry} sinks, {s['realtime'].get('sched', '?')}]: {ticks} ticks/{args.seconds:g} s, "
+    print(f"bench_loop: [{telemetry} sinks, {s['realtime'].get('sched', '?')}, idle CPUs "
+          f"{'polling' if idle_poll else 'halting'}]: {ticks} ticks/{args.seconds:g} s, "
           f"overruns {s['overruns']} ({overrun_pct:.2f} %), "
           f"lateness p50/p99/max {late['p50']}/{late['p99']}/{late['max']} us, tick work p50 {work['p50']} us, "
           f"controller p50 {ev['p50']} us vs skfuzzy {naive_us:.0f} us per tick ({report['speedup_vs_skfuzzy']}x), "

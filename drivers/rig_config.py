@@ -70,6 +70,9 @@ class RuntimeSettings:
     #: with the tick thread), "thread" (in the runtime's process), "auto" (process in real time, thread
     #: in lockstep, where timing does not matter and a child's start-up would only cost time)
     telemetry: str = "auto"
+    #: keep idle CPUs polling during a run (runtime/idle_poll.py): the loop's wake-up no longer waits for a
+    #: halted CPU (on a VM, for the host to schedule it again). Off by default: those CPUs show 100 % busy
+    idle_poll: bool = False
 
 
 TELEMETRY_MODES = ("auto", "process", "thread")
@@ -222,6 +225,7 @@ def _runtime(section: dict, where: str) -> RuntimeSettings:
         recording_flush_s=_positive(_get(section, "recording_flush_s", float, w, defaults.recording_flush_s),
                                     f"{w}.recording_flush_s"),
         telemetry=_get(section, "telemetry", str, w, defaults.telemetry),
+        idle_poll=_get(section, "idle_poll", bool, w, defaults.idle_poll),
     )
     if settings.telemetry not in TELEMETRY_MODES:
         raise ConfigError(f"{w}.telemetry={settings.telemetry!r}: choose one of {', '.join(TELEMETRY_MODES)}")

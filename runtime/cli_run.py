@@ -37,6 +37,7 @@ from runtime.fixed_rate import children_at_normal_priority
 from runtime.gc_pauses import frozen_heap
 from runtime.guard import GuardConfig, SafetyGuard
 from runtime.hil_loop import HILLoop, record_schema
+from runtime.idle_poll import idle_polling
 from runtime.recording import RecordingWriter, export_csv, read_recording, write_summary
 from runtime.ring import TickRing
 from runtime.telemetry import Telemetry
@@ -74,6 +75,7 @@ class RunOptions:
     rt: bool = False
     plant: str = "auto"                    # auto | thread | process | none (a real rig)
     telemetry: str | None = None           # None: the rig's [runtime] telemetry (auto | process | thread)
+    idle_poll: bool | None = None          # None: the rig's [runtime] idle_poll
     quiet: bool = False
     deploy_service_factory: Callable | None = None
     #: a ready ground motion instead of --record/--pga-gal (benchmarks: a 60 s artificial quake)
@@ -317,6 +319,8 @@ def run_hil(opts: RunOptions, *, out: Callable[[str], None] = print,
         stack.callback(sys.setswitchinterval, sys.getswitchinterval())
         if opts.lockstep:
             heartbeat(0, False, 0)  # start handshake: the plant's sample 0 is our tick 0
+        idle = stack.enter_context(idle_polling(
+            rig.runtime.idle_poll if opts.idle_poll is None else opts.idle_poll))  # type: ignore[attr-defined]
         if on_start is not None:
             on_start(loop, plant)
         sys.setswitchinterval(SWITCH_INTERVAL_S)
@@ -332,6 +336,7 @@ def run_hil(opts: RunOptions, *, out: Callable[[str], None] = print,
         walls["loop_s"] = time.monotonic() - t_start - walls["setup_s"]
     summary = _summary(loop, telemetry, system, motion, record_dir, notices)
     summary["gc"] = gc_pauses.summary()
+    summary["idle_poll"] = idle["idle_poll"]
     walls["total_s"] = time.monotonic() - t_start
     summary["wall_s"] = {k: round(v, 2) for k, v in walls.items()}
     if telemetry.recorder is not None:
@@ -536,6 +541,8 @@ def _print_summary(s: dict, out: Callable[[str], None]) -> None:
         f"{w.get('setup_s')} s, loop {w.get('loop_s')} s, total {w.get('total_s')} s")
     out(f"timing: overruns {s['overruns']} (skipped {s['skipped_slots']} slots), lateness p50 {late['p50']} us "
         f"p99 {late['p99']} us max {late['max']} us; tick work p50 {tick['p50']} us p99 {tick['p99']} us")
+    if s.get("idle_poll", "off") != "off":
+        out(f"idle poll: {s['idle_poll']}")
     gc = s.get("gc")
     if gc:
         out(f"gc: {gc['frozen_objects']} objects frozen before the loop; collections during it (gen 0/1/2) "
@@ -583,6 +590,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "process keeps them off the loop's GIL)")
     p.add_argument("--rt", action="store_true",
                    help="SCHED_FIFO (and mlockall) for the loop thread and an in-process plant thread")
+    p.add_argument("--idle-poll", action=argparse.BooleanOptionalAction, default=None,
+                   help="keep idle CPUs polling during the run, not halting (the loop's wake-up then does not "
+                        "wait for a halted CPU; they show 100%% busy); default: the rig's [runtime] idle_poll")
     p.add_argument("--json", action="store_true", help="print one JSON line of results")
     return p
 
@@ -595,7 +605,7 @@ def main(argv: list[str]) -> int:
     opts = RunOptions(rig=args.rig, bus=args.bus, controller=args.controller, record=args.record,
                       pga_gal=args.pga_gal, duration_s=args.duration, lockstep=args.lockstep, rerun=args.rerun,
                       record_dir=args.record_dir or None, export_csv=args.export_csv, rt=args.rt, plant=args.plant,
-                      telemetry=args.telemetry)
+                      telemetry=args.telemetry, idle_poll=args.idle_poll)
     out = (lambda line: print(line, file=sys.stderr)) if args.json else print
     result = run_hil(opts, out=out)
     if args.json:

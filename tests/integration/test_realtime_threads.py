@@ -29,7 +29,7 @@ def _fifo_permitted() -> bool:
 
 
 def _realtime_tasks_of_children() -> list[tuple[int, int, str]]:
-    """(pid, tid, name) of every thread of this process's children that is not SCHED_OTHER."""
+    """(pid, tid, name) of every thread of this process's children that is SCHED_FIFO or SCHED_RR."""
     found = []
     for proc in Path("/proc").iterdir():
         if not proc.name.isdigit():
@@ -43,10 +43,28 @@ def _realtime_tasks_of_children() -> list[tuple[int, int, str]]:
             continue
         for task in tasks:
             try:
-                if os.sched_getscheduler(int(task.name)) != os.SCHED_OTHER:
+                if os.sched_getscheduler(int(task.name)) in (os.SCHED_FIFO, os.SCHED_RR):
                     found.append((int(proc.name), int(task.name), (task / "comm").read_text().strip()))
             except OSError:
                 continue
+    return found
+
+
+def _pollers() -> list[tuple[int, int, int]]:
+    """(pid, policy, cpu) of this process's idle-poller children (runtime/idle_poll.py)."""
+    found = []
+    for proc in Path("/proc").iterdir():
+        if not proc.name.isdigit():
+            continue
+        try:
+            ppid = int((proc / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            cmd = (proc / "cmdline").read_bytes().split(b"\0")
+            if ppid != os.getpid() or b"runtime.idle_poll" not in cmd:
+                continue
+            pid = int(proc.name)
+            found.append((pid, os.sched_getscheduler(pid), *os.sched_getaffinity(pid)))
+        except (OSError, ValueError, IndexError, TypeError):
+            continue
     return found
 
 
@@ -85,13 +103,15 @@ def test_rt_priorities_by_role_and_restored_after_the_run(tmp_path: Path) -> Non
 
     try:
         opts = RunOptions(rig=str(CONFIG_DIR / "rig.toml"), bus=f"virtual:rt-{tmp_path.name}", controller="0.5",
-                          duration_s=2.5, record_dir=str(tmp_path / "rec"), quiet=True, rt=True, telemetry="process")
+                          duration_s=2.5, record_dir=str(tmp_path / "rec"), quiet=True, rt=True, telemetry="process",
+                          idle_poll=True)
 
         def on_start_with_probe(loop, plant) -> None:  # noqa: ANN001
             on_start(loop, plant)
             loop._on_tick_done = tick_probe
             seen["child_policy"] = os.sched_getscheduler(seen["telemetry_pid"])
             seen["rt_child_threads"] = _realtime_tasks_of_children()
+            seen["pollers"] = _pollers()
 
         result = run_hil(opts, out=lambda _line: None, on_start=on_start_with_probe)
     finally:
@@ -106,3 +126,9 @@ def test_rt_priorities_by_role_and_restored_after_the_run(tmp_path: Path) -> Non
     assert seen["rt_child_threads"] == []
     assert _policy(0) == (os.SCHED_OTHER, 0)  # nothing left real-time in the caller
     assert result.summary["ticks"] > 2000 and result.summary["telemetry"]["where"] == "process"
+    # --idle-poll (make run): one SCHED_IDLE poller pinned to each CPU during the loop, none left after it
+    cpus = sorted(os.sched_getaffinity(0))
+    assert sorted(cpu for _pid, _policy_, cpu in seen["pollers"]) == cpus
+    assert {policy for _pid, policy, _cpu in seen["pollers"]} == {os.SCHED_IDLE}
+    assert "SCHED_IDLE poller on CPU" in result.summary["idle_poll"]
+    assert _pollers() == []

@@ -49,6 +49,7 @@ def test_mimo_rig_has_damper_b(rig_mimo) -> None:
     ("heartbeat_id = 0x130", "heartbeat_id = 0x230", "outside the receive filter"),
     ("[runtime]", "[runtime]\nbogus = 1", "bogus"),
     ('telemetry = "auto"', 'telemetry = "cloud"', "[runtime].telemetry='cloud'"),
+    ("idle_poll = false", 'idle_poll = "yes"', "[runtime].idle_poll='yes': expected bool"),
 ])
 def test_errors_name_the_key(tmp_path: Path, old: str, new: str, needle: str) -> None:
     path = _write_variant(tmp_path, old, new)
