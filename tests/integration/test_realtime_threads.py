@@ -28,18 +28,27 @@ def _fifo_permitted() -> bool:
     return True
 
 
-def _realtime_tasks_of_children() -> list[tuple[int, int, str]]:
-    """(pid, tid, name) of every thread of this process's children that is SCHED_FIFO or SCHED_RR."""
+def _children() -> list[Path]:
+    """/proc entries of this process's children."""
     found = []
     for proc in Path("/proc").iterdir():
         if not proc.name.isdigit():
             continue
         try:
-            ppid = int((proc / "stat").read_text().rsplit(")", 1)[1].split()[1])
-            tasks = list((proc / "task").iterdir())
+            if int((proc / "stat").read_text().rsplit(")", 1)[1].split()[1]) == os.getpid():
+                found.append(proc)
         except (OSError, ValueError, IndexError):
             continue
-        if ppid != os.getpid():
+    return found
+
+
+def _realtime_tasks_of_children() -> list[tuple[int, int, str]]:
+    """(pid, tid, name) of every thread of this process's children that is SCHED_FIFO or SCHED_RR."""
+    found = []
+    for proc in _children():
+        try:
+            tasks = list((proc / "task").iterdir())
+        except OSError:
             continue
         for task in tasks:
             try:
@@ -53,17 +62,13 @@ def _realtime_tasks_of_children() -> list[tuple[int, int, str]]:
 def _pollers() -> list[tuple[int, int, int]]:
     """(pid, policy, cpu) of this process's idle-poller children (runtime/idle_poll.py)."""
     found = []
-    for proc in Path("/proc").iterdir():
-        if not proc.name.isdigit():
-            continue
+    for proc in _children():
         try:
-            ppid = int((proc / "stat").read_text().rsplit(")", 1)[1].split()[1])
-            cmd = (proc / "cmdline").read_bytes().split(b"\0")
-            if ppid != os.getpid() or b"runtime.idle_poll" not in cmd:
+            if b"runtime.idle_poll" not in (proc / "cmdline").read_bytes().split(b"\0"):
                 continue
             pid = int(proc.name)
             found.append((pid, os.sched_getscheduler(pid), *os.sched_getaffinity(pid)))
-        except (OSError, ValueError, IndexError, TypeError):
+        except (OSError, TypeError):
             continue
     return found
 
