@@ -115,7 +115,12 @@ class ResilientBus:
 
 
 def test_vcan_interface_down_and_up(tmp_path: Path, vcan_channel: str) -> None:
-    rig_path = relaxed_rig(tmp_path, overrun_streak=10**6, stale_ticks=200, safe_state="passive-off")
+    # the emulated guest runs a tick every 50-200 ms (98 % of slots skipped): frames there are often older than
+    # 200 ticks, and the loop once never had the 50 healthy ticks in a row it needs to arm. Staleness is not what
+    # this test is about (the bus fault drives the safe state): 2,000 ticks there.
+    emulated = os.environ.get("QUAKELOOP_VCAN_EMULATED", "") not in ("", "0")
+    rig_path = relaxed_rig(tmp_path, overrun_streak=10**6, stale_ticks=2000 if emulated else 200,
+                           safe_state="passive-off")
     holder: dict = {}
 
     def factory(rig, bus_spec, system, motion, lockstep):  # noqa: ANN001, ANN202
@@ -142,7 +147,6 @@ def test_vcan_interface_down_and_up(tmp_path: Path, vcan_channel: str) -> None:
 
     # in the emulated VM the loop can need tens of seconds to arm (it once never armed within 8 s, and under
     # a host loaded by two VMs and valgrind not within the 70 s wall of a 20 s record): 40 s there
-    emulated = os.environ.get("QUAKELOOP_VCAN_EMULATED", "") not in ("", "0")
     opts = _opts(tmp_path, rig=rig_path, bus=vcan_channel, duration_s=40.0 if emulated else 20.0, controller="1.0",
                  plant_factory=factory)
     try:
