@@ -82,7 +82,6 @@ def _window_stats(ticks: np.ndarray, late_us: np.ndarray, overrun: np.ndarray, s
 
 
 def main(argv: list[str] | None = None) -> int:
-
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--windows", type=int, default=3)
     ap.add_argument("--window-s", type=float, default=3.0)

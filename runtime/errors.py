@@ -36,5 +36,9 @@ class BusError(QuakeloopError, OSError):
     """The CAN bus cannot be opened, went bus-off, or the interface is down."""
 
 
+class PlatformError(QuakeloopError, OSError):
+    """This machine refused a run-time set-up step it was asked for (e.g. the idle pollers of --idle-poll)."""
+
+
 class DeployRejected(QuakeloopError, PermissionError):
     """A controller artifact was refused by validation, signature or access control."""

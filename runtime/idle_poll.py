@@ -15,7 +15,8 @@ same run): lateness p99 644-1,143 us with 29-56 overruns per 5,000 ticks while h
 0-1 overruns polling. The cost is what ``idle=poll`` costs: those CPUs show 100 % busy while the run lasts.
 
 A poller exits by itself within ~0.1 s of its parent's death (it watches ``getppid``), so a SIGKILLed
-runtime leaves no spinning processes behind. Run as ``python -m runtime.idle_poll CPU PARENT_PID``.
+runtime leaves no spinning processes behind. Started as ``python -m runtime.idle_poll CPU PARENT_PID READY_FD``
+(it writes one byte to READY_FD once it is pinned and SCHED_IDLE).
 """
 
 from __future__ import annotations
@@ -27,6 +28,8 @@ import sys
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
+
+from runtime.errors import PlatformError
 
 QOS_DEVICE = "/dev/cpu_dma_latency"
 CPUIDLE_DRIVER = "/sys/devices/system/cpu/cpuidle/current_driver"
@@ -67,9 +70,13 @@ def _start_pollers(cpus: list[int]) -> list[subprocess.Popen]:
     try:
         with children_at_normal_priority():
             for cpu in cpus:
-                procs.append(subprocess.Popen(
-                    [sys.executable, "-m", "runtime.idle_poll", str(cpu), str(os.getpid()), str(ready_w)],
-                    pass_fds=(ready_w,), stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL))
+                try:
+                    procs.append(subprocess.Popen(
+                        [sys.executable, "-m", "runtime.idle_poll", str(cpu), str(os.getpid()), str(ready_w)],
+                        pass_fds=(ready_w,), stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL))
+                except OSError as exc:
+                    raise PlatformError(f"idle pollers: could not start one ({sys.executable}): {exc}; "
+                                        "run without --idle-poll") from exc
         os.close(ready_w)
         ready_w = -1
         _await_ready(ready_r, procs)
@@ -92,12 +99,12 @@ def _await_ready(fd: int, procs: list[subprocess.Popen]) -> None:
     while got < len(procs):
         left = deadline - time.monotonic()
         if left <= 0 or not select.select([fd], [], [], left)[0]:
-            raise RuntimeError(f"idle pollers: {got} of {len(procs)} ready after {START_TIMEOUT_S:g} s; "
+            raise PlatformError(f"idle pollers: {got} of {len(procs)} ready after {START_TIMEOUT_S:g} s; "
                                "run without --idle-poll")
         data = os.read(fd, 64)
         if not data:  # every writer closed: a poller died before it was ready
             codes = [p.poll() for p in procs]
-            raise RuntimeError(f"idle pollers: one exited before it was ready (exit codes {codes}); "
+            raise PlatformError(f"idle pollers: one exited before it was ready (exit codes {codes}); "
                                "run without --idle-poll")
         got += len(data)
 
@@ -120,17 +127,12 @@ def idle_polling(enabled: bool = True) -> Iterator[dict[str, object]]:
     fd, qos = _hold_latency_qos()
     try:
         procs = _start_pollers(cpus)
-    except BaseException:
-        if fd is not None:
-            os.close(fd)
-        raise
-    report: dict[str, object] = {
-        "idle_poll": f"SCHED_IDLE poller on CPU {','.join(map(str, cpus))}; {qos}",
-        "poller_pids": [p.pid for p in procs]}
-    try:
-        yield report
+        try:
+            yield {"idle_poll": f"SCHED_IDLE poller on CPU {','.join(map(str, cpus))}; {qos}",
+                   "poller_pids": [p.pid for p in procs]}
+        finally:
+            _stop(procs)
     finally:
-        _stop(procs)
         if fd is not None:
             os.close(fd)
 

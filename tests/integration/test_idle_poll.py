@@ -58,3 +58,12 @@ def test_pollers_exit_when_their_parent_is_killed() -> None:
     finally:
         if parent.poll() is None:
             parent.kill()
+
+
+def test_a_poller_that_cannot_start_is_a_clear_error(monkeypatch: pytest.MonkeyPatch) -> None:
+    from runtime.errors import PlatformError
+
+    monkeypatch.setattr(sys, "executable", "/nonexistent/python3")
+    with pytest.raises(PlatformError, match="idle pollers: could not start one .*run without --idle-poll"):
+        with idle_polling(True):
+            pass

@@ -68,7 +68,7 @@ def _pollers() -> list[tuple[int, int, int]]:
                 continue
             pid = int(proc.name)
             found.append((pid, os.sched_getscheduler(pid), *os.sched_getaffinity(pid)))
-        except (OSError, TypeError):
+        except OSError:
             continue
     return found
 
