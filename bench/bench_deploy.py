@@ -63,7 +63,7 @@ with DeployClient(rig.deploy["endpoint"], rig.name, lab["pki"]["ca"], dep["cert"
         while time.monotonic() < t_end:
             ack = c.deploy(arts[i % 2]); i += 1
             acks.append({"rtt_ms": ack["round_trip_ms"], "ok": ack["ok"], "tick": ack.get("tick"),
-                         "inproc_ms": ack.get("cost", {}).get("inproc_ms", float("nan")),
+                         "wall_ms": ack.get("cost", {}).get("wall_ms", float("nan")),
                          "inproc_cpu_ms": ack.get("cost", {}).get("inproc_cpu_ms", float("nan"))})
         end_tick = c.status()["runtime"]["tick"]
         out.append({"quiet": [quiet_tick, start_tick], "deploy": [start_tick, end_tick], "acks": acks})
@@ -154,7 +154,7 @@ def bench_once(args: argparse.Namespace, idle_poll: bool) -> dict:
     quiet = _window_stats(ticks, late, overrun, [w["quiet"] for w in windows])
     busy = _window_stats(ticks, late, overrun, [w["deploy"] for w in windows])
     rtt = np.array([a["rtt_ms"] for a in acks])
-    inproc = np.array([a["inproc_ms"] for a in acks])
+    wall = np.array([a["wall_ms"] for a in acks])
     inproc_cpu = np.array([a["inproc_cpu_ms"] for a in acks])
     normal_work = np.median(tick_us[~np.isin(ticks, [s["tick"] for s in swaps])])
     swap_overruns = sum(s["overrun_at_or_after"] for s in swaps)
@@ -162,7 +162,7 @@ def bench_once(args: argparse.Namespace, idle_poll: bool) -> dict:
               "swaps_with_an_overrun_at_or_after": swap_overruns,
               "swap_tick_work_us_max": max((s["tick_us"] for s in swaps), default=float("nan")),
               "swaps": swaps, "rtt_ms_p50": float(np.median(rtt)), "rtt_ms_max": float(rtt.max()),
-              "inproc_ms_p50": float(np.nanmedian(inproc)), "inproc_cpu_ms_p50": float(np.nanmedian(inproc_cpu)),
+              "rig_wall_ms_p50": float(np.nanmedian(wall)), "inproc_cpu_ms_p50": float(np.nanmedian(inproc_cpu)),
               "swap_tick_work_us_p50": float(np.median([s["tick_us"] for s in swaps])) if swaps else float("nan"),
               "other_tick_work_us_p50": float(normal_work), "quiet": quiet, "deploying": busy,
               "lateness_p99_ratio": busy["p99_us"] / max(quiet["p99_us"], 1e-9),
@@ -174,8 +174,9 @@ def bench_once(args: argparse.Namespace, idle_poll: bool) -> dict:
           f"HIL run, round trip p50 {result['rtt_ms_p50']:.0f} ms "
           f"(max {result['rtt_ms_max']:.0f}); swaps with an overrun at the swap tick or the next: {swap_overruns} of "
           f"{len(swaps)} (swap tick work p50 {result['swap_tick_work_us_p50']:.0f} us vs {normal_work:.0f} us for "
-          f"the other ticks, max {result['swap_tick_work_us_max']:.0f} us); rig-side work per deploy in the runtime "
-          f"process p50 {result['inproc_ms_p50']:.1f} ms wall, {result['inproc_cpu_ms_p50']:.1f} ms CPU; lateness p99 "
+          f"the other ticks, max {result['swap_tick_work_us_max']:.0f} us); rig-side per deploy p50 "
+          f"{result['rig_wall_ms_p50']:.1f} ms wall (verifier process included), "
+          f"{result['inproc_cpu_ms_p50']:.2f} ms CPU in the runtime process; lateness p99 "
           f"{busy['p99_us']:.0f} us deploying vs {quiet['p99_us']:.0f} us quiet (ratio "
           f"{result['lateness_p99_ratio']:.2f}); overruns {busy['overruns']}/{busy['ticks']} vs "
           f"{quiet['overruns']}/{quiet['ticks']} ticks; garbage collections in the run "

@@ -765,6 +765,19 @@ class CompiledFIS:
         self.firing = self._firing1[0]
         self.output = self._y1[0]
 
+    def __getstate__(self) -> dict:
+        """Pickled without the ``firing``/``output`` views: a pickle copies a view, so the restored object
+        would keep returning the value of the pickled one's last call (the deploy verifier ships compiled
+        controllers to the runtime process by pickle)."""
+        state = dict(self.__dict__)
+        del state["firing"], state["output"]
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self.firing = self._firing1[0]
+        self.output = self._y1[0]
+
     @property
     def n_population(self) -> int:
         return len(self.members)

@@ -20,10 +20,12 @@ holding the GIL on a fresh process) so that no deploy compiles anything while th
 - ``audit(event: dict)``: logs the event into the recording; the service also appends it to the
   ``audit_log`` JSON-lines file.
 
-Why the work is split the way it is: the loop thread shares the GIL with this service, so parsing,
-validating, timing and the pre-flight run in a separate *process* (``verifier.py``, started with the
-service); this process only checks the signature, compiles the small FIS arrays and hands a ready
-controller to the slot. Deploys and rollbacks go through one worker thread, so two deploys at once are serialized.
+Why the work is split the way it is: the loop thread shares the GIL with this service, so everything
+about an artifact (decoding, the signature, validation, compiling, timing, the pre-flight:
+``admission.admit``) runs in a separate *process* (``verifier.py``, started with the service); this
+process only unpickles the compiled controller it sends back, calls it once and hands it to the slot,
+each step right after a tick (``idle_wait``). Deploys and rollbacks go through one worker thread, so two
+deploys at once are serialized.
 """
 
 from __future__ import annotations
@@ -41,11 +43,11 @@ import numpy as np
 import zenoh
 
 from runtime.controller_slot import ControllerSlot
-from runtime.deploy import artifact as art
+from runtime.deploy.admission import Admission, admit
 from runtime.deploy.audit import AuditLog
-from runtime.deploy.fisview import compile_controller, parse_fis, warm_up
+from runtime.deploy.fisview import warm_up
 from runtime.deploy.signing import load_trusted_keys, verify_artifact
-from runtime.deploy.validation import RigFacts, rig_facts, verify_remote
+from runtime.deploy.validation import RigFacts, rig_facts
 from runtime.deploy.verifier import VerifierProcess
 from runtime.deploy.zenoh_config import DeployConfig, key, server_config
 from runtime.errors import DeployRejected, QuakeloopError
@@ -103,7 +105,7 @@ class DeployService:
     # -- lifecycle -----------------------------------------------------------------------------------
     def start(self, add_tap: Callable[[Callable[[object], None]], object] | None = None) -> DeployService:
         if self.cfg.verify_in_subprocess:
-            self._pool = VerifierProcess(len(self.facts.dampers))
+            self._pool = VerifierProcess(self.facts, self.cfg.trusted_keys)  # type: ignore[arg-type]
         warm_up(len(self.facts.dampers))
         try:
             self._session = zenoh.open(server_config(self.cfg, self.facts.name))
@@ -212,50 +214,37 @@ class DeployService:
                                        "active_hash": self.slot.active.hash})
             return {"ok": False, "error": str(exc), "event": event["event"], "active_hash": self.slot.active.hash}
 
-    def _verify(self, fis: dict) -> dict:
+    def _admit(self, payload: bytes) -> Admission:
+        """Every check, in the verifier process unless ``verify_in_subprocess = false`` (then here, each step
+        after a tick)."""
         if self._pool is None:
-            return verify_remote(fis, self.facts, self.cfg.server_preflight)
-        return self._pool.verify(fis, self.facts, self.cfg.server_preflight)
+            return admit(payload, self.trusted, self.facts, self.cfg.server_preflight, self._idle)
+        self._idle()  # writing the request and reading the reply: a few syscalls, the GIL released in them
+        return self._pool.admit(payload, self.cfg.server_preflight, self._idle)
 
     def _deploy(self, payload: bytes) -> dict:
-        t0 = time.perf_counter()
-        c0 = time.thread_time()
-        self._idle()
-        artifact = art.decode(payload)
-        self._idle()
-        kid = verify_artifact(artifact, self.trusted)
-        built_for = artifact["compat"].get("rig")
-        if built_for != self.facts.name:
-            raise DeployRejected(f"artifact was validated for rig {built_for!r}, this is rig {self.facts.name!r}; "
-                                 "run quakeloop deploy with this rig's config")
-        t1, c1 = time.perf_counter(), time.thread_time()
-        self._idle()  # the request to the verifier is a JSON dump of the FIS
-        checks = self._verify(artifact["fis"])
-        t2, c2 = time.perf_counter(), time.thread_time()
-        self._idle()  # parsing and compiling are a GIL-holding half-millisecond each: one after each tick
-        model = parse_fis(artifact["fis"])
-        self._idle()
-        controller = compile_controller(model, len(self.facts.dampers))
+        t0, c0 = time.perf_counter(), time.thread_time()
+        found = self._admit(payload)
+        controller, meta, checks = found.controller, found.meta, found.checks
         self._idle()
         controller.evaluate(np.zeros(len(self.facts.sensors)))  # first call off the tick thread (cold caches)
         controller.reset()
-        # in-process work (wall, and this thread's CPU: the rest of the wall time is waiting for the GIL while the
-        # loop and the plant run) vs the verifier process's share, reported in the ack
-        cost = {"inproc_ms": round((t1 - t0 + time.perf_counter() - t2) * 1e3, 2),
-                "inproc_cpu_ms": round((c1 - c0 + time.thread_time() - c2) * 1e3, 2),
-                "verifier_ms": round((t2 - t1) * 1e3, 2)}
-        meta = {"hash": artifact["hash"], "name": checks["name"], "deployed_by": artifact["deployed_by"],
-                "deployed_at": artifact["deployed_at"], "key_id": kid, "mode": artifact["mode"]}
-        shadow = artifact["mode"] == "shadow"
+        # wall time (mostly the verifier's work and waits for the loop's idle time) and this thread's CPU time
+        # in the runtime process (what competes with the loop for the GIL), reported in the ack
+        cost = {"wall_ms": round((time.perf_counter() - t0) * 1e3, 2),
+                "inproc_cpu_ms": round((time.thread_time() - c0) * 1e3, 3),
+                "verifier": self._pool is not None}
+        shadow = meta["mode"] == "shadow"
         self._idle()
         fut = self.slot.request_shadow(controller, meta) if shadow else self.slot.request_swap(controller, meta)
         result = self._await(fut, "shadow" if shadow else "swap")
         self.counters["shadows" if shadow else "deploys"] += 1
-        event = self.audit.record({"event": "shadow" if shadow else "deploy", "hash": artifact["hash"],
+        event = self.audit.record({"event": "shadow" if shadow else "deploy", "hash": meta["hash"],
                                    "tick": result["tick"], "previous_hash": result["previous_hash"],
-                                   "deployed_by": artifact["deployed_by"], "key_id": kid, "name": checks["name"],
+                                   "deployed_by": meta["deployed_by"], "key_id": meta["key_id"],
+                                   "name": checks["name"],
                                    "timing": checks["timing"], "preflight": checks["preflight"]})
-        return {"ok": True, "event": event["event"], "hash": artifact["hash"], "tick": result["tick"],
+        return {"ok": True, "event": event["event"], "hash": meta["hash"], "tick": result["tick"],
                 "previous_hash": result["previous_hash"], "active_hash": result["hash"],
                 "shadow_hash": result["shadow_hash"], "timing": checks["timing"], "cost": cost}
 

@@ -309,9 +309,3 @@ def validate(fis: object, rig: RigFacts, run_preflight: bool = True) -> Verdict:
     pre = preflight(controller, rig) if run_preflight else None
     controller.reset()
     return Verdict(model, controller, timing, pre)
-
-
-def verify_remote(fis: object, rig: RigFacts, run_preflight: bool) -> dict:
-    """validate() reduced to picklable facts: what the rig's verifier process sends back."""
-    verdict = validate(fis, rig, run_preflight)
-    return {"timing": verdict.timing.as_dict(), "preflight": verdict.preflight, "name": verdict.fis.name}

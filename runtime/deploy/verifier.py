@@ -1,9 +1,16 @@
-"""The rig's verifier: a child process that validates, times and pre-flights an artifact's FIS.
+"""The rig's verifier: a child process that admits artifacts (``admission.admit``) off the runtime's GIL.
 
-Why a process: the HIL loop thread shares the GIL with everything else in the runtime process, and a
-pre-flight simulation or 6,000 timed evaluations would hold it for seconds. A plain subprocess
-speaking JSON lines (not multiprocessing) so it works whatever the runtime's ``__main__`` is.
-Protocol: one request line ``{"fis", "facts", "preflight"}`` -> one reply line ``{"ok", "result"|"error"}``.
+Why a process: the HIL loop thread shares the GIL with everything else in the runtime process, and
+decoding, the signature check, compiling, 6,000 timed evaluations and a pre-flight simulation would hold
+it for milliseconds to seconds. A plain subprocess (not multiprocessing) so it works whatever the
+runtime's ``__main__`` is.
+
+Protocol on the child's stdin/stdout, binary: each message is one JSON header line, then ``size`` raw
+bytes. Requests: ``{"ping", "facts", "trusted_keys"}`` (once: the rig's facts and trusted keys; loads the
+kernels) and ``{"admit", "preflight", "size"}`` + the artifact exactly as it came off the wire.
+Replies: ``{"ok", "result"|"error", "size"}`` + the pickled compiled controller (admit only). The pickle
+crosses only this private pipe, from this child the runtime started with its own code, to the runtime.
+The child writes nothing else to that stdout: its fd 1 is pointed at stderr once the pipe is taken.
 """
 
 from __future__ import annotations
@@ -11,11 +18,14 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import pickle
 import subprocess
 import sys
 import threading
+import traceback
 from pathlib import Path
 
+from runtime.deploy.admission import Admission
 from runtime.errors import DeployRejected, QuakeloopError
 from runtime.fixed_rate import children_at_normal_priority
 
@@ -24,33 +34,53 @@ NICE = 10
 
 
 class VerifierProcess:
-    """One long-lived child; ``verify`` is serialized by a lock (the deploy worker is single anyway)."""
+    """One long-lived child; ``admit`` is serialized by a lock (the deploy worker is single anyway)."""
 
-    def __init__(self, n_dampers: int = 1) -> None:
+    def __init__(self, facts: object, trusted_keys: list[str | Path]) -> None:
+        """facts: the rig's RigFacts, trusted_keys: the paths of [deploy] trusted_keys; both sent once."""
         env = dict(os.environ)
         env["PYTHONPATH"] = os.pathsep.join([str(_ROOT), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
         with children_at_normal_priority():
             self._proc = subprocess.Popen([sys.executable, "-m", "runtime.deploy.verifier"], stdin=subprocess.PIPE,
-                                          stdout=subprocess.PIPE, text=True, env=env, bufsize=1)
+                                          stdout=subprocess.PIPE, env=env)
         self._lock = threading.Lock()
-        self._call({"ping": True, "n_dampers": n_dampers})
+        self._call({"ping": True, "facts": dataclasses.asdict(facts),  # type: ignore[call-overload]
+                    "trusted_keys": [str(p) for p in trusted_keys]})
 
-    def _call(self, request: dict) -> dict:
+    def _call(self, header: dict, body: bytes = b"") -> tuple[dict, bytes]:
         with self._lock:
             if self._proc.poll() is not None:
                 raise QuakeloopError(f"the deploy verifier process exited (code {self._proc.returncode})")
-            self._proc.stdin.write(json.dumps(request) + "\n")  # type: ignore[union-attr]
-            self._proc.stdin.flush()  # type: ignore[union-attr]
-            line = self._proc.stdout.readline()  # type: ignore[union-attr]
-        if not line:
-            raise QuakeloopError("the deploy verifier process died while checking an artifact")
-        return json.loads(line)
-
-    def verify(self, fis: dict, facts: object, preflight: bool) -> dict:
-        reply = self._call({"fis": fis, "facts": dataclasses.asdict(facts), "preflight": preflight})  # type: ignore
+            stdin, stdout = self._proc.stdin, self._proc.stdout
+            try:
+                stdin.write(json.dumps({**header, "size": len(body)}).encode() + b"\n")  # type: ignore[union-attr]
+                stdin.write(body)  # type: ignore[union-attr]
+                stdin.flush()  # type: ignore[union-attr]
+            except BrokenPipeError:
+                raise QuakeloopError("the deploy verifier process died while checking an artifact") from None
+            line = stdout.readline()  # type: ignore[union-attr]
+            if not line:
+                raise QuakeloopError("the deploy verifier process died while checking an artifact")
+            reply = json.loads(line)
+            size = int(reply.get("size", 0))
+            blob = stdout.read(size)  # type: ignore[union-attr]
+        if len(blob) != size:
+            raise QuakeloopError("the deploy verifier process died while sending a compiled controller")
         if not reply.get("ok"):
             raise DeployRejected(str(reply.get("error")))
-        return reply["result"]
+        return reply, blob
+
+    def admit(self, payload: bytes, preflight: bool, idle: object = None) -> Admission:
+        """Every check on the artifact in the child; the compiled controller is unpickled here.
+
+        idle: called before the unpickling (0.25 ms hot, 0.5-0.65 ms with cold caches on a slow day, half
+        of it the FIS model's objects, half the 120 kB of arrays), so it runs while the loop sleeps.
+        """
+        reply, blob = self._call({"admit": True, "preflight": preflight}, payload)
+        if callable(idle):
+            idle()
+        controller = pickle.loads(blob)  # noqa: S301 - from our own child over a private pipe (module doc)
+        return Admission(reply["result"]["meta"], reply["result"]["checks"], controller)
 
     def close(self) -> None:
         if self._proc.poll() is None:
@@ -60,32 +90,53 @@ class VerifierProcess:
             except subprocess.TimeoutExpired:
                 self._proc.kill()
                 self._proc.wait(timeout=5)
+        self._proc.stdout.close()  # type: ignore[union-attr]
+
+
+def _facts(raw: dict) -> object:
+    from runtime.deploy.validation import RigFacts
+
+    raw["sensors"] = tuple(tuple(s) for s in raw["sensors"])
+    raw["dampers"] = tuple(raw["dampers"])
+    return RigFacts(**raw)
 
 
 def _serve() -> None:
     """Reply to requests until stdin closes; runs niced so the loop's process keeps the CPU first."""
+    from runtime.deploy.admission import admit
     from runtime.deploy.fisview import warm_up
-    from runtime.deploy.validation import RigFacts, verify_remote
+    from runtime.deploy.signing import load_trusted_keys
     from runtime.fixed_rate import normal_scheduling
 
     normal_scheduling()  # started from a SCHED_FIFO runtime thread under --rt: back to normal, then niced
     os.nice(NICE)
-
-    for line in sys.stdin:
+    out = os.fdopen(os.dup(1), "wb")  # the protocol's pipe; anything printed from here on goes to stderr
+    os.dup2(2, 1)
+    stdin = sys.stdin.buffer
+    trusted: dict = {}
+    facts = None
+    while line := stdin.readline():
         req = json.loads(line)
-        if req.get("ping"):
-            warm_up(int(req.get("n_dampers", 1)))
-            reply: dict = {"ok": True, "result": "pong"}
-        else:
-            facts = req["facts"]
-            facts["sensors"] = tuple(tuple(s) for s in facts["sensors"])
-            facts["dampers"] = tuple(facts["dampers"])
-            try:
-                reply = {"ok": True, "result": verify_remote(req["fis"], RigFacts(**facts), bool(req["preflight"]))}
-            except QuakeloopError as exc:
-                reply = {"ok": False, "error": str(exc)}
-        sys.stdout.write(json.dumps(reply, allow_nan=True) + "\n")
-        sys.stdout.flush()
+        body = stdin.read(int(req.get("size", 0)))
+        blob = b""
+        try:
+            if req.get("ping"):
+                facts = _facts(req["facts"])
+                warm_up(len(facts.dampers))  # type: ignore[attr-defined]
+                trusted = load_trusted_keys(req["trusted_keys"])
+                reply: dict = {"ok": True, "result": "pong"}
+            else:
+                found = admit(body, trusted, facts, bool(req["preflight"]))  # type: ignore[arg-type]
+                blob = pickle.dumps(found.controller, protocol=pickle.HIGHEST_PROTOCOL)
+                reply = {"ok": True, "result": {"meta": found.meta, "checks": found.checks}}
+        except (QuakeloopError, LookupError) as exc:
+            reply = {"ok": False, "error": str(exc)}
+        except Exception as exc:  # noqa: BLE001 - a bug here rejects this artifact, not every later one
+            traceback.print_exc()
+            reply = {"ok": False, "error": f"internal error in the rig's verifier: {exc!r} (traceback on its stderr)"}
+        out.write(json.dumps({**reply, "size": len(blob)}, allow_nan=True).encode() + b"\n")
+        out.write(blob)
+        out.flush()
 
 
 if __name__ == "__main__":

@@ -28,9 +28,13 @@ from runtime.deploy.zenoh_config import client_config, key
 pytestmark = pytest.mark.timeout(180)
 
 
-@pytest.fixture(scope="module")
-def rig(tmp_path_factory):
+@pytest.fixture(scope="module", params=["verifier-process", "in-process"])
+def rig(request, tmp_path_factory):
+    """Every test twice: artifacts admitted in the verifier process (the default) and in the runtime's own
+    deploy thread (``[deploy] verify_in_subprocess = false``)."""
     lab = make_lab(tmp_path_factory.mktemp("lab"))
+    in_subprocess = request.param == "verifier-process"
+    lab["rig"]["deploy"]["verify_in_subprocess"] = in_subprocess
     slot = ControllerSlot(Passive(1, 0.0), {"hash": "builtin:passive-off", "name": "passive-off"})
     loop = StandInLoop(slot)
     recorded: list[dict] = []
@@ -43,7 +47,7 @@ def rig(tmp_path_factory):
     client = DeployClient(lab["rig"]["deploy"]["endpoint"], "testrig", lab["pki"]["ca"], dep["cert"], dep["key"])
     facts = rig_facts(lab["rig"], lab["rig"]["deploy"])
     yield {"lab": lab, "slot": slot, "loop": loop, "service": service, "client": client, "recorded": recorded,
-           "idle_waits": idle_waits,
+           "idle_waits": idle_waits, "in_subprocess": in_subprocess,
            "facts": facts, "signing_key": load_private_key(dep["signing_key"])}
     client.close()
     service.close()
@@ -66,9 +70,12 @@ def test_deploy_lands_at_a_tick_boundary_and_the_recording_shows_it(rig):
     overruns_before = loop.overruns
     waits_before = len(rig["idle_waits"])
     ack = _deploy(rig, fis)
-    # each GIL-holding step (decode, signature, the verifier request, parse, compile, first call, hand-over, the
-    # reply) waited for the loop's idle time
-    assert len(rig["idle_waits"]) - waits_before == 8 and set(rig["idle_waits"]) == {"deploy-worker"}
+    # each GIL-holding step in the runtime process waited for the loop's idle time. With the verifier process:
+    # its request, unpickling the controller it compiled, the first call, hand-over, the reply. Without: decode,
+    # signature, validation (compile, timing, pre-flight), first call, hand-over, reply.
+    assert ack["cost"]["verifier"] is rig["in_subprocess"], ack
+    steps = 5 if rig["in_subprocess"] else 6
+    assert len(rig["idle_waits"]) - waits_before == steps and set(rig["idle_waits"]) == {"deploy-worker"}
     overruns_during = loop.overruns - overruns_before
     assert ack["ok"], ack
     assert ack["hash"] == content_hash(fis) and ack["previous_hash"] == before

@@ -53,3 +53,17 @@ def test_output_count_must_match_dampers_and_inputs_must_be_three(tmp_path: Path
     fis_files.save(two_inputs, path)
     with pytest.raises(ConfigError, match="2 inputs; a controller FIS needs 3"):
         FISController.from_file(path, 1)
+
+
+def test_a_pickled_controller_evaluates_like_the_original_and_updates_its_firing() -> None:
+    """The deploy verifier process compiles and pickles the controller the runtime then swaps in."""
+    import pickle
+
+    ctrl = FISController.from_file(STARTER, 1)
+    ctrl.evaluate(np.zeros(3))  # the pickled state carries this call's output and firing
+    copy = pickle.loads(pickle.dumps(ctrl, protocol=pickle.HIGHEST_PROTOCOL))
+    for x in np.random.default_rng(4).uniform(-1.2, 1.2, (20, 3)):
+        expected = ctrl.evaluate(x).copy()
+        np.testing.assert_array_equal(copy.evaluate(x), expected)
+        np.testing.assert_array_equal(copy.firing, ctrl.firing)
+    assert copy.evaluate(np.array([0.5, 0.8, 1.0])) is copy.compiled.output  # still the reused buffer
