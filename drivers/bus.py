@@ -7,6 +7,7 @@ CAN). Never anything that leaves the machine (python-can's udp_multicast is deli
 
 from __future__ import annotations
 
+import inspect
 import queue
 import socket
 import time
@@ -29,6 +30,32 @@ _FIX_NO_CAN = ("SocketCAN needs a kernel with CONFIG_CAN (a lab machine); here r
                "scripts/run_vcan_tests.sh (it boots a VM), or pass --bus virtual for an in-process bus")
 
 
+#: can.Message's leading parameters, in order. python-can documents keywords, and binding twelve keywords costs
+#: ~0.7 us a frame more than passing them by position (measured here), so where this order holds (python-can
+#: 4.x) frames are built positionally; if a release ever reorders them, the keyword form is used instead.
+_MESSAGE_PARAMS = ("timestamp", "arbitration_id", "is_extended_id", "is_remote_frame", "is_error_frame", "channel",
+                   "dlc", "data", "is_fd", "is_rx", "bitrate_switch", "error_state_indicator")
+MESSAGE_POSITIONAL = tuple(inspect.signature(can.Message).parameters)[:len(_MESSAGE_PARAMS)] == _MESSAGE_PARAMS
+
+if MESSAGE_POSITIONAL:
+    def data_frame(can_id: int, data: bytearray) -> can.Message:
+        """A classic 11-bit data frame owning data (no copy), as can.Message(arbitration_id=..., data=...,
+        is_extended_id=False) builds it."""
+        return can.Message(0.0, can_id, False, False, False, None, len(data), data)
+else:  # pragma: no cover - a python-can whose Message takes its arguments in another order
+    def data_frame(can_id: int, data: bytearray) -> can.Message:
+        """A classic 11-bit data frame owning data (no copy)."""
+        return can.Message(arbitration_id=can_id, data=data, is_extended_id=False)
+
+
+def _compile_filters(filters: Sequence[dict] | None) -> tuple[tuple[bool | None, int, int], ...] | None:
+    """python-can filter dicts as (extended or None, can_id, can_mask) tuples, for BusABC._matches_filters'
+    rule without its per-frame dict look-ups."""
+    if filters is None:
+        return None
+    return tuple((f["extended"] if "extended" in f else None, f["can_id"], f["can_mask"]) for f in filters)
+
+
 class InProcessBus(VirtualBus):
     """python-can's virtual bus with a drain for the 1 kHz tick and a send without deepcopy.
 
@@ -39,7 +66,15 @@ class InProcessBus(VirtualBus):
     lock (measured on five frames: 21 -> 10 us hot, 63 -> 34 us cold, decoding included). ``send`` builds
     one new Message per receiver (what python-can's deepcopy does, without the copy machinery). Same
     channels, filters and semantics: a python-can VirtualBus on the same channel sees the same traffic.
+
+    The filters are matched from tuples compiled when they change (BusABC's rule, without its dict look-ups:
+    ~0.6 us a frame here; recompiled when ``_filters`` is another object, so a list mutated in place after
+    set_filters is not seen, as with socketcan's kernel filters), and a frame for an unbounded receive queue
+    (python-can's default) is appended under the queue's lock directly: Queue.put's body when it cannot block.
     """
+
+    _compiled_from: object = None  # the filter list _compiled was built from
+    _compiled: tuple[tuple[bool | None, int, int], ...] = ()
 
     def drain(self) -> list[can.Message]:
         """Every frame received since the last call that passes the bus filters (never blocks)."""
@@ -50,25 +85,49 @@ class InProcessBus(VirtualBus):
                 return []
             frames = list(q.queue)
             q.queue.clear()
-            q.not_full.notify_all()
-        if self.filters is None:
+            if q.maxsize > 0:  # only a bounded queue has senders waiting for room (Queue.get's notify)
+                q.not_full.notify_all()
+        filters = self._filters
+        if filters is None:
             return frames
-        match = self._matches_filters
-        return [m for m in frames if match(m)]
+        if filters is not self._compiled_from:  # set_filters() or a direct assignment
+            self._compiled = _compile_filters(filters)
+            self._compiled_from = filters
+        compiled = self._compiled
+        if len(compiled) == 1:  # the rig's id block: one filter
+            ext, can_id, mask = compiled[0]
+            if ext is None:
+                return [m for m in frames if not (can_id ^ m.arbitration_id) & mask]
+            return [m for m in frames if m.is_extended_id == ext and not (can_id ^ m.arbitration_id) & mask]
+        return [m for m in frames if any((e is None or e == m.is_extended_id) and not (i ^ m.arbitration_id) & k
+                                         for e, i, k in compiled)]
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         self._check_if_open()
         timestamp = msg.timestamp if self.preserve_timestamps else time.time()
         all_sent = True
         own = self.queue
+        channel_id = self.channel_id
         for bus_queue in self.channel:
             if bus_queue is own and not self.receive_own_messages:
                 continue
-            copy = can.Message(timestamp=timestamp, arbitration_id=msg.arbitration_id,
-                               is_extended_id=msg.is_extended_id, is_remote_frame=msg.is_remote_frame,
-                               is_error_frame=msg.is_error_frame, channel=self.channel_id, dlc=msg.dlc,
-                               data=bytearray(msg.data), is_fd=msg.is_fd, is_rx=bus_queue is not own,
-                               bitrate_switch=msg.bitrate_switch, error_state_indicator=msg.error_state_indicator)
+            if MESSAGE_POSITIONAL:
+                copy = can.Message(timestamp, msg.arbitration_id, msg.is_extended_id, msg.is_remote_frame,
+                                   msg.is_error_frame, channel_id, msg.dlc, bytearray(msg.data), msg.is_fd,
+                                   bus_queue is not own, msg.bitrate_switch, msg.error_state_indicator)
+            else:  # pragma: no cover - see MESSAGE_POSITIONAL
+                copy = can.Message(timestamp=timestamp, arbitration_id=msg.arbitration_id,
+                                   is_extended_id=msg.is_extended_id, is_remote_frame=msg.is_remote_frame,
+                                   is_error_frame=msg.is_error_frame, channel=channel_id, dlc=msg.dlc,
+                                   data=bytearray(msg.data), is_fd=msg.is_fd, is_rx=bus_queue is not own,
+                                   bitrate_switch=msg.bitrate_switch,
+                                   error_state_indicator=msg.error_state_indicator)
+            if bus_queue.maxsize <= 0 and type(bus_queue) is queue.Queue:  # unbounded: Queue.put, never waits
+                with bus_queue.mutex:
+                    bus_queue.queue.append(copy)
+                    bus_queue.unfinished_tasks += 1
+                    bus_queue.not_empty.notify()
+                continue
             try:
                 bus_queue.put(copy, block=True, timeout=timeout)
             except queue.Full:

@@ -23,6 +23,7 @@ from typing import TYPE_CHECKING, NamedTuple
 import can
 import numpy as np
 
+from drivers.bus import data_frame
 from drivers.dbc import load_dbc
 from drivers.rig_config import HEARTBEAT_MSG, STATUS_MSG, TRUTH_DRIFT_MSG, TRUTH_FORCE_MSG, RigConfig
 from runtime.errors import FrameError
@@ -66,6 +67,11 @@ def _crc8_table() -> tuple[int, ...]:
 
 
 _CRC_TABLE = _crc8_table()
+CRC8_TABLE = _CRC_TABLE  # public: the inline paths of drivers.sensors
+#: the CRC register after running the table over a whole valid frame, its crc byte included: the crc byte is
+#: register ^ 0xFF, so one more step always lands on table[0xFF] (the table is a bijection). Checking that
+#: needs no slice of the payload and no separate look at the last byte (SensorReader's fast path).
+CRC_RESIDUE = _CRC_TABLE[0xFF]
 
 
 def crc8_j1850(data: bytes | bytearray, crc: int = 0xFF) -> int:
@@ -74,6 +80,12 @@ def crc8_j1850(data: bytes | bytearray, crc: int = 0xFF) -> int:
     for b in data:
         crc = table[crc ^ b]
     return crc ^ 0xFF
+
+
+def crc_seed(can_id: int) -> int:
+    """The CRC register after the data id (the two id bytes): where a frame's payload starts (precomputed)."""
+    table = _CRC_TABLE
+    return table[table[0xFF ^ (can_id & 0xFF)] ^ ((can_id >> 8) & 0x07)]
 
 
 def frame_crc(can_id: int, payload: bytes | bytearray) -> int:
@@ -219,6 +231,35 @@ class _Command(NamedTuple):
     v_max_raw: int
 
 
+class AccelWire(NamedTuple):
+    """One floor's accelerometer frame as plain numbers, for a validate-and-decode without calls
+    (``SensorReader.poll``); the frame is good when every check of ``RigCodec.decode`` would pass."""
+
+    floor_index: int
+    length: int             # DLC
+    crc_seed: int           # CRC register after the data id (crc_seed)
+    value_start: int
+    value_mask: int
+    value_sign_bit: int
+    scale: float            # m/s^2 per LSB (the DBC factor)
+    counter_start: int
+    status_start: int
+    range_raw: int          # |raw| beyond this (or status bit0): reason "range"
+    #: the DBC's own layout (a signed 24-bit value in bytes 0-2, the counter byte 3, the status byte 4, the
+    #: crc byte 5): each field a whole byte or three, decodable from the six bytes without a big integer
+    bytewise: bool
+
+
+class TruthWire(NamedTuple):
+    """One simulation truth frame (no crc) as plain numbers; ``fields`` are (start, mask, sign_bit, scale)."""
+
+    length: int
+    counter_start: int
+    is_drift: bool          # drift_m (per story) or force_N (per damper) + ground_accel_mps2
+    fields: tuple[tuple[int, int, int, float], ...]
+    ground: tuple[int, int, int, float] | None
+
+
 class RigCodec:
     """Frames of one rig: accelerometers, damper commands, heartbeat, plant status and truth."""
 
@@ -248,6 +289,9 @@ class RigCodec:
         names = {name: i for i, name in enumerate(HEARTBEAT_STATES)}
         self._hb_state = names
         self._plant_state = {name: i for i, name in enumerate(PLANT_STATES)}
+        #: per damper (can_id, length, v_max_V, inv_scale, counter_start, mode_start, crc_seed): encode_command
+        self._cmd_wire = tuple((c.can_id, c.length, c.v_max_V, c.inv_scale, c.counter.start, c.mode.start,
+                                crc_seed(c.can_id)) for c in self._cmd)
 
     # -- construction -----------------------------------------------------------------------------
     def _accel_spec(self, i: int, can_id: int, scale: float, range_mps2: float) -> _Accel:
@@ -271,6 +315,35 @@ class RigCodec:
     def command_ids(self) -> tuple[int, ...]:
         return tuple(s.can_id for s in self._cmd)
 
+    def accel_wire(self) -> dict[int, AccelWire]:
+        """The accelerometer frames by CAN id, as plain numbers (frames without a crc field are left out:
+        the reader decodes those through ``decode``)."""
+        wire = {}
+        for spec in self._accel:
+            if not self._layouts[spec.can_id].has_crc:  # (a crc is always the last byte: _Layout checks)
+                continue
+            v = spec.value
+            bytewise = (spec.length == 6 and v.start == 0 and v.mask == 0xFFFFFF and v.sign_bit == 0x800000
+                        and spec.counter.start == 24 and spec.counter.mask == 0xFF and spec.status.start == 32
+                        and spec.status.mask == 0xFF)
+            wire[spec.can_id] = AccelWire(spec.index, spec.length, crc_seed(spec.can_id), v.start, v.mask, v.sign_bit,
+                                          v.scale, spec.counter.start, spec.status.start, spec.range_raw, bytewise)
+        return wire
+
+    def truth_wire(self) -> dict[int, TruthWire]:
+        """The two simulation truth frames by CAN id, as plain numbers (empty where a DBC gives them a crc)."""
+        wire = {}
+        for lay, is_drift, fields, ground in (
+                (self._drift_layout, True, self._drift_fields, None),
+                (self._force_layout, False, self._force_fields, self._ground_field)):
+            if lay.has_crc:
+                continue
+            wire[lay.frame_id] = TruthWire(lay.length, lay.fields["counter"].start, is_drift,
+                                           tuple((f.start, f.mask, f.sign_bit, f.scale) for f in fields),
+                                           None if ground is None else (ground.start, ground.mask, ground.sign_bit,
+                                                                        ground.scale))
+        return wire
+
     def expected_dlc(self, can_id: int) -> int:
         """The DLC the DBC defines for can_id (KeyError if it is not ours)."""
         return self._layouts[can_id].length
@@ -279,11 +352,11 @@ class RigCodec:
     @staticmethod
     def _message(can_id: int, value: int, length: int, with_crc: bool) -> can.Message:
         if with_crc:
-            payload = value.to_bytes(length - 1, "little")
-            data = payload + bytes((frame_crc(can_id, payload),))
+            data = bytearray(value.to_bytes(length - 1, "little"))
+            data.append(frame_crc(can_id, data))
         else:
-            data = value.to_bytes(length, "little")
-        return can.Message(arbitration_id=can_id, data=data, is_extended_id=False)
+            data = bytearray(value.to_bytes(length, "little"))
+        return data_frame(can_id, data)
 
     def encode_accel(self, floor_index: int, accel_mps2: float, counter: int, status: int = 0) -> can.Message:
         """An accelerometer frame, as the node sends it: beyond the node range it saturates and sets bit0."""
@@ -300,13 +373,19 @@ class RigCodec:
 
     def encode_command(self, damper_index: int, cmd_V: float, counter: int, mode: int = MODE_NORMAL) -> can.Message:
         """A current-driver command. The guard clamps; a value outside 0..v_max here is a bug: FrameError."""
-        spec = self._cmd[damper_index]
-        if not 0.0 <= cmd_V <= spec.v_max_V:  # also catches NaN
+        # once per damper per tick: the layout as a tuple of numbers and the crc inline (~2x the generic path)
+        can_id, length, v_max_V, inv_scale, counter_start, mode_start, crc = self._cmd_wire[damper_index]
+        if not 0.0 <= cmd_V <= v_max_V:  # also catches NaN
             raise rejected("range", f"DAMPER_CMD_{self.rig.dampers[damper_index].name}: cmd_V={cmd_V} outside "
-                                    f"0..{spec.v_max_V} V; clamp it in the guard before encoding")
-        raw = round(cmd_V * spec.inv_scale)
-        value = raw | ((counter & 0xFF) << spec.counter.start) | ((mode & 0xFF) << spec.mode.start)
-        return self._message(spec.can_id, value, spec.length, True)
+                                    f"0..{v_max_V} V; clamp it in the guard before encoding")
+        raw = round(cmd_V * inv_scale)
+        value = raw | ((counter & 0xFF) << counter_start) | ((mode & 0xFF) << mode_start)
+        data = bytearray(value.to_bytes(length - 1, "little"))
+        table = _CRC_TABLE
+        for b in data:
+            crc = table[crc ^ b]
+        data.append(crc ^ 0xFF)
+        return data_frame(can_id, data)
 
     def encode_heartbeat(self, tick: int, state: str | int, faults: int) -> can.Message:
         """The runtime heartbeat: tick (32 bit, wraps), state name or number, FAULT_* bits (8 bit)."""
@@ -419,5 +498,6 @@ class RigCodec:
                           timestamp)
 
 
-__all__ = ["AccelFrame", "CommandFrame", "HeartbeatFrame", "PlantStatusFrame", "TruthFrame", "Frame", "RigCodec",
-           "REASONS", "crc8_j1850", "frame_crc", "rejected", "TRUTH_DRIFT_MSG", "TRUTH_FORCE_MSG", "STATUS_MSG"]
+__all__ = ["AccelFrame", "AccelWire", "TruthWire", "CRC8_TABLE", "CRC_RESIDUE", "crc_seed", "CommandFrame",
+           "HeartbeatFrame", "PlantStatusFrame", "TruthFrame", "Frame", "RigCodec", "REASONS", "crc8_j1850",
+           "frame_crc", "rejected", "TRUTH_DRIFT_MSG", "TRUTH_FORCE_MSG", "STATUS_MSG"]

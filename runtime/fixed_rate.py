@@ -84,6 +84,9 @@ class Histogram:
     def __init__(self, span_us: int = 20_000) -> None:
         self.span_us = span_us
         self.counts = np.zeros(span_us + 1, dtype=np.int64)
+        # the same int64 bins as Python ints: add() runs up to three times a tick, and a NumPy scalar
+        # read-modify-write is ~10x the work of a memoryview one
+        self._bins = memoryview(self.counts)
         self.n = 0
         self.max_ns = 0
         self.sum_ns = 0
@@ -91,7 +94,7 @@ class Histogram:
     def add(self, value_ns: int) -> None:
         v = value_ns if value_ns > 0 else 0
         b = v // 1000
-        self.counts[b if b < self.span_us else self.span_us] += 1
+        self._bins[b if b < self.span_us else self.span_us] += 1
         self.n += 1
         self.sum_ns += v
         if v > self.max_ns:

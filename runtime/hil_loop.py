@@ -4,10 +4,14 @@
 a *reader* (``poll(tick)`` drains CAN rx without blocking and returns a sensor snapshot with
 ``accel_mps2``, ``age_ticks``, ``fresh``, ``truth``; ``poll_lockstep(tick, counter, timeout_s)`` waits
 for the plant's frames of that tick) and a *writer* (``write(cmd_V, counter)``, raising BusError).
-Controllers come from the ControllerSlot, whose pending swap is applied between ticks.
+Controllers come from the ControllerSlot, whose pending swap is applied between ticks. A snapshot may
+also carry plain-Python forms the loop then prefers, to not build arrays only to read them back
+(``drivers.sensors.SensorSnapshot``: ``oldest_age_ticks``, ``fresh_by_floor``, ``decoded_truth``).
 
 Nothing on the tick path allocates more than a few small objects, parses, logs to Rerun or waits on
-Zenoh: the tick record goes into a preallocated ring (``runtime.ring``) that a telemetry thread drains.
+Zenoh: the tick record goes into a preallocated ring (``runtime.ring``) that a telemetry thread drains,
+packed into its row with one ``struct.pack_into`` (``_publish``; field by field where a value is not a plain
+number or array, ``_publish_numpy``).
 Exceptions from the controller, the reader or the writer are caught *by type*, counted, recorded as
 events and turned into a guard fault (safe state); the loop keeps its rate.
 
@@ -17,9 +21,12 @@ sensors is written with counter k and acts on the plant from tick k+1.
 
 from __future__ import annotations
 
+import itertools
 import logging
+import struct
 import threading
 import time
+import weakref
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -58,15 +65,24 @@ def record_schema(n_floors: int, n_dampers: int, n_rules: int) -> dict[str, int]
     return schema
 
 
-def _max_age(age: object) -> int:
-    """Oldest floor's age in ticks (an int, or the max of a small array: tolist+max is ~10x np.max here)."""
+def _max_age(snap: object) -> int:
+    """Oldest floor's age in ticks: the snapshot's ``oldest_age_ticks`` where it has one (drivers.sensors), else
+    from ``age_ticks`` (an int, or the max of a small array: tolist+max is ~10x np.max here)."""
+    oldest = getattr(snap, "oldest_age_ticks", None)
+    if oldest is not None:
+        return int(oldest)
+    age = snap.age_ticks  # type: ignore[attr-defined]
     if isinstance(age, np.ndarray):
         return int(max(age.tolist())) if age.size else 0
-    return int(age)  # type: ignore[call-overload]
+    return int(age)
 
 
 def _complete(snap: object) -> bool:
-    """All floors delivered a new frame this tick (every fresh flag set, or a plain bool)."""
+    """All floors delivered a new frame this tick (every fresh flag set, or a plain bool); a snapshot's
+    ``fresh_by_floor`` tuple where it has one (drivers.sensors), without building its ``fresh`` array."""
+    flags = getattr(snap, "fresh_by_floor", None)
+    if flags is not None:
+        return all(flags)
     fresh = getattr(snap, "fresh", True)
     if isinstance(fresh, np.ndarray):
         return all(fresh.tolist())
@@ -150,6 +166,21 @@ class HILLoop:
         truth_cols = [ring.offsets[k] for k in ("truth_ground_accel_mps2", "truth_disp_m", "truth_drift_m",
                                                 "truth_force_N")]
         self._truth_span = np.concatenate([np.arange(a, b) for a, b in truth_cols])
+        # the row packed in one call (struct.pack_into straight into the ring's block: ~1 us for ~40 fields,
+        # against ~0.3 us a field for NumPy item and slice stores) where the ring has exactly this loop's schema
+        # and is one C-contiguous float64 block; _publish_numpy writes any other ring, and any row with a value
+        # that is not a plain number or (n,) array
+        packable = (list(ring.schema.items()) == list(record_schema(n_floors, n_dampers, self._n_rules).items())
+                    and ring.buffer.dtype == np.float64 and ring.buffer.flags.c_contiguous)
+        # weak: the ring's block may be shared memory, which closes only once no view of it is left (ring.release)
+        self._packed_buffer: Callable[[], np.ndarray | None] = weakref.ref(ring.buffer) if packable else lambda: None
+        self._row = struct.Struct(f"={ring.width}d")
+        self._row_bytes = 8 * ring.width
+        self._floors_shape, self._dampers_shape, self._rules_shape = (n_floors,), (n_dampers,), (self._n_rules,)
+        self._nan_floors = [np.nan] * n_floors
+        self._nan_dampers = [np.nan] * n_dampers
+        self._nan_rules = [np.nan] * self._n_rules
+        self._nan_truth = [np.nan] * (1 + 2 * n_floors + n_dampers)
         self.eval_hist_ns = self.sched.lateness.__class__()  # controller evaluate time histogram
         self.tick_hist_ns = self.sched.lateness.__class__()  # whole tick work time histogram
         self._was_safe = guard.safe  # a guard that starts safe (real time) is "arming", not an entry
@@ -291,7 +322,7 @@ class HILLoop:
             faults = F_STALE | F_BUS
             accel = None
         else:
-            age = _max_age(snap.age_ticks)  # type: ignore[attr-defined]
+            age = _max_age(snap)
             faults = guard.fault_bits(age, self.bus_ok, self.sched.overrun_streak)
             if self._lockstep_stale:
                 faults |= F_STALE
@@ -385,12 +416,107 @@ class HILLoop:
     def _publish(self, tick: int, snap: object | None, age: int, lateness_ns: int, overrun: bool, eval_ns: int,
                  tick_ns: int, cmd: np.ndarray | None, out: np.ndarray, shadow: np.ndarray | None,
                  faults: int) -> None:
-        """One row of the ring, written in place through precomputed column offsets (~0.1 us a field)."""
+        """One row of the ring, written in place: packed in one call where it can be, else field by field."""
         ring = self.ring
         i = ring.claim()
         if i < 0:
             return
-        row = ring.buffer[i]
+        buffer = ring.buffer
+        if buffer is self._packed_buffer():
+            values = self._row_values(tick, snap, age, lateness_ns, overrun, eval_ns, tick_ns, cmd, out, shadow,
+                                      faults)
+            if values is not None:
+                try:
+                    self._row.pack_into(buffer, i * self._row_bytes, *values)
+                except struct.error:  # a value that is no number (None, complex): the NumPy writer's rules
+                    self._publish_numpy(buffer[i], tick, snap, age, lateness_ns, overrun, eval_ns, tick_ns, cmd,
+                                        out, shadow, faults)
+                ring.commit()
+                return
+        self._publish_numpy(ring.buffer[i], tick, snap, age, lateness_ns, overrun, eval_ns, tick_ns, cmd, out,
+                            shadow, faults)
+        ring.commit()
+
+    def _row_values(self, tick: int, snap: object | None, age: int, lateness_ns: int, overrun: bool, eval_ns: int,
+                    tick_ns: int, cmd: np.ndarray | None, out: np.ndarray, shadow: np.ndarray | None,
+                    faults: int) -> list | None:
+        """The row in record_schema's order, the values _publish_numpy stores; None if a part is not a plain
+        (n,) array (then _publish_numpy decides, as it always did). The array checks are inline: ~0.2 us a call
+        saved six times a tick."""
+        ndarray, floors, dampers = np.ndarray, self._floors_shape, self._dampers_shape
+        if type(out) is not ndarray or out.shape != dampers:
+            return None
+        if cmd is None:
+            cmd_v = self._nan_dampers
+        elif type(cmd) is ndarray and cmd.shape == dampers:
+            cmd_v = cmd.tolist()
+        else:
+            return None
+        if shadow is None:
+            shadow_v = self._nan_dampers
+        elif type(shadow) is ndarray and shadow.shape == dampers:
+            shadow_v = shadow.tolist()
+        else:
+            return None
+        if snap is None:
+            accel_v = self._nan_floors
+            age_v: float = np.nan
+            fresh_v = False
+            truth_v: list | None = self._nan_truth
+        else:
+            accel = snap.accel_mps2  # type: ignore[attr-defined]
+            if type(accel) is not ndarray or accel.shape != floors:
+                return None
+            accel_v = accel.tolist()
+            age_v = age
+            fresh_v = _complete(snap)
+            # a drivers.sensors snapshot's truth as decoded (lists), without building its TruthFrame's arrays
+            truth = getattr(snap, "decoded_truth", None) or getattr(snap, "truth", None)
+            truth_v = self._nan_truth if truth is None else self._truth_values(truth)
+            if truth_v is None:
+                return None
+        firing_v = self._nan_rules
+        if self._n_rules:
+            firing = getattr(self.slot.active.controller, "firing", None)
+            if firing is not None and len(firing) == self._n_rules:
+                if type(firing) is not ndarray or firing.shape != self._rules_shape:
+                    return None
+                firing_v = firing.tolist()
+        return [tick, tick * self.dt_s, lateness_ns * 1e-3, tick_ns * 1e-3, eval_ns * 1e-3, *accel_v, age_v,
+                fresh_v, *cmd_v, *out.tolist(), *shadow_v, faults, self.guard.safe, overrun, self._rejected(),
+                self.slot.swaps, *truth_v, *firing_v]
+
+    def _truth_values(self, truth: object) -> list | None:
+        """ground, disp (the running sum of drift, as np.cumsum adds it), drift, force, from a TruthFrame or a
+        reader's decoded truth (the same fields as lists of floats); None for a dict, a truth without drift (a
+        displacement of its own) or a part that is neither a float list nor a plain float array of its width."""
+        if isinstance(truth, dict):
+            return None
+        drift = getattr(truth, "drift_m", None)
+        if type(drift) is list:
+            if len(drift) != self.n_floors:
+                return None
+        elif type(drift) is np.ndarray and drift.shape == self._floors_shape and drift.dtype.kind == "f":
+            drift = drift.tolist()
+        else:
+            return None
+        force = getattr(truth, "force_N", None)
+        if force is None:
+            force = self._nan_dampers
+        elif type(force) is list:
+            if len(force) != self.n_dampers:
+                return None
+        elif type(force) is np.ndarray and force.shape == self._dampers_shape:
+            force = force.tolist()
+        else:
+            return None
+        ground = getattr(truth, "ground_accel_mps2", None)
+        return [np.nan if ground is None else ground, *itertools.accumulate(drift), *drift, *force]
+
+    def _publish_numpy(self, row: np.ndarray, tick: int, snap: object | None, age: int, lateness_ns: int,
+                       overrun: bool, eval_ns: int, tick_ns: int, cmd: np.ndarray | None, out: np.ndarray,
+                       shadow: np.ndarray | None, faults: int) -> None:
+        """The row field by field through precomputed column offsets (~0.1-0.3 us a field): any ring, any value."""
         o = self._off
         row[o["tick"]] = tick
         row[o["time_s"]] = tick * self.dt_s
@@ -419,7 +545,6 @@ class HILLoop:
         if self._n_rules:
             firing = getattr(self.slot.active.controller, "firing", None)
             row[self._sl["firing"]] = firing if firing is not None and len(firing) == self._n_rules else np.nan
-        ring.commit()
 
     def _publish_truth(self, row: np.ndarray, truth: object) -> None:
         """Plant truth (simulation only). Displacement = cumulative drift, summed into the row in place."""

@@ -71,6 +71,9 @@ class TickRing:
                 self._ctr[:] = 0
                 self.buffer[:] = np.nan
         self.columns: dict[str, np.ndarray] = {name: self.buffer[:, a:b] for name, (a, b) in self.offsets.items()}
+        # the counters through a memoryview: the same int64 words, read and written as Python ints (a NumPy
+        # scalar read-modify-write is ~10x the work, four of them a tick); replaced with the views (release())
+        self._ctr_view = memoryview(self._ctr)
         # head: next row the producer writes (monotonic; index = head % capacity); tail: next row to drain
         self._claimed = -1
 
@@ -96,13 +99,14 @@ class TickRing:
         self.columns = {}
         self.buffer = np.empty((0, self.width))
         self._ctr = self._ctr.copy()
+        self._ctr_view = memoryview(self._ctr)  # the old view goes with its last reference, as the old array did
 
     # -- producer (tick thread) -------------------------------------------------------------------
     def claim(self) -> int:
         """Row index to fill, or -1 when the ring is full (the record is then dropped and counted)."""
-        ctr = self._ctr
-        head = int(ctr[_HEAD])
-        if head - int(ctr[_TAIL]) >= self.capacity:
+        ctr = self._ctr_view
+        head = ctr[_HEAD]
+        if head - ctr[_TAIL] >= self.capacity:
             ctr[_DROPPED] += 1
             return -1
         self._claimed = head % self.capacity
@@ -113,7 +117,7 @@ class TickRing:
         if self._claimed < 0:
             return
         self._claimed = -1
-        ctr = self._ctr
+        ctr = self._ctr_view
         ctr[_PUSHED] += 1
         ctr[_HEAD] += 1  # last: publishes the row
 

@@ -127,3 +127,49 @@ def test_quantize_matches_the_wire(codec: RigCodec) -> None:
     for a in (0.123456, -0.98765):
         assert codec.decode(codec.encode_accel(2, a, 0)).accel_mps2 == codec.quantize_accel(2, a)
     assert codec.decode(codec.encode_command(0, 0.33333, 0)).cmd_V == codec.quantize_command(0, 0.33333)
+
+
+def _reference_command(codec: RigCodec, damper: int, cmd_V: float, counter: int, mode: int) -> can.Message:
+    """encode_command as the generic layout code writes it (fields by name, frame_crc, keyword Message)."""
+    lay = codec._layouts[codec.command_ids[damper]]
+    f = lay.fields
+    raw = round(cmd_V / f["cmd_V"].scale)
+    value = (raw << f["cmd_V"].start) | ((counter & 0xFF) << f["counter"].start) | ((mode & 0xFF) << f["mode"].start)
+    payload = value.to_bytes(lay.length - 1, "little")
+    return can.Message(arbitration_id=lay.frame_id, data=payload + bytes((frame_crc(lay.frame_id, payload),)),
+                       is_extended_id=False)
+
+
+def test_encode_command_matches_the_generic_encoder(codec: RigCodec, db) -> None:
+    """The inline encoder (layout as a tuple of numbers, crc inline, Message built positionally) gives the frame
+    the generic field-by-name encoder gives, on random voltages, counters and modes, and cantools agrees."""
+    rng = np.random.default_rng(7)
+    attrs = ("timestamp", "arbitration_id", "is_extended_id", "is_remote_frame", "is_error_frame", "channel", "dlc",
+             "is_fd", "is_rx", "bitrate_switch", "error_state_indicator")
+    for _ in range(2000):
+        damper = int(rng.integers(2))
+        volts = float(rng.choice([rng.uniform(0, 1.2), 0.0, 1.2, 0.00005, 1.19995]))
+        counter, mode = int(rng.integers(0, 1 << 20)), int(rng.integers(0, 2))
+        msg, ref = codec.encode_command(damper, volts, counter, mode), _reference_command(codec, damper, volts,
+                                                                                           counter, mode)
+        assert isinstance(msg.data, bytearray) and msg.data == ref.data
+        assert [getattr(msg, a) for a in attrs] == [getattr(ref, a) for a in attrs]
+        decoded = db.decode_message(msg.arbitration_id, msg.data, decode_choices=False)
+        assert decoded["counter"] == counter & 0xFF and decoded["mode"] == mode
+        assert codec.decode(msg).cmd_V == codec.quantize_command(damper, volts)
+
+
+def test_accel_wire_is_the_decoders_layout(codec: RigCodec) -> None:
+    """The numbers SensorReader's inline path decodes with are the codec's own (and the DBC's layout is the
+    bytewise one); truth frames without a crc are described too."""
+    wire = codec.accel_wire()
+    assert sorted(wire) == sorted(codec.accel_ids)
+    for can_id, w in wire.items():
+        spec = codec._accel[w.floor_index]
+        assert spec.can_id == can_id and w.length == spec.length and w.range_raw == spec.range_raw
+        assert (w.value_start, w.value_mask, w.value_sign_bit, w.scale) == (spec.value.start, spec.value.mask,
+                                                                             spec.value.sign_bit, spec.value.scale)
+        assert w.crc_seed ^ 0xFF == frame_crc(can_id, b"") and w.bytewise
+    truth = codec.truth_wire()
+    assert sorted(truth) == [codec.rig.truth_drift_id, codec.rig.truth_force_id]
+    assert [len(w.fields) for w in truth.values()] == [3, 2] and truth[codec.rig.truth_force_id].ground is not None

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from drivers.bus import InProcessBus, open_bus, receiver, rig_filters, socketcan_available
-from drivers.codec import RigCodec
+from drivers.codec import RigCodec, frame_crc
 from drivers.commands import CommandWriter
 from drivers.health import CAN_ERR_BUSOFF, CAN_ERR_RESTARTED, BusHealth
 from drivers.sensors import NEVER, SensorReader
@@ -198,3 +198,181 @@ def test_reader_turns_a_failed_drain_into_bus_error(pair) -> None:
     with pytest.raises(BusError, match="receive"):
         reader.poll(0)
     assert len(failures) == 1
+
+
+# -- the inline path of SensorReader.poll against the reference path (codec.decode per frame) -----------------
+
+
+class ReferenceReader(SensorReader):
+    """Every frame through _handle (RigCodec.decode, then _accept_accel / _merge_truth): the poll loop as it was
+    before the inline path, to compare with."""
+
+    def _accept_frames(self, frames, tick, fresh) -> None:
+        for msg in frames:
+            self._handle(msg)
+
+
+def _mangled(rng: np.random.Generator, codec: RigCodec, tick: int) -> list[can.Message]:
+    """One tick's traffic: the node frames with random corruption, repeats, gaps, foreign and error frames."""
+    frames: list[can.Message] = []
+    for i in range(3):
+        # mostly in order and in range; repeats, gaps, jumps, values at and beyond the range, status bits
+        counter = tick if rng.random() < 0.9 else tick + int(rng.choice([-1, 1, 2, 3, 5, 128]))
+        accel = float(rng.normal(0, 3)) if rng.random() < 0.9 else float(rng.choice([
+            rng.uniform(-45, 45), 39.2, -39.2, 39.2001, -39.2001, 0.0]))
+        status = 0 if rng.random() < 0.95 else int(rng.choice([1, 2, 0xFE]))
+        if rng.random() < 0.03:  # a raw value at or just beyond the node range, status clear (no encoder makes it)
+            edge = codec.accel_wire()[0x120 + i].range_raw
+            raw = int(rng.choice([edge, edge + 1, -edge, -edge - 1, 0x7FFFFF, -0x800000]))
+            payload = bytes([*(raw & 0xFFFFFF).to_bytes(3, "little"), counter & 0xFF, status])
+            can_id = 0x120 + i
+            frames.append(can.Message(arbitration_id=can_id, data=payload + bytes([frame_crc(can_id, payload)]),
+                                      is_extended_id=False))
+            continue
+        frames.append(codec.encode_accel(i, accel, counter, status=status))
+    if rng.random() < 0.9:
+        drift, force = codec.encode_truth(tick + int(rng.choice([0, 0, 0, 1])), rng.normal(0, 0.05, 3),
+                                          rng.normal(0, 2e4, 1), float(rng.normal(0, 5)))
+        frames += [drift, force] if rng.random() < 0.8 else [force, drift]
+    if rng.random() < 0.2:
+        frames.append(codec.encode_status(tick, int(rng.integers(0, 2))))
+    if rng.random() < 0.2:
+        frames.append(codec.encode_heartbeat(tick, "ok", 0))
+    out = []
+    for msg in frames:
+        data = bytearray(msg.data)
+        kind = rng.random()
+        if kind < 0.04:
+            data[int(rng.integers(len(data)))] ^= 1 << int(rng.integers(8))  # bit flip: checksum (or truth value)
+        elif kind < 0.06:
+            data = data[:int(rng.integers(len(data)))]  # short frame: dlc
+        elif kind < 0.07:
+            data += b"\x00"
+        out.append(can.Message(arbitration_id=msg.arbitration_id, data=data, is_extended_id=kind >= 0.99,
+                               is_remote_frame=0.98 <= kind < 0.985, timestamp=tick * 1e-3 + kind * 1e-4,
+                               dlc=len(data) + 1 if 0.975 <= kind < 0.98 else None))  # a DLC the data disagrees with
+        if 0.07 <= kind < 0.08:
+            out.append(out[-1])  # the same frame twice: a repeated counter
+        if 0.08 <= kind < 0.09:
+            out.append(can.Message(arbitration_id=int(rng.choice([0x100, 0x1FF, 0x110, 0x123, 0x120])),
+                                   data=bytes(rng.integers(0, 256, int(rng.integers(0, 9)), dtype=np.uint8)),
+                                   is_extended_id=False))
+        if 0.09 <= kind < 0.095:
+            out.append(can.Message(arbitration_id=0x120, is_error_frame=True, data=bytes(8), is_extended_id=False))
+    return out
+
+
+def _same_state(fast: SensorReader, ref: SensorReader, snap_fast, snap_ref) -> None:
+    assert fast.stats() == ref.stats()
+    assert snap_fast.tick == snap_ref.tick
+    assert np.array_equal(snap_fast.accel_mps2, snap_ref.accel_mps2) and snap_fast.accel_mps2.dtype == np.float64
+    for name in ("age_ticks", "fresh", "counters"):
+        a, b = getattr(snap_fast, name), getattr(snap_ref, name)
+        assert np.array_equal(a, b) and a.dtype == b.dtype, name
+    assert snap_fast.complete == snap_ref.complete and snap_fast.oldest_age_ticks == snap_ref.oldest_age_ticks
+    tf, tr = snap_fast.truth, snap_ref.truth
+    assert (tf is None) == (tr is None)
+    if tf is not None:
+        assert (tf.counter, tf.ground_accel_mps2, tf.timestamp) == (tr.counter, tr.ground_accel_mps2, tr.timestamp)
+        assert np.array_equal(tf.drift_m, tr.drift_m) and np.array_equal(tf.force_N, tr.force_N)
+        assert tf.drift_m.dtype == tr.drift_m.dtype == np.float64 and tf.force_N.dtype == np.float64
+    assert snap_fast.plant_status == snap_ref.plant_status and fast.heartbeat == ref.heartbeat
+    assert fast.truth_seen == ref.truth_seen
+
+
+@pytest.mark.parametrize("bytewise", [True, False])
+def test_inline_poll_path_matches_the_reference_on_random_and_corrupted_frames(rig, bytewise: bool) -> None:
+    """Same frames into poll (the inline path) and into a reader that decodes every frame with codec.decode:
+    the same accepted values, the same rejections by reason, lost frames, ages, counters, truth, every tick."""
+    codec = RigCodec(rig)
+    channel = f"test-inline-{next(_names)}"
+    node, fast_bus, ref_bus = (open_bus(f"virtual:{channel}") for _ in range(3))  # no filters: everything arrives
+    errors: list[tuple[str, int]] = []
+    fast = SensorReader(fast_bus, codec, rig, on_error_frame=lambda m: errors.append(("fast", m.arbitration_id)))
+    ref = ReferenceReader(ref_bus, codec, rig, on_error_frame=lambda m: errors.append(("ref", m.arbitration_id)))
+    assert fast._accel_wire and all(w.bytewise for w in fast._accel_wire.values())  # the DBC's layout
+    if not bytewise:  # the generic layout path: shifts and masks of any little-endian DBC layout
+        fast._accel_wire = {k: w._replace(bytewise=False) for k, w in fast._accel_wire.items()}
+    rng = np.random.default_rng(20240611)
+    for tick in range(1500):
+        for msg in _mangled(rng, codec, tick):
+            node.send(msg)
+        _same_state(fast, ref, fast.poll(tick), ref.poll(tick))
+    assert [m for k, m in errors if k == "fast"] == [m for k, m in errors if k == "ref"] != []
+    # every reason occurred, and most frames were good ones
+    assert all(n > 0 for r, n in fast.rejected.items()), fast.rejected
+    assert fast.rejected_total < 0.25 * fast.frames and sum(fast.lost_frames) > 0, (fast.rejected, fast.frames)
+    for bus in (node, fast_bus, ref_bus):
+        bus.shutdown()
+
+
+def test_snapshot_arrays_are_copies_built_once(pair) -> None:
+    node, _, codec, reader = pair
+    _send_tick(node, codec, 0)
+    snap = reader.poll(0)
+    accel, age, fresh, counters, truth = snap.accel_mps2, snap.age_ticks, snap.fresh, snap.counters, snap.truth
+    assert snap.age_ticks is age and snap.fresh is fresh and snap.counters is counters and snap.truth is truth
+    assert age.dtype == np.int64 and fresh.dtype == bool and counters.dtype == np.int64
+    _send_tick(node, codec, 1, accel=(1.0, 2.0, 3.0))
+    assert reader.poll(1).complete
+    later = reader.poll(5)
+    assert np.allclose(accel, [0.1, 0.2, 0.3]) and list(age) == [0, 0, 0] and list(counters) == [0, 0, 0]
+    assert truth.counter == 0 and later.truth.counter == 1 and later.truth.drift_m is not truth.drift_m
+    assert list(later.age_ticks) == [4, 4, 4] and later.oldest_age_ticks == 4 and not later.complete
+    assert reader.poll(6).truth is reader.truth is reader.poll(7).truth  # one frame per merged truth
+
+
+def test_in_process_bus_send_delivers_what_python_can_virtual_delivers(rig) -> None:
+    """InProcessBus.send (positional Message, the queue appended under its lock) against python-can's own
+    VirtualBus.send (deepcopy, Queue.put): the receivers get equal frames, every attribute."""
+    channel = f"test-send-fields-{next(_names)}"
+    fast, plain = InProcessBus(channel=channel), can.Bus(interface="virtual", channel=channel)
+    peer = can.Bus(interface="virtual", channel=channel)
+    msgs = [RigCodec(rig).encode_command(0, 0.5, 3),
+            can.Message(arbitration_id=0x1ABCDE, data=b"\x01\x02", is_extended_id=True, is_fd=False),
+            can.Message(arbitration_id=0x123, is_remote_frame=True, dlc=4, is_extended_id=False),
+            can.Message(arbitration_id=0x040, is_error_frame=True, data=bytes(8), bitrate_switch=True,
+                        error_state_indicator=True)]
+    attrs = ("arbitration_id", "is_extended_id", "is_remote_frame", "is_error_frame", "channel", "dlc", "data",
+             "is_fd", "is_rx", "bitrate_switch", "error_state_indicator")
+    for msg in msgs:
+        fast.send(msg)
+        got_fast = peer.recv(1.0)
+        plain.send(msg)
+        got_plain = peer.recv(1.0)
+        assert [getattr(got_fast, a) for a in attrs] == [getattr(got_plain, a) for a in attrs]
+        assert got_fast.data is not msg.data and got_fast.timestamp > 0
+    waiter: list[can.Message | None] = []
+    thread = threading.Thread(target=lambda: waiter.append(peer.recv(5.0)))  # a blocked recv is woken
+    thread.start()
+    time.sleep(0.05)
+    fast.send(msgs[0])
+    thread.join(5.0)
+    assert waiter and waiter[0] is not None and waiter[0].arbitration_id == msgs[0].arbitration_id
+    for bus in (fast, plain, peer):
+        bus.shutdown()
+
+
+def test_in_process_bus_drain_filters_like_python_can(rig) -> None:
+    """drain()'s compiled filters keep exactly the frames BusABC._matches_filters keeps, for one filter, several
+    (with and without 'extended'), after set_filters() and with none."""
+    channel = f"test-drain-filters-{next(_names)}"
+    node = can.Bus(interface="virtual", channel=channel)
+    fast = open_bus(f"virtual:{channel}", rig)
+    rng = np.random.default_rng(3)
+    msgs = [can.Message(arbitration_id=int(rng.integers(0, 0x800)) if ext < 0.8 else int(rng.integers(0, 1 << 29)),
+                        data=b"\x00", is_extended_id=bool(ext >= 0.8)) for ext in rng.random(400)]
+    for filters in (rig_filters(rig), [{"can_id": 0x120, "can_mask": 0x7F0}, {"can_id": 0x110, "can_mask": 0x7FE,
+                                                                               "extended": False},
+                                       {"can_id": 0x100, "can_mask": 0x100, "extended": True}],
+                    [{"can_id": 0x003, "can_mask": 0x00F}], None):
+        fast.set_filters(filters)
+        for msg in msgs:
+            node.send(msg)
+        got = fast.drain()
+        want = [m for m in msgs if fast._matches_filters(m)]
+        assert [(m.arbitration_id, m.is_extended_id) for m in got] == [(m.arbitration_id, m.is_extended_id)
+                                                                         for m in want]
+        assert 0 < len(got) <= len(msgs) and (filters is not None or len(got) == len(msgs))
+    node.shutdown()
+    fast.shutdown()

@@ -346,3 +346,86 @@ def test_wait_idle_sleeps_to_just_after_the_next_deadline(monkeypatch: pytest.Mo
     loop.lockstep = True
     loop.wait_idle()
     assert slept == []
+
+
+class Firing(Passive):
+    """A controller with a rule-firing vector (what the FIS controller exposes)."""
+
+    def __init__(self, n_dampers: int, firing: object) -> None:
+        super().__init__(n_dampers, 0.4)
+        self.firing = firing
+
+
+def _row_cases() -> list[tuple[str, object, object, object, object]]:
+    """(name, snapshot, cmd, shadow, firing) the loop may publish, the packed path's and the fallback's."""
+    from drivers.codec import TruthFrame
+    from drivers.sensors import DecodedTruth, SensorSnapshot
+
+    accel = np.array([0.25, -1.5, 3.125])
+    decoded = DecodedTruth(7, [1e-3, -2.5e-3, 4e-4], [1500.0, -20.5], -0.75, 12.5)
+    snap = SensorSnapshot(9, accel, (0, 3, 1_000_000_000), (True, False, True), (7, 6, -1), decoded)
+    frame = TruthFrame(7, np.array([1e-3, -2.5e-3, 4e-4], dtype=np.float32), np.array([1500.0, -20.5]), None, 1.0)
+    cmd, shadow, firing = np.array([0.3, 1.1]), np.array([0.2, np.nan]), np.linspace(0, 1, 4)
+    return [
+        ("sensors snapshot", snap, cmd, shadow, firing),
+        ("no truth yet", SensorSnapshot(9, accel, (1, 1, 1), (True,) * 3, (1, 1, 1), None), cmd, None, firing),
+        ("TruthFrame, float32 drift, no ground", Snap(accel, 2, True, frame), cmd, shadow, firing),  # type: ignore[arg-type]
+        ("TruthFrame without force", Snap(accel, 2, False, frame._replace(force_N=None)), None, None, firing),  # type: ignore[arg-type]
+        ("dict truth (fallback)", Snap(accel, 0, True, {"drift_m": np.ones(3), "force_N": np.zeros(2),
+                                                         "ground_accel_mps2": 0.5}), cmd, shadow, firing),
+        ("truth with disp only (fallback)", Snap(accel, 0, True, {"disp_m": np.ones(3)}), cmd, shadow, firing),
+        ("controller failed, no snapshot", None, None, None, firing),
+        ("list command (fallback)", snap, [0.3, 1.1], shadow, firing),
+        ("scalar shadow (fallback: broadcast)", snap, cmd, np.float64(0.5), firing),
+        ("firing of another length", snap, cmd, shadow, np.ones(3)),
+        ("no firing", snap, cmd, shadow, None),
+        ("integer firing", snap, cmd, shadow, np.arange(4)),
+        ("list firing (fallback)", snap, cmd, shadow, [0.1, 0.2, 0.3, 0.4]),
+        ("firing with a None (fallback after a struct.error)", snap, cmd, shadow,
+         np.array([0.5, None, 1.0, 2.0], dtype=object)),
+    ]
+
+
+@pytest.mark.parametrize("case", range(len(_row_cases())))
+def test_packed_ring_row_equals_the_numpy_row(case: int) -> None:
+    """The row _publish packs in one struct call is, value for value (NaN where NaN), the row the field-by-field
+    NumPy writer stores, for the loop's own snapshots and for everything that takes the fallback."""
+    name, snap, cmd, shadow, firing = _row_cases()[case]
+    ring = TickRing(record_schema(3, 2, 4), capacity=8)
+    controller = Firing(2, firing)
+    loop = HILLoop(None, None, ControllerSlot(controller), SafetyGuard(GuardConfig(v_max_V=(1.2, 1.2))), ring,
+                   rate_hz=1000.0, n_floors=3, n_dampers=2)
+    out = np.array([0.3, 1.0])
+    args = (4242, snap, 3, 1500, True, 12_345, 67_890, cmd, out, shadow, 0b10010)
+    loop._publish(*args)
+    packed = ring.drain()
+    reference = np.full(ring.width, -7.0)
+    loop._publish_numpy(reference, *args)
+    assert packed is not None
+    row = np.concatenate([packed[k][0] for k in ring.schema])
+    assert np.array_equal(row, reference, equal_nan=True), name
+    assert not np.isin(row, [-7.0]).any()  # every column written
+    fast = loop._row_values(*args) is not None
+    assert fast == ("fallback" not in name) or "struct.error" in name, name
+
+
+def test_a_shared_memory_ring_closes_after_the_loop_published() -> None:
+    """The packed path keeps no view of the ring's block: release() then close() succeeds (BufferError else)."""
+    from multiprocessing.shared_memory import SharedMemory
+
+    from runtime.ring import shared_size_bytes
+
+    schema = record_schema(3, 1, 0)
+    shm = SharedMemory(create=True, size=shared_size_bytes(schema, 16))
+    try:
+        ring = TickRing(schema, 16, shared=shm, fresh=True)
+        loop = HILLoop(None, None, ControllerSlot(Passive(1, 1.0)), SafetyGuard(GuardConfig(v_max_V=(1.2,))), ring,
+                       rate_hz=1000.0, n_floors=3, n_dampers=1)
+        loop._publish(1, None, -1, 0, False, 0, 0, None, np.zeros(1), None, 0)
+        other = TickRing(schema, 16, shared=shm, fresh=False)  # the consumer's side of the block
+        assert other.drain()["tick"][0, 0] == 1.0 and ring.pushed == 1
+        other.release()
+        ring.release()
+        shm.close()
+    finally:
+        shm.unlink()
