@@ -90,11 +90,7 @@ def crc_seed(can_id: int) -> int:
 
 def frame_crc(can_id: int, payload: bytes | bytearray) -> int:
     """The crc byte of a frame: CRC-8/SAE-J1850 over (id low, id high) + payload without the crc."""
-    table = _CRC_TABLE
-    crc = table[table[0xFF ^ (can_id & 0xFF)] ^ ((can_id >> 8) & 0x07)]
-    for b in payload:
-        crc = table[crc ^ b]
-    return crc ^ 0xFF
+    return crc8_j1850(payload, crc_seed(can_id))
 
 
 def rejected(reason: str, text: str) -> FrameError:
@@ -373,7 +369,7 @@ class RigCodec:
 
     def encode_command(self, damper_index: int, cmd_V: float, counter: int, mode: int = MODE_NORMAL) -> can.Message:
         """A current-driver command. The guard clamps; a value outside 0..v_max here is a bug: FrameError."""
-        # once per damper per tick: the layout as a tuple of numbers and the crc inline (~2x the generic path)
+        # once per damper per tick: the layout as a tuple of numbers and the crc from its id's seed
         can_id, length, v_max_V, inv_scale, counter_start, mode_start, crc = self._cmd_wire[damper_index]
         if not 0.0 <= cmd_V <= v_max_V:  # also catches NaN
             raise rejected("range", f"DAMPER_CMD_{self.rig.dampers[damper_index].name}: cmd_V={cmd_V} outside "
@@ -381,10 +377,7 @@ class RigCodec:
         raw = round(cmd_V * inv_scale)
         value = raw | ((counter & 0xFF) << counter_start) | ((mode & 0xFF) << mode_start)
         data = bytearray(value.to_bytes(length - 1, "little"))
-        table = _CRC_TABLE
-        for b in data:
-            crc = table[crc ^ b]
-        data.append(crc ^ 0xFF)
+        data.append(crc8_j1850(data, crc))  # from the id's precomputed seed
         return data_frame(can_id, data)
 
     def encode_heartbeat(self, tick: int, state: str | int, faults: int) -> can.Message:
