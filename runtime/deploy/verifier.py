@@ -23,6 +23,7 @@ import subprocess
 import sys
 import threading
 import traceback
+from collections.abc import Callable
 from pathlib import Path
 
 from runtime.deploy.admission import Admission
@@ -70,15 +71,14 @@ class VerifierProcess:
             raise DeployRejected(str(reply.get("error")))
         return reply, blob
 
-    def admit(self, payload: bytes, preflight: bool, idle: object = None) -> Admission:
+    def admit(self, payload: bytes, preflight: bool, idle: Callable[[], None] = lambda: None) -> Admission:
         """Every check on the artifact in the child; the compiled controller is unpickled here.
 
         idle: called before the unpickling (0.25 ms hot, 0.5-0.65 ms with cold caches on a slow day, half
         of it the FIS model's objects, half the 120 kB of arrays), so it runs while the loop sleeps.
         """
         reply, blob = self._call({"admit": True, "preflight": preflight}, payload)
-        if callable(idle):
-            idle()
+        idle()
         controller = pickle.loads(blob)  # noqa: S301 - from our own child over a private pipe (module doc)
         return Admission(reply["result"]["meta"], reply["result"]["checks"], controller)
 
