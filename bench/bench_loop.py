@@ -136,7 +136,8 @@ def bare_loop(seconds: float, fifo_priority: int | None) -> dict:
 def tick_work_peer(controller: object, ticks: int = 3000, gap_s: float = 0.0009) -> dict:
     """The loop's own tick (HILLoop's read -> update -> guard -> write -> publish, the real reader, writer and
     ring on an in-process bus, a node side sending the plant's five frames) timed back to back and after a
-    sleep of most of a period, as in the real loop: the difference is what cold caches cost on this machine."""
+    sleep of most of a period, as in the real loop (the difference is what cold caches cost on this machine),
+    each on the reference path (HILLoop._tick) and on the compiled tick (runtime.fused_tick), same run."""
     from drivers.bus import open_bus
     from drivers.codec import RigCodec
     from drivers.commands import CommandWriter
@@ -145,7 +146,7 @@ def tick_work_peer(controller: object, ticks: int = 3000, gap_s: float = 0.0009)
     from runtime.cli_run import guard_config
     from runtime.controller_slot import ControllerSlot
     from runtime.guard import SafetyGuard
-    from runtime.hil_loop import HILLoop, record_schema
+    from runtime.hil_loop import FUSED_DONE, HILLoop, record_schema
     from runtime.ring import TickRing
 
     rig = load_rig(ROOT / "configs" / "rig.toml")
@@ -159,10 +160,13 @@ def tick_work_peer(controller: object, ticks: int = 3000, gap_s: float = 0.0009)
         n_dampers=rig.n_dampers, heartbeat=lambda tick, safe, faults: runtime_bus.send(
             codec.encode_heartbeat(tick, "safe" if safe else "ok", faults)))
     result = {}
+    t = 0
     try:
-        for name, gap in (("back_to_back", 0.0), ("after_sleep", gap_s)):
+        for name, gap, compiled in (("back_to_back", 0.0, False), ("after_sleep", gap_s, False),
+                                    ("compiled_back_to_back", 0.0, True), ("compiled_after_sleep", gap_s, True)):
             work = []
-            for t in range(ticks):
+            for _ in range(ticks):
+                t += 1
                 for i in range(rig.n_floors):
                     node.send(codec.encode_accel(i, 0.1 * (i + 1), t))
                 for m in codec.encode_truth(t, [1e-3] * rig.n_floors, [10.0] * rig.n_dampers, 0.2):
@@ -170,12 +174,16 @@ def tick_work_peer(controller: object, ticks: int = 3000, gap_s: float = 0.0009)
                 if gap:
                     time.sleep(gap)
                 t0 = time.monotonic_ns()
-                loop._tick(t, loop._poll(t), 0, False, t0)  # noqa: SLF001 - the loop's tick, without its scheduler
+                # the loop's tick without its scheduler: the compiled tick (runtime.fused_tick), or the reference
+                snap = loop._fused_tick(t, 0, False, t0) if compiled else loop._poll(t)  # noqa: SLF001
+                if snap is not FUSED_DONE:
+                    loop._tick(t, snap, 0, False, t0)  # noqa: SLF001
                 work.append(time.monotonic_ns() - t0)
                 node.drain()
                 if len(ring) > 4096:
                     ring.drain()
             result[name] = round(float(np.median(work[ticks // 10:])) / 1e3, 1)
+        result["compiled_ticks"] = loop.fused_ticks
     finally:
         runtime_bus.shutdown()
         node.shutdown()
@@ -268,7 +276,8 @@ def run_once(args: argparse.Namespace, telemetry: str, idle_poll: bool) -> dict:
     overrun_pct = 100.0 * s["overruns"] / max(ticks, 1)
     late, work, ev = s["lateness_us"], s["tick_us"], s["controller_us"]
     report = {
-        "seconds": args.seconds, "ticks": ticks, "slots": slots, "overruns": s["overruns"],
+        "seconds": args.seconds, "ticks": ticks, "compiled_ticks": s["compiled_ticks"], "slots": slots,
+        "overruns": s["overruns"],
         "overrun_pct": round(overrun_pct, 3), "skipped_slots": s["skipped_slots"], "lateness_us": late,
         "tick_work_us": work, "controller_in_loop_us": ev, "compiled_fis_us_isolated": round(compiled_us, 2),
         "skfuzzy_us_per_tick": round(naive_us, 1), "skfuzzy_ticks": naive_n,
@@ -298,8 +307,12 @@ def run_once(args: argparse.Namespace, telemetry: str, idle_poll: bool) -> dict:
               f"and after): overruns {bare['overruns']} ({bare_pct:.2f} %), lateness p50/p99/max {b['p50']}/{b['p99']}/"
               f"{b['max']} us; HIL/bare lateness p50 {late['p50'] / max(b['p50'], 1e-9):.2f}x, p99 "
               f"{late['p99'] / max(b['p99'], 1e-9):.2f}x")
-    print(f"bench_loop: peer, the same tick outside the run: work p50 {peer_work['back_to_back']} us back to back, "
-          f"{peer_work['after_sleep']} us after a 0.9 ms sleep (the run's tick: {work['p50']} us)")
+    print(f"bench_loop: peer, the same tick outside the run, reference path vs compiled (runtime/fused_tick.py): "
+          f"work p50 {peer_work['back_to_back']} vs {peer_work['compiled_back_to_back']} us back to back "
+          f"({peer_work['back_to_back'] / max(peer_work['compiled_back_to_back'], 1e-9):.2f}x), "
+          f"{peer_work['after_sleep']} vs {peer_work['compiled_after_sleep']} us after a 0.9 ms sleep "
+          f"({peer_work['after_sleep'] / max(peer_work['compiled_after_sleep'], 1e-9):.2f}x); the run's tick: "
+          f"{work['p50']} us, {s['compiled_ticks']} of {ticks} ticks compiled")
     return report
 
 

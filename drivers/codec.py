@@ -241,9 +241,6 @@ class AccelWire(NamedTuple):
     counter_start: int
     status_start: int
     range_raw: int          # |raw| beyond this (or status bit0): reason "range"
-    #: the DBC's own layout (a signed 24-bit value in bytes 0-2, the counter byte 3, the status byte 4, the
-    #: crc byte 5): each field a whole byte or three, decodable from the six bytes without a big integer
-    bytewise: bool
 
 
 class TruthWire(NamedTuple):
@@ -319,11 +316,8 @@ class RigCodec:
             if not self._layouts[spec.can_id].has_crc:  # (a crc is always the last byte: _Layout checks)
                 continue
             v = spec.value
-            bytewise = (spec.length == 6 and v.start == 0 and v.mask == 0xFFFFFF and v.sign_bit == 0x800000
-                        and spec.counter.start == 24 and spec.counter.mask == 0xFF and spec.status.start == 32
-                        and spec.status.mask == 0xFF)
             wire[spec.can_id] = AccelWire(spec.index, spec.length, crc_seed(spec.can_id), v.start, v.mask, v.sign_bit,
-                                          v.scale, spec.counter.start, spec.status.start, spec.range_raw, bytewise)
+                                          v.scale, spec.counter.start, spec.status.start, spec.range_raw)
         return wire
 
     def truth_wire(self) -> dict[int, TruthWire]:
@@ -339,6 +333,11 @@ class RigCodec:
                                            None if ground is None else (ground.start, ground.mask, ground.sign_bit,
                                                                         ground.scale))
         return wire
+
+    def command_wire(self) -> tuple[tuple[int, int, float, float, int, int, int], ...]:
+        """Per damper (can_id, length, v_max_V, inv_scale, counter_start, mode_start, crc_seed): what
+        ``encode_command`` encodes from (drivers.frame_kernel.CommandTables)."""
+        return self._cmd_wire
 
     def expected_dlc(self, can_id: int) -> int:
         """The DLC the DBC defines for can_id (KeyError if it is not ours)."""

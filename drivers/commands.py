@@ -11,7 +11,9 @@ from collections.abc import Callable
 import can
 import numpy as np
 
+from drivers.bus import data_frame
 from drivers.codec import MODE_NORMAL, RigCodec
+from drivers.frame_kernel import CommandTables
 from drivers.rig_config import RigConfig
 from runtime.errors import BusError
 
@@ -25,6 +27,9 @@ class CommandWriter:
         self.codec = codec
         self.rig = rig
         self._n = rig.n_dampers
+        self.tables = CommandTables(codec)  # the layout the loop's compiled tick encodes into (send_encoded)
+        self._frames = tuple(zip(self.tables.can_ids, [8 * d for d in range(self._n)],
+                                 [8 * d + n for d, n in enumerate(self.tables.lengths)], strict=True))
         self.sent = 0
         self.send_errors = 0
         self.last_error = ""
@@ -36,16 +41,24 @@ class CommandWriter:
 
     def write(self, cmd_V: np.ndarray, counter: int, mode: int = MODE_NORMAL) -> None:
         """Send one command frame per damper with this counter (the tick whose sensors produced it)."""
-        encode, send = self.codec.encode_command, self.bus.send
+        encode = self.codec.encode_command
         for i in range(self._n):
-            msg = encode(i, float(cmd_V[i]), counter, mode)
-            try:
-                send(msg)
-            except (can.CanError, OSError) as exc:
-                self.send_errors += 1
-                self.last_error = str(exc)
-                if self._on_failure is not None:
-                    self._on_failure(exc)
-                raise BusError(f"sending DAMPER_CMD_{self.rig.dampers[i].name} on {self.rig.can_channel} failed: "
-                               f"{exc}; check `ip link show {self.rig.can_channel}` (the runtime goes safe)") from exc
-            self.sent += 1
+            self._send(i, encode(i, float(cmd_V[i]), counter, mode))
+
+    def send_encoded(self) -> None:
+        """Send the payloads the loop's compiled tick encoded into ``tables`` (one frame per damper)."""
+        payload = self.tables.payload_bytes
+        for i, (can_id, a, b) in enumerate(self._frames):
+            self._send(i, data_frame(can_id, payload[a:b]))
+
+    def _send(self, i: int, msg: can.Message) -> None:
+        try:
+            self.bus.send(msg)
+        except (can.CanError, OSError) as exc:
+            self.send_errors += 1
+            self.last_error = str(exc)
+            if self._on_failure is not None:
+                self._on_failure(exc)
+            raise BusError(f"sending DAMPER_CMD_{self.rig.dampers[i].name} on {self.rig.can_channel} failed: "
+                           f"{exc}; check `ip link show {self.rig.can_channel}` (the runtime goes safe)") from exc
+        self.sent += 1

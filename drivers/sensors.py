@@ -10,11 +10,12 @@ Counter rule (per node, 8-bit rolling): +1 is normal; a gap of up to ``max_count
 frames is accepted and counted in ``lost_frames``; a repeat (same counter: a stuck node re-sending
 its buffer) or a larger jump is rejected with reason "counter" and the node resynchronises on it.
 
-``poll`` takes the good accelerometer and truth frames on an inline path (the checks of ``RigCodec.decode``
-from precomputed numbers, no frame objects, per-floor state in lists) and hands every other frame to
-``_handle``, the reference path through ``RigCodec.decode``, which counts it by reason. A frame the inline path
-would not accept as is goes there untouched, so what is accepted, rejected and counted is decided by the same
-rules either way (tests/unit/test_drivers_sensors.py compares the two on random and corrupted frames).
+``poll`` takes the good accelerometer and truth frames on a compiled inline path
+(``drivers.frame_kernel.accept_records``: the checks of ``RigCodec.decode`` from precomputed numbers, the state
+in arrays) and hands every other frame to ``_handle``, the reference path through ``RigCodec.decode``, which
+counts it by reason. A frame the inline path would not accept as is goes there untouched, so what is accepted,
+rejected and counted is decided by the same rules either way (tests/unit/test_drivers_sensors.py compares the
+two on random and corrupted frames).
 """
 
 from __future__ import annotations
@@ -29,20 +30,30 @@ import numpy as np
 
 from drivers.bus import receiver
 from drivers.codec import (
-    CRC8_TABLE,
-    CRC_RESIDUE,
-    STATUS_SATURATED,
     AccelFrame,
     HeartbeatFrame,
     PlantStatusFrame,
     RigCodec,
     TruthFrame,
 )
+from drivers.frame_kernel import (
+    DRIFT_CTR,
+    FORCE_CTR,
+    FORCE_GROUND,
+    FORCE_TS,
+    FRAMES,
+    NEVER,
+    TRUTH_CTR,
+    TRUTH_GROUND,
+    TRUTH_SEEN,
+    TRUTH_TS,
+    TRUTH_VERSION,
+    FrameRecords,
+    SensorTables,
+    accept_records,
+)
 from drivers.rig_config import RigConfig
 from runtime.errors import BusError, FrameError
-
-#: age of a floor that never delivered a valid frame (always stale)
-NEVER = 1_000_000_000
 
 
 class DecodedTruth:
@@ -139,7 +150,11 @@ class SensorSnapshot:
 
 
 class SensorReader:
-    """Drains the bus each tick, validates, and tracks per-floor last value, age and counters."""
+    """Drains the bus each tick, validates, and tracks per-floor last value, age and counters.
+
+    The per-floor and truth state lives in arrays (``tables``, a ``drivers.frame_kernel.SensorTables``), shared
+    by the compiled inline path (``accept_records``, also called from the loop's compiled tick) and the
+    reference path here (``_handle``)."""
 
     def __init__(self, bus: can.BusABC, codec: RigCodec, rig: RigConfig, *,
                  on_error_frame: Callable[[can.Message], None] | None = None,
@@ -150,32 +165,54 @@ class SensorReader:
         self.rig = rig
         n = rig.n_floors
         self._n = n
-        # per floor, in lists: a list store is ~4x cheaper than a NumPy scalar store, and _snapshot copies anyway
-        self._accel = [0.0] * n
-        self._last_tick = [-NEVER] * n
-        self._counter = [-1] * n
-        self._fresh = [False] * n
+        self.tables = tables = SensorTables(codec, n, rig.n_dampers, rig.max_counter_gap)
+        self.records = FrameRecords()
+        self._accel, self._last_tick, self._counter = tables.accel, tables.last_tick, tables.counter
+        self._fresh, self._lost, self._ints, self._scalars = tables.fresh, tables.lost, tables.ints, tables.scalars
         self._max_step = rig.max_counter_gap + 1
-        self._accel_wire = codec.accel_wire()  # by CAN id: poll's inline path
-        self._truth_wire = codec.truth_wire()
         self.rejected: dict[str, int] = {r: 0 for r in ("unknown_id", "dlc", "checksum", "range", "error_frame",
                                                           "counter")}
-        self.lost_frames = [0] * n
-        self.frames = 0
-        self._truth: DecodedTruth | None = None
+        self._truth_cache: DecodedTruth | None = None  # the DecodedTruth of _truth_version, built when read
+        self._truth_version = 0
         self.plant_status: PlantStatusFrame | None = None
         self.heartbeat: HeartbeatFrame | None = None
-        self.truth_seen = False
-        self._drift_part: tuple[int, list[float]] | None = None  # (counter, drift_m)
-        self._force_part: tuple[int, list[float], float | None, float] | None = None  # (counter, force, ground, ts)
         self._on_error_frame = on_error_frame
         self._on_failure = on_failure
         self._tick = 0
+        accept_records(self.records.array, 0, 0, 0, tables.table)  # compiled (or loaded) now, not at a first poll
 
     def rebind(self, bus: can.BusABC) -> None:
         """Use a reopened bus (BusHealth.reopen); counters and last values are kept."""
         self.bus = bus
         self._pending = receiver(bus)
+
+    @property
+    def frames(self) -> int:
+        """Frames seen (accepted or rejected), error frames included."""
+        return int(self._ints[FRAMES])
+
+    @property
+    def lost_frames(self) -> list[int]:
+        """Per floor: frames the counter says were lost (gaps up to max_counter_gap)."""
+        return self._lost.tolist()
+
+    @property
+    def truth_seen(self) -> bool:
+        return bool(self._ints[TRUTH_SEEN])
+
+    @property
+    def _truth(self) -> DecodedTruth | None:
+        """The latest merged truth (one object per merged truth, built from the tables when first read)."""
+        version = int(self._ints[TRUTH_VERSION])
+        if version == 0:
+            return None
+        if version != self._truth_version:
+            t = self.tables
+            self._truth_cache = DecodedTruth(int(self._ints[TRUTH_CTR]), t.truth_drift.tolist(),
+                                             t.truth_force.tolist(), float(self._scalars[TRUTH_GROUND]),
+                                             float(self._scalars[TRUTH_TS]))
+            self._truth_version = version
+        return self._truth_cache
 
     @property
     def truth(self) -> TruthFrame | None:
@@ -210,8 +247,8 @@ class SensorReader:
         self.rejected[reason] = self.rejected.get(reason, 0) + 1
 
     def _handle(self, msg: can.Message) -> AccelFrame | None:
-        """Validate one frame and update state; returns the accel frame if one was accepted."""
-        self.frames += 1
+        """Validate one frame and update state (the reference path); returns the accel frame if accepted."""
+        self._ints[FRAMES] += 1
         try:
             frame = self.codec.decode(msg)
         except FrameError as exc:
@@ -232,133 +269,80 @@ class SensorReader:
 
     def _accept_accel(self, frame: AccelFrame) -> AccelFrame | None:
         i = frame.floor_index
-        last = self._counter[i]
+        last = int(self._counter[i])
         if last >= 0:
             step = (frame.counter - last) & 0xFF
             if step == 0 or step > self._max_step:
                 self._counter[i] = frame.counter  # resynchronise on this node's sequence
                 self._reject("counter")
                 return None
-            self.lost_frames[i] += step - 1
+            self._lost[i] += step - 1
         self._counter[i] = frame.counter
         self._accel[i] = frame.accel_mps2
         self._last_tick[i] = self._tick
-        self._fresh[i] = True
+        self._fresh[i] = 1
         return frame
 
     def _merge_truth(self, part: TruthFrame) -> None:
-        """A decoded truth part (the reference path; its arrays' values as lists, the same floats)."""
+        """A decoded truth part: keep the latest part of each kind (drift, or force + ground); both of one
+        counter make ``truth`` (frame_kernel._truth_part, the same steps on the same arrays)."""
+        t, ints, scalars = self.tables, self._ints, self._scalars
+        ints[TRUTH_SEEN] = 1
         if part.drift_m is not None:
-            self._truth_part(part.counter, part.drift_m.tolist(), None, None, part.timestamp)
+            t.drift_part[:] = part.drift_m
+            ints[DRIFT_CTR] = part.counter
         else:
-            self._truth_part(part.counter, None, part.force_N.tolist(), part.ground_accel_mps2,  # type: ignore[union-attr]
-                             part.timestamp)
+            t.force_part[:] = part.force_N
+            scalars[FORCE_GROUND] = np.nan if part.ground_accel_mps2 is None else part.ground_accel_mps2
+            scalars[FORCE_TS] = part.timestamp
+            ints[FORCE_CTR] = part.counter
+        if ints[DRIFT_CTR] >= 0 and ints[DRIFT_CTR] == ints[FORCE_CTR]:
+            t.truth_drift[:] = t.drift_part
+            t.truth_force[:] = t.force_part
+            scalars[TRUTH_GROUND], scalars[TRUTH_TS] = scalars[FORCE_GROUND], scalars[FORCE_TS]
+            ints[TRUTH_CTR] = ints[DRIFT_CTR]
+            ints[TRUTH_VERSION] += 1
+            ints[DRIFT_CTR] = ints[FORCE_CTR] = -1
 
-    def _truth_part(self, counter: int, drift_m: list[float] | None, force_N: list[float] | None,
-                    ground_accel_mps2: float | None, timestamp: float) -> None:
-        """Keep the latest part of each kind (drift, or force + ground); both of one counter make ``truth``."""
-        self.truth_seen = True
-        if drift_m is not None:
-            self._drift_part = (counter, drift_m)
-        else:
-            self._force_part = (counter, force_N, ground_accel_mps2, timestamp)  # type: ignore[assignment]
-        d, f = self._drift_part, self._force_part
-        if d is not None and f is not None and d[0] == f[0]:
-            self._truth = DecodedTruth(d[0], d[1], f[1], f[2], f[3])
-            self._drift_part = self._force_part = None
+    def _accept_frames(self, frames: list[can.Message], tick: int) -> None:
+        """One tick's frames: the good accelerometer and truth frames in compiled code (accept_records), any
+        other through ``_handle``, in arrival order."""
+        n = self.records.pack(frames)
+        self.accept_from(frames, accept_records(self.records.array, 0, n, tick, self.tables.table), n, tick)
 
-    def _accept_frames(self, frames: list[can.Message], tick: int, fresh: list[bool]) -> None:
-        """Validate, decode and apply one tick's frames: the good accelerometer and truth frames inline, any
-        other to ``_handle``. Every check is ``RigCodec.decode``'s (then the counter rule of _accept_accel), on
-        numbers precomputed from the DBC; a frame failing any of them goes to ``_handle`` before any state
-        changed, which rejects and counts it exactly as it always did."""
-        accel_wire, truth_wire, handle = self._accel_wire, self._truth_wire, self._handle
-        table, residue, max_step = CRC8_TABLE, CRC_RESIDUE, self._max_step
-        accel, last_tick, counters, lost = self._accel, self._last_tick, self._counter, self.lost_frames
-        for msg in frames:
-            can_id = msg.arbitration_id
-            spec = accel_wire.get(can_id)
-            if spec is not None:
-                i, length, crc, v_start, v_mask, v_sign, scale, c_start, s_start, range_raw, bytewise = spec
-                data = msg.data
-                if msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame or msg.dlc != length or \
-                        len(data) != length:
-                    handle(msg)
-                    continue
-                if bytewise:  # the DBC's layout: six small ints, no big integer (~0.4 us a frame less)
-                    b0, b1, b2, counter, status, b5 = data
-                    raw = b0 | b1 << 8 | b2 << 16
-                    if raw & 0x800000:
-                        raw -= 0x1000000
-                    # over the crc byte too: a good frame ends on CRC_RESIDUE
-                    crc = table[table[table[table[table[table[crc ^ b0] ^ b1] ^ b2] ^ counter] ^ status] ^ b5]
-                    if crc != residue or status & STATUS_SATURATED or raw > range_raw or raw < -range_raw:
-                        handle(msg)
-                        continue
-                else:
-                    for b in data:
-                        crc = table[crc ^ b]
-                    value = int.from_bytes(data, "little")
-                    raw = (value >> v_start) & v_mask
-                    raw -= (raw & v_sign) << 1  # two's complement: minus 2 ** length when the sign bit is set
-                    if crc != residue or (value >> s_start) & STATUS_SATURATED or raw > range_raw or \
-                            raw < -range_raw:
-                        handle(msg)
-                        continue
-                    counter = (value >> c_start) & 0xFF
-                last = counters[i]
-                if last >= 0:
-                    step = (counter - last) & 0xFF
-                    if step == 0 or step > max_step:
-                        handle(msg)  # rejected with reason "counter"; the node resynchronises on it
-                        continue
-                    lost[i] += step - 1
-                self.frames += 1
-                counters[i] = counter
-                accel[i] = raw * scale
-                last_tick[i] = tick
-                fresh[i] = True
-                continue
-            wire = truth_wire.get(can_id)
-            if wire is None or msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame or \
-                    msg.dlc != wire.length or len(msg.data) != wire.length:
-                handle(msg)
-                continue
-            self.frames += 1
-            value = int.from_bytes(msg.data, "little")
-            values = []
-            for start, mask, sign, scale in wire.fields:
-                raw = (value >> start) & mask
-                values.append((raw - ((raw & sign) << 1)) * scale)
-            counter = (value >> wire.counter_start) & 0xFF
-            if wire.is_drift:
-                self._truth_part(counter, values, None, None, msg.timestamp)
-            else:
-                start, mask, sign, scale = wire.ground  # type: ignore[misc]
-                raw = (value >> start) & mask
-                self._truth_part(counter, None, values, (raw - ((raw & sign) << 1)) * scale, msg.timestamp)
+    def accept_from(self, frames: list[can.Message], k: int, n: int, tick: int) -> None:
+        """frames[k] (where accept_records stopped, packed in ``records``) through ``_handle``, then the rest
+        as ``_accept_frames`` takes them (the loop's compiled tick calls this when it stops at a frame)."""
+        rec, table, handle = self.records.array, self.tables.table, self._handle
+        while k < n:
+            handle(frames[k])
+            k = accept_records(rec, k + 1, n, tick, table)
 
     # -- per tick ----------------------------------------------------------------------------------
     def _snapshot(self, tick: int) -> SensorSnapshot:
-        """A new accel array and tuples of the per-floor lists (nothing the next tick changes)."""
-        return SensorSnapshot(tick, np.array(self._accel, dtype=np.float64),
-                              tuple([age if (age := tick - t) < NEVER else NEVER for t in self._last_tick]),
-                              tuple(self._fresh), tuple(self._counter), self._truth, self.plant_status)
+        """A new accel array and tuples of the per-floor state (nothing the next tick changes)."""
+        return SensorSnapshot(tick, self._accel.copy(),
+                              tuple([age if (age := tick - t) < NEVER else NEVER for t in self._last_tick.tolist()]),
+                              tuple([f == 1 for f in self._fresh.tolist()]), tuple(self._counter.tolist()),
+                              self._truth, self.plant_status)
+
+    def begin_tick(self, tick: int) -> None:
+        """No floor fresh yet at this tick (poll does it; the loop's compiled tick calls it before its frames)."""
+        self._tick = tick
+        self._fresh[:] = 0
 
     def poll(self, tick: int) -> SensorSnapshot:
         """Drain rx without blocking (drivers.bus.receiver) and snapshot the sensors at tick."""
-        self._tick = tick
-        fresh = self._fresh = [False] * self._n
+        self.begin_tick(tick)
         frames = self._drain()
         if frames:
-            self._accept_frames(frames, tick, fresh)
+            self._accept_frames(frames, tick)
         return self._snapshot(tick)
 
     def poll_lockstep(self, tick: int, counter: int, timeout_s: float) -> SensorSnapshot:
         """Block until every floor's frame with this counter (and, once truth flows, its truth) arrived,
         the plant reported done/aborted, or timeout_s passed; ``snapshot.complete`` tells which."""
-        self._tick = tick
-        self._fresh = [False] * self._n
+        self.begin_tick(tick)
         want = counter & 0xFF
         got = [False] * self._n
         deadline = time.monotonic() + timeout_s
@@ -376,7 +360,7 @@ class SensorReader:
             frame = self._handle(msg)
             if frame is not None and frame.counter == want:
                 got[frame.floor_index] = True
-        self._fresh = got
+        self._fresh[:] = got
         return self._snapshot(tick)
 
     def _lockstep_done(self, got: list[bool], want: int) -> bool:
@@ -389,4 +373,4 @@ class SensorReader:
 
     def stats(self) -> dict[str, object]:
         return {"frames": self.frames, "rejected": dict(self.rejected), "rejected_total": self.rejected_total,
-                "lost_frames": list(self.lost_frames)}
+                "lost_frames": self.lost_frames}

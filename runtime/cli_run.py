@@ -506,6 +506,7 @@ def _summary(loop: HILLoop, telemetry: Telemetry, system: object, motion: object
     st = loop.status()
     summary = {
         "ticks": loop.ticks_run,
+        "compiled_ticks": timing["compiled_ticks"],
         "overruns": timing["overruns"],
         "skipped_slots": timing["skipped_slots"],
         "lateness_us": {k: round(v, 1) for k, v in timing["lateness_us"].items() if k in ("p50", "p99", "max")},
@@ -540,7 +541,8 @@ def _print_summary(s: dict, out: Callable[[str], None]) -> None:
     out(f"run: {s['ticks']} ticks, stop: {s['stop_reason']}; controller {s['controller']}; wall: setup "
         f"{w.get('setup_s')} s, loop {w.get('loop_s')} s, total {w.get('total_s')} s")
     out(f"timing: overruns {s['overruns']} (skipped {s['skipped_slots']} slots), lateness p50 {late['p50']} us "
-        f"p99 {late['p99']} us max {late['max']} us; tick work p50 {tick['p50']} us p99 {tick['p99']} us")
+        f"p99 {late['p99']} us max {late['max']} us; tick work p50 {tick['p50']} us p99 {tick['p99']} us; "
+        f"{s['compiled_ticks']} ticks on the compiled path (runtime/fused_tick.py)")
     if s.get("idle_poll", "off") != "off":
         out(f"idle poll: {s['idle_poll']}")
     gc = s.get("gc")

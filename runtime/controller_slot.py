@@ -11,6 +11,7 @@ from __future__ import annotations
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from concurrent.futures import Future
 from dataclasses import dataclass, field
 
@@ -65,6 +66,9 @@ class ControllerSlot:
         self.last_swap_tick: int | None = None
         self._deferred: list[tuple[Future, object, bool]] = []  # (future, result or exception, is_error)
         self._defer = False
+        #: called with each requested controller in the requesting thread, after warm_up (HILLoop: the compiled
+        #: tick's tables for it, ~0.3 ms of Python that would otherwise fall on the tick after the swap)
+        self.prepare: Callable[[Controller], object] | None = None
 
     # -- requests (any thread) ------------------------------------------------------------------
     def request_swap(self, controller: Controller, meta: dict) -> Future:
@@ -85,6 +89,8 @@ class ControllerSlot:
     def _push(self, kind: str, installed: Installed | None) -> Future:
         if installed is not None and self.n_inputs is not None:
             warm_up(installed.controller, self.n_inputs)
+        if installed is not None and self.prepare is not None:
+            self.prepare(installed.controller)
         fut: Future = Future()
         with self._lock:
             self._pending.append(_Request(kind, installed, fut))

@@ -13,8 +13,8 @@ Every tick the guard turns the controller's request into the command written to 
 * the guard leaves the safe state only after ``recover_ticks`` consecutive fault-free ticks, and then
   slews from the safe output to the controller's command (bumpless).
 
-The per-damper loop is plain Python on floats: for one or two dampers that is faster than NumPy
-and allocates nothing.
+The clamp and slew limit is ``clamp_and_slew``, compiled: the guard calls it, and so does the loop's compiled
+tick (runtime.fused_tick), so both paths limit commands with the same code.
 """
 
 from __future__ import annotations
@@ -22,6 +22,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numba as nb
 import numpy as np
 
 from runtime.errors import ConfigError
@@ -69,6 +70,8 @@ class SafetyGuard:
         self.cfg = cfg
         self.n = len(cfg.v_max_V)
         self._vmax = [float(v) for v in cfg.v_max_V]
+        self._vmax_V = np.array(self._vmax)  # clamp_and_slew's
+        clamp_and_slew(np.zeros(self.n), np.zeros(self.n), self._vmax_V, 0.0)  # compiled now, not on a tick
         self._step = cfg.slew_V_per_s * cfg.dt_s
         self._ramp_ticks = max(1, round(cfg.hold_ramp_s / cfg.dt_s)) if cfg.hold_ramp_s > 0 else 0
         self.out = np.zeros(self.n)  # the command written last (reused every tick)
@@ -152,26 +155,37 @@ class SafetyGuard:
                 out[j] = self._hold[j] * frac
 
     def _limit(self, cmd_V: np.ndarray) -> None:
-        out = self.out
-        step = self._step
-        clamped = slewed = False
-        for j in range(self.n):
-            c = float(cmd_V[j])
-            if c < 0.0:
-                c, clamped = 0.0, True
-            elif c > self._vmax[j]:
-                c, clamped = self._vmax[j], True
-            prev = out[j]
-            if c - prev > step:
-                c, slewed = prev + step, True
-            elif prev - c > step:
-                c, slewed = prev - step, True
-            out[j] = c
-        self.clamped_ticks += clamped
-        self.slew_limited_ticks += slewed
+        cmd = cmd_V if type(cmd_V) is np.ndarray and cmd_V.dtype == np.float64 else np.asarray(cmd_V, dtype=np.float64)
+        flags = clamp_and_slew(cmd, self.out, self._vmax_V, self._step)
+        self.clamped_ticks += flags & CLAMPED
+        self.slew_limited_ticks += flags >> 1
 
     def counters(self) -> dict:
         return {"safe": self.safe, "safe_state": self.cfg.safe_state, "safe_state_entries": self.entries,
                 "entries_by_reason": dict(self.entries_by_reason), "fault_ticks": self.fault_ticks,
                 "safe_ticks": self.safe_ticks, "nan_commands": self.nan_commands,
                 "clamped_ticks": self.clamped_ticks, "slew_limited_ticks": self.slew_limited_ticks}
+
+
+#: clamp_and_slew's flags
+CLAMPED, SLEWED = 1, 2
+
+
+@nb.njit(cache=True)
+def clamp_and_slew(cmd_V: np.ndarray, out: np.ndarray, v_max_V: np.ndarray, step_V: float) -> int:
+    """out[j] = cmd_V[j] clamped to 0..v_max_V[j], then moved at most step_V from the previous out[j];
+    returns CLAMPED | SLEWED for what happened to any damper (cmd_V is finite: apply checked)."""
+    clamped = slewed = 0
+    for j in range(out.shape[0]):
+        c = cmd_V[j]
+        if c < 0.0:
+            c, clamped = 0.0, CLAMPED
+        elif c > v_max_V[j]:
+            c, clamped = v_max_V[j], CLAMPED
+        prev = out[j]
+        if c - prev > step_V:
+            c, slewed = prev + step_V, SLEWED
+        elif prev - c > step_V:
+            c, slewed = prev - step_V, SLEWED
+        out[j] = c
+    return clamped | slewed

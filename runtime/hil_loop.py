@@ -15,6 +15,11 @@ number or array, ``_publish_numpy``).
 Exceptions from the controller, the reader or the writer are caught *by type*, counted, recorded as
 events and turned into a guard fault (safe state); the loop keeps its rate.
 
+Healthy real-time ticks of the CAN drivers' reader and writer with a FIS controller run as one compiled call
+(``runtime.fused_tick``: frames, FIS, guard clamp and slew, command payloads and the ring row); any tick with
+something else to decide (a frame the inline decode refuses, a fault, the safe state, a swap, a shadow) goes
+through ``_tick``, the reference path described above, from the point the compiled tick left it.
+
 Timing convention (same as ``analysis.simulation.simulate``): the command computed from tick k's
 sensors is written with counter k and acts on the plant from tick k+1.
 """
@@ -36,7 +41,7 @@ import numpy as np
 from runtime.controller_slot import ControllerSlot
 from runtime.errors import QuakeloopError
 from runtime.fixed_rate import FixedRateScheduler, MonotonicClock, configure_realtime
-from runtime.guard import F_BUS, F_STALE, FAULT_NAMES, SafetyGuard
+from runtime.guard import CLAMPED, F_BUS, F_STALE, FAULT_NAMES, SafetyGuard
 from runtime.ring import TickRing
 
 log = logging.getLogger("quakeloop.runtime")
@@ -48,6 +53,8 @@ WARN_EVERY_TICKS = 5000
 IDLE_AFTER_NS = 300_000
 #: command frame modes (drivers.codec MODE_NORMAL / MODE_SAFE; repeated to keep the loop free of CAN imports)
 MODE_NORMAL, MODE_SAFE = 0, 1
+#: HILLoop._fused_tick did the whole tick
+FUSED_DONE = object()
 
 
 def record_schema(n_floors: int, n_dampers: int, n_rules: int) -> dict[str, int]:
@@ -132,7 +139,9 @@ class HILLoop:
                  scheduler: FixedRateScheduler | None = None, rejected: Callable[[], int] | None = None,
                  on_tick_done: Callable[[int], None] | None = None, health: object | None = None,
                  health_every_ticks: int = 10, heartbeat: Callable[[int, bool, int], None] | None = None,
-                 heartbeat_every_ticks: int = 10) -> None:
+                 heartbeat_every_ticks: int = 10, fused: bool = True) -> None:
+        """fused: run healthy real-time ticks through runtime.fused_tick where reader, writer, guard, ring and
+        controller allow it (False: every tick on the reference path, ``_tick``)."""
         self.reader, self.writer, self.slot, self.guard, self.ring = reader, writer, slot, guard, ring
         self.rate_hz = float(rate_hz)
         self.dt_s = 1.0 / self.rate_hz
@@ -153,6 +162,7 @@ class HILLoop:
         self.events: deque[tuple[int, str, str]] = deque(maxlen=10_000)  # (tick, kind, detail)
         self.tick = -1
         self.ticks_run = 0
+        self.fused_ticks = 0
         self.bus_ok = True
         self.running = False
         self.stop_reason = ""
@@ -189,6 +199,16 @@ class HILLoop:
         self._lockstep_stale = False
         self._frames_seen: int | None = None
         self._limit: int | None = None
+        self._tick_us_col, self._eval_us_col = self._off["tick_us"], self._off["eval_us"]
+        # healthy real-time ticks in one compiled call (runtime.fused_tick) where the parts are the ones it knows
+        self._fused = None
+        if fused and not lockstep and packable:
+            from runtime.fused_tick import FusedPath  # the compiled tick knows the CAN drivers; the loop does not
+
+            self._fused = FusedPath.build(reader, writer, guard, ring, self.dt_s)
+            if self._fused is not None:  # tables built before the run, and for each requested controller
+                self._fused.prepare(slot.active.controller)
+                slot.prepare = self._fused.prepare
 
     # -- control ----------------------------------------------------------------------------------
     def stop(self, reason: str = "stopped") -> None:
@@ -205,6 +225,9 @@ class HILLoop:
         self.sched.start()
         try:
             while not self._stop.is_set():
+                if n_ticks is not None and self.tick + 1 >= n_ticks:
+                    self.stop_reason = self.stop_reason or "done"
+                    break
                 if self.lockstep:
                     if not self._lockstep_tick():
                         break
@@ -214,16 +237,18 @@ class HILLoop:
                     if n_ticks is not None and timing.tick >= n_ticks:
                         self.stop_reason = self.stop_reason or "done"
                         break
-                    snap = self._poll(timing.tick)
+                    if self._fused is not None:
+                        snap = self._fused_tick(timing.tick, timing.lateness_ns, timing.overrun, timing.start_ns)
+                        if snap is FUSED_DONE:
+                            continue
+                    else:
+                        snap = self._poll(timing.tick)
                     finished = _plant_finished(snap) if snap is not None else ""
                     if finished:
                         self.stop_reason = f"plant {finished}"
                         self._event(timing.tick, "stop", self.stop_reason)
                         break
                     self._tick(timing.tick, snap, timing.lateness_ns, timing.overrun, timing.start_ns)
-                if n_ticks is not None and self.tick + 1 >= n_ticks:
-                    self.stop_reason = self.stop_reason or "done"
-                    break
         finally:
             self.running = False
             self.stop_reason = self.stop_reason or "stopped"
@@ -301,14 +326,73 @@ class HILLoop:
         try:
             snap = self.reader.poll(tick)  # type: ignore[attr-defined]
         except (QuakeloopError, OSError) as exc:  # BusError: the interface is down, the socket failed
-            self.counters.read_errors += 1
-            self.counters.count("read", exc)
-            if not self._read_failing:  # one event per failing streak, the counter has the rest
-                self._event(tick, "read_error", str(exc))
-            self._read_failing = True
+            self._read_error(tick, exc)
             return None
         self._read_failing = False
         return snap
+
+    def _read_error(self, tick: int, exc: BaseException) -> None:
+        self.counters.read_errors += 1
+        self.counters.count("read", exc)
+        if not self._read_failing:  # one event per failing streak, the counter has the rest
+            self._event(tick, "read_error", str(exc))
+        self._read_failing = True
+
+    def _fused_tick(self, tick: int, lateness_ns: int, overrun: bool, start_ns: int) -> object:
+        """The tick through runtime.fused_tick: FUSED_DONE when it did the whole tick, else the snapshot (None
+        after a failed read) from which ``_tick``, the reference path, takes the tick over."""
+        fused, reader = self._fused, self.reader
+        try:
+            reader.begin_tick(tick)  # type: ignore[attr-defined]
+            frames = reader._drain()  # type: ignore[attr-defined]  # noqa: SLF001 - the reader's own drain
+        except (QuakeloopError, OSError) as exc:
+            self._read_error(tick, exc)
+            return None
+        self._read_failing = False
+        slot, guard, ring = self.slot, self.guard, self.ring
+        control = None
+        if not guard.safe and slot.shadow is None and not slot.pending:
+            control = fused.control_for(slot.active.controller)  # type: ignore[union-attr]
+        records = reader.records  # type: ignore[attr-defined]
+        n = records.pack(frames)
+        buffer = ring.buffer
+        row_i = ring.next_index() if buffer is self._packed_buffer() else -1
+        t_eval = time.monotonic_ns()
+        r = fused.kernel(records.array, n, tick, fused.sensors, fused.no_control if control is None else control,  # type: ignore[union-attr]
+                       control is not None, guard.cfg.stale_ticks, guard.fault_bits(0, self.bus_ok,
+                                                                                   self.sched.overrun_streak),
+                       MODE_NORMAL, buffer, row_i, lateness_ns * 1e-3, overrun, self._rejected(), slot.swaps)
+        eval_ns = time.monotonic_ns() - t_eval
+        if r < fused.DONE + n:
+            if r < n:  # a frame for the reference path: it, then the rest as SensorReader.poll takes them
+                reader.accept_from(frames, r, n, tick)  # type: ignore[attr-defined]
+            return reader._snapshot(tick)  # type: ignore[attr-defined]  # noqa: SLF001
+        flags = r - n - fused.DONE
+        self.tick = tick
+        guard.faults = 0  # what guard.apply leaves after a tick without faults
+        guard.clamped_ticks += flags & CLAMPED
+        guard.slew_limited_ticks += flags >> 1
+        self._ctrl_failing = False
+        ok, why = True, ""
+        try:
+            self.writer.send_encoded()  # type: ignore[attr-defined]
+        except (QuakeloopError, OSError) as exc:
+            ok, why = False, str(exc)
+            self.counters.write_errors += 1
+            self.counters.count("write", exc)
+        self._after_write(tick, ok, why)
+        tick_ns = time.monotonic_ns() - start_ns
+        if ring.claim() >= 0 and row_i >= 0:
+            buffer[row_i, self._tick_us_col] = tick_ns * 1e-3
+            buffer[row_i, self._eval_us_col] = eval_ns * 1e-3
+            ring.commit()
+        self.eval_hist_ns.add(eval_ns)
+        self.tick_hist_ns.add(tick_ns)
+        self.ticks_run += 1
+        self.fused_ticks += 1
+        if self._on_tick_done is not None:
+            self._on_tick_done(tick)
+        return FUSED_DONE
 
     def _tick(self, tick: int, snap: object | None, lateness_ns: int, overrun: bool, start_ns: int) -> None:
         """read (done by the caller) -> update -> guard -> write -> publish."""
@@ -365,6 +449,10 @@ class HILLoop:
             why = str(exc)
             self.counters.write_errors += 1
             self.counters.count("write", exc)
+        self._after_write(tick, ok, why)
+
+    def _after_write(self, tick: int, ok: bool, why: str) -> None:
+        """The heartbeat, the bus health check and the bus_ok transition, after the tick's commands."""
         if self.heartbeat is not None and tick % self.heartbeat_every_ticks == 0 and ok:
             try:
                 self.heartbeat(tick, self.guard.safe, self.guard.faults)
@@ -599,6 +687,7 @@ class HILLoop:
         s = self.sched.stats()
         s["eval_us"] = self.eval_hist_ns.summary_us()
         s["tick_us"] = self.tick_hist_ns.summary_us()
+        s["compiled_ticks"] = self.fused_ticks  # ticks done whole by runtime.fused_tick (the rest: _tick)
         if self.lockstep:
             s["ticks"] = self.ticks_run
         return s

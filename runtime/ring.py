@@ -112,6 +112,12 @@ class TickRing:
         self._claimed = head % self.capacity
         return self._claimed
 
+    def next_index(self) -> int:
+        """The row claim() would give now, or -1 when the ring is full; nothing is claimed or counted."""
+        ctr = self._ctr_view
+        head = ctr[_HEAD]
+        return -1 if head - ctr[_TAIL] >= self.capacity else head % self.capacity
+
     def commit(self) -> None:
         """Publish the claimed row to the consumer."""
         if self._claimed < 0:

@@ -160,8 +160,8 @@ def test_encode_command_matches_the_generic_encoder(codec: RigCodec, db) -> None
 
 
 def test_accel_wire_is_the_decoders_layout(codec: RigCodec) -> None:
-    """The numbers SensorReader's inline path decodes with are the codec's own (and the DBC's layout is the
-    bytewise one); truth frames without a crc are described too."""
+    """The numbers SensorReader's inline path (drivers.frame_kernel.SensorTables) decodes with are the codec's
+    own; truth frames without a crc are described too."""
     wire = codec.accel_wire()
     assert sorted(wire) == sorted(codec.accel_ids)
     for can_id, w in wire.items():
@@ -169,7 +169,7 @@ def test_accel_wire_is_the_decoders_layout(codec: RigCodec) -> None:
         assert spec.can_id == can_id and w.length == spec.length and w.range_raw == spec.range_raw
         assert (w.value_start, w.value_mask, w.value_sign_bit, w.scale) == (spec.value.start, spec.value.mask,
                                                                              spec.value.sign_bit, spec.value.scale)
-        assert w.crc_seed ^ 0xFF == frame_crc(can_id, b"") and w.bytewise
+        assert w.crc_seed ^ 0xFF == frame_crc(can_id, b"")
     truth = codec.truth_wire()
     assert sorted(truth) == [codec.rig.truth_drift_id, codec.rig.truth_force_id]
     assert [len(w.fields) for w in truth.values()] == [3, 2] and truth[codec.rig.truth_force_id].ground is not None

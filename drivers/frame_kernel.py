@@ -1,0 +1,270 @@
+"""The good accelerometer and truth frames of a tick validated, decoded and applied in compiled code.
+
+``SensorReader.poll`` and the loop's compiled tick (runtime.fused_tick) both call ``accept_records``: frames
+as ``struct can_frame``-like records (``pack_frames``), the reader's tables and state as one ``ArrayTable``
+(``SensorTables``). It applies frames in order and stops at the first one it would not accept as is (an
+unknown id, a wrong DLC, a bad CRC, a saturated or out-of-range value, a counter repeat or jump, an extended,
+remote or error frame, any id without a crc of ours), returning its index: the reader hands that one frame to
+its reference path (``RigCodec.decode``, which rejects and counts it by reason) and calls again after it.
+So what is accepted, rejected and counted is decided by the same rules either way
+(tests/unit/test_drivers_sensors.py compares the two on random and corrupted traffic).
+
+The checks are ``RigCodec.decode``'s on numbers precomputed from the DBC (``RigCodec.accel_wire`` /
+``truth_wire``); ``encode_commands`` is ``RigCodec.encode_command`` likewise (tests compare it with cantools).
+"""
+
+from __future__ import annotations
+
+import struct
+
+import numba as nb
+import numpy as np
+
+from drivers.codec import CRC8_TABLE, CRC_RESIDUE, STATUS_SATURATED, RigCodec
+from runtime.array_table import ArrayTable, f64_1, i64_1, i64_2, u8_1
+
+#: one record: the id word (id | EXT << 31 | RTR << 30 | ERR << 29, as in struct can_frame), dlc, the data's
+#: length, two pad bytes, the receive timestamp (float64), then 8 data bytes
+RECORD = struct.Struct("=IBB2xd8s")
+RECORD_SIZE = RECORD.size  # 24
+FLAG_EXT, FLAG_RTR, FLAG_ERR = 1 << 31, 1 << 30, 1 << 29
+#: kind_by_id codes besides a floor index (>= 0)
+KIND_OTHER, KIND_DRIFT, KIND_FORCE = -1, -2, -3
+#: the reader's int64 counters and flags (SensorTables.ints)
+FRAMES, TRUTH_SEEN, DRIFT_CTR, FORCE_CTR, TRUTH_CTR, TRUTH_VERSION, MAX_STEP, N_INTS = range(8)
+#: its float64 scalars (SensorTables.scalars): the force part's ground and timestamp, the merged truth's
+FORCE_GROUND, FORCE_TS, TRUTH_GROUND, TRUTH_TS, N_SCALARS = range(5)
+#: age of a floor that never delivered a valid frame (always stale)
+NEVER = 1_000_000_000
+
+# the table's arrays, in this order (SensorTables builds it; the compiled code reads it by these indices)
+(T_KIND, T_ACC_I, T_ACC_SCALE, T_TR_I, T_TR_SCALE, T_TR_META, T_ACCEL, T_LAST_TICK, T_COUNTER, T_FRESH, T_LOST,
+ T_INTS, T_DRIFT_PART, T_FORCE_PART, T_TRUTH_DRIFT, T_TRUTH_FORCE, T_SCALARS, T_CRC) = range(18)
+#: the truth meta row: each kind's DLC and counter start
+TM_DRIFT_LEN, TM_FORCE_LEN, TM_DRIFT_CTR_START, TM_FORCE_CTR_START = range(4)
+
+
+class SensorTables:
+    """The reader's frame layouts (from the DBC) and its per-floor and truth state, as arrays in one table.
+
+    The state arrays are the reader's own (``SensorReader`` reads and writes them directly on its reference
+    path); nothing here is resized, so the table's addresses stay valid for the reader's lifetime."""
+
+    def __init__(self, codec: RigCodec, n_floors: int, n_dampers: int, max_counter_gap: int) -> None:
+        self.n_floors, self.n_dampers = n_floors, n_dampers
+        self.kind_by_id = np.full(2048, KIND_OTHER, dtype=np.int64)
+        self.acc_i = np.zeros((n_floors, 8), dtype=np.int64)
+        self.acc_scale = np.zeros(n_floors)
+        for can_id, w in codec.accel_wire().items():
+            self.kind_by_id[can_id] = w.floor_index
+            self.acc_i[w.floor_index] = (w.length, w.crc_seed, w.value_start, w.value_mask, w.value_sign_bit,
+                                         w.counter_start, w.status_start, w.range_raw)
+            self.acc_scale[w.floor_index] = w.scale
+        self.tr_i = np.zeros((n_floors + n_dampers + 1, 3), dtype=np.int64)
+        self.tr_scale = np.zeros(n_floors + n_dampers + 1)
+        self.tr_meta = np.zeros(4, dtype=np.int64)
+        for can_id, w in codec.truth_wire().items():
+            first = 0 if w.is_drift else n_floors
+            fields = w.fields if w.is_drift else (*w.fields, w.ground)
+            if len(fields) != (n_floors if w.is_drift else n_dampers + 1) or any(f is None for f in fields):
+                continue  # not the layout this reader decodes inline: every such frame takes the reference path
+            self.kind_by_id[can_id] = KIND_DRIFT if w.is_drift else KIND_FORCE
+            for k, (start, mask, sign, scale) in enumerate(fields):
+                self.tr_i[first + k] = (start, mask, sign)
+                self.tr_scale[first + k] = scale
+            if w.is_drift:
+                self.tr_meta[TM_DRIFT_LEN], self.tr_meta[TM_DRIFT_CTR_START] = w.length, w.counter_start
+            else:
+                self.tr_meta[TM_FORCE_LEN], self.tr_meta[TM_FORCE_CTR_START] = w.length, w.counter_start
+        self.accel = np.zeros(n_floors)
+        self.last_tick = np.full(n_floors, -NEVER, dtype=np.int64)
+        self.counter = np.full(n_floors, -1, dtype=np.int64)
+        self.fresh = np.zeros(n_floors, dtype=np.uint8)
+        self.lost = np.zeros(n_floors, dtype=np.int64)
+        self.ints = np.zeros(N_INTS, dtype=np.int64)
+        self.ints[[DRIFT_CTR, FORCE_CTR, TRUTH_CTR]] = -1
+        self.ints[MAX_STEP] = max_counter_gap + 1
+        self.drift_part = np.zeros(n_floors)
+        self.force_part = np.zeros(n_dampers)
+        self.truth_drift = np.zeros(n_floors)
+        self.truth_force = np.zeros(n_dampers)
+        self.scalars = np.zeros(N_SCALARS)
+        self.crc = np.array(CRC8_TABLE, dtype=np.uint8)
+        self._table = ArrayTable(
+            [self.kind_by_id, self.acc_i, self.acc_scale, self.tr_i, self.tr_scale, self.tr_meta, self.accel,
+             self.last_tick, self.counter, self.fresh, self.lost, self.ints, self.drift_part, self.force_part,
+             self.truth_drift, self.truth_force, self.scalars, self.crc],
+            ["kind_by_id", "acc_i", "acc_scale", "tr_i", "tr_scale", "tr_meta", "accel", "last_tick", "counter",
+             "fresh", "lost", "ints", "drift_part", "force_part", "truth_drift", "truth_force", "scalars", "crc"])
+        self.table = self._table.table
+
+
+class FrameRecords:
+    """A reusable buffer of one tick's frames as records (``RECORD``), grown when a tick brings more."""
+
+    def __init__(self, capacity: int = 64) -> None:
+        self._grow(capacity)
+
+    def _grow(self, capacity: int) -> None:
+        self.capacity = capacity
+        self.buffer = bytearray(capacity * RECORD_SIZE)
+        self.array = np.frombuffer(self.buffer, dtype=np.uint8)
+
+    def pack(self, frames: list) -> int:
+        """Write frames (python-can Messages) as records; returns how many. Data beyond 8 bytes (CAN FD) is
+        cut in the record but its real length is kept, so such a frame fails the DLC check inline."""
+        n = len(frames)
+        if n > self.capacity:
+            self._grow(max(n, 2 * self.capacity))
+        pack_into, buffer, off = RECORD.pack_into, self.buffer, 0
+        for m in frames:
+            data = m.data
+            pack_into(buffer, off, m.arbitration_id & 0x1FFFFFFF | m.is_extended_id << 31 | m.is_remote_frame << 30
+                      | m.is_error_frame << 29, m.dlc & 0xFF, min(len(data), 255), m.timestamp, data)
+            off += RECORD_SIZE
+        return n
+
+
+@nb.njit(inline="always")
+def _word(rec: np.ndarray, base: int, length: int) -> int:
+    """The first length (<= 8) data bytes of a record, little-endian, as an int64 (fields never reach bit 63)."""
+    value = 0
+    for j in range(length):
+        value |= np.int64(rec[base + 16 + j]) << (8 * j)
+    return value
+
+
+@nb.njit(inline="always")
+def _signed(value: int, start: int, mask: int, sign: int) -> int:
+    raw = (value >> start) & mask
+    return raw - ((raw & sign) << 1)
+
+
+@nb.njit(cache=True)
+def accept_records(rec: np.ndarray, start: int, n: int, tick: int, t: np.ndarray) -> int:
+    """Apply records start..n-1 to the state in table t; the index of the first one the reference path must
+    see (n when every one was accepted)."""
+    kind_by_id, acc_i, acc_scale = i64_1(t, T_KIND), i64_2(t, T_ACC_I), f64_1(t, T_ACC_SCALE)
+    tr_i, tr_scale, tr_meta = i64_2(t, T_TR_I), f64_1(t, T_TR_SCALE), i64_1(t, T_TR_META)
+    accel, last_tick, counter_of = f64_1(t, T_ACCEL), i64_1(t, T_LAST_TICK), i64_1(t, T_COUNTER)
+    fresh = u8_1(t, T_FRESH)
+    lost, ints, crc_table = i64_1(t, T_LOST), i64_1(t, T_INTS), u8_1(t, T_CRC)
+    n_floors = accel.shape[0]
+    for k in range(start, n):
+        base = k * 24
+        word = np.int64(rec[base]) | np.int64(rec[base + 1]) << 8 | np.int64(rec[base + 2]) << 16 | \
+            np.int64(rec[base + 3]) << 24
+        if word >= 2048:  # an extended, remote or error frame, or an id beyond 11 bits
+            return k
+        kind = kind_by_id[word]
+        dlc, dlen = np.int64(rec[base + 4]), np.int64(rec[base + 5])
+        if kind >= 0:
+            length = acc_i[kind, 0]
+            if dlc != length or dlen != length:
+                return k
+            crc = acc_i[kind, 1]
+            for j in range(length):  # over the crc byte too: a good frame ends on CRC_RESIDUE
+                crc = crc_table[crc ^ rec[base + 16 + j]]
+            if crc != CRC_RESIDUE:
+                return k
+            value = _word(rec, base, length)
+            raw = _signed(value, acc_i[kind, 2], acc_i[kind, 3], acc_i[kind, 4])
+            status = (value >> acc_i[kind, 6]) & 0xFF
+            if status & STATUS_SATURATED or raw > acc_i[kind, 7] or raw < -acc_i[kind, 7]:
+                return k
+            counter = (value >> acc_i[kind, 5]) & 0xFF
+            last = counter_of[kind]
+            if last >= 0:
+                step = (counter - last) & 0xFF
+                if step == 0 or step > ints[MAX_STEP]:
+                    return k  # rejected with reason "counter" there; the node resynchronises on it
+                lost[kind] += step - 1
+            ints[FRAMES] += 1
+            counter_of[kind] = counter
+            accel[kind] = raw * acc_scale[kind]
+            last_tick[kind] = tick
+            fresh[kind] = 1
+            continue
+        if kind == KIND_OTHER:
+            return k
+        drift = kind == KIND_DRIFT
+        length = tr_meta[TM_DRIFT_LEN] if drift else tr_meta[TM_FORCE_LEN]
+        if dlc != length or dlen != length:
+            return k
+        ints[FRAMES] += 1
+        value = _word(rec, base, length)
+        counter = (value >> (tr_meta[TM_DRIFT_CTR_START] if drift else tr_meta[TM_FORCE_CTR_START])) & 0xFF
+        ts = rec[base + 8:base + 16].view(np.float64)[0]
+        _truth_part(t, drift, value, counter, ts, tr_i, tr_scale, n_floors, ints)
+    return n
+
+
+@nb.njit(inline="always")
+def _truth_part(t: np.ndarray, drift: bool, value: int, counter: int, ts: float, tr_i: np.ndarray,
+                tr_scale: np.ndarray, n_floors: int, ints: np.ndarray) -> None:
+    """SensorReader._truth_part: keep the latest part of each kind; both of one counter make the truth."""
+    drift_part, force_part = f64_1(t, T_DRIFT_PART), f64_1(t, T_FORCE_PART)
+    scalars = f64_1(t, T_SCALARS)
+    ints[TRUTH_SEEN] = 1
+    if drift:
+        for f in range(n_floors):
+            drift_part[f] = _signed(value, tr_i[f, 0], tr_i[f, 1], tr_i[f, 2]) * tr_scale[f]
+        ints[DRIFT_CTR] = counter
+    else:
+        m = force_part.shape[0]
+        for d in range(m):
+            r = n_floors + d
+            force_part[d] = _signed(value, tr_i[r, 0], tr_i[r, 1], tr_i[r, 2]) * tr_scale[r]
+        r = n_floors + m
+        scalars[FORCE_GROUND] = _signed(value, tr_i[r, 0], tr_i[r, 1], tr_i[r, 2]) * tr_scale[r]
+        scalars[FORCE_TS] = ts
+        ints[FORCE_CTR] = counter
+    if ints[DRIFT_CTR] >= 0 and ints[DRIFT_CTR] == ints[FORCE_CTR]:
+        truth_drift, truth_force = f64_1(t, T_TRUTH_DRIFT), f64_1(t, T_TRUTH_FORCE)
+        truth_drift[:] = drift_part
+        truth_force[:] = force_part
+        scalars[TRUTH_GROUND] = scalars[FORCE_GROUND]
+        scalars[TRUTH_TS] = scalars[FORCE_TS]
+        ints[TRUTH_CTR] = ints[DRIFT_CTR]
+        ints[TRUTH_VERSION] += 1
+        ints[DRIFT_CTR] = -1
+        ints[FORCE_CTR] = -1
+
+
+class CommandTables:
+    """The damper command frames' layout (``RigCodec.command_wire``) for ``encode_commands``."""
+
+    def __init__(self, codec: RigCodec) -> None:
+        wire = codec.command_wire()
+        self.can_ids = [w[0] for w in wire]
+        self.lengths = [w[1] for w in wire]
+        self.layout = np.array([(w[1], w[4], w[5], w[6]) for w in wire], dtype=np.int64).reshape(len(wire), 4)
+        self.scale = np.array([(w[2], w[3]) for w in wire], dtype=np.float64).reshape(len(wire), 2)
+        #: the encoded payloads, row d at bytes 8 d .. 8 d + length - 1 of payload_bytes (what is sent)
+        self.payload_bytes = bytearray(8 * len(wire))
+        self.payload = np.frombuffer(self.payload_bytes, dtype=np.uint8).reshape(len(wire), 8)
+        self.crc = np.array(CRC8_TABLE, dtype=np.uint8)
+
+
+@nb.njit(inline="always")
+def encode_commands(cmd_V: np.ndarray, counter: int, mode: int, layout: np.ndarray, scale: np.ndarray,
+                    crc_table: np.ndarray, payload: np.ndarray) -> bool:
+    """RigCodec.encode_command for every damper into payload rows; False (nothing written) if a value is
+    outside 0..v_max or NaN (the guard clamps: the reference encoder raises there)."""
+    for d in range(cmd_V.shape[0]):
+        if not 0.0 <= cmd_V[d] <= scale[d, 0]:
+            return False
+    for d in range(cmd_V.shape[0]):
+        length, counter_start, mode_start, crc = layout[d, 0], layout[d, 1], layout[d, 2], layout[d, 3]
+        value = np.int64(round(cmd_V[d] * scale[d, 1])) | ((counter & 0xFF) << counter_start) | \
+            ((mode & 0xFF) << mode_start)
+        for j in range(length - 1):
+            b = (value >> (8 * j)) & 0xFF
+            payload[d, j] = b
+            crc = crc_table[crc ^ b]
+        payload[d, length - 1] = crc ^ 0xFF
+    return True
+
+
+__all__ = ["FLAG_ERR", "FLAG_EXT", "FLAG_RTR", "NEVER", "RECORD", "RECORD_SIZE", "CommandTables", "FrameRecords",
+           "SensorTables", "accept_records", "encode_commands"]
