@@ -2,7 +2,8 @@
 file and to the recording), and the same controller evaluated the naive way with ``skfuzzy.control``.
 
 Reported: overruns (share of ticks), lateness p50/p99/max, the tick's work (read -> update -> guard ->
-write -> publish) and the controller's evaluate time, against skfuzzy's per-tick compute on the same
+write -> publish) and the controller's evaluate time (on a tick of the compiled path, runtime/fused_tick.py,
+the whole compiled call: decode, FIS, guard, encode and ring row), against skfuzzy's per-tick compute on the same
 FIS and the same recorded inputs (skfuzzy cannot keep 1 kHz: it runs a few hundred ticks after the
 loop, and its outputs are compared with the compiled FIS's on those inputs).
 

@@ -10,12 +10,14 @@ from __future__ import annotations
 import inspect
 import queue
 import socket
+import struct
 import time
+from collections import deque
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import can
-from can.interfaces.virtual import VirtualBus
+from can.interfaces.virtual import VirtualBus, channels_lock
 
 from drivers.rig_config import RigConfig
 from runtime.errors import BusError, ConfigError
@@ -56,6 +58,45 @@ def _compile_filters(filters: Sequence[dict] | None) -> tuple[tuple[bool | None,
     return tuple((f["extended"] if "extended" in f else None, f["can_id"], f["can_mask"]) for f in filters)
 
 
+#: a frame as the reader's compiled decode takes it (drivers.frame_kernel.RECORD: the id word with the EXT, RTR,
+#: ERR flags in bits 31, 30, 29 as in struct can_frame, the DLC, the data's length, the timestamp, 8 data bytes)
+RECORD = struct.Struct("=IBB2xd8s")
+
+
+def frame_record(msg: can.Message) -> bytes:
+    """msg as a RECORD (data beyond 8 bytes cut; its length kept, so such a frame fails any DLC check)."""
+    data = msg.data
+    return RECORD.pack(msg.arbitration_id & 0x1FFFFFFF | msg.is_extended_id << 31 | msg.is_remote_frame << 30
+                       | msg.is_error_frame << 29, msg.dlc & 0xFF, min(len(data), 255), msg.timestamp, data)
+
+
+def _matches(compiled: tuple[tuple[bool | None, int, int], ...], msg: can.Message) -> bool:
+    return any((e is None or e == msg.is_extended_id) and not (i ^ msg.arbitration_id) & k for e, i, k in compiled)
+
+
+class _RecordQueue(queue.Queue):
+    """An InProcessBus receive queue that keeps each frame's RECORD beside it (``InProcessBus.keep_records``),
+    and its bus's filters, applied when a frame is sent: as SocketCAN's kernel filters apply before a frame is
+    queued, so the receiver never looks at a frame to drop it."""
+
+    filters: tuple[tuple[bool | None, int, int], ...] | None = None
+
+    def _init(self, maxsize: int) -> None:
+        super()._init(maxsize)
+        self.records: deque[bytes] = deque()
+
+    def _put(self, item: can.Message) -> None:
+        """Queue.put's store (a python-can VirtualBus sender, or a bounded queue): filtered here."""
+        if self.filters is not None and not _matches(self.filters, item):
+            return
+        self.queue.append(item)
+        self.records.append(frame_record(item))
+
+    def _get(self) -> can.Message:
+        self.records.popleft()
+        return self.queue.popleft()
+
+
 class InProcessBus(VirtualBus):
     """python-can's virtual bus with a drain for the 1 kHz tick and a send without deepcopy.
 
@@ -71,6 +112,9 @@ class InProcessBus(VirtualBus):
     ~0.6 us a frame here; recompiled when ``_filters`` is another object, so a list mutated in place after
     set_filters is not seen, as with socketcan's kernel filters), and a frame for an unbounded receive queue
     (python-can's default) is appended under the queue's lock directly: Queue.put's body when it cannot block.
+
+    A receiver that asked for records (``keep_records``: the sensor reader) gets each frame's RECORD packed by
+    the sender as well, and takes frames and records in one ``drain_records``.
     """
 
     _compiled_from: object = None  # the filter list _compiled was built from
@@ -85,6 +129,8 @@ class InProcessBus(VirtualBus):
                 return []
             frames = list(q.queue)
             q.queue.clear()
+            if type(q) is _RecordQueue:  # (keep_records) their records go with them
+                q.records.clear()
             if q.maxsize > 0:  # only a bounded queue has senders waiting for room (Queue.get's notify)
                 q.not_full.notify_all()
         filters = self._filters
@@ -101,6 +147,47 @@ class InProcessBus(VirtualBus):
             return [m for m in frames if m.is_extended_id == ext and not (can_id ^ m.arbitration_id) & mask]
         return [m for m in frames if any((e is None or e == m.is_extended_id) and not (i ^ m.arbitration_id) & k
                                          for e, i, k in compiled)]
+
+    def keep_records(self) -> None:
+        """From now on keep each received frame's RECORD too, for ``drain_records`` (SensorReader asks for it):
+        packed by the sender, where the frame is hot, instead of by the reader's tick from cold Message objects
+        (measured: drain and pack of five frames 16 -> ~4 us in a run). This bus's filters then apply when a frame
+        is sent (frames already queued are filtered now)."""
+        old = self.queue
+        if type(old) is _RecordQueue:
+            return
+        new = _RecordQueue(old.maxsize)
+        new.filters = _compile_filters(self._filters)
+        with channels_lock, old.mutex:
+            for msg in old.queue:
+                if new.filters is None or _matches(new.filters, msg):
+                    new._put(msg)  # noqa: SLF001 - filling the new queue before anyone can see it
+                    new.unfinished_tasks += 1
+            self.channel[next(k for k, q in enumerate(self.channel) if q is old)] = new
+            self.queue = new
+
+    def _apply_filters(self, filters: Sequence[dict] | None) -> None:
+        """set_filters(): a records queue applies the new filters to frames sent from now on."""
+        q = getattr(self, "queue", None)
+        if type(q) is _RecordQueue:
+            q.filters = _compile_filters(filters)
+
+    def drain_records(self) -> tuple[list[can.Message], bytes]:
+        """Every frame received since the last call and their RECORDs joined, oldest first (``keep_records``)."""
+        self._check_if_open()
+        q = self.queue
+        if type(q) is not _RecordQueue:
+            raise can.CanOperationError("drain_records needs keep_records() first")
+        with q.mutex:
+            if not q.queue:
+                return [], b""
+            frames = list(q.queue)
+            records = b"".join(q.records)
+            q.queue.clear()
+            q.records.clear()
+            if q.maxsize > 0:
+                q.not_full.notify_all()
+        return frames, records
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         self._check_if_open()
@@ -128,6 +215,18 @@ class InProcessBus(VirtualBus):
                     bus_queue.unfinished_tasks += 1
                     bus_queue.not_empty.notify()
                 continue
+            if type(bus_queue) is _RecordQueue:
+                filters = bus_queue.filters
+                if filters is not None and not _matches(filters, copy):
+                    continue  # the receiver's filters, as a kernel filter: never queued
+                if bus_queue.maxsize <= 0:
+                    record = frame_record(copy)
+                    with bus_queue.mutex:
+                        bus_queue.queue.append(copy)
+                        bus_queue.records.append(record)
+                        bus_queue.unfinished_tasks += 1
+                        bus_queue.not_empty.notify()
+                    continue
             try:
                 bus_queue.put(copy, block=True, timeout=timeout)
             except queue.Full:

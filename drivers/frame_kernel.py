@@ -15,17 +15,15 @@ The checks are ``RigCodec.decode``'s on numbers precomputed from the DBC (``RigC
 
 from __future__ import annotations
 
-import struct
-
 import numba as nb
 import numpy as np
 
+from drivers.bus import RECORD
 from drivers.codec import CRC8_TABLE, CRC_RESIDUE, STATUS_SATURATED, RigCodec
 from runtime.array_table import ArrayTable, f64_1, i64_1, i64_2, u8_1
 
-#: one record: the id word (id | EXT << 31 | RTR << 30 | ERR << 29, as in struct can_frame), dlc, the data's
-#: length, two pad bytes, the receive timestamp (float64), then 8 data bytes
-RECORD = struct.Struct("=IBB2xd8s")
+#: one record (drivers.bus.RECORD): the id word (id | EXT << 31 | RTR << 30 | ERR << 29, as in struct can_frame),
+#: dlc, the data's length, two pad bytes, the receive timestamp (float64), then 8 data bytes
 RECORD_SIZE = RECORD.size  # 24
 FLAG_EXT, FLAG_RTR, FLAG_ERR = 1 << 31, 1 << 30, 1 << 29
 #: kind_by_id codes besides a floor index (>= 0)
@@ -109,6 +107,14 @@ class FrameRecords:
         self.capacity = capacity
         self.buffer = bytearray(capacity * RECORD_SIZE)
         self.array = np.frombuffer(self.buffer, dtype=np.uint8)
+
+    def load(self, records: bytes) -> int:
+        """Copy records already packed (InProcessBus.drain_records); returns how many."""
+        n = len(records) // RECORD_SIZE
+        if n > self.capacity:
+            self._grow(max(n, 2 * self.capacity))
+        self.buffer[:len(records)] = records
+        return n
 
     def pack(self, frames: list) -> int:
         """Write frames (python-can Messages) as records; returns how many. Data beyond 8 bytes (CAN FD) is

@@ -56,6 +56,15 @@ from drivers.rig_config import RigConfig
 from runtime.errors import BusError, FrameError
 
 
+def _record_drain(bus: can.BusABC) -> Callable[[], tuple[list[can.Message], bytes]] | None:
+    """An InProcessBus's drain_records, after asking it to keep records; None for any other bus."""
+    keep = getattr(bus, "keep_records", None)
+    if keep is None:
+        return None
+    keep()
+    return bus.drain_records  # type: ignore[attr-defined]
+
+
 class DecodedTruth:
     """One merged plant truth as the reader decoded it (drift per story and force per damper as lists of
     floats) and, built on first use and then kept, its ``TruthFrame``: the loop writes the lists into its
@@ -161,6 +170,7 @@ class SensorReader:
                  on_failure: Callable[[BaseException], None] | None = None) -> None:
         self.bus = bus
         self._pending = receiver(bus)
+        self._drain_records = _record_drain(bus)
         self.codec = codec
         self.rig = rig
         n = rig.n_floors
@@ -185,6 +195,7 @@ class SensorReader:
         """Use a reopened bus (BusHealth.reopen); counters and last values are kept."""
         self.bus = bus
         self._pending = receiver(bus)
+        self._drain_records = _record_drain(bus)
 
     @property
     def frames(self) -> int:
@@ -234,14 +245,20 @@ class SensorReader:
             raise BusError(f"CAN receive on {self.rig.can_channel} failed: {exc}; the runtime goes safe until "
                            "the bus is back (BusHealth.try_reopen)") from exc
 
-    def _drain(self) -> list[can.Message]:
+    def take_frames(self) -> tuple[list[can.Message], int]:
+        """Everything received since the last call (never blocks), also as ``records``: the frames and how
+        many (records packed by an InProcessBus sender are copied, other frames packed here)."""
         try:
-            return self._pending()
+            if self._drain_records is not None:
+                frames, records = self._drain_records()
+                return frames, self.records.load(records)
+            frames = self._pending()
         except (can.CanOperationError, OSError) as exc:
             if self._on_failure is not None:
                 self._on_failure(exc)
             raise BusError(f"CAN receive on {self.rig.can_channel} failed: {exc}; the runtime goes safe until "
                            "the bus is back (BusHealth.try_reopen)") from exc
+        return frames, self.records.pack(frames)
 
     def _reject(self, reason: str) -> None:
         self.rejected[reason] = self.rejected.get(reason, 0) + 1
@@ -304,10 +321,9 @@ class SensorReader:
             ints[TRUTH_VERSION] += 1
             ints[DRIFT_CTR] = ints[FORCE_CTR] = -1
 
-    def _accept_frames(self, frames: list[can.Message], tick: int) -> None:
-        """One tick's frames: the good accelerometer and truth frames in compiled code (accept_records), any
-        other through ``_handle``, in arrival order."""
-        n = self.records.pack(frames)
+    def _accept_frames(self, frames: list[can.Message], n: int, tick: int) -> None:
+        """One tick's n frames (also in ``records``): the good accelerometer and truth frames in compiled code
+        (accept_records), any other through ``_handle``, in arrival order."""
         self.accept_from(frames, accept_records(self.records.array, 0, n, tick, self.tables.table), n, tick)
 
     def accept_from(self, frames: list[can.Message], k: int, n: int, tick: int) -> None:
@@ -334,9 +350,9 @@ class SensorReader:
     def poll(self, tick: int) -> SensorSnapshot:
         """Drain rx without blocking (drivers.bus.receiver) and snapshot the sensors at tick."""
         self.begin_tick(tick)
-        frames = self._drain()
-        if frames:
-            self._accept_frames(frames, tick)
+        frames, n = self.take_frames()
+        if n:
+            self._accept_frames(frames, n, tick)
         return self._snapshot(tick)
 
     def poll_lockstep(self, tick: int, counter: int, timeout_s: float) -> SensorSnapshot:

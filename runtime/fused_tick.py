@@ -253,3 +253,33 @@ class FusedPath:
                 or compiled.n_outputs != self.n_dampers or compiled.n_rules != self.n_rules:
             return None
         return ControlTables(compiled, self.guard, self.commands, self.offsets, self.dt_s)
+
+
+def compile_kernels(rig_path: str | None = None) -> None:
+    """Compile (or load from numba's cache) the tick's kernels with the argument types the loop uses: a loop on
+    an in-process bus with the starter FIS is built and dropped. scripts/run_vcan_tests.sh calls this on the
+    host, so the VM (15x slower) does not compile them inside a test."""
+    from pathlib import Path
+
+    from drivers.bus import open_bus
+    from drivers.codec import RigCodec
+    from drivers.commands import CommandWriter
+    from drivers.rig_config import CONFIG_DIR, load_rig
+    from drivers.sensors import SensorReader
+    from fis.controller import FISController
+    from runtime.cli_run import guard_config
+    from runtime.controller_slot import ControllerSlot
+    from runtime.guard import SafetyGuard
+    from runtime.hil_loop import HILLoop, record_schema
+    from runtime.ring import TickRing
+
+    rig = load_rig(rig_path or Path(CONFIG_DIR) / "rig.toml")
+    bus = open_bus("virtual:compile-kernels", rig)
+    try:
+        controller = FISController.from_file(Path(CONFIG_DIR) / "controllers" / "miso_starter.fis.json", 1)
+        ring = TickRing(record_schema(rig.n_floors, rig.n_dampers, len(controller.firing)), capacity=4)
+        HILLoop(SensorReader(bus, RigCodec(rig), rig), CommandWriter(bus, RigCodec(rig), rig),
+                ControllerSlot(controller), SafetyGuard(guard_config(rig)), ring, rate_hz=rig.rate_hz,
+                n_floors=rig.n_floors, n_dampers=rig.n_dampers)
+    finally:
+        bus.shutdown()

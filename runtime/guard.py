@@ -155,7 +155,10 @@ class SafetyGuard:
                 out[j] = self._hold[j] * frac
 
     def _limit(self, cmd_V: np.ndarray) -> None:
-        cmd = cmd_V if type(cmd_V) is np.ndarray and cmd_V.dtype == np.float64 else np.asarray(cmd_V, dtype=np.float64)
+        cmd = cmd_V
+        if type(cmd) is not np.ndarray or cmd.dtype != np.float64 or cmd.ndim != 1 or not cmd.flags.c_contiguous \
+                or not cmd.flags.writeable:  # any other array would be a new signature: a compile on the tick
+            cmd = np.array(cmd_V, dtype=np.float64).reshape(-1)
         flags = clamp_and_slew(cmd, self.out, self._vmax_V, self._step)
         self.clamped_ticks += flags & CLAMPED
         self.slew_limited_ticks += flags >> 1

@@ -344,7 +344,7 @@ class HILLoop:
         fused, reader = self._fused, self.reader
         try:
             reader.begin_tick(tick)  # type: ignore[attr-defined]
-            frames = reader._drain()  # type: ignore[attr-defined]  # noqa: SLF001 - the reader's own drain
+            frames, n = reader.take_frames()  # type: ignore[attr-defined]
         except (QuakeloopError, OSError) as exc:
             self._read_error(tick, exc)
             return None
@@ -354,7 +354,6 @@ class HILLoop:
         if not guard.safe and slot.shadow is None and not slot.pending:
             control = fused.control_for(slot.active.controller)  # type: ignore[union-attr]
         records = reader.records  # type: ignore[attr-defined]
-        n = records.pack(frames)
         buffer = ring.buffer
         row_i = ring.next_index() if buffer is self._packed_buffer() else -1
         t_eval = time.monotonic_ns()

@@ -172,7 +172,8 @@ note "no vcan in this kernel ($(uname -r)): booting $(basename "$kernel") in QEM
 # numba: the shared root is read-only in the guest, so its cache lives in $OUT; a generic CPU target makes
 # the host-compiled kernels valid in QEMU's TCG CPU, and compiling them here first saves minutes in the guest:
 # the plant's kernels (plant processes), the offline passive-off simulation (every run's J1-J4) and the FIS
-# kernel (the deploy verifier and the deployed controller; compiling it in the guest takes over 5 minutes).
+# kernel (the deploy verifier and the deployed controller; compiling it in the guest takes over 5 minutes), and
+# the loop's compiled tick (runtime.fused_tick.compile_kernels: the reader's decode, the guard, the fused tick).
 NUMBA_ENV=(NUMBA_CACHE_DIR="$OUT/numba-cache" NUMBA_CPU_NAME=generic)
 t_warm=$SECONDS
 env "${NUMBA_ENV[@]}" "$PY" - <<'PYEOF' || note "numba warm-up failed (the guest will compile: slower)"
@@ -180,6 +181,7 @@ import numpy as np
 
 from analysis.simulation import simulate_passive_population
 from runtime.deploy.fisview import warm_up
+from runtime.fused_tick import compile_kernels
 from sim_plant.ground_motion import load_record
 from sim_plant.plant import SimulatedPlant, load_system
 
@@ -192,6 +194,7 @@ for name in ("miso", "mimo"):
     short = motion.__class__(motion.name, motion.dt_s, motion.accel_mps2[:50], motion.source)
     simulate_passive_population(system, np.zeros(1), short)
     warm_up(system.n_dampers)
+compile_kernels()
 PYEOF
 note "numba warm-up on the host: $((SECONDS - t_warm)) s"
 

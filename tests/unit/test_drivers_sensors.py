@@ -11,9 +11,10 @@ import numpy as np
 import pytest
 from traffic import mangled_tick
 
-from drivers.bus import InProcessBus, open_bus, receiver, rig_filters, socketcan_available
+from drivers.bus import InProcessBus, frame_record, open_bus, receiver, rig_filters, socketcan_available
 from drivers.codec import RigCodec
 from drivers.commands import CommandWriter
+from drivers.frame_kernel import RECORD_SIZE, FrameRecords
 from drivers.health import CAN_ERR_BUSOFF, CAN_ERR_RESTARTED, BusHealth
 from drivers.sensors import NEVER, SensorReader
 from runtime.errors import BusError, ConfigError
@@ -208,7 +209,7 @@ class ReferenceReader(SensorReader):
     """Every frame through _handle (RigCodec.decode, then _accept_accel / _merge_truth): the poll loop as it was
     before the inline path, to compare with."""
 
-    def _accept_frames(self, frames, tick) -> None:
+    def _accept_frames(self, frames, n, tick) -> None:
         for msg in frames:
             self._handle(msg)
 
@@ -268,6 +269,52 @@ def test_snapshot_arrays_are_copies_built_once(pair) -> None:
     assert truth.counter == 0 and later.truth.counter == 1 and later.truth.drift_m is not truth.drift_m
     assert list(later.age_ticks) == [4, 4, 4] and later.oldest_age_ticks == 4 and not later.complete
     assert reader.poll(6).truth is reader.truth is reader.poll(7).truth  # one frame per merged truth
+
+
+def test_a_records_bus_receives_what_a_plain_one_does_with_the_records_of_those_frames(rig) -> None:
+    """keep_records (the reader's bus): from an InProcessBus sender (records packed at send, filters applied
+    there) and from a python-can VirtualBus sender (Queue.put), drain_records gives the frames a plain
+    InProcessBus with the same filters drains, and their RECORDs, in order; recv() keeps the two in step."""
+    channel = f"test-records-{next(_names)}"
+    filters = rig_filters(rig)
+    records_bus = InProcessBus(channel=channel, can_filters=filters)
+    records_bus.send(RigCodec(rig).encode_command(0, 0.1, 0))  # nobody else yet: not queued anywhere
+    early = InProcessBus(channel=channel)
+    plain = InProcessBus(channel=channel, can_filters=filters)
+    sender, pc_sender = InProcessBus(channel=channel), can.Bus(interface="virtual", channel=channel)
+    early.send(RigCodec(rig).encode_accel(0, 0.5, 1))  # queued before keep_records: converted and filtered then
+    records_bus.keep_records()
+    codec = RigCodec(rig)
+    rng = np.random.default_rng(7)
+    attrs = ("arbitration_id", "is_extended_id", "is_remote_frame", "is_error_frame", "dlc", "data", "timestamp")
+    got_plain: list[can.Message] = []
+    got_records: list[can.Message] = []
+    blob = b""
+    for tick in range(200):
+        for msg in mangled_tick(rng, codec, tick):
+            (pc_sender if rng.random() < 0.3 else sender).send(msg)
+        if rng.random() < 0.3:
+            sender.send(can.Message(arbitration_id=0x7FF, data=b"\x01", is_extended_id=False))  # not the rig's
+        got_plain += plain.drain()
+        frames, records = records_bus.drain_records()
+        got_records += frames
+        blob += records
+        if rng.random() < 0.1:
+            sender.send(codec.encode_accel(1, 0.2, tick))
+            one = records_bus.recv(1.0)  # one frame off the queue: its record goes with it
+            assert one is not None and records_bus.drain_records() == ([], b"")
+            assert plain.recv(1.0).arbitration_id == one.arbitration_id
+    assert len(got_records) == len(got_plain) > 600
+    assert got_records[0].arbitration_id == codec.accel_ids[0]  # `early`'s frame, queued before keep_records
+    assert [[getattr(m, a) for a in attrs] for m in got_records] == [[getattr(m, a) for a in attrs] for m in got_plain]
+    assert blob == b"".join(frame_record(m) for m in got_records)
+    packed = FrameRecords()
+    n = packed.pack(got_records)  # what the reader packs from Messages itself (a SocketCAN bus)
+    assert bytes(packed.buffer[:RECORD_SIZE * n]) == blob
+    assert all(not m.is_extended_id and m.arbitration_id & rig.id_mask == rig.id_base & rig.id_mask
+               for m in got_records)
+    for bus in (records_bus, early, plain, sender, pc_sender):
+        bus.shutdown()
 
 
 def test_in_process_bus_send_delivers_what_python_can_virtual_delivers(rig) -> None:

@@ -147,3 +147,21 @@ def test_the_compiled_tick_matches_the_reference_tick_for_tick(rig, controllers)
     reasons = fast["guard"]["entries_by_reason"]
     assert reasons["stale_sensor"] >= 1 and reasons["overrun_streak"] >= 1 and fast["guard"]["slew_limited_ticks"] > 0
     assert fast["swaps"] == 3 and fast["reader"]["rejected_total"] > 0
+
+
+def test_an_array_table_refuses_what_compiled_code_could_not_view() -> None:
+    from runtime.array_table import ROW, ArrayTable
+    from runtime.errors import UsageError
+
+    a, b = np.arange(6.0).reshape(2, 3), np.zeros(4, dtype=np.uint8)
+    table = ArrayTable([a, b], ["a", "b"]).table
+    assert table.tolist() == [a.ctypes.data, 2, 3, 0, 0, 0, b.ctypes.data, 4, 0, 0, 0, 0] and len(table) == 2 * ROW
+    for bad, why in ((a[:, ::2], "C-contiguous"), (np.zeros(3, dtype=np.int32), "dtype"),
+                     (np.zeros((1,) * 6), "dimensions")):
+        with pytest.raises(UsageError, match="bad_one") as err:
+            ArrayTable([a, bad], ["a", "bad_one"])
+        assert why in str(err.value)
+    frozen = np.zeros(3)
+    frozen.flags.writeable = False
+    with pytest.raises(UsageError, match="writeable"):
+        ArrayTable([frozen])
