@@ -67,80 +67,46 @@ i64_ptr = _pointer_intrinsic(types.int64)
 u8_ptr = _pointer_intrinsic(types.uint8)
 
 
-# one viewer per (dtype, ndim) the tick uses; k is the array's index in its table
+# a table row's extents as the shape tuple carray needs (its length fixed at compile time: one per ndim)
 @nb.njit(inline="always")
-def f64_1(t: np.ndarray, k: int) -> np.ndarray:
-    b = k * ROW
-    return nb.carray(f64_ptr(t[b]), (t[b + 1],))
-
-
-@nb.njit(inline="always")
-def f64_2(t: np.ndarray, k: int) -> np.ndarray:
-    b = k * ROW
-    return nb.carray(f64_ptr(t[b]), (t[b + 1], t[b + 2]))
+def _shape_1(t: np.ndarray, b: int) -> tuple:
+    return (t[b + 1],)
 
 
 @nb.njit(inline="always")
-def f64_3(t: np.ndarray, k: int) -> np.ndarray:
-    b = k * ROW
-    return nb.carray(f64_ptr(t[b]), (t[b + 1], t[b + 2], t[b + 3]))
+def _shape_2(t: np.ndarray, b: int) -> tuple:
+    return (t[b + 1], t[b + 2])
 
 
 @nb.njit(inline="always")
-def f64_4(t: np.ndarray, k: int) -> np.ndarray:
-    b = k * ROW
-    return nb.carray(f64_ptr(t[b]), (t[b + 1], t[b + 2], t[b + 3], t[b + 4]))
+def _shape_3(t: np.ndarray, b: int) -> tuple:
+    return (t[b + 1], t[b + 2], t[b + 3])
 
 
 @nb.njit(inline="always")
-def f64_5(t: np.ndarray, k: int) -> np.ndarray:
-    b = k * ROW
-    return nb.carray(f64_ptr(t[b]), (t[b + 1], t[b + 2], t[b + 3], t[b + 4], t[b + 5]))
+def _shape_4(t: np.ndarray, b: int) -> tuple:
+    return (t[b + 1], t[b + 2], t[b + 3], t[b + 4])
 
 
 @nb.njit(inline="always")
-def f32_2(t: np.ndarray, k: int) -> np.ndarray:
-    b = k * ROW
-    return nb.carray(f32_ptr(t[b]), (t[b + 1], t[b + 2]))
+def _shape_5(t: np.ndarray, b: int) -> tuple:
+    return (t[b + 1], t[b + 2], t[b + 3], t[b + 4], t[b + 5])
 
 
-@nb.njit(inline="always")
-def f32_4(t: np.ndarray, k: int) -> np.ndarray:
-    b = k * ROW
-    return nb.carray(f32_ptr(t[b]), (t[b + 1], t[b + 2], t[b + 3], t[b + 4]))
+def _viewer(as_pointer: object, shape: object) -> object:
+    """A compiled ``view(t, k)``: array k of table t as an array of that dtype and ndim."""
+
+    @nb.njit(inline="always")
+    def view(t: np.ndarray, k: int) -> np.ndarray:
+        b = k * ROW
+        return nb.carray(as_pointer(t[b]), shape(t, b))
+
+    return view
 
 
-@nb.njit(inline="always")
-def f32_5(t: np.ndarray, k: int) -> np.ndarray:
-    b = k * ROW
-    return nb.carray(f32_ptr(t[b]), (t[b + 1], t[b + 2], t[b + 3], t[b + 4], t[b + 5]))
-
-
-@nb.njit(inline="always")
-def i64_1(t: np.ndarray, k: int) -> np.ndarray:
-    b = k * ROW
-    return nb.carray(i64_ptr(t[b]), (t[b + 1],))
-
-
-@nb.njit(inline="always")
-def i64_2(t: np.ndarray, k: int) -> np.ndarray:
-    b = k * ROW
-    return nb.carray(i64_ptr(t[b]), (t[b + 1], t[b + 2]))
-
-
-@nb.njit(inline="always")
-def i64_3(t: np.ndarray, k: int) -> np.ndarray:
-    b = k * ROW
-    return nb.carray(i64_ptr(t[b]), (t[b + 1], t[b + 2], t[b + 3]))
-
-
-@nb.njit(inline="always")
-def u8_1(t: np.ndarray, k: int) -> np.ndarray:
-    b = k * ROW
-    return nb.carray(u8_ptr(t[b]), (t[b + 1],))
-
-
-@nb.njit(inline="always")
-def u8_2(t: np.ndarray, k: int) -> np.ndarray:
-    b = k * ROW
-    return nb.carray(u8_ptr(t[b]), (t[b + 1], t[b + 2]))
+# the viewers the tick uses, by dtype and ndim
+f64_1, f64_2, f64_3 = _viewer(f64_ptr, _shape_1), _viewer(f64_ptr, _shape_2), _viewer(f64_ptr, _shape_3)
+f64_4, f64_5 = _viewer(f64_ptr, _shape_4), _viewer(f64_ptr, _shape_5)
+f32_2, f32_4, f32_5 = _viewer(f32_ptr, _shape_2), _viewer(f32_ptr, _shape_4), _viewer(f32_ptr, _shape_5)
+i64_1, i64_2, i64_3 = _viewer(i64_ptr, _shape_1), _viewer(i64_ptr, _shape_2), _viewer(i64_ptr, _shape_3)
+u8_1, u8_2 = _viewer(u8_ptr, _shape_1), _viewer(u8_ptr, _shape_2)
