@@ -185,9 +185,10 @@ def _write_row(row: np.ndarray, o: np.ndarray, tick: int, time_s: float, latenes
             row[o[16] + i] = drift[i]
         for d in range(n_dampers):
             row[o[17] + d] = force[d]
-    if o[18] >= 0:
-        for r in range(firing.shape[0]):
-            row[o[18] + r] = firing[r]
+    if o[18] >= 0:  # the ring's firing columns: this controller's firing if it has as many rules, else NaN
+        same = firing.shape[0] == o[19]
+        for r in range(o[19]):
+            row[o[18] + r] = firing[r] if same else np.nan
 
 
 class FusedPath:
@@ -207,7 +208,9 @@ class FusedPath:
         self.n_inputs = len(reader.tables.accel)  # type: ignore[attr-defined]
         self.n_dampers = len(guard.out)  # type: ignore[attr-defined]
         self.n_rules = offsets["firing"][1] - offsets["firing"][0] if "firing" in offsets else 0
-        self.offsets = np.array([offsets[name][0] if name in offsets else -1 for name in ROW_FIELDS], dtype=np.int64)
+        # the fields' first columns, then the ring's firing width (a controller with another rule count: NaN there)
+        self.offsets = np.array([*(offsets[name][0] if name in offsets else -1 for name in ROW_FIELDS), self.n_rules],
+                                dtype=np.int64)
         self.no_control = np.zeros(1, dtype=np.int64)  # control_on is False: never read
         # id(controller) -> (controller, its ControlTables or None); the entry keeps both alive
         self._tables: dict[int, tuple[object, ControlTables | None]] = {}
@@ -250,7 +253,7 @@ class FusedPath:
             return None
         compiled = controller.compiled
         if type(compiled) is not CompiledFIS or compiled.n_population != 1 or compiled.n_inputs != self.n_inputs \
-                or compiled.n_outputs != self.n_dampers or compiled.n_rules != self.n_rules:
+                or compiled.n_outputs != self.n_dampers:
             return None
         return ControlTables(compiled, self.guard, self.commands, self.offsets, self.dt_s)
 

@@ -3,8 +3,9 @@
 Two real-time HILLoops on their own in-process buses, one with the compiled tick and one without, get the same
 traffic before every deadline (fake clock): mostly clean plant ticks, some with random corruption, repeats,
 foreign ids and error frames, a silent floor (stale: safe state and back), clock stalls (overrun streaks), a
-deploy of a second FIS, a shadow candidate and a swap to a controller the compiled tick does not run. Every
-ring row (but the two work-time columns), every frame the loop sent, and every counter must be equal.
+deploy of a second FIS (one rule fewer than the ring records), a shadow candidate and a swap to a controller
+the compiled tick does not run. Every ring row (but the two work-time columns), every frame the loop sent, and
+every counter must be equal.
 """
 
 from __future__ import annotations
@@ -118,7 +119,7 @@ def controllers():
 
     fis = fis_files.load(STARTER)
     other = fis_files.load(STARTER)
-    other.rules = other.rules[::-1]  # the same sets, rules in another order: other firing columns, other output
+    other.rules = other.rules[::-1][:-1]  # other rules: another output, and one rule fewer than the ring's firing
     return FISController(fis, 1), FISController(other, 1)
 
 
