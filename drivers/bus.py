@@ -145,8 +145,7 @@ class InProcessBus(VirtualBus):
             if ext is None:
                 return [m for m in frames if not (can_id ^ m.arbitration_id) & mask]
             return [m for m in frames if m.is_extended_id == ext and not (can_id ^ m.arbitration_id) & mask]
-        return [m for m in frames if any((e is None or e == m.is_extended_id) and not (i ^ m.arbitration_id) & k
-                                         for e, i, k in compiled)]
+        return [m for m in frames if _matches(compiled, m)]
 
     def keep_records(self) -> None:
         """From now on keep each received frame's RECORD too, for ``drain_records`` (SensorReader asks for it):

@@ -18,14 +18,13 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
-from drivers.bus import RECORD
+from drivers.bus import RECORD, frame_record
 from drivers.codec import CRC8_TABLE, CRC_RESIDUE, STATUS_SATURATED, RigCodec
 from runtime.array_table import ArrayTable, f64_1, i64_1, i64_2, u8_1
 
 #: one record (drivers.bus.RECORD): the id word (id | EXT << 31 | RTR << 30 | ERR << 29, as in struct can_frame),
 #: dlc, the data's length, two pad bytes, the receive timestamp (float64), then 8 data bytes
 RECORD_SIZE = RECORD.size  # 24
-FLAG_EXT, FLAG_RTR, FLAG_ERR = 1 << 31, 1 << 30, 1 << 29
 #: kind_by_id codes besides a floor index (>= 0)
 KIND_OTHER, KIND_DRIFT, KIND_FORCE = -1, -2, -3
 #: the reader's int64 counters and flags (SensorTables.ints)
@@ -117,18 +116,8 @@ class FrameRecords:
         return n
 
     def pack(self, frames: list) -> int:
-        """Write frames (python-can Messages) as records; returns how many. Data beyond 8 bytes (CAN FD) is
-        cut in the record but its real length is kept, so such a frame fails the DLC check inline."""
-        n = len(frames)
-        if n > self.capacity:
-            self._grow(max(n, 2 * self.capacity))
-        pack_into, buffer, off = RECORD.pack_into, self.buffer, 0
-        for m in frames:
-            data = m.data
-            pack_into(buffer, off, m.arbitration_id & 0x1FFFFFFF | m.is_extended_id << 31 | m.is_remote_frame << 30
-                      | m.is_error_frame << 29, m.dlc & 0xFF, min(len(data), 255), m.timestamp, data)
-            off += RECORD_SIZE
-        return n
+        """Write frames (python-can Messages) as records (drivers.bus.frame_record); returns how many."""
+        return self.load(b"".join([frame_record(m) for m in frames]))
 
 
 @nb.njit(inline="always")
@@ -272,5 +261,5 @@ def encode_commands(cmd_V: np.ndarray, counter: int, mode: int, layout: np.ndarr
     return True
 
 
-__all__ = ["FLAG_ERR", "FLAG_EXT", "FLAG_RTR", "NEVER", "RECORD", "RECORD_SIZE", "CommandTables", "FrameRecords",
+__all__ = ["NEVER", "RECORD", "RECORD_SIZE", "CommandTables", "FrameRecords",
            "SensorTables", "accept_records", "encode_commands"]

@@ -42,6 +42,7 @@ from drivers.frame_kernel import (
     FORCE_GROUND,
     FORCE_TS,
     FRAMES,
+    MAX_STEP,
     NEVER,
     TRUTH_CTR,
     TRUTH_GROUND,
@@ -179,7 +180,6 @@ class SensorReader:
         self.records = FrameRecords()
         self._accel, self._last_tick, self._counter = tables.accel, tables.last_tick, tables.counter
         self._fresh, self._lost, self._ints, self._scalars = tables.fresh, tables.lost, tables.ints, tables.scalars
-        self._max_step = rig.max_counter_gap + 1
         self.rejected: dict[str, int] = {r: 0 for r in ("unknown_id", "dlc", "checksum", "range", "error_frame",
                                                           "counter")}
         self._truth_cache: DecodedTruth | None = None  # the DecodedTruth of _truth_version, built when read
@@ -289,7 +289,7 @@ class SensorReader:
         last = int(self._counter[i])
         if last >= 0:
             step = (frame.counter - last) & 0xFF
-            if step == 0 or step > self._max_step:
+            if step == 0 or step > self._ints[MAX_STEP]:
                 self._counter[i] = frame.counter  # resynchronise on this node's sequence
                 self._reject("counter")
                 return None

@@ -82,12 +82,11 @@ class ControlTables:
     def __init__(self, compiled: CompiledFIS, guard: object, commands: CommandTables, offsets: np.ndarray,
                  dt_s: float) -> None:
         arrays = [getattr(compiled, name) for name in FIS_ARRAYS]
-        vmax = np.array(guard._vmax, dtype=np.float64)  # noqa: SLF001 - the guard's own limits
         params = np.array([guard._step, dt_s], dtype=np.float64)  # noqa: SLF001
-        arrays += [guard.out, vmax, commands.layout, commands.scale, commands.crc, commands.payload, offsets,
+        arrays += [guard.out, guard._vmax_V, commands.layout, commands.scale, commands.crc, commands.payload, offsets,
                    params]
         self.compiled = compiled
-        # the ArrayTable is what keeps vmax and params alive: their addresses are only ints in its table
+        # the ArrayTable is what keeps params alive: its address is only an int in the table
         self.arrays = ArrayTable(arrays, [*FIS_ARRAYS, "guard.out", "vmax", "layout", "scale", "crc", "payload",
                                           "offsets", "params"])
         self.table = self.arrays.table

@@ -159,7 +159,10 @@ class SafetyGuard:
         if type(cmd) is not np.ndarray or cmd.dtype != np.float64 or cmd.ndim != 1 or not cmd.flags.c_contiguous \
                 or not cmd.flags.writeable:  # any other array would be a new signature: a compile on the tick
             cmd = np.array(cmd_V, dtype=np.float64).reshape(-1)
-        flags = clamp_and_slew(cmd, self.out, self._vmax_V, self._step)
+        self.count_limits(clamp_and_slew(cmd, self.out, self._vmax_V, self._step))
+
+    def count_limits(self, flags: int) -> None:
+        """clamp_and_slew's flags into the counters (here, and after the loop's compiled tick limited a command)."""
         self.clamped_ticks += flags & CLAMPED
         self.slew_limited_ticks += flags >> 1
 

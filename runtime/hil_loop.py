@@ -41,7 +41,7 @@ import numpy as np
 from runtime.controller_slot import ControllerSlot
 from runtime.errors import QuakeloopError
 from runtime.fixed_rate import FixedRateScheduler, MonotonicClock, configure_realtime
-from runtime.guard import CLAMPED, F_BUS, F_STALE, FAULT_NAMES, SafetyGuard
+from runtime.guard import F_BUS, F_STALE, FAULT_NAMES, SafetyGuard
 from runtime.ring import TickRing
 
 log = logging.getLogger("quakeloop.runtime")
@@ -369,17 +369,9 @@ class HILLoop:
         flags = r - n - fused.DONE
         self.tick = tick
         guard.faults = 0  # what guard.apply leaves after a tick without faults
-        guard.clamped_ticks += flags & CLAMPED
-        guard.slew_limited_ticks += flags >> 1
+        guard.count_limits(flags)
         self._ctrl_failing = False
-        ok, why = True, ""
-        try:
-            self.writer.send_encoded()  # type: ignore[attr-defined]
-        except (QuakeloopError, OSError) as exc:
-            ok, why = False, str(exc)
-            self.counters.write_errors += 1
-            self.counters.count("write", exc)
-        self._after_write(tick, ok, why)
+        self._write(tick, None)
         tick_ns = time.monotonic_ns() - start_ns
         if ring.claim() >= 0 and row_i >= 0:
             buffer[row_i, self._tick_us_col] = tick_ns * 1e-3
@@ -437,21 +429,21 @@ class HILLoop:
         if self._on_tick_done is not None:
             self._on_tick_done(tick)
 
-    def _write(self, tick: int, out: np.ndarray) -> None:
-        """Commands (mode safe while the guard is safe), the heartbeat, and the bus health check."""
+    def _write(self, tick: int, out: np.ndarray | None) -> None:
+        """Commands (mode safe while the guard is safe; out None: the payloads the compiled tick encoded), the
+        heartbeat, and the bus health check."""
         ok = not self._read_failing  # a receive that failed this tick is a bus fault too
         why = "receive failed" if not ok else ""
         try:
-            self.writer.write(out, tick, MODE_SAFE if self.guard.safe else MODE_NORMAL)  # type: ignore[attr-defined]
+            if out is None:
+                self.writer.send_encoded()  # type: ignore[attr-defined]
+            else:
+                self.writer.write(out, tick, MODE_SAFE if self.guard.safe else MODE_NORMAL)  # type: ignore[attr-defined]
         except (QuakeloopError, OSError) as exc:  # BusError (send failed), FrameError (encode refused)
             ok = False
             why = str(exc)
             self.counters.write_errors += 1
             self.counters.count("write", exc)
-        self._after_write(tick, ok, why)
-
-    def _after_write(self, tick: int, ok: bool, why: str) -> None:
-        """The heartbeat, the bus health check and the bus_ok transition, after the tick's commands."""
         if self.heartbeat is not None and tick % self.heartbeat_every_ticks == 0 and ok:
             try:
                 self.heartbeat(tick, self.guard.safe, self.guard.faults)
