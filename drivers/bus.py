@@ -10,7 +10,7 @@ from __future__ import annotations
 import inspect
 import queue
 import socket
-import struct
+import threading
 import time
 from collections import deque
 from collections.abc import Callable, Sequence
@@ -19,6 +19,7 @@ from pathlib import Path
 import can
 from can.interfaces.virtual import VirtualBus, channels_lock
 
+from drivers.record_ring import RecordRing
 from drivers.rig_config import RigConfig
 from runtime.errors import BusError, ConfigError
 
@@ -58,43 +59,48 @@ def _compile_filters(filters: Sequence[dict] | None) -> tuple[tuple[bool | None,
     return tuple((f["extended"] if "extended" in f else None, f["can_id"], f["can_mask"]) for f in filters)
 
 
-#: a frame as the reader's compiled decode takes it (drivers.frame_kernel.RECORD: the id word with the EXT, RTR,
-#: ERR flags in bits 31, 30, 29 as in struct can_frame, the DLC, the data's length, the timestamp, 8 data bytes)
-RECORD = struct.Struct("=IBB2xd8s")
-
-
-def frame_record(msg: can.Message) -> bytes:
-    """msg as a RECORD (data beyond 8 bytes cut; its length kept, so such a frame fails any DLC check)."""
-    data = msg.data
-    return RECORD.pack(msg.arbitration_id & 0x1FFFFFFF | msg.is_extended_id << 31 | msg.is_remote_frame << 30
-                       | msg.is_error_frame << 29, msg.dlc & 0xFF, min(len(data), 255), msg.timestamp, data)
+if isinstance(getattr(threading.Condition(), "_waiters", None), deque):
+    def _waiting(q: queue.Queue) -> bool:
+        """Whether a receiver waits in get() (a blocking recv): Queue.put notifies every time, and notify() is
+        ~1-2 us of Python on the loop's tick with the caches cold; with nobody waiting it does nothing."""
+        return bool(q.not_empty._waiters)  # noqa: SLF001 - CPython's Condition keeps its waiters here
+else:  # pragma: no cover - a Python whose Condition keeps its waiters elsewhere: always notify
+    def _waiting(q: queue.Queue) -> bool:
+        return True
 
 
 def _matches(compiled: tuple[tuple[bool | None, int, int], ...], msg: can.Message) -> bool:
     return any((e is None or e == msg.is_extended_id) and not (i ^ msg.arbitration_id) & k for e, i, k in compiled)
 
 
+#: frames a records receive queue holds before it drops new ones (a SocketCAN socket's receive queue is bounded
+#: too): ~800 ticks of the rig's traffic unread
+RECEIVE_RING_FRAMES = 4096
+
+
 class _RecordQueue(queue.Queue):
-    """An InProcessBus receive queue that keeps each frame's RECORD beside it (``InProcessBus.keep_records``),
-    and its bus's filters, applied when a frame is sent: as SocketCAN's kernel filters apply before a frame is
-    queued, so the receiver never looks at a frame to drop it."""
+    """An InProcessBus receive queue whose frames sit in a ``RecordRing`` (``InProcessBus.keep_records``):
+    each frame's RECORD packed by the sender, where the frame is hot, and read in place by the reader's compiled
+    code. Its bus's filters apply when a frame is sent, as SocketCAN's kernel filters apply before a frame is
+    queued, so the receiver never looks at a frame to drop it. Queue's get/put (recv with a timeout, a python-can
+    VirtualBus sender's put) work on the ring through _qsize/_put/_get."""
 
     filters: tuple[tuple[bool | None, int, int], ...] | None = None
 
     def _init(self, maxsize: int) -> None:
-        super()._init(maxsize)
-        self.records: deque[bytes] = deque()
+        self.ring = RecordRing(RECEIVE_RING_FRAMES)
+
+    def _qsize(self) -> int:
+        return len(self.ring)
 
     def _put(self, item: can.Message) -> None:
         """Queue.put's store (a python-can VirtualBus sender, or a bounded queue): filtered here."""
         if self.filters is not None and not _matches(self.filters, item):
             return
-        self.queue.append(item)
-        self.records.append(frame_record(item))
+        self.ring.push(item)
 
     def _get(self) -> can.Message:
-        self.records.popleft()
-        return self.queue.popleft()
+        return self.ring.pop()
 
 
 class InProcessBus(VirtualBus):
@@ -113,8 +119,8 @@ class InProcessBus(VirtualBus):
     set_filters is not seen, as with socketcan's kernel filters), and a frame for an unbounded receive queue
     (python-can's default) is appended under the queue's lock directly: Queue.put's body when it cannot block.
 
-    A receiver that asked for records (``keep_records``: the sensor reader) gets each frame's RECORD packed by
-    the sender as well, and takes frames and records in one ``drain_records``.
+    A receiver that asked for records (``keep_records``: the sensor reader) receives into a ``RecordRing``: each
+    frame's RECORD packed by the sender, read in place by the reader's compiled code.
     """
 
     _compiled_from: object = None  # the filter list _compiled was built from
@@ -124,13 +130,17 @@ class InProcessBus(VirtualBus):
         """Every frame received since the last call that passes the bus filters (never blocks)."""
         self._check_if_open()
         q = self.queue
+        if type(q) is _RecordQueue:  # (keep_records) filtered when sent
+            with q.mutex:
+                frames = q.ring.take()
+                if q.maxsize > 0:
+                    q.not_full.notify_all()
+            return frames
         with q.mutex:
             if not q.queue:
                 return []
             frames = list(q.queue)
             q.queue.clear()
-            if type(q) is _RecordQueue:  # (keep_records) their records go with them
-                q.records.clear()
             if q.maxsize > 0:  # only a bounded queue has senders waiting for room (Queue.get's notify)
                 q.not_full.notify_all()
         filters = self._filters
@@ -147,23 +157,28 @@ class InProcessBus(VirtualBus):
             return [m for m in frames if m.is_extended_id == ext and not (can_id ^ m.arbitration_id) & mask]
         return [m for m in frames if _matches(compiled, m)]
 
-    def keep_records(self) -> None:
-        """From now on keep each received frame's RECORD too, for ``drain_records`` (SensorReader asks for it):
-        packed by the sender, where the frame is hot, instead of by the reader's tick from cold Message objects
-        (measured: drain and pack of five frames 16 -> ~4 us in a run). This bus's filters then apply when a frame
-        is sent (frames already queued are filtered now)."""
+    def keep_records(self) -> RecordRing:
+        """From now on receive into a ``RecordRing`` (SensorReader asks for it) and return it: each frame's
+        RECORD is packed by the sender, where the frame is hot, and the reader's compiled code takes a tick's
+        frames from the ring in place (measured in session 7: drain and pack of five frames 16 -> ~4 us in a
+        run, as a list of records; in place, no Python at all). This bus's filters then apply when a frame is
+        sent (frames already queued are filtered now). recv() and drain() keep working on the same ring."""
         old = self.queue
         if type(old) is _RecordQueue:
-            return
+            return old.ring
         new = _RecordQueue(old.maxsize)
         new.filters = _compile_filters(self._filters)
         with channels_lock, old.mutex:
             for msg in old.queue:
-                if new.filters is None or _matches(new.filters, msg):
-                    new._put(msg)  # noqa: SLF001 - filling the new queue before anyone can see it
-                    new.unfinished_tasks += 1
+                new._put(msg)  # noqa: SLF001 - filling the new queue before anyone can see it
             self.channel[next(k for k, q in enumerate(self.channel) if q is old)] = new
             self.queue = new
+        return new.ring
+
+    def check_open(self) -> None:
+        """Raise CanOperationError if this bus was shut down (what a drain would raise; a records receiver
+        takes its frames from the ring without calling the bus)."""
+        self._check_if_open()
 
     def _apply_filters(self, filters: Sequence[dict] | None) -> None:
         """set_filters(): a records queue applies the new filters to frames sent from now on."""
@@ -171,26 +186,22 @@ class InProcessBus(VirtualBus):
         if type(q) is _RecordQueue:
             q.filters = _compile_filters(filters)
 
-    def drain_records(self) -> tuple[list[can.Message], bytes]:
-        """Every frame received since the last call and their RECORDs joined, oldest first (``keep_records``)."""
-        self._check_if_open()
-        q = self.queue
-        if type(q) is not _RecordQueue:
-            raise can.CanOperationError("drain_records needs keep_records() first")
-        with q.mutex:
-            if not q.queue:
-                return [], b""
-            frames = list(q.queue)
-            records = b"".join(q.records)
-            q.queue.clear()
-            q.records.clear()
-            if q.maxsize > 0:
-                q.not_full.notify_all()
-        return frames, records
-
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         self._check_if_open()
-        timestamp = msg.timestamp if self.preserve_timestamps else time.time()
+        self._deliver(msg.timestamp if self.preserve_timestamps else time.time(), msg.arbitration_id,
+                      msg.is_extended_id, msg.is_remote_frame, msg.is_error_frame, msg.dlc, msg.data, msg.is_fd,
+                      msg.bitrate_switch, msg.error_state_indicator, timeout)
+
+    def send_data(self, can_id: int, data: bytearray) -> None:
+        """send(data_frame(can_id, data)) without building that frame: each receiver's Message is built
+        directly (the loop's compiled tick sends its encoded command payloads this way)."""
+        self._check_if_open()
+        self._deliver(0.0 if self.preserve_timestamps else time.time(), can_id, False, False, False, len(data), data,
+                      False, False, False, None)
+
+    def _deliver(self, timestamp: float, can_id: int, ext: bool, rtr: bool, err: bool, dlc: int, data: bytearray,
+                 fd: bool, brs: bool, esi: bool, timeout: float | None) -> None:
+        """A new Message per receiver (what python-can's deepcopy does, without the copy machinery)."""
         all_sent = True
         own = self.queue
         channel_id = self.channel_id
@@ -198,33 +209,31 @@ class InProcessBus(VirtualBus):
             if bus_queue is own and not self.receive_own_messages:
                 continue
             if MESSAGE_POSITIONAL:
-                copy = can.Message(timestamp, msg.arbitration_id, msg.is_extended_id, msg.is_remote_frame,
-                                   msg.is_error_frame, channel_id, msg.dlc, bytearray(msg.data), msg.is_fd,
-                                   bus_queue is not own, msg.bitrate_switch, msg.error_state_indicator)
+                copy = can.Message(timestamp, can_id, ext, rtr, err, channel_id, dlc, bytearray(data), fd,
+                                   bus_queue is not own, brs, esi)
             else:  # pragma: no cover - see MESSAGE_POSITIONAL
-                copy = can.Message(timestamp=timestamp, arbitration_id=msg.arbitration_id,
-                                   is_extended_id=msg.is_extended_id, is_remote_frame=msg.is_remote_frame,
-                                   is_error_frame=msg.is_error_frame, channel=channel_id, dlc=msg.dlc,
-                                   data=bytearray(msg.data), is_fd=msg.is_fd, is_rx=bus_queue is not own,
-                                   bitrate_switch=msg.bitrate_switch,
-                                   error_state_indicator=msg.error_state_indicator)
-            if bus_queue.maxsize <= 0 and type(bus_queue) is queue.Queue:  # unbounded: Queue.put, never waits
-                with bus_queue.mutex:
-                    bus_queue.queue.append(copy)
-                    bus_queue.unfinished_tasks += 1
-                    bus_queue.not_empty.notify()
-                continue
-            if type(bus_queue) is _RecordQueue:
-                filters = bus_queue.filters
-                if filters is not None and not _matches(filters, copy):
-                    continue  # the receiver's filters, as a kernel filter: never queued
-                if bus_queue.maxsize <= 0:
-                    record = frame_record(copy)
+                copy = can.Message(timestamp=timestamp, arbitration_id=can_id, is_extended_id=ext,
+                                   is_remote_frame=rtr, is_error_frame=err, channel=channel_id, dlc=dlc,
+                                   data=bytearray(data), is_fd=fd, is_rx=bus_queue is not own, bitrate_switch=brs,
+                                   error_state_indicator=esi)
+            if bus_queue.maxsize <= 0:  # unbounded: Queue.put's body, it never waits
+                kind = type(bus_queue)
+                if kind is queue.Queue:
                     with bus_queue.mutex:
                         bus_queue.queue.append(copy)
-                        bus_queue.records.append(record)
                         bus_queue.unfinished_tasks += 1
-                        bus_queue.not_empty.notify()
+                        if _waiting(bus_queue):
+                            bus_queue.not_empty.notify()
+                    continue
+                if kind is _RecordQueue:
+                    filters = bus_queue.filters
+                    if filters is not None and not _matches(filters, copy):
+                        continue  # the receiver's filters, as a kernel filter: never queued
+                    with bus_queue.mutex:
+                        bus_queue.ring.push(copy)  # a full ring drops and counts it (RecordRing.dropped)
+                        bus_queue.unfinished_tasks += 1
+                        if _waiting(bus_queue):
+                            bus_queue.not_empty.notify()
                     continue
             try:
                 bus_queue.put(copy, block=True, timeout=timeout)

@@ -24,6 +24,7 @@ class CommandWriter:
     def __init__(self, bus: can.BusABC, codec: RigCodec, rig: RigConfig, *,
                  on_failure: Callable[[BaseException], None] | None = None) -> None:
         self.bus = bus
+        self._send_data = getattr(bus, "send_data", None)  # InProcessBus: a data frame sent without its Message
         self.codec = codec
         self.rig = rig
         self._n = rig.n_dampers
@@ -38,6 +39,7 @@ class CommandWriter:
     def rebind(self, bus: can.BusABC) -> None:
         """Use a reopened bus (BusHealth.reopen); counters are kept."""
         self.bus = bus
+        self._send_data = getattr(bus, "send_data", None)
 
     def write(self, cmd_V: np.ndarray, counter: int, mode: int = MODE_NORMAL) -> None:
         """Send one command frame per damper with this counter (the tick whose sensors produced it)."""
@@ -47,18 +49,28 @@ class CommandWriter:
 
     def send_encoded(self) -> None:
         """Send the payloads the loop's compiled tick encoded into ``tables`` (one frame per damper)."""
-        payload = self.tables.payload_bytes
+        payload, send_data = self.tables.payload_bytes, self._send_data
         for i, (can_id, a, b) in enumerate(self._frames):
-            self._send(i, data_frame(can_id, payload[a:b]))
+            try:
+                if send_data is not None:
+                    send_data(can_id, payload[a:b])
+                else:
+                    self.bus.send(data_frame(can_id, payload[a:b]))
+            except (can.CanError, OSError) as exc:
+                self._failed(i, exc)
+            self.sent += 1
 
     def _send(self, i: int, msg: can.Message) -> None:
         try:
             self.bus.send(msg)
         except (can.CanError, OSError) as exc:
-            self.send_errors += 1
-            self.last_error = str(exc)
-            if self._on_failure is not None:
-                self._on_failure(exc)
-            raise BusError(f"sending DAMPER_CMD_{self.rig.dampers[i].name} on {self.rig.can_channel} failed: "
-                           f"{exc}; check `ip link show {self.rig.can_channel}` (the runtime goes safe)") from exc
+            self._failed(i, exc)
         self.sent += 1
+
+    def _failed(self, i: int, exc: BaseException) -> None:
+        self.send_errors += 1
+        self.last_error = str(exc)
+        if self._on_failure is not None:
+            self._on_failure(exc)
+        raise BusError(f"sending DAMPER_CMD_{self.rig.dampers[i].name} on {self.rig.can_channel} failed: "
+                       f"{exc}; check `ip link show {self.rig.can_channel}` (the runtime goes safe)") from exc

@@ -1,13 +1,13 @@
 """The good accelerometer and truth frames of a tick validated, decoded and applied in compiled code.
 
 ``SensorReader.poll`` and the loop's compiled tick (runtime.fused_tick) both call ``accept_records``: frames
-as ``struct can_frame``-like records (``pack_frames``), the reader's tables and state as one ``ArrayTable``
-(``SensorTables``). It applies frames in order and stops at the first one it would not accept as is (an
-unknown id, a wrong DLC, a bad CRC, a saturated or out-of-range value, a counter repeat or jump, an extended,
-remote or error frame, any id without a crc of ours), returning its index: the reader hands that one frame to
-its reference path (``RigCodec.decode``, which rejects and counts it by reason) and calls again after it.
-So what is accepted, rejected and counted is decided by the same rules either way
-(tests/unit/test_drivers_sensors.py compares the two on random and corrupted traffic).
+as ``struct can_frame``-like records in the reader's ring (``drivers.record_ring.RecordRing``), the reader's
+tables and state as one ``ArrayTable`` (``SensorTables``). It applies frames in order and stops at the first
+one it would not accept as is (an unknown id, a wrong DLC, a bad CRC, a saturated or out-of-range value, a
+counter repeat or jump, an extended, remote or error frame, any id without a crc of ours), returning its
+index: the reader hands that one frame to its reference path (``RigCodec.decode``, which rejects and counts it
+by reason) and calls again after it. So what is accepted, rejected and counted is decided by the same rules
+either way (tests/unit/test_drivers_sensors.py compares the two on random and corrupted traffic).
 
 The checks are ``RigCodec.decode``'s on numbers precomputed from the DBC (``RigCodec.accel_wire`` /
 ``truth_wire``); ``encode_commands`` is ``RigCodec.encode_command`` likewise (tests compare it with cantools).
@@ -18,13 +18,12 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
-from drivers.bus import RECORD, frame_record
 from drivers.codec import CRC8_TABLE, CRC_RESIDUE, STATUS_SATURATED, RigCodec
+from drivers.record_ring import RECORD_SIZE
 from runtime.array_table import ArrayTable, f64_1, i64_1, i64_2, u8_1
 
-#: one record (drivers.bus.RECORD): the id word (id | EXT << 31 | RTR << 30 | ERR << 29, as in struct can_frame),
-#: dlc, the data's length, two pad bytes, the receive timestamp (float64), then 8 data bytes
-RECORD_SIZE = RECORD.size  # 24
+# one record (drivers.record_ring.RECORD, 24 bytes): the id word (id | EXT << 31 | RTR << 30 | ERR << 29, as in
+# struct can_frame), dlc, the data's length, two pad bytes, the receive timestamp (float64), then 8 data bytes
 #: kind_by_id codes besides a floor index (>= 0)
 KIND_OTHER, KIND_DRIFT, KIND_FORCE = -1, -2, -3
 #: the reader's int64 counters and flags (SensorTables.ints)
@@ -96,30 +95,6 @@ class SensorTables:
         self.table = self._table.table
 
 
-class FrameRecords:
-    """A reusable buffer of one tick's frames as records (``RECORD``), grown when a tick brings more."""
-
-    def __init__(self, capacity: int = 64) -> None:
-        self._grow(capacity)
-
-    def _grow(self, capacity: int) -> None:
-        self.capacity = capacity
-        self.buffer = bytearray(capacity * RECORD_SIZE)
-        self.array = np.frombuffer(self.buffer, dtype=np.uint8)
-
-    def load(self, records: bytes) -> int:
-        """Copy records already packed (InProcessBus.drain_records); returns how many."""
-        n = len(records) // RECORD_SIZE
-        if n > self.capacity:
-            self._grow(max(n, 2 * self.capacity))
-        self.buffer[:len(records)] = records
-        return n
-
-    def pack(self, frames: list) -> int:
-        """Write frames (python-can Messages) as records (drivers.bus.frame_record); returns how many."""
-        return self.load(b"".join([frame_record(m) for m in frames]))
-
-
 @nb.njit(inline="always")
 def _word(rec: np.ndarray, base: int, length: int) -> int:
     """The first length (<= 8) data bytes of a record, little-endian, as an int64 (fields never reach bit 63)."""
@@ -137,16 +112,18 @@ def _signed(value: int, start: int, mask: int, sign: int) -> int:
 
 @nb.njit(cache=True)
 def accept_records(rec: np.ndarray, start: int, n: int, tick: int, t: np.ndarray) -> int:
-    """Apply records start..n-1 to the state in table t; the index of the first one the reference path must
-    see (n when every one was accepted)."""
+    """Apply frames start..n-1 of the ring rec (a RecordRing's array: frame k at slot k mod its power-of-two
+    capacity) to the state in table t; the index of the first one the reference path must see (n when every
+    one was accepted)."""
     kind_by_id, acc_i, acc_scale = i64_1(t, T_KIND), i64_2(t, T_ACC_I), f64_1(t, T_ACC_SCALE)
     tr_i, tr_scale, tr_meta = i64_2(t, T_TR_I), f64_1(t, T_TR_SCALE), i64_1(t, T_TR_META)
     accel, last_tick, counter_of = f64_1(t, T_ACCEL), i64_1(t, T_LAST_TICK), i64_1(t, T_COUNTER)
     fresh = u8_1(t, T_FRESH)
     lost, ints, crc_table = i64_1(t, T_LOST), i64_1(t, T_INTS), u8_1(t, T_CRC)
     n_floors = accel.shape[0]
+    mask = rec.shape[0] // RECORD_SIZE - 1
     for k in range(start, n):
-        base = k * 24
+        base = (k & mask) * RECORD_SIZE
         word = np.int64(rec[base]) | np.int64(rec[base + 1]) << 8 | np.int64(rec[base + 2]) << 16 | \
             np.int64(rec[base + 3]) << 24
         if word >= 2048:  # an extended, remote or error frame, or an id beyond 11 bits
@@ -261,5 +238,4 @@ def encode_commands(cmd_V: np.ndarray, counter: int, mode: int, layout: np.ndarr
     return True
 
 
-__all__ = ["NEVER", "RECORD", "RECORD_SIZE", "CommandTables", "FrameRecords",
-           "SensorTables", "accept_records", "encode_commands"]
+__all__ = ["NEVER", "CommandTables", "SensorTables", "accept_records", "encode_commands"]

@@ -49,21 +49,19 @@ from drivers.frame_kernel import (
     TRUTH_SEEN,
     TRUTH_TS,
     TRUTH_VERSION,
-    FrameRecords,
     SensorTables,
     accept_records,
 )
+from drivers.record_ring import HEAD, TAIL, RecordRing
 from drivers.rig_config import RigConfig
 from runtime.errors import BusError, FrameError
 
 
-def _record_drain(bus: can.BusABC) -> Callable[[], tuple[list[can.Message], bytes]] | None:
-    """An InProcessBus's drain_records, after asking it to keep records; None for any other bus."""
+def _receive_ring(bus: can.BusABC) -> RecordRing | None:
+    """The ring an InProcessBus receives into once asked to keep records (``keep_records``); None for any other
+    bus (the reader then fills a ring of its own from recv)."""
     keep = getattr(bus, "keep_records", None)
-    if keep is None:
-        return None
-    keep()
-    return bus.drain_records  # type: ignore[attr-defined]
+    return None if keep is None else keep()
 
 
 class DecodedTruth:
@@ -170,18 +168,18 @@ class SensorReader:
                  on_error_frame: Callable[[can.Message], None] | None = None,
                  on_failure: Callable[[BaseException], None] | None = None) -> None:
         self.bus = bus
-        self._pending = receiver(bus)
-        self._drain_records = _record_drain(bus)
+        self._own_ring = RecordRing()  # the frames of a bus that does not keep records (SocketCAN), from recv
+        self._bind(bus)
         self.codec = codec
         self.rig = rig
         n = rig.n_floors
         self._n = n
         self.tables = tables = SensorTables(codec, n, rig.n_dampers, rig.max_counter_gap)
-        self.records = FrameRecords()
         self._accel, self._last_tick, self._counter = tables.accel, tables.last_tick, tables.counter
         self._fresh, self._lost, self._ints, self._scalars = tables.fresh, tables.lost, tables.ints, tables.scalars
         self.rejected: dict[str, int] = {r: 0 for r in ("unknown_id", "dlc", "checksum", "range", "error_frame",
                                                           "counter")}
+        self._rejected_total = 0
         self._truth_cache: DecodedTruth | None = None  # the DecodedTruth of _truth_version, built when read
         self._truth_version = 0
         self.plant_status: PlantStatusFrame | None = None
@@ -189,13 +187,24 @@ class SensorReader:
         self._on_error_frame = on_error_frame
         self._on_failure = on_failure
         self._tick = 0
-        accept_records(self.records.array, 0, 0, 0, tables.table)  # compiled (or loaded) now, not at a first poll
+        accept_records(self.ring.array, 0, 0, 0, tables.table)  # compiled (or loaded) now, not at a first poll
 
     def rebind(self, bus: can.BusABC) -> None:
         """Use a reopened bus (BusHealth.reopen); counters and last values are kept."""
         self.bus = bus
+        self._bind(bus)
+
+    def _bind(self, bus: can.BusABC) -> None:
+        """Receive from bus: into its ring (an InProcessBus keeping records), else into ours, from recv.
+        Frames left unread in our ring from the bus before are dropped (a reopened bus is a new socket)."""
         self._pending = receiver(bus)
-        self._drain_records = _record_drain(bus)
+        ring = _receive_ring(bus)
+        self._fill = ring is None
+        if ring is None:
+            ring = self._own_ring
+            ring.consume_to(int(ring.ctr[HEAD]))
+        self.ring = ring
+        self._check_open = getattr(bus, "check_open", None)
 
     @property
     def frames(self) -> int:
@@ -233,7 +242,8 @@ class SensorReader:
 
     @property
     def rejected_total(self) -> int:
-        return sum(self.rejected.values())
+        """Frames rejected, all reasons (kept as a count: the loop's every tick reads it)."""
+        return self._rejected_total
 
     # -- per frame ---------------------------------------------------------------------------------
     def _recv(self, timeout: float) -> can.Message | None:
@@ -245,23 +255,25 @@ class SensorReader:
             raise BusError(f"CAN receive on {self.rig.can_channel} failed: {exc}; the runtime goes safe until "
                            "the bus is back (BusHealth.try_reopen)") from exc
 
-    def take_frames(self) -> tuple[list[can.Message], int]:
-        """Everything received since the last call (never blocks), also as ``records``: the frames and how
-        many (records packed by an InProcessBus sender are copied, other frames packed here)."""
+    def receive(self) -> None:
+        """Everything received since the last call into ``ring`` (never blocks): a bus that keeps records put it
+        there already (its shutdown is checked); any other is drained (drivers.bus.receiver) into our ring."""
         try:
-            if self._drain_records is not None:
-                frames, records = self._drain_records()
-                return frames, self.records.load(records)
-            frames = self._pending()
+            if self._fill:
+                push = self.ring.push  # a full ring drops and counts (RecordRing.dropped)
+                for msg in self._pending():
+                    push(msg)
+            else:
+                self._check_open()  # type: ignore[misc]
         except (can.CanOperationError, OSError) as exc:
             if self._on_failure is not None:
                 self._on_failure(exc)
             raise BusError(f"CAN receive on {self.rig.can_channel} failed: {exc}; the runtime goes safe until "
                            "the bus is back (BusHealth.try_reopen)") from exc
-        return frames, self.records.pack(frames)
 
     def _reject(self, reason: str) -> None:
         self.rejected[reason] = self.rejected.get(reason, 0) + 1
+        self._rejected_total += 1
 
     def _handle(self, msg: can.Message) -> AccelFrame | None:
         """Validate one frame and update state (the reference path); returns the accel frame if accepted."""
@@ -321,18 +333,21 @@ class SensorReader:
             ints[TRUTH_VERSION] += 1
             ints[DRIFT_CTR] = ints[FORCE_CTR] = -1
 
-    def _accept_frames(self, frames: list[can.Message], n: int, tick: int) -> None:
-        """One tick's n frames (also in ``records``): the good accelerometer and truth frames in compiled code
-        (accept_records), any other through ``_handle``, in arrival order."""
-        self.accept_from(frames, accept_records(self.records.array, 0, n, tick, self.tables.table), n, tick)
-
-    def accept_from(self, frames: list[can.Message], k: int, n: int, tick: int) -> None:
-        """frames[k] (where accept_records stopped, packed in ``records``) through ``_handle``, then the rest
-        as ``_accept_frames`` takes them (the loop's compiled tick calls this when it stops at a frame)."""
-        rec, table, handle = self.records.array, self.tables.table, self._handle
-        while k < n:
-            handle(frames[k])
-            k = accept_records(rec, k + 1, n, tick, table)
+    def accept_pending(self, tick: int) -> None:
+        """The ring's frames from its tail on, consumed: the good accelerometer and truth frames in compiled code
+        (accept_records), any other through ``_handle``, in arrival order (the loop's compiled tick calls this
+        when it stops at a frame, with the tail at that frame)."""
+        self._tick = tick
+        ring, table, handle = self.ring, self.tables.table, self._handle
+        rec, c = ring.array, ring.ctr
+        k, stop = int(c[TAIL]), int(c[HEAD])
+        try:
+            k = accept_records(rec, k, stop, tick, table)
+            while k < stop:
+                handle(ring.frame(k))
+                k = accept_records(rec, k + 1, stop, tick, table)
+        finally:
+            ring.consume_to(stop)
 
     # -- per tick ----------------------------------------------------------------------------------
     def _snapshot(self, tick: int) -> SensorSnapshot:
@@ -343,16 +358,15 @@ class SensorReader:
                               self._truth, self.plant_status)
 
     def begin_tick(self, tick: int) -> None:
-        """No floor fresh yet at this tick (poll does it; the loop's compiled tick calls it before its frames)."""
+        """No floor fresh yet at this tick (the loop's compiled tick does the same in its kernel)."""
         self._tick = tick
         self._fresh[:] = 0
 
     def poll(self, tick: int) -> SensorSnapshot:
-        """Drain rx without blocking (drivers.bus.receiver) and snapshot the sensors at tick."""
+        """What arrived since the last tick (never blocks) and a snapshot of the sensors at tick."""
         self.begin_tick(tick)
-        frames, n = self.take_frames()
-        if n:
-            self._accept_frames(frames, n, tick)
+        self.receive()
+        self.accept_pending(tick)
         return self._snapshot(tick)
 
     def poll_lockstep(self, tick: int, counter: int, timeout_s: float) -> SensorSnapshot:
@@ -389,4 +403,4 @@ class SensorReader:
 
     def stats(self) -> dict[str, object]:
         return {"frames": self.frames, "rejected": dict(self.rejected), "rejected_total": self.rejected_total,
-                "lost_frames": self.lost_frames}
+                "lost_frames": self.lost_frames, "rx_dropped": self.ring.dropped}

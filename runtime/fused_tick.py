@@ -37,6 +37,7 @@ from drivers.frame_kernel import (
     accept_records,
     encode_commands,
 )
+from drivers.record_ring import HEAD, TAIL, RecordRing
 from fis.compiled import CompiledFIS, _kernel
 from runtime.array_table import (
     ArrayTable,
@@ -68,9 +69,10 @@ ROW_FIELDS = ("tick", "time_s", "lateness_us", "accel_mps2", "age_ticks", "fresh
               "truth_ground_accel_mps2", "truth_disp_m", "truth_drift_m", "truth_force_N", "firing")
 #: C_PARAMS: the slew step (V per tick) and the tick period (s)
 P_STEP, P_DT = range(2)
-#: what fused_tick returns beyond a frame index: n + SENSORS_ONLY (the reference path takes the tick from the
-#: snapshot on), or n + DONE + guard flags (1 clamped, 2 slew-limited)
-SENSORS_ONLY, DONE = 0, 1
+#: what fused_tick returns: REFER (a frame for the reference path: the ring's tail is at it), SENSORS_ONLY (the
+#: frames are in; the reference path takes the tick from the snapshot on), or DONE + guard flags (1 clamped,
+#: 2 slew-limited)
+REFER, SENSORS_ONLY, DONE = -1, 0, 1
 
 
 class ControlTables:
@@ -93,19 +95,23 @@ class ControlTables:
 
 
 @nb.njit(cache=True)
-def fused_tick(rec: np.ndarray, n: int, tick: int, sensors: np.ndarray, control: np.ndarray, control_on: bool,
-               stale_ticks: int, faults_in: int, mode: int, row_buf: np.ndarray, row_i: int, lateness_us: float,
-               overrun: bool, rejected_total: int, swaps: int) -> int:
-    """The tick's frames into the reader's state, then (control_on, no fault) the FIS, the guard's clamp and
-    slew, the command payloads and the ring row. Returns the index of a frame for the reference path (< n),
-    n + SENSORS_ONLY, or n + DONE + guard flags."""
-    k = accept_records(rec, 0, n, tick, sensors)
-    if k < n:
-        return k
-    if not control_on:
-        return n + SENSORS_ONLY
+def fused_tick(rec: np.ndarray, ring_ctr: np.ndarray, tick: int, sensors: np.ndarray, control: np.ndarray,
+               control_on: bool, stale_ticks: int, faults_in: int, mode: int, row_buf: np.ndarray, row_i: int,
+               lateness_us: float, overrun: bool, rejected_total: int, swaps: int) -> int:
+    """The frames waiting in the reader's ring (rec, ring_ctr: a RecordRing) into its state, then (control_on, no
+    fault) the FIS, the guard's clamp and slew, the command payloads and the ring row. Returns REFER (the ring's
+    tail left at the frame the reference path must see), SENSORS_ONLY, or DONE + guard flags."""
     accel, last_tick, fresh = f64_1(sensors, T_ACCEL), i64_1(sensors, T_LAST_TICK), u8_1(sensors, T_FRESH)
     n_floors = accel.shape[0]
+    for i in range(n_floors):  # SensorReader.begin_tick
+        fresh[i] = 0
+    n = ring_ctr[HEAD]
+    k = accept_records(rec, ring_ctr[TAIL], n, tick, sensors)
+    ring_ctr[TAIL] = k  # consumed up to the frame the reference path takes (all of them: k == n)
+    if k < n:
+        return REFER
+    if not control_on:
+        return SENSORS_ONLY
     age = 0
     complete = True
     for i in range(n_floors):
@@ -120,7 +126,7 @@ def fused_tick(rec: np.ndarray, n: int, tick: int, sensors: np.ndarray, control:
     if age > stale_ticks:
         faults |= F_STALE
     if faults:
-        return n + SENSORS_ONLY
+        return SENSORS_ONLY
     c = control
     x1, y1, firing1 = f64_2(c, 24), f64_2(c, 15), f64_2(c, 16)
     for i in range(n_floors):
@@ -132,7 +138,7 @@ def fused_tick(rec: np.ndarray, n: int, tick: int, sensors: np.ndarray, control:
     cmd = y1[0]
     for d in range(cmd.shape[0]):
         if not np.isfinite(cmd[d]):
-            return n + SENSORS_ONLY  # the guard's NaN handling: the reference path evaluates again and goes safe
+            return SENSORS_ONLY  # the guard's NaN handling: the reference path evaluates again and goes safe
     out = f64_1(c, C_OUT)
     params = f64_1(c, C_PARAMS)
     flags = clamp_and_slew(cmd, out, f64_1(c, C_VMAX), params[P_STEP])
@@ -140,7 +146,7 @@ def fused_tick(rec: np.ndarray, n: int, tick: int, sensors: np.ndarray, control:
     if row_i >= 0:
         _write_row(row_buf[row_i], i64_1(c, C_OFFSETS), tick, tick * params[P_DT], lateness_us, accel, age,
                    complete, cmd, out, overrun, rejected_total, swaps, sensors, firing1[0])
-    return n + DONE + flags
+    return DONE + flags
 
 
 @nb.njit(inline="always")
@@ -196,7 +202,7 @@ class FusedPath:
     ``prepare`` in the thread that requests a swap)."""
 
     kernel = staticmethod(fused_tick)
-    DONE = DONE
+    REFER, DONE = REFER, DONE
 
     def __init__(self, reader: object, writer: object, guard: object, offsets: dict[str, tuple[int, int]],
                  dt_s: float) -> None:
@@ -231,8 +237,9 @@ class FusedPath:
             return None
         path = cls(reader, writer, guard, ring.offsets, dt_s)  # type: ignore[attr-defined]
         # compiled (or loaded from numba's cache) now, with the argument types of the loop's calls, not on a tick
-        fused_tick(reader.records.array, 0, 0, path.sensors, path.no_control, False, 1, 0, 0,  # type: ignore[attr-defined]
-                   ring.buffer, -1, 0.0, False, 0, 0)  # type: ignore[attr-defined]
+        probe = RecordRing(1)
+        fused_tick(probe.array, probe.ctr, 0, path.sensors, path.no_control, False, 1, 0, 0, ring.buffer, -1,
+                   0.0, False, 0, 0)  # type: ignore[attr-defined]
         return path
 
     def control_for(self, controller: object) -> np.ndarray | None:

@@ -343,8 +343,7 @@ class HILLoop:
         after a failed read) from which ``_tick``, the reference path, takes the tick over."""
         fused, reader = self._fused, self.reader
         try:
-            reader.begin_tick(tick)  # type: ignore[attr-defined]
-            frames, n = reader.take_frames()  # type: ignore[attr-defined]
+            reader.receive()  # type: ignore[attr-defined]
         except (QuakeloopError, OSError) as exc:
             self._read_error(tick, exc)
             return None
@@ -353,20 +352,20 @@ class HILLoop:
         control = None
         if not guard.safe and slot.shadow is None and not slot.pending:
             control = fused.control_for(slot.active.controller)  # type: ignore[union-attr]
-        records = reader.records  # type: ignore[attr-defined]
+        frames = reader.ring  # type: ignore[attr-defined]
         buffer = ring.buffer
         row_i = ring.next_index() if buffer is self._packed_buffer() else -1
         t_eval = time.monotonic_ns()
-        r = fused.kernel(records.array, n, tick, fused.sensors, fused.no_control if control is None else control,  # type: ignore[union-attr]
-                       control is not None, guard.cfg.stale_ticks, guard.fault_bits(0, self.bus_ok,
-                                                                                   self.sched.overrun_streak),
-                       MODE_NORMAL, buffer, row_i, lateness_ns * 1e-3, overrun, self._rejected(), slot.swaps)
+        r = fused.kernel(frames.array, frames.ctr, tick, fused.sensors,  # type: ignore[union-attr]
+                         fused.no_control if control is None else control, control is not None,  # type: ignore[union-attr]
+                         guard.cfg.stale_ticks, guard.fault_bits(0, self.bus_ok, self.sched.overrun_streak),
+                         MODE_NORMAL, buffer, row_i, lateness_ns * 1e-3, overrun, self._rejected(), slot.swaps)
         eval_ns = time.monotonic_ns() - t_eval
-        if r < fused.DONE + n:
-            if r < n:  # a frame for the reference path: it, then the rest as SensorReader.poll takes them
-                reader.accept_from(frames, r, n, tick)  # type: ignore[attr-defined]
+        if r < fused.DONE:  # type: ignore[union-attr]
+            if r == fused.REFER:  # type: ignore[union-attr]  # a frame for the reference path: it, then the rest as SensorReader.poll takes them
+                reader.accept_pending(tick)  # type: ignore[attr-defined]
             return reader._snapshot(tick)  # type: ignore[attr-defined]  # noqa: SLF001
-        flags = r - n - fused.DONE
+        flags = r - fused.DONE  # type: ignore[union-attr]
         self.tick = tick
         guard.faults = 0  # what guard.apply leaves after a tick without faults
         guard.count_limits(flags)

@@ -11,11 +11,11 @@ import numpy as np
 import pytest
 from traffic import mangled_tick
 
-from drivers.bus import InProcessBus, frame_record, open_bus, receiver, rig_filters, socketcan_available
+from drivers.bus import InProcessBus, open_bus, receiver, rig_filters, socketcan_available
 from drivers.codec import RigCodec
 from drivers.commands import CommandWriter
-from drivers.frame_kernel import RECORD_SIZE, FrameRecords
 from drivers.health import CAN_ERR_BUSOFF, CAN_ERR_RESTARTED, BusHealth
+from drivers.record_ring import HEAD, RECORD_SIZE, TAIL, RecordRing, frame_record
 from drivers.sensors import NEVER, SensorReader
 from runtime.errors import BusError, ConfigError
 
@@ -209,8 +209,9 @@ class ReferenceReader(SensorReader):
     """Every frame through _handle (RigCodec.decode, then _accept_accel / _merge_truth): the poll loop as it was
     before the inline path, to compare with."""
 
-    def _accept_frames(self, frames, n, tick) -> None:
-        for msg in frames:
+    def accept_pending(self, tick) -> None:
+        self._tick = tick
+        for msg in self.ring.take():
             self._handle(msg)
 
 
@@ -273,8 +274,9 @@ def test_snapshot_arrays_are_copies_built_once(pair) -> None:
 
 def test_a_records_bus_receives_what_a_plain_one_does_with_the_records_of_those_frames(rig) -> None:
     """keep_records (the reader's bus): from an InProcessBus sender (records packed at send, filters applied
-    there) and from a python-can VirtualBus sender (Queue.put), drain_records gives the frames a plain
-    InProcessBus with the same filters drains, and their RECORDs, in order; recv() keeps the two in step."""
+    there, send and send_data) and from a python-can VirtualBus sender (Queue.put), the ring holds the frames a
+    plain InProcessBus with the same filters drains, and their RECORDs, in order; recv() and drain() take from
+    the same ring."""
     channel = f"test-records-{next(_names)}"
     filters = rig_filters(rig)
     records_bus = InProcessBus(channel=channel, can_filters=filters)
@@ -283,7 +285,8 @@ def test_a_records_bus_receives_what_a_plain_one_does_with_the_records_of_those_
     plain = InProcessBus(channel=channel, can_filters=filters)
     sender, pc_sender = InProcessBus(channel=channel), can.Bus(interface="virtual", channel=channel)
     early.send(RigCodec(rig).encode_accel(0, 0.5, 1))  # queued before keep_records: converted and filtered then
-    records_bus.keep_records()
+    ring = records_bus.keep_records()
+    assert records_bus.keep_records() is ring and len(ring) == 1
     codec = RigCodec(rig)
     rng = np.random.default_rng(7)
     attrs = ("arbitration_id", "is_extended_id", "is_remote_frame", "is_error_frame", "dlc", "data", "timestamp")
@@ -292,29 +295,48 @@ def test_a_records_bus_receives_what_a_plain_one_does_with_the_records_of_those_
     blob = b""
     for tick in range(200):
         for msg in mangled_tick(rng, codec, tick):
-            (pc_sender if rng.random() < 0.3 else sender).send(msg)
+            if rng.random() < 0.3:
+                pc_sender.send(msg)
+            elif rng.random() < 0.3 and not msg.is_extended_id and not msg.is_remote_frame \
+                    and not msg.is_error_frame:
+                sender.send_data(msg.arbitration_id, msg.data)  # a classic data frame without its Message
+            else:
+                sender.send(msg)
         if rng.random() < 0.3:
             sender.send(can.Message(arbitration_id=0x7FF, data=b"\x01", is_extended_id=False))  # not the rig's
         got_plain += plain.drain()
-        frames, records = records_bus.drain_records()
-        got_records += frames
-        blob += records
+        tail, head = int(ring.ctr[TAIL]), int(ring.ctr[HEAD])
+        blob += b"".join(bytes(ring.buffer[(k & ring.mask) * RECORD_SIZE:][:RECORD_SIZE]) for k in range(tail, head))
+        got_records += records_bus.drain() if tick % 2 else ring.take()
         if rng.random() < 0.1:
             sender.send(codec.encode_accel(1, 0.2, tick))
-            one = records_bus.recv(1.0)  # one frame off the queue: its record goes with it
-            assert one is not None and records_bus.drain_records() == ([], b"")
+            one = records_bus.recv(1.0)  # one frame off the ring
+            assert one is not None and len(ring) == 0 and records_bus.drain() == []
             assert plain.recv(1.0).arbitration_id == one.arbitration_id
     assert len(got_records) == len(got_plain) > 600
     assert got_records[0].arbitration_id == codec.accel_ids[0]  # `early`'s frame, queued before keep_records
     assert [[getattr(m, a) for a in attrs] for m in got_records] == [[getattr(m, a) for a in attrs] for m in got_plain]
     assert blob == b"".join(frame_record(m) for m in got_records)
-    packed = FrameRecords()
-    n = packed.pack(got_records)  # what the reader packs from Messages itself (a SocketCAN bus)
-    assert bytes(packed.buffer[:RECORD_SIZE * n]) == blob
+    assert ring.dropped == 0 and int(ring.ctr[HEAD]) > ring.capacity // 8
     assert all(not m.is_extended_id and m.arbitration_id & rig.id_mask == rig.id_base & rig.id_mask
                for m in got_records)
     for bus in (records_bus, early, plain, sender, pc_sender):
         bus.shutdown()
+
+
+def test_a_full_record_ring_drops_new_frames_and_counts_them(rig) -> None:
+    """A reader that stops reading loses the newest frames, counted (a full SocketCAN socket does the same),
+    never the ones already waiting, and wraps around cleanly once read again."""
+    ring = RecordRing(8)
+    msgs = [RigCodec(rig).encode_accel(0, 0.01 * k, k) for k in range(12)]
+    assert [ring.push(m) for m in msgs] == [True] * 8 + [False] * 4
+    assert len(ring) == 8 and ring.dropped == 4 and ring.take() == msgs[:8]
+    for m in msgs[8:]:
+        ring.push(m)
+    assert ring.frame(8) is msgs[8] and ring.pop() is msgs[8] and ring.take() == msgs[9:]
+    assert bytes(ring.buffer[:RECORD_SIZE * 4]) == b"".join(frame_record(m) for m in msgs[8:])
+    with pytest.raises(ValueError, match="power of two"):
+        RecordRing(6)
 
 
 def test_in_process_bus_send_delivers_what_python_can_virtual_delivers(rig) -> None:

@@ -1,0 +1,117 @@
+"""Received CAN frames as fixed-size records in a ring the reader's compiled code reads in place.
+
+One producer side (a bus's senders, serialised by the receive queue's lock, or the reader filling its own
+ring from a SocketCAN recv) and one consumer (the reader's tick). The records (``drivers.bus.RECORD``, 24
+bytes: id word, DLC, length, timestamp, 8 data bytes) sit in a power-of-two buffer; the head and tail are
+absolute frame counts in an int64 array, so ``drivers.frame_kernel.accept_records`` and the loop's compiled
+tick take a tick's frames without any Python: they read head and tail, decode records ``tail..head-1`` and
+advance the tail. The Message objects stay beside the records (``frame(k)``) for the frames the reference
+path must see, and for ``recv``/``drain`` callers.
+
+Publishing: a producer writes the record and the Message first and moves the head last (one store). Every
+producer and consumer holds the GIL while it runs (the compiled kernels are not ``nogil``), so a consumer
+never sees a half-written frame. A full ring drops the new frame and counts it (``dropped``), as a SocketCAN
+socket whose receive queue is full drops and counts; it is never silently unbounded.
+"""
+
+from __future__ import annotations
+
+import struct
+
+import can
+import numpy as np
+
+#: a frame as the reader's compiled decode takes it (drivers.frame_kernel): the id word with the EXT, RTR, ERR
+#: flags in bits 31, 30, 29 as in struct can_frame, the DLC, the data's length, two pad bytes, the timestamp
+#: (float64), 8 data bytes
+RECORD = struct.Struct("=IBB2xd8s")
+
+
+def _id_word(msg: can.Message) -> int:
+    return (msg.arbitration_id & 0x1FFFFFFF | msg.is_extended_id << 31 | msg.is_remote_frame << 30
+            | msg.is_error_frame << 29)
+
+
+def frame_record(msg: can.Message) -> bytes:
+    """msg as a RECORD (data beyond 8 bytes cut; its length kept, so such a frame fails any DLC check)."""
+    data = msg.data
+    return RECORD.pack(_id_word(msg), msg.dlc & 0xFF, min(len(data), 255), msg.timestamp, data)
+
+
+def pack_record_into(buffer: bytearray, offset: int, msg: can.Message) -> None:
+    """frame_record(msg) written into buffer at offset."""
+    data = msg.data
+    RECORD.pack_into(buffer, offset, _id_word(msg), msg.dlc & 0xFF, min(len(data), 255), msg.timestamp, data)
+
+
+#: ctr indices: frames pushed (head), frames consumed (tail), frames dropped because the ring was full
+HEAD, TAIL, DROPPED = range(3)
+RECORD_SIZE = RECORD.size
+
+
+class RecordRing:
+    """``capacity`` (a power of two) frames as records and Messages, head/tail/dropped in ``ctr``."""
+
+    def __init__(self, capacity: int = 4096) -> None:
+        if capacity < 1 or capacity & (capacity - 1):
+            raise ValueError(f"RecordRing capacity {capacity} must be a power of two (the kernel masks indices)")
+        self.capacity = capacity
+        self.mask = capacity - 1
+        self.buffer = bytearray(capacity * RECORD_SIZE)
+        self.array = np.frombuffer(self.buffer, dtype=np.uint8)  # what the compiled code reads
+        self.ctr = np.zeros(3, dtype=np.int64)
+        self._c = memoryview(self.ctr)  # Python ints from the same memory (a NumPy scalar costs ~10x)
+        self._frames: list[can.Message | None] = [None] * capacity
+
+    def __len__(self) -> int:
+        c = self._c
+        return c[HEAD] - c[TAIL]
+
+    @property
+    def dropped(self) -> int:
+        return self._c[DROPPED]
+
+    # -- producer ------------------------------------------------------------------------------------------
+    def push(self, msg: can.Message) -> bool:
+        """Add msg (its record packed now); False when the ring is full (msg dropped and counted)."""
+        c = self._c
+        head = c[HEAD]
+        if head - c[TAIL] >= self.capacity:
+            c[DROPPED] += 1
+            return False
+        i = head & self.mask
+        pack_record_into(self.buffer, i * RECORD_SIZE, msg)
+        self._frames[i] = msg
+        c[HEAD] = head + 1  # last: publishes the frame
+        return True
+
+    # -- consumer ------------------------------------------------------------------------------------------
+    def frame(self, k: int) -> can.Message:
+        """The Message of frame k (absolute index, tail <= k < head)."""
+        return self._frames[k & self.mask]  # type: ignore[return-value]
+
+    def pop(self) -> can.Message:
+        """The oldest frame, consumed (the caller checked len(self) > 0)."""
+        c = self._c
+        tail = c[TAIL]
+        msg = self._frames[tail & self.mask]
+        c[TAIL] = tail + 1
+        return msg  # type: ignore[return-value]
+
+    def take(self) -> list[can.Message]:
+        """Every frame not consumed yet, consumed, oldest first."""
+        c = self._c
+        tail, head = c[TAIL], c[HEAD]
+        if tail == head:
+            return []
+        a, b, frames = tail & self.mask, head & self.mask, self._frames
+        out = frames[a:b] if a < b else frames[a:] + frames[:b]
+        c[TAIL] = head
+        return out  # type: ignore[return-value]
+
+    def consume_to(self, k: int) -> None:
+        """Frames before k are done with (k <= head)."""
+        self._c[TAIL] = k
+
+
+__all__ = ["DROPPED", "HEAD", "RECORD", "RECORD_SIZE", "TAIL", "RecordRing", "frame_record", "pack_record_into"]
