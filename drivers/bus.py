@@ -70,7 +70,11 @@ else:  # pragma: no cover - a Python whose Condition keeps its waiters elsewhere
 
 
 def _matches(compiled: tuple[tuple[bool | None, int, int], ...], msg: can.Message) -> bool:
-    return any((e is None or e == msg.is_extended_id) and not (i ^ msg.arbitration_id) & k for e, i, k in compiled)
+    return _id_matches(compiled, msg.arbitration_id, msg.is_extended_id)
+
+
+def _id_matches(compiled: tuple[tuple[bool | None, int, int], ...], can_id: int, ext: bool) -> bool:
+    return any((e is None or e == ext) and not (i ^ can_id) & k for e, i, k in compiled)
 
 
 #: frames a records receive queue holds before it drops new ones (a SocketCAN socket's receive queue is bounded
@@ -88,7 +92,7 @@ class _RecordQueue(queue.Queue):
     filters: tuple[tuple[bool | None, int, int], ...] | None = None
 
     def _init(self, maxsize: int) -> None:
-        self.ring = RecordRing(RECEIVE_RING_FRAMES)
+        self.ring = RecordRing(RECEIVE_RING_FRAMES)  # its channel: set by keep_records
 
     def _qsize(self) -> int:
         return len(self.ring)
@@ -167,6 +171,7 @@ class InProcessBus(VirtualBus):
         if type(old) is _RecordQueue:
             return old.ring
         new = _RecordQueue(old.maxsize)
+        new.ring.channel = self.channel_id  # every frame on this channel carries its name (VirtualBus.send)
         new.filters = _compile_filters(self._filters)
         with channels_lock, old.mutex:
             for msg in old.queue:
@@ -201,12 +206,26 @@ class InProcessBus(VirtualBus):
 
     def _deliver(self, timestamp: float, can_id: int, ext: bool, rtr: bool, err: bool, dlc: int, data: bytearray,
                  fd: bool, brs: bool, esi: bool, timeout: float | None) -> None:
-        """A new Message per receiver (what python-can's deepcopy does, without the copy machinery)."""
+        """A new Message per receiver (what python-can's deepcopy does, without the copy machinery); a receiver
+        that keeps records (the sensor reader) gets the frame's record only (RecordRing.push_fields)."""
         all_sent = True
         own = self.queue
         channel_id = self.channel_id
         for bus_queue in self.channel:
             if bus_queue is own and not self.receive_own_messages:
+                continue
+            kind = type(bus_queue)
+            if kind is _RecordQueue and bus_queue.maxsize <= 0 and len(data) <= 8:
+                filters = bus_queue.filters
+                if filters is not None and not _id_matches(filters, can_id, ext):
+                    continue  # the receiver's filters, as a kernel filter: never queued
+                word = can_id & 0x1FFFFFFF | ext << 31 | rtr << 30 | err << 29
+                flags = fd | brs << 1 | esi << 2 | (bus_queue is own) << 3
+                with bus_queue.mutex:  # a full ring drops and counts the frame (RecordRing.dropped)
+                    bus_queue.ring.push_fields(word, dlc & 0xFF, b"" if rtr else data, flags, timestamp)
+                    bus_queue.unfinished_tasks += 1
+                    if _waiting(bus_queue):
+                        bus_queue.not_empty.notify()
                 continue
             if MESSAGE_POSITIONAL:
                 copy = can.Message(timestamp, can_id, ext, rtr, err, channel_id, dlc, bytearray(data), fd,
@@ -216,27 +235,15 @@ class InProcessBus(VirtualBus):
                                    is_remote_frame=rtr, is_error_frame=err, channel=channel_id, dlc=dlc,
                                    data=bytearray(data), is_fd=fd, is_rx=bus_queue is not own, bitrate_switch=brs,
                                    error_state_indicator=esi)
-            if bus_queue.maxsize <= 0:  # unbounded: Queue.put's body, it never waits
-                kind = type(bus_queue)
-                if kind is queue.Queue:
-                    with bus_queue.mutex:
-                        bus_queue.queue.append(copy)
-                        bus_queue.unfinished_tasks += 1
-                        if _waiting(bus_queue):
-                            bus_queue.not_empty.notify()
-                    continue
-                if kind is _RecordQueue:
-                    filters = bus_queue.filters
-                    if filters is not None and not _matches(filters, copy):
-                        continue  # the receiver's filters, as a kernel filter: never queued
-                    with bus_queue.mutex:
-                        bus_queue.ring.push(copy)  # a full ring drops and counts it (RecordRing.dropped)
-                        bus_queue.unfinished_tasks += 1
-                        if _waiting(bus_queue):
-                            bus_queue.not_empty.notify()
-                    continue
+            if kind is queue.Queue and bus_queue.maxsize <= 0:  # unbounded: Queue.put's body, it never waits
+                with bus_queue.mutex:
+                    bus_queue.queue.append(copy)
+                    bus_queue.unfinished_tasks += 1
+                    if _waiting(bus_queue):
+                        bus_queue.not_empty.notify()
+                continue
             try:
-                bus_queue.put(copy, block=True, timeout=timeout)
+                bus_queue.put(copy, block=True, timeout=timeout)  # a records queue filters in _put
             except queue.Full:
                 all_sent = False
         if not all_sent:

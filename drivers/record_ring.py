@@ -6,7 +6,7 @@ bytes: id word, DLC, length, timestamp, 8 data bytes) sit in a power-of-two buff
 absolute frame counts in an int64 array, so ``drivers.frame_kernel.accept_records`` and the loop's compiled
 tick take a tick's frames without any Python: they read head and tail, decode records ``tail..head-1`` and
 advance the tail. The Message objects stay beside the records (``frame(k)``) for the frames the reference
-path must see, and for ``recv``/``drain`` callers.
+path must see, and for ``recv``/``drain`` callers (built from the record when the sender gave none).
 
 Publishing: a producer writes the record and the Message first and moves the head last (one store). Every
 producer and consumer holds the GIL while it runs (the compiled kernels are not ``nogil``), so a consumer
@@ -22,9 +22,11 @@ import can
 import numpy as np
 
 #: a frame as the reader's compiled decode takes it (drivers.frame_kernel): the id word with the EXT, RTR, ERR
-#: flags in bits 31, 30, 29 as in struct can_frame, the DLC, the data's length, two pad bytes, the timestamp
-#: (float64), 8 data bytes
-RECORD = struct.Struct("=IBB2xd8s")
+#: flags in bits 31, 30, 29 as in struct can_frame, the DLC, the data's length, the Message's other flags
+#: (FLAG_*), a pad byte, the timestamp (float64), 8 data bytes
+RECORD = struct.Struct("=IBBBxd8s")
+#: the flags byte: is_fd, bitrate_switch, error_state_indicator, and sent by this bus itself (is_rx False)
+FLAG_FD, FLAG_BRS, FLAG_ESI, FLAG_TX = 1, 2, 4, 8
 
 
 def _id_word(msg: can.Message) -> int:
@@ -32,16 +34,21 @@ def _id_word(msg: can.Message) -> int:
             | msg.is_error_frame << 29)
 
 
+def _flags(msg: can.Message) -> int:
+    return msg.is_fd | msg.bitrate_switch << 1 | msg.error_state_indicator << 2 | (not msg.is_rx) << 3
+
+
 def frame_record(msg: can.Message) -> bytes:
     """msg as a RECORD (data beyond 8 bytes cut; its length kept, so such a frame fails any DLC check)."""
     data = msg.data
-    return RECORD.pack(_id_word(msg), msg.dlc & 0xFF, min(len(data), 255), msg.timestamp, data)
+    return RECORD.pack(_id_word(msg), msg.dlc & 0xFF, min(len(data), 255), _flags(msg), msg.timestamp, data)
 
 
 def pack_record_into(buffer: bytearray, offset: int, msg: can.Message) -> None:
     """frame_record(msg) written into buffer at offset."""
     data = msg.data
-    RECORD.pack_into(buffer, offset, _id_word(msg), msg.dlc & 0xFF, min(len(data), 255), msg.timestamp, data)
+    RECORD.pack_into(buffer, offset, _id_word(msg), msg.dlc & 0xFF, min(len(data), 255), _flags(msg),
+                     msg.timestamp, data)
 
 
 #: ctr indices: frames pushed (head), frames consumed (tail), frames dropped because the ring was full
@@ -50,9 +57,15 @@ RECORD_SIZE = RECORD.size
 
 
 class RecordRing:
-    """``capacity`` (a power of two) frames as records and Messages, head/tail/dropped in ``ctr``."""
+    """``capacity`` (a power of two) frames as records, head/tail/dropped in ``ctr``.
 
-    def __init__(self, capacity: int = 4096) -> None:
+    A frame pushed as a Message keeps it (``push``: a python-can sender's frame, or one a record cannot hold
+    whole); a frame pushed as fields (``push_fields``: an InProcessBus sender) has only its record, and its
+    Message is built from the record if someone asks for it (``frame``/``pop``/``take``): the reader's compiled
+    tick never does, so the in-process traffic creates no Message for it at all (and none is kept alive here
+    for the garbage collector to scan)."""
+
+    def __init__(self, capacity: int = 4096, channel: object = None) -> None:
         if capacity < 1 or capacity & (capacity - 1):
             raise ValueError(f"RecordRing capacity {capacity} must be a power of two (the kernel masks indices)")
         self.capacity = capacity
@@ -62,6 +75,7 @@ class RecordRing:
         self.ctr = np.zeros(3, dtype=np.int64)
         self._c = memoryview(self.ctr)  # Python ints from the same memory (a NumPy scalar costs ~10x)
         self._frames: list[can.Message | None] = [None] * capacity
+        self.channel = channel  # the Message.channel of frames built from records
 
     def __len__(self) -> int:
         c = self._c
@@ -85,18 +99,44 @@ class RecordRing:
         c[HEAD] = head + 1  # last: publishes the frame
         return True
 
+    def push_fields(self, id_word: int, dlc: int, data: bytes | bytearray, flags: int, timestamp: float) -> bool:
+        """Add a frame given as its record's fields (data at most 8 bytes: else push a Message); False when
+        the ring is full (dropped and counted)."""
+        c = self._c
+        head = c[HEAD]
+        if head - c[TAIL] >= self.capacity:
+            c[DROPPED] += 1
+            return False
+        i = head & self.mask
+        RECORD.pack_into(self.buffer, i * RECORD_SIZE, id_word, dlc, len(data), flags, timestamp, data)
+        self._frames[i] = None
+        c[HEAD] = head + 1  # last: publishes the frame
+        return True
+
+    def _message(self, i: int) -> can.Message:
+        """The Message of slot i: the one pushed, or one built from the record."""
+        msg = self._frames[i]
+        if msg is not None:
+            return msg
+        word, dlc, length, flags, timestamp, data = RECORD.unpack_from(self.buffer, i * RECORD_SIZE)
+        return can.Message(timestamp=timestamp, arbitration_id=word & 0x1FFFFFFF, is_extended_id=bool(word >> 31),
+                           is_remote_frame=bool(word >> 30 & 1), is_error_frame=bool(word >> 29 & 1),
+                           channel=self.channel, dlc=dlc, data=bytearray(data[:length]), is_fd=bool(flags & FLAG_FD),
+                           is_rx=not flags & FLAG_TX, bitrate_switch=bool(flags & FLAG_BRS),
+                           error_state_indicator=bool(flags & FLAG_ESI))
+
     # -- consumer ------------------------------------------------------------------------------------------
     def frame(self, k: int) -> can.Message:
         """The Message of frame k (absolute index, tail <= k < head)."""
-        return self._frames[k & self.mask]  # type: ignore[return-value]
+        return self._message(k & self.mask)
 
     def pop(self) -> can.Message:
         """The oldest frame, consumed (the caller checked len(self) > 0)."""
         c = self._c
         tail = c[TAIL]
-        msg = self._frames[tail & self.mask]
+        msg = self._message(tail & self.mask)
         c[TAIL] = tail + 1
-        return msg  # type: ignore[return-value]
+        return msg
 
     def take(self) -> list[can.Message]:
         """Every frame not consumed yet, consumed, oldest first."""
@@ -104,14 +144,15 @@ class RecordRing:
         tail, head = c[TAIL], c[HEAD]
         if tail == head:
             return []
-        a, b, frames = tail & self.mask, head & self.mask, self._frames
-        out = frames[a:b] if a < b else frames[a:] + frames[:b]
+        message, mask = self._message, self.mask
+        out = [message(k & mask) for k in range(tail, head)]
         c[TAIL] = head
-        return out  # type: ignore[return-value]
+        return out
 
     def consume_to(self, k: int) -> None:
         """Frames before k are done with (k <= head)."""
         self._c[TAIL] = k
 
 
-__all__ = ["DROPPED", "HEAD", "RECORD", "RECORD_SIZE", "TAIL", "RecordRing", "frame_record", "pack_record_into"]
+__all__ = ["DROPPED", "FLAG_BRS", "FLAG_ESI", "FLAG_FD", "FLAG_TX", "HEAD", "RECORD", "RECORD_SIZE", "TAIL",
+           "RecordRing", "frame_record", "pack_record_into"]

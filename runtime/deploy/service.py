@@ -98,6 +98,9 @@ class DeployService:
         self._session: zenoh.Session | None = None
         self._entities: list = []
         self._publisher = None
+        # the telemetry thread puts while close() (another thread) may undeclare: zenoh's publisher is not safe
+        # to use from both at once (seen: "Already mutably borrowed" raised in the telemetry thread at close)
+        self._publisher_lock = threading.Lock()
         self._tap_period = 1.0 / cfg.telemetry_hz if cfg.telemetry_hz > 0 else float("inf")
         self._tap_next = 0.0
         self._worker = threading.Thread(target=self._run_worker, name="deploy-worker", daemon=True)
@@ -137,9 +140,10 @@ class DeployService:
         for ent in self._entities:
             ent.undeclare()
         self._entities = []
-        if self._publisher is not None:
-            self._publisher.undeclare()
-            self._publisher = None
+        with self._publisher_lock:
+            if self._publisher is not None:
+                self._publisher.undeclare()
+                self._publisher = None
         if self._session is not None:
             self._session.close()
             self._session = None
@@ -160,7 +164,11 @@ class DeployService:
         if now < self._tap_next or self._publisher is None:
             return
         self._tap_next = now + self._tap_period
-        self._publisher.put(to_json_bytes(record))
+        payload = to_json_bytes(record)
+        with self._publisher_lock:
+            if self._publisher is None:  # closed meanwhile
+                return
+            self._publisher.put(payload)
         self.counters["telemetry_sent"] += 1
 
     # -- status (zenoh callback thread: quick, read-only) -----------------------------------------------

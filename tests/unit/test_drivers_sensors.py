@@ -274,9 +274,10 @@ def test_snapshot_arrays_are_copies_built_once(pair) -> None:
 
 def test_a_records_bus_receives_what_a_plain_one_does_with_the_records_of_those_frames(rig) -> None:
     """keep_records (the reader's bus): from an InProcessBus sender (records packed at send, filters applied
-    there, send and send_data) and from a python-can VirtualBus sender (Queue.put), the ring holds the frames a
-    plain InProcessBus with the same filters drains, and their RECORDs, in order; recv() and drain() take from
-    the same ring."""
+    there, send and send_data: no Message, built from the record when asked for) and from a python-can
+    VirtualBus sender (Queue.put: its Message kept), the ring holds the frames a plain InProcessBus with the same
+    filters drains, every attribute equal, and their RECORDs, in order; recv() and drain() take from the same
+    ring."""
     channel = f"test-records-{next(_names)}"
     filters = rig_filters(rig)
     records_bus = InProcessBus(channel=channel, can_filters=filters)
@@ -289,7 +290,8 @@ def test_a_records_bus_receives_what_a_plain_one_does_with_the_records_of_those_
     assert records_bus.keep_records() is ring and len(ring) == 1
     codec = RigCodec(rig)
     rng = np.random.default_rng(7)
-    attrs = ("arbitration_id", "is_extended_id", "is_remote_frame", "is_error_frame", "dlc", "data", "timestamp")
+    attrs = ("arbitration_id", "is_extended_id", "is_remote_frame", "is_error_frame", "dlc", "data", "timestamp",
+             "channel", "is_rx", "is_fd", "bitrate_switch", "error_state_indicator")
     got_plain: list[can.Message] = []
     got_records: list[can.Message] = []
     blob = b""
@@ -322,6 +324,31 @@ def test_a_records_bus_receives_what_a_plain_one_does_with_the_records_of_those_
                for m in got_records)
     for bus in (records_bus, early, plain, sender, pc_sender):
         bus.shutdown()
+
+
+def test_frames_built_from_records_equal_what_a_plain_receiver_gets() -> None:
+    """A records receiver's Messages built from records (flags, remote, own frames with is_rx False) and kept
+    whole where a record cannot hold them (FD data beyond 8 bytes) equal a plain receiver's, every attribute."""
+    channel = f"test-rebuilt-{next(_names)}"
+    own = InProcessBus(channel=channel, receive_own_messages=True)
+    ring = own.keep_records()
+    plain = InProcessBus(channel=channel)
+    msgs = [can.Message(arbitration_id=0x123, data=b"\x01\x02\x03", is_extended_id=False),
+            can.Message(arbitration_id=0x1ABCDE, data=bytes(12), is_extended_id=True, is_fd=True, bitrate_switch=True),
+            can.Message(arbitration_id=0x124, data=b"\x05", is_fd=True, bitrate_switch=True, error_state_indicator=True,
+                        is_extended_id=False),
+            can.Message(arbitration_id=0x125, is_remote_frame=True, dlc=4, is_extended_id=False),
+            can.Message(arbitration_id=0x040, is_error_frame=True, data=bytes(8), is_extended_id=False)]
+    for m in msgs:
+        own.send(m)
+    attrs = ("arbitration_id", "is_extended_id", "is_remote_frame", "is_error_frame", "dlc", "data", "timestamp",
+             "channel", "is_fd", "bitrate_switch", "error_state_indicator")
+    got, want = ring.take(), plain.drain()
+    assert [[getattr(m, a) for a in attrs] for m in got] == [[getattr(m, a) for a in attrs] for m in want]
+    assert len(got) == len(msgs) and [m.is_rx for m in got] == [False] * 5 and [m.is_rx for m in want] == [True] * 5
+    assert got[1].data == bytes(12) and got[3].data == bytearray() and got[3].dlc == 4
+    own.shutdown()
+    plain.shutdown()
 
 
 def test_a_full_record_ring_drops_new_frames_and_counts_them(rig) -> None:
