@@ -88,30 +88,35 @@ class RecordRing:
     # -- producer ------------------------------------------------------------------------------------------
     def push(self, msg: can.Message) -> bool:
         """Add msg (its record packed now); False when the ring is full (msg dropped and counted)."""
-        c = self._c
-        head = c[HEAD]
-        if head - c[TAIL] >= self.capacity:
-            c[DROPPED] += 1
+        head = self._free_slot()
+        if head < 0:
             return False
         i = head & self.mask
         pack_record_into(self.buffer, i * RECORD_SIZE, msg)
         self._frames[i] = msg
-        c[HEAD] = head + 1  # last: publishes the frame
+        self._c[HEAD] = head + 1  # last: publishes the frame
         return True
 
     def push_fields(self, id_word: int, dlc: int, data: bytes | bytearray, flags: int, timestamp: float) -> bool:
         """Add a frame given as its record's fields (data at most 8 bytes: else push a Message); False when
         the ring is full (dropped and counted)."""
-        c = self._c
-        head = c[HEAD]
-        if head - c[TAIL] >= self.capacity:
-            c[DROPPED] += 1
+        head = self._free_slot()
+        if head < 0:
             return False
         i = head & self.mask
         RECORD.pack_into(self.buffer, i * RECORD_SIZE, id_word, dlc, len(data), flags, timestamp, data)
         self._frames[i] = None
-        c[HEAD] = head + 1  # last: publishes the frame
+        self._c[HEAD] = head + 1  # last: publishes the frame
         return True
+
+    def _free_slot(self) -> int:
+        """The head (the frame index to write), or -1 when the ring is full (the new frame counted as dropped)."""
+        c = self._c
+        head = c[HEAD]
+        if head - c[TAIL] >= self.capacity:
+            c[DROPPED] += 1
+            return -1
+        return head
 
     def _message(self, i: int) -> can.Message:
         """The Message of slot i: the one pushed, or one built from the record."""
