@@ -203,3 +203,34 @@ def test_status_and_decimated_telemetry(rig, tmp_path):
     rate = len(got) / 1.0
     assert 20 <= rate <= 60, f"telemetry at {rate} Hz, configured 50 Hz"
     assert {"tick", "cmd_V"} <= set(got[-1])
+
+
+def test_closing_the_service_while_its_telemetry_flows_raises_nothing_in_the_tapping_thread(tmp_path, monkeypatch):
+    """close() undeclares the telemetry publisher while the telemetry thread may be inside tap()'s put: the two
+    never meet (before the lock, the tapping thread died with zenoh's "Already mutably borrowed" at a close)."""
+    lab = make_lab(tmp_path)
+    lab["rig"]["deploy"]["verify_in_subprocess"] = False
+    lab["rig"]["deploy"]["telemetry_hz"] = 1_000_000  # every tap publishes
+    errors: list[BaseException] = []
+    monkeypatch.setattr(threading, "excepthook", lambda args: errors.append(args.exc_value))
+    slot = ControllerSlot(Passive(1, 0.0), {"hash": "builtin:passive-off", "name": "passive-off"})
+    taps: list = []
+    service = start_deploy_service(lab["rig"], slot, lambda: {"tick": 0}, taps.append, [].append)
+    stop = threading.Event()
+
+    def telemetry() -> None:
+        record = {"tick": 1, "cmd_V": [0.1], "accel_mps2": [0.0, 0.0, 0.0]}
+        while not stop.is_set():
+            for tap in taps:
+                tap(record)
+
+    thread = threading.Thread(target=telemetry, name="test-telemetry")
+    thread.start()
+    time.sleep(0.3)
+    sent_before_close = service.counters["telemetry_sent"]
+    service.close()
+    time.sleep(0.1)  # the thread keeps tapping a closed service
+    stop.set()
+    thread.join(timeout=5)
+    assert sent_before_close > 100 and not errors, errors
+    assert service.counters["telemetry_sent"] >= sent_before_close
