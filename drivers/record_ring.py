@@ -1,17 +1,19 @@
 """Received CAN frames as fixed-size records in a ring the reader's compiled code reads in place.
 
 One producer side (a bus's senders, serialised by the receive queue's lock, or the reader filling its own
-ring from a SocketCAN recv) and one consumer (the reader's tick). The records (``drivers.bus.RECORD``, 24
-bytes: id word, DLC, length, timestamp, 8 data bytes) sit in a power-of-two buffer; the head and tail are
-absolute frame counts in an int64 array, so ``drivers.frame_kernel.accept_records`` and the loop's compiled
-tick take a tick's frames without any Python: they read head and tail, decode records ``tail..head-1`` and
-advance the tail. The Message objects stay beside the records (``frame(k)``) for the frames the reference
-path must see, and for ``recv``/``drain`` callers (built from the record when the sender gave none).
+ring from a SocketCAN recv) and one consumer (the reader's tick). The records (``RECORD``, 24 bytes: id word,
+DLC, length, flags, timestamp, 8 data bytes) sit in a power-of-two buffer; the head and tail are absolute
+frame counts in an int64 array, so ``drivers.frame_kernel.accept_records`` and the loop's compiled tick take
+a tick's frames without any Python: they read head and tail, decode records ``tail..head-1`` and advance the
+tail. A frame's Message (the sender's, or one built from the record when the sender gave none) is there for
+the frames the reference path must see (``frame(k)``) and for ``recv``/``drain`` callers.
 
-Publishing: a producer writes the record and the Message first and moves the head last (one store). Every
-producer and consumer holds the GIL while it runs (the compiled kernels are not ``nogil``), so a consumer
-never sees a half-written frame. A full ring drops the new frame and counts it (``dropped``), as a SocketCAN
-socket whose receive queue is full drops and counts; it is never silently unbounded.
+Publishing: a producer writes the record (and the Message, if any) first and moves the head last, in one
+store. A Python producer may lose the GIL between those statements, but a consumer only reads slots below
+the head, and every hand-over of the GIL orders memory; the compiled consumers hold the GIL while they run
+(they are not ``nogil``), so no producer runs during them. A full ring drops the new frame and counts it
+(``dropped``), as a SocketCAN socket whose receive queue is full drops and counts; it is never silently
+unbounded.
 """
 
 from __future__ import annotations
