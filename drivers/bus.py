@@ -19,7 +19,7 @@ from pathlib import Path
 import can
 from can.interfaces.virtual import VirtualBus, channels_lock
 
-from drivers.record_ring import RecordRing
+from drivers.record_ring import RecordRing, flag_bits, id_word
 from drivers.rig_config import RigConfig
 from runtime.errors import BusError, ConfigError
 
@@ -219,8 +219,7 @@ class InProcessBus(VirtualBus):
                 filters = bus_queue.filters
                 if filters is not None and not _id_matches(filters, can_id, ext):
                     continue  # the receiver's filters, as a kernel filter: never queued
-                word = can_id & 0x1FFFFFFF | ext << 31 | rtr << 30 | err << 29
-                flags = fd | brs << 1 | esi << 2 | (bus_queue is own) << 3
+                word, flags = id_word(can_id, ext, rtr, err), flag_bits(fd, brs, esi, bus_queue is not own)
                 with bus_queue.mutex:  # a full ring drops and counts the frame (RecordRing.dropped)
                     bus_queue.ring.push_fields(word, dlc & 0xFF, b"" if rtr else data, flags, timestamp)
                     bus_queue.unfinished_tasks += 1

@@ -23,8 +23,7 @@ class CommandWriter:
 
     def __init__(self, bus: can.BusABC, codec: RigCodec, rig: RigConfig, *,
                  on_failure: Callable[[BaseException], None] | None = None) -> None:
-        self.bus = bus
-        self._send_data = getattr(bus, "send_data", None)  # InProcessBus: a data frame sent without its Message
+        self._bind(bus)
         self.codec = codec
         self.rig = rig
         self._n = rig.n_dampers
@@ -38,8 +37,13 @@ class CommandWriter:
 
     def rebind(self, bus: can.BusABC) -> None:
         """Use a reopened bus (BusHealth.reopen); counters are kept."""
+        self._bind(bus)
+
+    def _bind(self, bus: can.BusABC) -> None:
         self.bus = bus
-        self._send_data = getattr(bus, "send_data", None)
+        send_data = getattr(bus, "send_data", None)  # InProcessBus: a data frame sent without its Message
+        self._send_data = send_data if send_data is not None else \
+            lambda can_id, data: self.bus.send(data_frame(can_id, data))
 
     def write(self, cmd_V: np.ndarray, counter: int, mode: int = MODE_NORMAL) -> None:
         """Send one command frame per damper with this counter (the tick whose sensors produced it)."""
@@ -52,10 +56,7 @@ class CommandWriter:
         payload, send_data = self.tables.payload_bytes, self._send_data
         for i, (can_id, a, b) in enumerate(self._frames):
             try:
-                if send_data is not None:
-                    send_data(can_id, payload[a:b])
-                else:
-                    self.bus.send(data_frame(can_id, payload[a:b]))
+                send_data(can_id, payload[a:b])
             except (can.CanError, OSError) as exc:
                 self._failed(i, exc)
             self.sent += 1

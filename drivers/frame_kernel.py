@@ -23,7 +23,8 @@ from drivers.record_ring import RECORD_SIZE
 from runtime.array_table import ArrayTable, f64_1, i64_1, i64_2, u8_1
 
 # one record (drivers.record_ring.RECORD, 24 bytes): the id word (id | EXT << 31 | RTR << 30 | ERR << 29, as in
-# struct can_frame), dlc, the data's length, two pad bytes, the receive timestamp (float64), then 8 data bytes
+# struct can_frame), dlc, the data's length, a flags byte, a pad byte, the receive timestamp (float64), then 8
+# data bytes
 #: kind_by_id codes besides a floor index (>= 0)
 KIND_OTHER, KIND_DRIFT, KIND_FORCE = -1, -2, -3
 #: the reader's int64 counters and flags (SensorTables.ints)

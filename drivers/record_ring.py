@@ -31,13 +31,22 @@ RECORD = struct.Struct("=IBBBxd8s")
 FLAG_FD, FLAG_BRS, FLAG_ESI, FLAG_TX = 1, 2, 4, 8
 
 
+def id_word(can_id: int, ext: bool, rtr: bool, err: bool) -> int:
+    """A record's id word: the id with the EXT, RTR, ERR flags in bits 31, 30, 29 (as struct can_frame)."""
+    return can_id & 0x1FFFFFFF | ext << 31 | rtr << 30 | err << 29
+
+
+def flag_bits(fd: bool, brs: bool, esi: bool, is_rx: bool) -> int:
+    """A record's flags byte (FLAG_*)."""
+    return fd | brs << 1 | esi << 2 | (not is_rx) << 3
+
+
 def _id_word(msg: can.Message) -> int:
-    return (msg.arbitration_id & 0x1FFFFFFF | msg.is_extended_id << 31 | msg.is_remote_frame << 30
-            | msg.is_error_frame << 29)
+    return id_word(msg.arbitration_id, msg.is_extended_id, msg.is_remote_frame, msg.is_error_frame)
 
 
 def _flags(msg: can.Message) -> int:
-    return msg.is_fd | msg.bitrate_switch << 1 | msg.error_state_indicator << 2 | (not msg.is_rx) << 3
+    return flag_bits(msg.is_fd, msg.bitrate_switch, msg.error_state_indicator, msg.is_rx)
 
 
 def frame_record(msg: can.Message) -> bytes:
@@ -162,4 +171,4 @@ class RecordRing:
 
 
 __all__ = ["DROPPED", "FLAG_BRS", "FLAG_ESI", "FLAG_FD", "FLAG_TX", "HEAD", "RECORD", "RECORD_SIZE", "TAIL",
-           "RecordRing", "frame_record", "pack_record_into"]
+           "RecordRing", "flag_bits", "frame_record", "id_word", "pack_record_into"]

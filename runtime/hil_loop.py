@@ -362,7 +362,8 @@ class HILLoop:
                          MODE_NORMAL, buffer, row_i, lateness_ns * 1e-3, overrun, self._rejected(), slot.swaps)
         eval_ns = time.monotonic_ns() - t_eval
         if r < fused.DONE:  # type: ignore[union-attr]
-            if r == fused.REFER:  # type: ignore[union-attr]  # a frame for the reference path: it, then the rest as SensorReader.poll takes them
+            # a frame for the reference path: it, then the rest as SensorReader.poll takes them
+            if r == fused.REFER:  # type: ignore[union-attr]
                 reader.accept_pending(tick)  # type: ignore[attr-defined]
             return reader._snapshot(tick)  # type: ignore[attr-defined]  # noqa: SLF001
         flags = r - fused.DONE  # type: ignore[union-attr]

@@ -127,7 +127,30 @@ def test_command_writer_failure_is_bus_error(rig) -> None:
     writer = CommandWriter(Broken(), RigCodec(rig), rig, on_failure=failures.append)
     with pytest.raises(BusError, match="DAMPER_CMD_A"):
         writer.write(np.array([0.1]), 0)
-    assert writer.send_errors == 1 and len(failures) == 1
+    with pytest.raises(BusError, match="DAMPER_CMD_A"):
+        writer.send_encoded()  # the compiled tick's payloads: the same failure path
+    assert writer.send_errors == 2 and len(failures) == 2 and writer.sent == 0
+
+
+@pytest.mark.parametrize("sender", ["in-process", "python-can"])
+def test_command_writer_sends_encoded_payloads_as_write_does(rig, sender) -> None:
+    """send_encoded (InProcessBus.send_data, or a python-can bus's send of a data frame) puts on the bus what
+    write() sends for the same command."""
+    channel = f"test-encoded-{next(_names)}"
+    bus = open_bus(f"virtual:{channel}") if sender == "in-process" else can.Bus(interface="virtual", channel=channel)
+    peer = can.Bus(interface="virtual", channel=channel)
+    codec = RigCodec(rig)
+    writer = CommandWriter(bus, codec, rig)
+    assert (getattr(bus, "send_data", None) is not None) == (sender == "in-process")
+    want = codec.encode_command(0, 0.6, 7)
+    writer.tables.payload_bytes[:len(want.data)] = want.data
+    writer.send_encoded()
+    got = peer.recv(1.0)
+    assert got is not None and (got.arbitration_id, bytes(got.data), got.is_extended_id) == \
+        (want.arbitration_id, bytes(want.data), False)
+    assert codec.decode(got).cmd_V == pytest.approx(0.6) and writer.sent == 1
+    bus.shutdown()
+    peer.shutdown()
 
 
 def test_health_states_and_virtual_reopen(rig) -> None:
