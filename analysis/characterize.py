@@ -29,8 +29,8 @@ from pathlib import Path
 import numpy as np
 
 from analysis.damper_data import DamperTest, velocity_backward_4th
+from core.errors import DataError, UsageError
 from fis.anfis import AnfisModel, Seat, TrainingHistory, grid_init, train
-from runtime.errors import DataError, UsageError
 from sim_plant.mr_damper import BoucWenParams, bw_prescribed
 
 VOLTAGES_V = (0.0, 0.2, 0.4, 0.6, 0.8, 1.0, 1.2)

@@ -17,8 +17,8 @@ import numpy as np
 
 from analysis import characterize as ch
 from analysis.damper_data import DamperTest, load_damper_csv, resample
+from core.errors import UsageError
 from fis.anfis import AnfisModel, TrainingHistory
-from runtime.errors import UsageError
 
 DAMPER_DIR = Path(__file__).resolve().parent.parent / "configs" / "dampers"
 

@@ -22,7 +22,7 @@ import json  # noqa: E402
 import sys  # noqa: E402
 from pathlib import Path  # noqa: E402
 
-from runtime.errors import ConfigError, UsageError  # noqa: E402
+from core.errors import ConfigError, UsageError  # noqa: E402
 
 
 def _parser() -> argparse.ArgumentParser:

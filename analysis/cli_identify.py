@@ -19,7 +19,7 @@ import numpy as np
 from analysis.design.nsga2 import NSGA2CE, compromise_index
 from analysis.design.sysid_problem import OBJECTIVE_NAMES, SysidData, SysidProblem, structure_toml
 from analysis.measured_data import load_measured_csv
-from runtime.errors import UsageError
+from core.errors import UsageError
 from sim_plant.plant import load_system
 
 

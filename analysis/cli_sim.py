@@ -15,8 +15,8 @@ from pathlib import Path
 
 from analysis.evaluation import Scores, score
 from analysis.simulation import Response, simulate
+from core.errors import UsageError
 from runtime.controllers import Controller, Passive, make_controller
-from runtime.errors import UsageError
 from sim_plant.ground_motion import RECORD_NAMES, load_record
 from sim_plant.plant import System, load_system
 

@@ -28,7 +28,7 @@ from analysis.design.tuning import (
     validate,
     write_fis_json,
 )
-from runtime.errors import UsageError
+from core.errors import UsageError
 from sim_plant.ground_motion import RECORD_NAMES, GroundMotion, load_record
 from sim_plant.plant import System, load_system
 

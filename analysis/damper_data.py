@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from runtime.errors import DataError, UsageError
+from core.errors import DataError, UsageError
 
 QUANTITIES = ("time", "disp", "vel", "volt", "force")
 

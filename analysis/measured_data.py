@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from runtime.errors import DataError
+from core.errors import DataError
 
 G_MPS2 = 9.80665
 N_FLOORS_DEFAULT = 3

@@ -12,8 +12,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from core.errors import UsageError
 from runtime.controllers import Controller
-from runtime.errors import UsageError
 from sim_plant.ground_motion import GroundMotion
 from sim_plant.plant import SimulatedPlant, System, run_constant_command_span, run_constant_history
 

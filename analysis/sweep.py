@@ -13,7 +13,7 @@ import numpy as np
 
 from analysis.evaluation import raw_measures, score_population
 from analysis.simulation import simulate_passive_population
-from runtime.errors import UsageError
+from core.errors import UsageError
 from sim_plant.ground_motion import GroundMotion
 from sim_plant.plant import System
 

@@ -19,9 +19,9 @@ from pathlib import Path
 import can
 from can.interfaces.virtual import VirtualBus, channels_lock
 
+from core.errors import BusError, ConfigError
 from drivers.record_ring import RecordRing, flag_bits, id_word
 from drivers.rig_config import RigConfig
-from runtime.errors import BusError, ConfigError
 
 VIRTUAL_DEFAULT_CHANNEL = "quakeloop"
 ARPHRD_CAN = 280

@@ -23,10 +23,10 @@ from typing import TYPE_CHECKING, NamedTuple
 import can
 import numpy as np
 
+from core.errors import FrameError
 from drivers.bus import data_frame
 from drivers.dbc import load_dbc
 from drivers.rig_config import HEARTBEAT_MSG, STATUS_MSG, TRUTH_DRIFT_MSG, TRUTH_FORCE_MSG, RigConfig
-from runtime.errors import FrameError
 
 if TYPE_CHECKING:
     from cantools.database.can import Message as DbcMessage

@@ -11,11 +11,11 @@ from collections.abc import Callable
 import can
 import numpy as np
 
+from core.errors import BusError
 from drivers.bus import data_frame
 from drivers.codec import MODE_NORMAL, RigCodec
 from drivers.frame_kernel import CommandTables
 from drivers.rig_config import RigConfig
-from runtime.errors import BusError
 
 
 class CommandWriter:

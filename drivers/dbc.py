@@ -7,7 +7,7 @@ from pathlib import Path
 
 import cantools
 
-from runtime.errors import ConfigError
+from core.errors import ConfigError
 
 DEFAULT_DBC = Path(__file__).resolve().parent.parent / "configs" / "quakeloop.dbc"
 

@@ -17,9 +17,9 @@ from typing import Protocol
 
 import can
 
+from core.errors import BusError
 from drivers.bus import interface_up, is_virtual, open_bus
 from drivers.rig_config import RigConfig
-from runtime.errors import BusError
 
 log = logging.getLogger("quakeloop.drivers")
 

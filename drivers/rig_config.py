@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from runtime.errors import ConfigError
+from core.errors import ConfigError
 
 SAFE_STATES = ("passive-off", "passive-on", "hold-ramp")
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"

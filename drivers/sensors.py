@@ -28,6 +28,7 @@ from functools import cached_property
 import can
 import numpy as np
 
+from core.errors import BusError, FrameError
 from drivers.bus import receiver
 from drivers.codec import (
     AccelFrame,
@@ -54,7 +55,6 @@ from drivers.frame_kernel import (
 )
 from drivers.record_ring import HEAD, TAIL, RecordRing
 from drivers.rig_config import RigConfig
-from runtime.errors import BusError, FrameError
 
 
 def _receive_ring(bus: can.BusABC) -> RecordRing | None:

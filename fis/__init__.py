@@ -8,8 +8,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from core.errors import FISFileError
 from fis.model import FIS, MF, Rule, Variable
-from runtime.errors import FISFileError
 
 __all__ = ["FIS", "MF", "Rule", "Variable", "load", "save"]
 

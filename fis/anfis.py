@@ -38,7 +38,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from runtime.errors import DataError, UsageError
+from core.errors import DataError, UsageError
 
 #: smallest allowed gbell width a and shape b (keeps the gradient step from inverting an MF)
 MIN_A = 1e-6

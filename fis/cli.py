@@ -11,8 +11,8 @@ import json
 import math
 
 import fis as fis_files
+from core.errors import UsageError
 from fis.compiled import CompiledFIS
-from runtime.errors import UsageError
 
 
 class _Parser(argparse.ArgumentParser):

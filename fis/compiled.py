@@ -40,9 +40,9 @@ from collections.abc import Sequence
 import numba as nb
 import numpy as np
 
+from core.errors import UsageError
 from fis.membership import MF_CODES, evaluate_mf
 from fis.model import FIS
-from runtime.errors import UsageError
 
 DEFAULT_GRID_POINTS = 1001
 #: batches at least this long use the threaded kernel when CompiledFIS(threads > 1)

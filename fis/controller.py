@@ -11,10 +11,10 @@ from pathlib import Path
 import numpy as np
 
 import fis as fis_files
+from core.errors import ConfigError
 from fis.compiled import DEFAULT_GRID_POINTS, CompiledFIS
 from fis.model import FIS
 from runtime.controllers import Controller
-from runtime.errors import ConfigError
 
 #: the thesis controller reads the absolute accelerations of floors 1, 2, 3
 N_FLOOR_INPUTS = 3

@@ -25,10 +25,10 @@ from pathlib import Path
 import numpy as np
 from numba import njit
 
+from core.errors import ConfigError, FISFileError
 from fis.anfis import Seat
 from fis.compiled import CompiledFIS
 from fis.model import FIS
-from runtime.errors import ConfigError, FISFileError
 
 #: factor from SI (m, m/s) to each FIS input unit
 DISP_UNITS = {"mm": 1000.0, "cm": 100.0, "m": 1.0}

@@ -12,8 +12,8 @@ import math
 from pathlib import Path
 from typing import Any
 
+from core.errors import FISFileError
 from fis.model import FIS, MF, Rule, Variable
-from runtime.errors import FISFileError
 
 FORMAT_NAME = "quakeloop-fis"
 FORMAT_VERSION = 1

@@ -17,8 +17,8 @@ import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from core.errors import FISFileError
 from fis.model import FIS, MF, Rule, Variable
-from runtime.errors import FISFileError
 
 _SECTION = re.compile(r"^\[(System|Input(\d+)|Output(\d+)|Rules)\]$")
 _KEYVAL = re.compile(r"^([A-Za-z][A-Za-z0-9]*)\s*=\s*(.*)$")

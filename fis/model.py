@@ -20,7 +20,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Literal
 
-from runtime.errors import FISFileError
+from core.errors import FISFileError
 
 FISType = Literal["mamdani", "sugeno"]
 

@@ -17,7 +17,7 @@ import numpy as np
 from numba import types
 from numba.extending import intrinsic
 
-from runtime.errors import UsageError
+from core.errors import UsageError
 
 #: a table row: the address, then up to MAX_NDIM extents
 ROW = 1 + 5

@@ -10,7 +10,7 @@ from __future__ import annotations
 import importlib
 import sys
 
-from runtime.errors import QuakeloopError
+from core.errors import QuakeloopError
 
 #: subcommand -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {

@@ -15,7 +15,7 @@ import sys
 import tomllib
 from pathlib import Path
 
-from runtime.errors import ConfigError, DeployRejected, UsageError
+from core.errors import ConfigError, DeployRejected, UsageError
 
 
 def load_rig_config(path: str) -> tuple[object, dict, Path]:

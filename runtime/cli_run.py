@@ -29,10 +29,10 @@ from pathlib import Path
 
 import numpy as np
 
+from core.errors import BusError, UsageError
 from drivers.rig_config import TELEMETRY_MODES
 from runtime.controller_slot import ControllerSlot, warm_up
 from runtime.controllers import Controller, make_controller
-from runtime.errors import BusError, UsageError
 from runtime.fixed_rate import children_at_normal_priority
 from runtime.gc_pauses import frozen_heap
 from runtime.guard import GuardConfig, SafetyGuard

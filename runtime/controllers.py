@@ -11,7 +11,7 @@ from abc import ABC, abstractmethod
 
 import numpy as np
 
-from runtime.errors import UsageError
+from core.errors import UsageError
 
 V_MAX_DEFAULT = 1.2
 

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numba as nb
 import numpy as np
 
-from runtime.errors import ConfigError
+from core.errors import ConfigError
 
 SAFE_STATES = ("passive-off", "passive-on", "hold-ramp")
 

@@ -38,8 +38,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from core.errors import QuakeloopError
 from runtime.controller_slot import ControllerSlot
-from runtime.errors import QuakeloopError
 from runtime.fixed_rate import FixedRateScheduler, MonotonicClock, configure_realtime
 from runtime.guard import F_BUS, F_STALE, FAULT_NAMES, SafetyGuard
 from runtime.ring import TickRing

@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from runtime.errors import DataError
+from core.errors import DataError
 
 MAGIC = b"QLREC1\n"
 CHUNK = struct.Struct("<4sIII")

@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from runtime.errors import UsageError
+from core.errors import UsageError
 from runtime.fixed_rate import children_at_normal_priority
 
 RERUN_MODES = ("spawn", "connect", "serve", "save")

@@ -20,7 +20,7 @@ from multiprocessing.shared_memory import SharedMemory
 
 import numpy as np
 
-from runtime.errors import ConfigError
+from core.errors import ConfigError
 
 #: int64 counters before the rows: head, tail, dropped, pushed
 _HEAD, _TAIL, _DROPPED, _PUSHED = range(4)

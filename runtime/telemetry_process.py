@@ -33,7 +33,7 @@ from multiprocessing.connection import Connection
 from multiprocessing.shared_memory import SharedMemory
 from pathlib import Path
 
-from runtime.errors import QuakeloopError, UsageError
+from core.errors import QuakeloopError, UsageError
 from runtime.fixed_rate import children_at_normal_priority
 from runtime.ring import TickRing, shared_size_bytes
 

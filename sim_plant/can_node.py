@@ -34,9 +34,9 @@ from dataclasses import dataclass, field
 import can
 import numpy as np
 
+from core.errors import BusError, ConfigError, FrameError
 from drivers.codec import PLANT_FLAG_CMD_TIMEOUT, PLANT_FLAG_LOCKSTEP, CommandFrame, HeartbeatFrame, RigCodec
 from drivers.rig_config import RigConfig
-from runtime.errors import BusError, ConfigError, FrameError
 from sim_plant.ground_motion import GroundMotion
 from sim_plant.plant import SimulatedPlant, System, load_system
 

@@ -15,9 +15,9 @@ from typing import TYPE_CHECKING
 
 import can
 
+from core.errors import UsageError
 from drivers.bus import open_bus
 from drivers.rig_config import DEFAULT_RIG, RigConfig, load_rig
-from runtime.errors import UsageError
 
 if TYPE_CHECKING:
     from sim_plant.can_node import PlantRunResult

@@ -39,8 +39,8 @@ from pathlib import Path
 import numpy as np
 
 from analysis.measured_data import MeasuredData, from_columns
+from core.errors import ConfigError, UsageError
 from runtime.controllers import Controller, Replay
-from runtime.errors import ConfigError, UsageError
 from sim_plant.ground_motion import GroundMotion
 from sim_plant.mr_damper import BoucWenParams
 from sim_plant.plant import DamperSlot, SimulatedPlant, System

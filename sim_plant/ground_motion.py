@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from runtime.errors import DataError, UsageError
+from core.errors import DataError, UsageError
 
 RECORDS_DIR = Path(__file__).parent / "records"
 G_MPS2 = 9.80665

@@ -37,7 +37,7 @@ from pathlib import Path
 import numpy as np
 from numba import njit
 
-from runtime.errors import ConfigError
+from core.errors import ConfigError
 
 # Index of each parameter in the packed float64 vector the kernels read.
 P_C0A, P_C0B, P_K0, P_C1A, P_C1B, P_K1, P_ALPHA_A, P_ALPHA_B = range(8)

@@ -28,7 +28,7 @@ from typing import Protocol
 import numpy as np
 from numba import njit, prange
 
-from runtime.errors import ConfigError
+from core.errors import ConfigError
 from sim_plant import mr_damper
 from sim_plant.mr_damper import N_STATE, BoucWenParams, bw_advance, bw_force, load_bouc_wen
 from sim_plant.structure import DiscreteModel, ShearBuilding, load_structure

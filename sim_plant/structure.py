@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 from scipy.linalg import eigh, expm
 
-from runtime.errors import ConfigError
+from core.errors import ConfigError
 
 
 @dataclass(frozen=True)

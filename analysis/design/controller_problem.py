@@ -19,7 +19,7 @@ from analysis.design.population_fis import GA_GRID_POINTS, ControllerLayout, Pop
 from analysis.design.problem import Problem
 from analysis.evaluation import raw_measures
 from analysis.simulation import simulate_passive_population
-from runtime.errors import ConfigError
+from core.errors import ConfigError
 from sim_plant.ground_motion import GroundMotion
 from sim_plant.plant import SimulatedPlant, System
 

@@ -38,7 +38,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from analysis.design.problem import Problem
-from runtime.errors import ConfigError
+from core.errors import ConfigError
 
 CROSSOVERS = ("sbx", "blend", "single_point")
 FRONT_FILLS = ("crowding", "tournament")

@@ -21,8 +21,8 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
+from core.errors import ConfigError
 from fis.compiled import trapezoid_weights
-from runtime.errors import ConfigError
 
 GA_GRID_POINTS = 101
 

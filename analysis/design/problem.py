@@ -11,7 +11,7 @@ from abc import ABC, abstractmethod
 
 import numpy as np
 
-from runtime.errors import ConfigError
+from core.errors import ConfigError
 
 #: objective value given to an individual whose evaluation produced NaN/inf (diverged simulation);
 #: the thesis's calcpi.m sets 2 for a run that did not complete; we use a larger, unmistakable number

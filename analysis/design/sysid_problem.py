@@ -27,7 +27,7 @@ from scipy import signal
 
 from analysis.design.problem import Problem
 from analysis.measured_data import MeasuredData
-from runtime.errors import DataError
+from core.errors import DataError
 from sim_plant.small_expm import small_expm
 from sim_plant.structure import ShearBuilding
 

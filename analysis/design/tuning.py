@@ -20,8 +20,8 @@ from analysis.design.nsga2 import NSGA2CE, Population, compromise_index
 from analysis.design.population_fis import ControllerLayout, PopulationFIS, individual_to_fis
 from analysis.evaluation import score
 from analysis.simulation import simulate
+from core.errors import UsageError
 from runtime.controllers import Controller, Passive
-from runtime.errors import UsageError
 from sim_plant.ground_motion import GroundMotion
 from sim_plant.plant import System
 

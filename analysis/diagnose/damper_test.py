@@ -21,7 +21,7 @@ from scipy.optimize import least_squares
 
 from analysis.diagnose.compare import noise_sigma
 from analysis.diagnose.run import MIN_IMPROVEMENT
-from runtime.errors import DataError
+from core.errors import DataError
 from sim_plant.mr_damper import BoucWenParams, bw_prescribed
 
 FIT_PARAMS = ("c0a", "c0b", "k0", "c1a", "c1b", "k1", "alpha_a", "alpha_b", "gamma", "A")

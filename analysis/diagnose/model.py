@@ -23,7 +23,7 @@ from numba import njit
 import sim_plant.mr_damper as _damper_module
 import sim_plant.plant as _plant_module
 from analysis.measured_data import MeasuredData
-from runtime.errors import DataError
+from core.errors import DataError
 from sim_plant.effects import n_main_floors
 from sim_plant.mr_damper import BoucWenParams, bw_prescribed
 from sim_plant.plant import StatelessDamper, System, plant_advance, plant_outputs, tie_cache_to_sources

@@ -16,11 +16,11 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 
+from core.errors import DeployRejected
 from runtime.controllers import Controller
 from runtime.deploy import artifact as art
 from runtime.deploy.signing import verify_artifact
 from runtime.deploy.validation import RigFacts, validate
-from runtime.errors import DeployRejected
 
 
 @dataclass

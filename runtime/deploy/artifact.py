@@ -14,7 +14,7 @@ import hashlib
 import json
 import socket
 
-from runtime.errors import DeployRejected
+from core.errors import DeployRejected
 
 SCHEMA = "quakeloop.deploy-artifact/1"
 MODES = ("swap", "shadow")

@@ -14,11 +14,11 @@ from pathlib import Path
 
 import zenoh
 
+from core.errors import DeployRejected
 from runtime.deploy.artifact import encode, who_am_i
 from runtime.deploy.service import ROLLBACK_SCHEMA
 from runtime.deploy.signing import sign_artifact
 from runtime.deploy.zenoh_config import client_config, key
-from runtime.errors import DeployRejected
 
 
 class DeployClient:

@@ -10,9 +10,9 @@ from __future__ import annotations
 
 import math
 
+from core.errors import ConfigError, DeployRejected, FISFileError
 from fis.model import FIS
 from runtime.controllers import Controller
-from runtime.errors import ConfigError, DeployRejected, FISFileError
 
 
 def all_numbers_finite(obj: object) -> list[str]:

@@ -42,6 +42,7 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
+from core.errors import DeployRejected, QuakeloopError
 from runtime.controller_slot import ControllerSlot
 from runtime.deploy.admission import Admission, admit
 from runtime.deploy.audit import AuditLog
@@ -50,7 +51,6 @@ from runtime.deploy.signing import load_trusted_keys, verify_artifact
 from runtime.deploy.validation import RigFacts, rig_facts
 from runtime.deploy.verifier import VerifierProcess
 from runtime.deploy.zenoh_config import DeployConfig, key, server_config
-from runtime.errors import DeployRejected, QuakeloopError
 
 ROLLBACK_SCHEMA = "quakeloop.rollback/1"
 MAX_REQUEST_AGE_S = 300.0

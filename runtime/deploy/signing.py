@@ -14,8 +14,8 @@ from cryptography.exceptions import InvalidSignature
 from cryptography.hazmat.primitives import serialization
 from cryptography.hazmat.primitives.asymmetric import ed25519
 
+from core.errors import ConfigError, DeployRejected
 from runtime.deploy.artifact import signed_bytes
-from runtime.errors import ConfigError, DeployRejected
 
 ALG = "ed25519"
 

@@ -14,10 +14,10 @@ from pathlib import Path
 
 import numpy as np
 
+from core.errors import ConfigError, DeployRejected
 from fis.model import FIS
 from runtime.controllers import Controller, Passive
 from runtime.deploy.fisview import all_numbers_finite, build_controller, parse_fis, units
-from runtime.errors import ConfigError, DeployRejected
 
 ACCEL_UNITS = {"m/s^2", "m/s2", "m s^-2", "mps2", "m/s/s"}
 VOLT_UNITS = {"v", "volt", "volts"}

@@ -26,8 +26,8 @@ import traceback
 from collections.abc import Callable
 from pathlib import Path
 
+from core.errors import DeployRejected, QuakeloopError
 from runtime.deploy.admission import Admission
-from runtime.errors import DeployRejected, QuakeloopError
 from runtime.fixed_rate import children_at_normal_priority
 
 _ROOT = Path(__file__).resolve().parent.parent.parent

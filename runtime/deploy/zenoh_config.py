@@ -42,7 +42,7 @@ from pathlib import Path
 
 import zenoh
 
-from runtime.errors import ConfigError
+from core.errors import ConfigError
 
 KEY_PREFIX = "quakeloop/rig"
 ACL_MESSAGES_DEPLOY = ["query", "reply", "declare_queryable"]

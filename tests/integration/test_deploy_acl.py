@@ -13,6 +13,7 @@ import time
 import pytest
 import zenoh
 
+from core.errors import DeployRejected
 from runtime.controller_slot import ControllerSlot
 from runtime.controllers import Passive
 from runtime.deploy.artifact import build_artifact
@@ -21,7 +22,6 @@ from runtime.deploy.service import start_deploy_service
 from runtime.deploy.signing import load_private_key, sign_artifact
 from runtime.deploy.standin import StandInLoop, example_fis, make_lab
 from runtime.deploy.zenoh_config import client_config, key
-from runtime.errors import DeployRejected
 
 pytestmark = pytest.mark.timeout(180)
 

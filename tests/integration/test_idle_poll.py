@@ -61,7 +61,7 @@ def test_pollers_exit_when_their_parent_is_killed() -> None:
 
 
 def test_a_poller_that_cannot_start_is_a_clear_error(monkeypatch: pytest.MonkeyPatch) -> None:
-    from runtime.errors import PlatformError
+    from core.errors import PlatformError
 
     monkeypatch.setattr(sys, "executable", "/nonexistent/python3")
     with pytest.raises(PlatformError, match="idle pollers: could not start one .*run without --idle-poll"):

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from runtime.errors import UsageError
+from core.errors import UsageError
 from runtime.hil_loop import record_schema
 from runtime.recording import read_recording
 from runtime.telemetry import Telemetry

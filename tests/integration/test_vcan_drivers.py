@@ -17,12 +17,12 @@ import can
 import numpy as np
 import pytest
 
+from core.errors import BusError
 from drivers.codec import RigCodec
 from drivers.commands import CommandWriter
 from drivers.health import BusHealth
 from drivers.rig_config import CONFIG_DIR
 from drivers.sensors import SensorReader
-from runtime.errors import BusError
 
 pytestmark = pytest.mark.vcan
 

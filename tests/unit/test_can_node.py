@@ -161,7 +161,7 @@ def test_cli_real_time_on_the_virtual_bus(capsys: pytest.CaptureFixture[str]) ->
 
 
 def test_cli_effect_errors_name_the_kind() -> None:
-    from runtime.errors import UsageError
+    from core.errors import UsageError
     from sim_plant.cli_plant import main
 
     with pytest.raises(UsageError, match="nonsense"):

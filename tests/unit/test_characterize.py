@@ -10,7 +10,7 @@ import pytest
 
 from analysis import characterize as ch
 from analysis.damper_data import load_damper_csv, velocity_backward_4th
-from runtime.errors import DataError
+from core.errors import DataError
 from sim_plant.mr_damper import load_bouc_wen
 
 ROOT = Path(__file__).resolve().parents[2]

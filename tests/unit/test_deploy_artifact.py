@@ -7,11 +7,11 @@ import json
 
 import pytest
 
+from core.errors import ConfigError, DeployRejected
 from runtime.deploy import artifact as art
 from runtime.deploy.pki import make_signing_key
 from runtime.deploy.signing import key_id, load_private_key, load_trusted_keys, sign_artifact, verify_artifact
 from runtime.deploy.standin import example_fis
-from runtime.errors import ConfigError, DeployRejected
 
 
 @pytest.fixture()

@@ -7,10 +7,10 @@ import json
 import pytest
 import zenoh
 
+from core.errors import ConfigError
 from runtime.deploy.audit import AuditLog, read_audit
 from runtime.deploy.standin import make_lab
 from runtime.deploy.zenoh_config import DeployConfig, acl, client_config, key, server_config
-from runtime.errors import ConfigError
 
 
 @pytest.fixture(scope="module")

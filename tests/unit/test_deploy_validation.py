@@ -6,9 +6,9 @@ import copy
 
 import pytest
 
+from core.errors import ConfigError, DeployRejected
 from runtime.deploy.standin import example_fis
 from runtime.deploy.validation import RigFacts, rig_facts, timing_inputs, validate, validate_structure
-from runtime.errors import ConfigError, DeployRejected
 
 RIG = RigFacts("lab")
 MIMO = RigFacts("lab2", dampers=("A", "B"))

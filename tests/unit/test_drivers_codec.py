@@ -7,6 +7,7 @@ import cantools
 import numpy as np
 import pytest
 
+from core.errors import FrameError
 from drivers.codec import (
     FAULT_BUS,
     FAULT_STALE_SENSOR,
@@ -20,7 +21,6 @@ from drivers.codec import (
     frame_crc,
 )
 from drivers.rig_config import CONFIG_DIR
-from runtime.errors import FrameError
 
 DBC = CONFIG_DIR / "quakeloop.dbc"
 

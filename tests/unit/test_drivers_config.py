@@ -7,8 +7,8 @@ from pathlib import Path
 
 import pytest
 
+from core.errors import ConfigError
 from drivers.rig_config import CONFIG_DIR, load_rig
-from runtime.errors import ConfigError
 
 
 def _write_variant(tmp_path: Path, old: str, new: str, name: str = "rig.toml") -> Path:

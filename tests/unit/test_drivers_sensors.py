@@ -11,13 +11,13 @@ import numpy as np
 import pytest
 from traffic import mangled_tick
 
+from core.errors import BusError, ConfigError
 from drivers.bus import InProcessBus, open_bus, receiver, rig_filters, socketcan_available
 from drivers.codec import RigCodec
 from drivers.commands import CommandWriter
 from drivers.health import CAN_ERR_BUSOFF, CAN_ERR_RESTARTED, BusHealth
 from drivers.record_ring import HEAD, RECORD_SIZE, TAIL, RecordRing, frame_record
 from drivers.sensors import NEVER, SensorReader
-from runtime.errors import BusError, ConfigError
 
 _names = itertools.count()
 

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from analysis.simulation import simulate
+from core.errors import UsageError
 from runtime.controllers import Replay
-from runtime.errors import UsageError
 from sim_plant.effects import (
     AugmentedBuilding,
     generate_measured,

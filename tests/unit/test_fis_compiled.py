@@ -12,10 +12,10 @@ import tracemalloc
 import numpy as np
 import pytest
 
+from core.errors import UsageError
 from fis.compiled import CompiledFIS, evaluate_reference, reference_firing
 from fis.membership import evaluate_mf
 from fis.model import FIS, MF, Rule, Variable, thesis_shape
-from runtime.errors import UsageError
 
 GRID = 1001
 DX_V = 1.2 / (GRID - 1)

@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 
 import fis as fis_files
+from core.errors import ConfigError
 from fis.compiled import evaluate_reference
 from fis.controller import FISController
 from fis.model import thesis_shape
 from runtime.controllers import make_controller
-from runtime.errors import ConfigError
 
 STARTER = Path(__file__).resolve().parents[2] / "configs" / "controllers" / "miso_starter.fis.json"
 

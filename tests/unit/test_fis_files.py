@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 
 import fis as fis_files
+from core.errors import FISFileError
 from fis.json_format import dumps_json, from_dict, loads_json, to_dict
 from fis.matlab_fis import dumps_fis, loads_fis
 from fis.model import FIS, MF, Rule, Variable
-from runtime.errors import FISFileError
 
 CONTROLLERS = Path(__file__).resolve().parents[2] / "configs" / "controllers"
 

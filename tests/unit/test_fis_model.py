@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import pytest
 
+from core.errors import FISFileError
 from fis.model import FIS, MF, Rule, Variable, thesis_shape
-from runtime.errors import FISFileError
 
 
 def _fis(**changes) -> FIS:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from runtime.errors import UsageError
+from core.errors import UsageError
 from sim_plant.ground_motion import RECORD_NAMES, GroundMotion, artificial_earthquake, load_record
 
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from analysis.measured_data import MeasuredData, load_measured_csv, write_measured_csv
-from runtime.errors import DataError
+from core.errors import DataError
 
 
 def _data(n: int = 2000, dt: float = 0.002, with_optional: bool = True) -> MeasuredData:

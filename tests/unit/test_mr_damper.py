@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from runtime.errors import ConfigError
+from core.errors import ConfigError
 from sim_plant.mr_damper import (
     BoucWenParams,
     bouc_wen_from_dict,

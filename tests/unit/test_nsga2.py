@@ -17,7 +17,7 @@ from analysis.design.nsga2 import (
     ranks_from_fronts,
 )
 from analysis.design.problem import ZDT, Problem
-from runtime.errors import ConfigError
+from core.errors import ConfigError
 
 
 def brute_force_ranks(F: np.ndarray) -> np.ndarray:

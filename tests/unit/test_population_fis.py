@@ -10,9 +10,9 @@ from analysis.design.population_fis import ControllerLayout, PopulationFIS, indi
 from analysis.design.tuning import ChromosomeController
 from analysis.evaluation import score
 from analysis.simulation import simulate
+from core.errors import ConfigError
 from fis.compiled import CompiledFIS
 from runtime.controllers import Passive
-from runtime.errors import ConfigError
 from sim_plant.ground_motion import GroundMotion, load_record
 from sim_plant.plant import load_system
 

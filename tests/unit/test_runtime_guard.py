@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from runtime.errors import ConfigError
+from core.errors import ConfigError
 from runtime.guard import F_BUS, F_CONTROLLER, F_NAN, F_OVERRUN, F_STALE, GuardConfig, SafetyGuard
 
 

@@ -15,9 +15,9 @@ import numpy as np
 import pytest
 
 from analysis.simulation import simulate
+from core.errors import BusError
 from runtime.controller_slot import ControllerSlot
 from runtime.controllers import Controller, Passive
-from runtime.errors import BusError
 from runtime.guard import GuardConfig, SafetyGuard
 from runtime.hil_loop import HILLoop, record_schema
 from runtime.ring import TickRing

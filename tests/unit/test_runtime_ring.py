@@ -7,7 +7,7 @@ import threading
 import numpy as np
 import pytest
 
-from runtime.errors import ConfigError
+from core.errors import ConfigError
 from runtime.ring import TickRing
 
 

@@ -8,8 +8,8 @@ import pytest
 from analysis.evaluation import score
 from analysis.simulation import simulate, simulate_passive_population
 from analysis.sweep import DEFAULT_VOLTS_V, passive_sweep
+from core.errors import UsageError
 from runtime.controllers import Controller, Passive, Replay, make_controller
-from runtime.errors import UsageError
 from sim_plant.ground_motion import GroundMotion, load_record
 from sim_plant.plant import SimulatedPlant, System, load_system
 

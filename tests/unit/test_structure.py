@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from runtime.errors import ConfigError
+from core.errors import ConfigError
 from sim_plant.plant import load_system
 from sim_plant.structure import ShearBuilding, load_structure, structure_from_dict
 
