@@ -17,8 +17,8 @@ from analysis.evaluation import Scores, score
 from analysis.simulation import Response, simulate
 from core.errors import UsageError
 from runtime.controllers import Controller, Passive, make_controller
-from sim_plant.ground_motion import RECORD_NAMES, load_record
 from sim_plant.plant import System, load_system
+from sim_plant.record_args import add_record_arguments, motion_from_args
 
 
 def _finite_or_none(value: object) -> object:
@@ -68,8 +68,7 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     parser.add_argument("--config", default="miso", help="system config: miso, mimo or a .toml path")
     parser.add_argument("--controller", default="passive-on",
                         help="uncontrolled, passive-off, passive-on, a voltage (e.g. 0.8) or a FIS file")
-    parser.add_argument("--record", default="artificial", help=f"ground motion: {', '.join(RECORD_NAMES)}")
-    parser.add_argument("--pga-gal", type=float, default=100.0, help="peak ground acceleration (gal)")
+    add_record_arguments(parser, default="artificial")
     parser.add_argument("--seed", type=int, default=2006, help="seed of the artificial earthquake")
     parser.add_argument("--json", action="store_true", help="print the scores as one JSON object")
     parser.add_argument("--plot", type=Path, metavar="DIR", help="write time histories and hysteresis PNGs")
@@ -79,7 +78,7 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
 def main(argv: list[str]) -> int:
     args = parse_args(argv)
     system = load_system(args.config)
-    motion = load_record(args.record, system.dt_s, args.pga_gal, seed=args.seed)
+    motion = motion_from_args(args, system.dt_s, seed=args.seed)
     controller = build_controller(args.controller, system)
     progress = not args.json
     response = simulate(system, controller, motion, progress=progress)

@@ -13,8 +13,8 @@ import sys
 from pathlib import Path
 
 from analysis.sweep import J_NAMES, SweepResult, passive_sweep
-from sim_plant.ground_motion import RECORD_NAMES, load_record
 from sim_plant.plant import load_system
+from sim_plant.record_args import add_record_arguments, motion_from_args
 
 
 def format_table(result: SweepResult, title: str) -> str:
@@ -43,14 +43,13 @@ def main(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(prog="quakeloop sweep", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--config", default="miso", help="system config: miso, mimo or a .toml path")
-    parser.add_argument("--record", default="artificial", help=f"ground motion: {', '.join(RECORD_NAMES)}")
-    parser.add_argument("--pga-gal", type=float, default=100.0, help="peak ground acceleration (gal)")
+    add_record_arguments(parser, default="artificial")
     parser.add_argument("--seed", type=int, default=2006, help="seed of the artificial earthquake")
     parser.add_argument("--json", action="store_true", help="print the sweep as one JSON object")
     parser.add_argument("--plot", type=Path, metavar="DIR", help="write sweep.png (J vs voltage) into DIR")
     args = parser.parse_args(argv)
     system = load_system(args.config)
-    motion = load_record(args.record, system.dt_s, args.pga_gal, seed=args.seed)
+    motion = motion_from_args(args, system.dt_s, seed=args.seed)
     result = passive_sweep(system, motion, progress=not args.json)
     title = f"passive sweep, {system.name}, {motion.name} at {args.pga_gal:g} gal (J relative to 0 V)"
     if args.json:

@@ -29,8 +29,9 @@ from analysis.design.tuning import (
     write_fis_json,
 )
 from core.errors import UsageError
-from sim_plant.ground_motion import RECORD_NAMES, GroundMotion, load_record
+from sim_plant.ground_motion import GroundMotion
 from sim_plant.plant import System, load_system
+from sim_plant.record_args import add_record_arguments, motion_from_args
 
 DEFAULT_OUT = Path("configs/controllers/miso_designed.fis.json")
 
@@ -39,8 +40,7 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="quakeloop tune", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--config", default="miso", help="system config: miso, mimo or a .toml path")
-    p.add_argument("--record", default="artificial", help=f"training motion: {', '.join(RECORD_NAMES)}")
-    p.add_argument("--pga-gal", type=float, default=100.0, help="training PGA (gal); the thesis trains at 100")
+    add_record_arguments(p, default="artificial", what="training motion (the thesis trains at 100 gal)")
     p.add_argument("--pop", type=int, default=20, help="population size N (even, >= 4)")
     p.add_argument("--gen", type=int, default=20, help="number of generations")
     p.add_argument("--seed", type=int, default=None, help="GA seed (omit for a random run)")
@@ -68,7 +68,7 @@ def training_setup(args: argparse.Namespace) -> tuple[System, System, GroundMoti
         raise UsageError(f"--pop {args.pop}: use an even population of at least 4")
     if args.gen < 1:
         raise UsageError(f"--gen {args.gen}: need at least one generation")
-    full = load_record(args.record, system.dt_s, args.pga_gal, seed=args.record_seed)
+    full = motion_from_args(args, system.dt_s, seed=args.record_seed)
     train = full
     if args.duration_s is not None:
         if args.duration_s <= 0:

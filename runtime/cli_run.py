@@ -41,6 +41,7 @@ from runtime.idle_poll import idle_polling
 from runtime.recording import RecordingWriter, export_csv, read_recording, write_summary
 from runtime.ring import TickRing
 from runtime.telemetry import Telemetry
+from sim_plant.record_args import RecordSpec, add_record_arguments, record_spec
 
 log = logging.getLogger("quakeloop.runtime")
 
@@ -64,8 +65,10 @@ class RunOptions:
     rig: str = "configs/rig.toml"
     bus: str | None = None                 # None: the rig's channel (vcan0), falling back to virtual
     controller: str | None = None          # None: the designed controller if present, else passive-on
-    record: str = "el_centro"
-    pga_gal: float = 100.0
+    record: str = "el_centro"              # a built-in record's name or a record file
+    pga_gal: float | None = 100.0          # None: a record file plays as recorded
+    record_units: str | None = None        # g | mps2 | gal, for a record file without a unit in its header
+    record_dt_s: float | None = None       # the step of a one-column record file
     duration_s: float | None = None
     lockstep: bool = False
     lockstep_timeout_s: float = 0.5         # lockstep: wait this long for a tick's frames, then run it stale
@@ -158,7 +161,7 @@ class PlantHandle:
     @classmethod
     def process(cls, opts: RunOptions, bus_spec: str) -> PlantHandle:
         args = [sys.executable, "-c", "import sys; from runtime.cli import dispatch; sys.exit(dispatch(sys.argv[1:]))",
-                "plant", "--rig", opts.rig, "--bus", bus_spec, "--record", opts.record, "--pga-gal", str(opts.pga_gal)]
+                "plant", "--rig", opts.rig, "--bus", bus_spec, *_record_spec(opts).argv()]
         if opts.duration_s is not None:
             args += ["--duration", str(opts.duration_s)]
         args.append("--lockstep" if opts.lockstep else "--wait-start")
@@ -212,6 +215,11 @@ def _controller(spec: str | None, system: object, rig: object) -> tuple[Controll
     return ctrl, meta, notice
 
 
+def _record_spec(opts: RunOptions) -> RecordSpec:
+    """The record the options name, as the runtime loads it and the plant process is told to."""
+    return RecordSpec(opts.record, opts.pga_gal, opts.record_units, opts.record_dt_s)
+
+
 def _truncate(motion: object, duration_s: float | None) -> object:
     if duration_s is None:
         return motion
@@ -229,7 +237,6 @@ def run_hil(opts: RunOptions, *, out: Callable[[str], None] = print,
     from drivers.health import BusHealth
     from drivers.rig_config import load_rig
     from drivers.sensors import SensorReader
-    from sim_plant.ground_motion import load_record
     from sim_plant.plant import load_system
 
     t_start = time.monotonic()
@@ -237,8 +244,7 @@ def run_hil(opts: RunOptions, *, out: Callable[[str], None] = print,
     notices: list[str] = []
     rig = load_rig(opts.rig)
     system = load_system(rig.system_path)
-    motion = opts.motion_object if opts.motion_object is not None else load_record(opts.record, system.dt_s,
-                                                                                   opts.pga_gal)
+    motion = opts.motion_object if opts.motion_object is not None else _record_spec(opts).load(system.dt_s, out)
     motion = _truncate(motion, opts.duration_s)
     n_ticks = len(motion.accel_mps2)
     if opts.controller_object is not None:
@@ -285,7 +291,7 @@ def run_hil(opts: RunOptions, *, out: Callable[[str], None] = print,
                     "damper_names": list(rig.damper_names),
                     "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
         rerun_kwargs = {"n_floors": rig.n_floors, "damper_names": tuple(rig.damper_names), "n_rules": n_rules,
-                        "recording_name": f"{opts.record} {opts.pga_gal:g} gal, {controller.name}"}
+                        "recording_name": f"{motion.name} {motion.pga_gal:.4g} gal, {controller.name}"}
         period_s = 0.1 if opts.rerun else 0.05
         telemetry = _open_telemetry(opts, rig, schema, record_dir, run_meta, rerun_kwargs, period_s, stack, out)
         ring = telemetry.ring
@@ -577,8 +583,7 @@ def build_parser() -> argparse.ArgumentParser:
                                                "channel, falling back to the virtual bus where there is no vcan")
     p.add_argument("--controller", default=None, help="FIS file, passive-on, passive-off, a voltage; default: "
                                                       "configs/controllers/<system>_designed.fis.json or passive-on")
-    p.add_argument("--record", default="el_centro", help="ground motion (el_centro, kobe, tcu076, tcu082, artificial)")
-    p.add_argument("--pga-gal", type=float, default=100.0, help="peak ground acceleration (gal, default 100)")
+    add_record_arguments(p, default="el_centro")
     p.add_argument("--duration", type=float, default=None, help="seconds of the record to run (default: all)")
     p.add_argument("--lockstep", action="store_true", help="pace the loop by the plant's frames, not the clock")
     p.add_argument("--rerun", nargs="+", metavar=("MODE", "ARG"), default=None,
@@ -604,8 +609,10 @@ def main(argv: list[str]) -> int:
     if args.rerun and args.rerun[0] not in ("spawn", "connect", "serve", "save"):
         raise UsageError(f"--rerun {args.rerun[0]}: choose spawn, connect, serve or save")
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
-    opts = RunOptions(rig=args.rig, bus=args.bus, controller=args.controller, record=args.record,
-                      pga_gal=args.pga_gal, duration_s=args.duration, lockstep=args.lockstep, rerun=args.rerun,
+    spec = record_spec(args)
+    opts = RunOptions(rig=args.rig, bus=args.bus, controller=args.controller, record=spec.name,
+                      pga_gal=spec.pga_gal, record_units=spec.units, record_dt_s=spec.record_dt_s,
+                      duration_s=args.duration, lockstep=args.lockstep, rerun=args.rerun,
                       record_dir=args.record_dir or None, export_csv=args.export_csv, rt=args.rt, plant=args.plant,
                       telemetry=args.telemetry, idle_poll=args.idle_poll)
     out = (lambda line: print(line, file=sys.stderr)) if args.json else print

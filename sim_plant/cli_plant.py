@@ -18,6 +18,7 @@ import can
 from core.errors import UsageError
 from drivers.bus import open_bus
 from drivers.rig_config import DEFAULT_RIG, RigConfig, load_rig
+from sim_plant.record_args import add_record_arguments
 
 if TYPE_CHECKING:
     from sim_plant.can_node import PlantRunResult
@@ -29,8 +30,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--bus", default=None, help="CAN interface (vcan0, can0) or virtual[:NAME]; default: the rig's")
     p.add_argument("--lockstep", action="store_true", help="wait for the runtime's command every tick")
     p.add_argument("--wait-start", action="store_true", help="real time: start on the runtime's first heartbeat")
-    p.add_argument("--record", default="el_centro", help="ground motion: artificial, el_centro, kobe, tcu076, tcu082")
-    p.add_argument("--pga-gal", type=float, default=100.0, help="scale the record to this peak (gal), default 100")
+    add_record_arguments(p, default="el_centro")
     p.add_argument("--seed", type=int, default=2006, help="seed of the artificial earthquake")
     p.add_argument("--duration", type=float, default=None, metavar="S", help="play only the first S seconds")
     p.add_argument("--effect", action="append", default=[], metavar="SPEC",
@@ -71,11 +71,11 @@ def _run(args: argparse.Namespace, rig: RigConfig, effects: object | None, bus: 
     # numba kernels are imported only once the arguments and the bus are known to be good
     from runtime.gc_pauses import frozen_heap
     from sim_plant.can_node import PlantNode
-    from sim_plant.ground_motion import load_record
     from sim_plant.plant import load_system
+    from sim_plant.record_args import motion_from_args
 
     system = load_system(rig.system_path)
-    motion = load_record(args.record, system.dt_s, args.pga_gal, seed=args.seed)
+    motion = motion_from_args(args, system.dt_s, seed=args.seed)
     node = PlantNode(rig, bus, system, motion, lockstep=args.lockstep, effects=effects,
                      lockstep_timeout_s=args.lockstep_timeout_s, start_timeout_s=args.start_timeout_s,
                      wait_start=args.lockstep or args.wait_start, duration_s=args.duration)

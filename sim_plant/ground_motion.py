@@ -1,13 +1,18 @@
-"""Ground motions: the thesis's artificial training earthquake and the recorded ones.
+"""Ground motions: the thesis's artificial training earthquake, the built-in records and a user's files.
 
 Every motion comes out as a ``GroundMotion``: absolute ground acceleration in m/s^2 on a uniform
 step, with the name and the source it came from. Records are resampled by linear interpolation
-(consistent with the plant's first-order hold) and scaled to a peak ground acceleration in gal.
+(the plant's first-order hold: the ground acceleration is linear between samples, so resampling
+linearly changes nothing the plant sees) and scaled to a peak ground acceleration in gal.
+
+``load_record(spec, dt_s, pga_gal)`` is the one entry point: ``spec`` is a built-in name
+(``RECORD_NAMES``) or a path to a file (``sim_plant.record_files`` reads PEER NGA ``.AT2``,
+time/acceleration text or CSV, one column with ``record_dt_s``, a measured-data CSV).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -24,6 +29,8 @@ class GroundMotion:
     dt_s: float
     accel_mps2: np.ndarray
     source: str = ""
+    #: what the reader had to assume (a unit missing from the file); the CLIs print them on stderr
+    warnings: tuple[str, ...] = ()
 
     @property
     def duration_s(self) -> float:
@@ -38,14 +45,14 @@ class GroundMotion:
             return self
         t_old = np.arange(len(self.accel_mps2)) * self.dt_s
         t_new = np.arange(0.0, t_old[-1] + 1e-12, dt_s)
-        return GroundMotion(self.name, dt_s, np.interp(t_new, t_old, self.accel_mps2), self.source)
+        return replace(self, dt_s=dt_s, accel_mps2=np.interp(t_new, t_old, self.accel_mps2))
 
     def scaled_to(self, pga_gal: float) -> GroundMotion:
         if not np.isfinite(pga_gal) or pga_gal < 0:
             raise UsageError(f"PGA {pga_gal} gal must be a non-negative number (100 and 200 gal in the thesis)")
         peak = np.max(np.abs(self.accel_mps2))
         factor = 0.0 if peak == 0 else pga_gal / 100.0 / peak
-        return GroundMotion(self.name, self.dt_s, self.accel_mps2 * factor, self.source)
+        return replace(self, accel_mps2=self.accel_mps2 * factor)
 
 
 def _floats_after_comments(path: Path, comment: str) -> np.ndarray:
@@ -125,14 +132,44 @@ def artificial_earthquake(dt_s: float = 0.001, seed: int = 2006, duration_s: flo
                         f"envelope tb={tb_s} tc={tc_s} a={decay_per_s}")
 
 
-def load_record(name: str, dt_s: float, pga_gal: float, seed: int = 2006) -> GroundMotion:
-    """A motion by name, on the step dt_s, scaled to pga_gal (gal = cm/s^2)."""
-    if pga_gal is None or not np.isfinite(pga_gal) or pga_gal < 0:
+def is_record_name(spec: str) -> bool:
+    """True for a built-in record's name, False for anything else (a path to a record file)."""
+    return spec in RECORD_NAMES
+
+
+def motion_from_file(path: str | Path, units: str | None = None, record_dt_s: float | None = None) -> GroundMotion:
+    """A record file as a GroundMotion on its own step, in m/s^2, unscaled (see ``sim_plant.record_files``)."""
+    from sim_plant.record_files import read_record_file, to_mps2
+
+    raw = read_record_file(Path(path), units=units, record_dt_s=record_dt_s)
+    accel_mps2, warnings = to_mps2(raw)
+    unit = f"{raw.unit or 'g'} ({raw.unit_source or 'assumed'})"
+    return GroundMotion(raw.path.stem, raw.dt_s, accel_mps2,
+                        f"{raw.path} ({raw.file_format}, dt {raw.dt_s:g} s, unit {unit})", tuple(warnings))
+
+
+def load_record(spec: str, dt_s: float | None = None, pga_gal: float | None = None, seed: int = 2006, *,
+                units: str | None = None, record_dt_s: float | None = None) -> GroundMotion:
+    """A motion by built-in name or file path, on the step dt_s (None: the record's own), scaled to pga_gal.
+
+    pga_gal (gal = cm/s^2) None plays a record as recorded (the artificial quake has no unit of its own
+    and needs one); units (g, mps2, gal) and record_dt_s are for files only (``sim_plant.record_files``).
+    """
+    if pga_gal is not None and (not np.isfinite(pga_gal) or pga_gal < 0):
         raise UsageError(f"--pga-gal {pga_gal}: the peak ground acceleration must be >= 0 gal")
-    if name == "artificial":
-        motion = artificial_earthquake(dt_s=dt_s, seed=seed)
-    elif name in RECORDED:
-        motion = RECORDED[name]().resampled(dt_s)
+    if is_record_name(spec) and (units is not None or record_dt_s is not None):
+        raise UsageError(f"--record {spec}: --record-units and --record-dt-s are for record files, not built-ins")
+    if spec == "artificial":
+        if pga_gal is None:
+            raise UsageError("--record artificial: the artificial quake needs --pga-gal (100 in the thesis)")
+        motion = artificial_earthquake(dt_s=dt_s or 0.001, seed=seed)
+    elif spec in RECORDED:
+        motion = RECORDED[spec]()
+    elif Path(spec).suffix or Path(spec).exists():
+        motion = motion_from_file(spec, units=units, record_dt_s=record_dt_s)
     else:
-        raise UsageError(f"unknown record {name!r}; choose one of: {', '.join(RECORD_NAMES)}")
-    return motion.scaled_to(pga_gal)
+        raise UsageError(f"unknown record {spec!r}; choose one of: {', '.join(RECORD_NAMES)}, or give a record "
+                         "file (.AT2, .csv, .txt)")
+    if dt_s is not None:
+        motion = motion.resampled(dt_s)
+    return motion if pga_gal is None else motion.scaled_to(pga_gal)
