@@ -18,9 +18,10 @@ import numpy as np
 from analysis import characterize as ch
 from analysis.damper_data import DamperTest, load_damper_csv, resample
 from core.errors import UsageError
+from core.paths import config_path
 from fis.anfis import AnfisModel, TrainingHistory
 
-DAMPER_DIR = Path(__file__).resolve().parent.parent / "configs" / "dampers"
+DAMPER_DIR = config_path("dampers")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -8,8 +8,9 @@ from pathlib import Path
 import cantools
 
 from core.errors import ConfigError
+from core.paths import config_path
 
-DEFAULT_DBC = Path(__file__).resolve().parent.parent / "configs" / "quakeloop.dbc"
+DEFAULT_DBC = config_path("quakeloop.dbc")
 
 
 @lru_cache(maxsize=8)

@@ -15,9 +15,10 @@ from pathlib import Path
 from typing import Any
 
 from core.errors import ConfigError
+from core.paths import config_dir, find_config
 
 SAFE_STATES = ("passive-off", "passive-on", "hold-ramp")
-CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
+CONFIG_DIR = config_dir()  # the shipped configs as core.paths finds them (the one resolver)
 DEFAULT_RIG = CONFIG_DIR / "rig.toml"
 
 #: DBC message names the drivers rely on (floor i -> ACCEL_F{i}, damper X -> DAMPER_CMD_{X})
@@ -248,7 +249,7 @@ def _read_toml(path: Path) -> dict:
 
 def load_rig(path: str | Path = DEFAULT_RIG) -> RigConfig:
     """Read and validate a rig config; checks ids/scales against the DBC and dampers against the system."""
-    path = Path(path).resolve()
+    path = find_config(path).resolve()
     data = _read_toml(path)
     where = str(path)
     _reject_unknown(data, {"name", "system", "dbc", "bus", "floors", "dampers", "runtime", "deploy"}, where)

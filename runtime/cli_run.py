@@ -30,6 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from core.errors import BusError, UsageError
+from core.paths import config_path, find_config
 from drivers.rig_config import TELEMETRY_MODES
 from runtime.controller_slot import ControllerSlot, warm_up
 from runtime.controllers import Controller, make_controller
@@ -46,7 +47,7 @@ from sim_plant.record_args import RecordSpec, add_record_arguments, record_spec
 log = logging.getLogger("quakeloop.runtime")
 
 ROOT = Path(__file__).resolve().parent.parent
-CONTROLLERS_DIR = ROOT / "configs" / "controllers"
+CONTROLLERS_DIR = config_path("controllers")
 #: --rt: SCHED_FIFO priorities of the tick thread and of an in-process plant thread (below the loop, above
 #: everything else: a plant thread preempted by other work while it holds the GIL would stall the loop)
 LOOP_FIFO_PRIORITY, PLANT_FIFO_PRIORITY = 50, 40
@@ -99,12 +100,20 @@ class RunResult:
 
 
 # -- choices made before the run ----------------------------------------------------------------------
+def _shown(path: Path) -> str:
+    """path relative to the working directory when it is below it (shorter in messages), else absolute."""
+    try:
+        return str(path.relative_to(Path.cwd()))
+    except ValueError:
+        return str(path)
+
+
 def default_controller_spec(system_name: str) -> tuple[str, str]:
     """(spec, notice): the designed FIS for this system if it exists, else passive-on."""
     designed = CONTROLLERS_DIR / f"{system_name}_designed.fis.json"
     if designed.exists():
-        return str(designed), f"controller: {designed.relative_to(ROOT)} (the designed {system_name.upper()} FIS)"
-    return "passive-on", (f"controller: passive-on ({designed.relative_to(ROOT)} does not exist yet; "
+        return str(designed), f"controller: {_shown(designed)} (the designed {system_name.upper()} FIS)"
+    return "passive-on", (f"controller: passive-on ({_shown(designed)} does not exist yet; "
                           "pass --controller FILE to run a FIS)")
 
 
@@ -161,7 +170,7 @@ class PlantHandle:
     @classmethod
     def process(cls, opts: RunOptions, bus_spec: str) -> PlantHandle:
         args = [sys.executable, "-c", "import sys; from runtime.cli import dispatch; sys.exit(dispatch(sys.argv[1:]))",
-                "plant", "--rig", opts.rig, "--bus", bus_spec, *_record_spec(opts).argv()]
+                "plant", "--rig", str(find_config(opts.rig).resolve()), "--bus", bus_spec, *_record_spec(opts).argv()]
         if opts.duration_s is not None:
             args += ["--duration", str(opts.duration_s)]
         args.append("--lockstep" if opts.lockstep else "--wait-start")

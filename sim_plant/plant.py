@@ -29,12 +29,10 @@ import numpy as np
 from numba import njit, prange
 
 from core.errors import ConfigError
+from core.paths import config_path, find_config
 from sim_plant import mr_damper
 from sim_plant.mr_damper import N_STATE, BoucWenParams, bw_advance, bw_force, load_bouc_wen
 from sim_plant.structure import DiscreteModel, ShearBuilding, load_structure
-
-CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
-SYSTEMS_DIR = CONFIG_DIR / "systems"
 
 
 class StatelessDamper(Protocol):
@@ -119,13 +117,14 @@ def load_damper_model(path: Path) -> BoucWenParams | StatelessDamper:
 
 
 def resolve_system_path(name_or_path: str | Path) -> Path:
-    p = Path(name_or_path)
+    p = find_config(name_or_path)
     if p.suffix == ".toml" and p.exists():
         return p
-    candidate = SYSTEMS_DIR / f"{name_or_path}.toml"
+    systems_dir = config_path("systems")
+    candidate = systems_dir / f"{name_or_path}.toml"
     if candidate.exists():
         return candidate
-    choices = sorted(f.stem for f in SYSTEMS_DIR.glob("*.toml"))
+    choices = sorted(f.stem for f in systems_dir.glob("*.toml"))
     raise ConfigError(f"unknown config {str(name_or_path)!r}; choose one of {choices} or give a .toml path")
 
 
