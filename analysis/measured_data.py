@@ -85,14 +85,6 @@ class MeasuredData:
             raise DataError(f"column {name!r} is not in the data; present: {', '.join(cols)}")
         return cols[name]
 
-    def with_column(self, name: str, values: np.ndarray) -> MeasuredData:
-        """A copy with one channel replaced (used by effects and by tests that corrupt data)."""
-        cols = {k: v.copy() for k, v in self.columns().items()}
-        if name not in cols:
-            raise DataError(f"column {name!r} is not in the data; present: {', '.join(cols)}")
-        cols[name] = np.asarray(values, dtype=float)
-        return from_columns(cols, list(self.warnings), list(self.comments), self.source)
-
     def segment(self, i0: int, i1: int) -> MeasuredData:
         """Samples i0..i1-1 (time kept as recorded)."""
         return MeasuredData(self.time_s[i0:i1], self.ground_accel_mps2[i0:i1], self.accel_mps2[i0:i1],

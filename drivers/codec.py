@@ -339,10 +339,6 @@ class RigCodec:
         ``encode_command`` encodes from (drivers.frame_kernel.CommandTables)."""
         return self._cmd_wire
 
-    def expected_dlc(self, can_id: int) -> int:
-        """The DLC the DBC defines for can_id (KeyError if it is not ours)."""
-        return self._layouts[can_id].length
-
     # -- encoding ---------------------------------------------------------------------------------
     @staticmethod
     def _message(can_id: int, value: int, length: int, with_crc: bool) -> can.Message:

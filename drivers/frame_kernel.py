@@ -175,7 +175,7 @@ def accept_records(rec: np.ndarray, start: int, n: int, tick: int, t: np.ndarray
 @nb.njit(inline="always")
 def _truth_part(t: np.ndarray, drift: bool, value: int, counter: int, ts: float, tr_i: np.ndarray,
                 tr_scale: np.ndarray, n_floors: int, ints: np.ndarray) -> None:
-    """SensorReader._truth_part: keep the latest part of each kind; both of one counter make the truth."""
+    """The truth merge: keep the latest part of each kind; both of one counter make the truth."""
     drift_part, force_part = f64_1(t, T_DRIFT_PART), f64_1(t, T_FORCE_PART)
     scalars = f64_1(t, T_SCALARS)
     ints[TRUTH_SEEN] = 1

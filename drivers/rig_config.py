@@ -124,10 +124,6 @@ class RigConfig:
         return tuple(d.v_max_V for d in self.dampers)
 
     @property
-    def truth_ids(self) -> tuple[int, int]:
-        return (self.truth_drift_id, self.truth_force_id)
-
-    @property
     def system_path(self) -> Path:
         """The system TOML: a name under configs/systems/ or a path relative to the rig file."""
         p = Path(self.system)

@@ -385,16 +385,10 @@ class SimulatedPlant:
         self._fext = np.zeros((population, nd))
         self._work = np.zeros(2 * n)
         self._cmd = np.zeros((population, nd))
-        self._external_forces: np.ndarray | None = None
 
     def reset(self) -> None:
         self.x[:] = 0.0
         self.dst[:] = 0.0
-        self._external_forces = None
-
-    def set_external_forces(self, force_N: np.ndarray | None) -> None:
-        """Override every damper's force for the next outputs() (measured-force replay)."""
-        self._external_forces = None if force_N is None else np.asarray(force_N, dtype=float)
 
     def outputs(self, cmd_V: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(accel_mps2, drift_m, force_N) at the current tick, each (population, ...); views, copy to keep.
@@ -403,10 +397,7 @@ class SimulatedPlant:
         voltage input; Bouc-Wen dampers ignore it here (their voltage is internal state).
         """
         mask = self._bw_mask
-        if self._external_forces is not None:
-            self._fext[:] = self._external_forces
-            mask = np.zeros_like(self._bw_mask)
-        elif not mask.all():
+        if not mask.all():
             cmd = self._cmd if cmd_V is None else np.broadcast_to(cmd_V, self._cmd.shape)
             n = self.system.n_floors
             for j, slot in enumerate(self.system.dampers):

@@ -19,7 +19,7 @@ import numpy as np
 
 from analysis.diagnose import compare
 from analysis.diagnose.candidates import Candidate, Evaluator, frame_identification, library, refine, screen
-from analysis.diagnose.model import Context, predict
+from analysis.diagnose.model import Context
 from analysis.measured_data import MeasuredData
 from sim_plant.plant import System
 
@@ -212,7 +212,3 @@ def _evidence(winner: Candidate | None, best: list[Candidate], none_cost: float,
                        for k, v in winner.report(winner.x).items())
     return (f"{head}; {winner.cause} at {winner.location} ({params}) lowers J to {winner.holdout_cost:.3g} on "
             f"the held-out part{nxt}")
-
-
-def nominal_prediction(ctx: Context) -> dict[str, np.ndarray]:
-    return predict(ctx, ctx.nominal())
