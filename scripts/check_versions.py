@@ -12,16 +12,19 @@ from pathlib import Path
 
 PINNED = ["numpy", "scipy", "numba", "python-can", "cantools", "eclipse-zenoh", "rerun-sdk",
           "scikit-fuzzy", "matplotlib", "cryptography"]
+#: the test-only extras (``make test``; ``--dev``)
+PINNED_DEV = ["pytest", "pytest-timeout", "ruff", "virtme-ng"]
 
 
 def main() -> int:
+    pinned = PINNED + (PINNED_DEV if "--dev" in sys.argv[1:] else [])
     lock = {}
     for line in (Path(__file__).resolve().parent.parent / "requirements.lock").read_text().splitlines():
         if "==" in line:
             name, ver = line.strip().split("==")
             lock[name.lower()] = ver
     bad = []
-    for name in PINNED:
+    for name in pinned:
         try:
             got = version(name)
         except PackageNotFoundError:
@@ -33,7 +36,7 @@ def main() -> int:
     if bad:
         print("check_versions: " + "; ".join(bad), file=sys.stderr)
         return 1
-    print("check_versions: " + ", ".join(f"{n} {version(n)}" for n in PINNED))
+    print("check_versions: " + ", ".join(f"{n} {version(n)}" for n in pinned))
     return 0
 
 
