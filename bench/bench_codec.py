@@ -18,6 +18,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from bench.figures import figure  # noqa: E402
+from core.paths import config_path  # noqa: E402
 from drivers.codec import RigCodec  # noqa: E402
 from drivers.dbc import load_dbc  # noqa: E402
 from drivers.rig_config import load_rig  # noqa: E402
@@ -37,7 +39,7 @@ def per_call_us(fn) -> float:
 
 
 def main() -> int:
-    rig = load_rig(ROOT / "configs" / "rig.toml")
+    rig = load_rig(config_path("rig.toml"))
     codec = RigCodec(rig)
     db = load_dbc(rig.dbc_path)
     accel = codec.encode_accel(1, 0.5, 3)
@@ -58,6 +60,7 @@ def main() -> int:
         ratios.append(b / a)
         what = "crc checked, a frame tuple" if name.startswith("decode") else "crc added, a can.Message"
         print(f"{name:16s} codec {a:6.2f} us ({what}), cantools {b:6.2f} us: {b / a:.1f}x")
+        figure(f"{name} (RigCodec, {what})", round(a, 3), "us", "cantools on the same frame", round(b, 3))
     print(f"bench_codec: RigCodec vs cantools on the same frames, {min(ratios):.1f}-{max(ratios):.1f}x faster")
     return 0
 
