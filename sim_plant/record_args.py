@@ -96,7 +96,7 @@ def motion_from_args(args: argparse.Namespace, dt_s: float | None, seed: int = 2
     Sets ``args.pga_gal`` to the PGA actually played (a file without --pga-gal plays at its own peak),
     so a command's title and summary always print a number.
     """
-    motion = record_spec(args, seed).load(dt_s, warn)
-    args.pga_gal = motion.pga_gal if args.pga_gal is None and record_spec(args, seed).is_file else \
-        record_spec(args, seed).pga_gal
+    spec = record_spec(args, seed)
+    motion = spec.load(dt_s, warn)
+    args.pga_gal = motion.pga_gal if spec.pga_gal is None else spec.pga_gal
     return motion
