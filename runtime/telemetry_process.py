@@ -8,8 +8,9 @@ as into the in-process ring (no lock, no syscall, no pickling) and a child proce
 with it, drains it every ``period_s`` into the recording (``runtime.recording``) and Rerun
 (``runtime.rerun_view``).
 
-The child is ``python -m runtime.telemetry_process`` (not multiprocessing's spawn, which re-imports the
-caller's main script: a lab's unguarded script would run twice). Control goes over a socket pair:
+The child is ``runtime.telemetry_process`` started by ``core.isolated_child`` (nothing from the cwd is
+imported; not multiprocessing's spawn, which re-imports the caller's main script: a lab's unguarded
+script would run twice). Control goes over a socket pair:
 events (rare) from the parent's telemetry thread, ``stop`` at the end. The child reports ``ready``
 (with the Rerun URL) after its sinks opened, or ``error`` with the message of the exception that
 stopped it (e.g. a bad ``--rerun`` mode), which the parent raises.
@@ -34,6 +35,7 @@ from multiprocessing.shared_memory import SharedMemory
 from pathlib import Path
 
 from core.errors import QuakeloopError, UsageError
+from core.isolated_child import module_argv
 from runtime.fixed_rate import children_at_normal_priority
 from runtime.ring import TickRing, shared_size_bytes
 
@@ -89,9 +91,8 @@ class TelemetryProcess:
         ours, theirs = socket.socketpair()
         try:
             with children_at_normal_priority():
-                self._proc = subprocess.Popen([sys.executable, "-m", "runtime.telemetry_process",
-                                               str(theirs.fileno())], pass_fds=(theirs.fileno(),),
-                                              stdin=subprocess.DEVNULL)
+                self._proc = subprocess.Popen(module_argv("runtime.telemetry_process", str(theirs.fileno())),
+                                              pass_fds=(theirs.fileno(),), stdin=subprocess.DEVNULL)
         except OSError as exc:
             ours.close()
             self._cleanup()

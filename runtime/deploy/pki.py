@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import datetime as dt
 import ipaddress
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -18,6 +19,8 @@ from cryptography import x509
 from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec, ed25519
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+
+from core.errors import ConfigError
 
 _PEM = serialization.Encoding.PEM
 _PKCS8 = serialization.PrivateFormat.PKCS8
@@ -38,8 +41,19 @@ def _name(cn: str) -> x509.Name:
 
 
 def _write_key(key: ec.EllipticCurvePrivateKey | ed25519.Ed25519PrivateKey, path: Path) -> None:
-    path.write_bytes(key.private_bytes(_PEM, _PKCS8, _NOENC))
-    path.chmod(0o600)
+    """Created 0600 by open() itself: a key written first and chmod'ed after is readable by others in between.
+
+    O_EXCL refuses to reuse an existing file (its mode and owner could be anyone's); O_NOFOLLOW refuses a
+    planted symlink. Replacing a key is an explicit act: delete the old one first.
+    """
+    flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0)
+    try:
+        fd = os.open(path, flags, 0o600)
+    except FileExistsError:
+        raise ConfigError(f"{path} already exists; private keys are never overwritten: delete it first "
+                          "(or write the PKI to a new directory)") from None
+    with os.fdopen(fd, "wb") as fh:
+        fh.write(key.private_bytes(_PEM, _PKCS8, _NOENC))
 
 
 def make_ca(out: Path, cn: str = "quakeloop-lab-ca", days: int = 3650) -> Issued:

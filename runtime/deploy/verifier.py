@@ -27,10 +27,10 @@ from collections.abc import Callable
 from pathlib import Path
 
 from core.errors import DeployRejected, QuakeloopError
+from core.isolated_child import module_argv
 from runtime.deploy.admission import Admission
 from runtime.fixed_rate import children_at_normal_priority
 
-_ROOT = Path(__file__).resolve().parent.parent.parent
 NICE = 10
 
 
@@ -39,11 +39,9 @@ class VerifierProcess:
 
     def __init__(self, facts: object, trusted_keys: list[str | Path]) -> None:
         """facts: the rig's RigFacts, trusted_keys: the paths of [deploy] trusted_keys; both sent once."""
-        env = dict(os.environ)
-        env["PYTHONPATH"] = os.pathsep.join([str(_ROOT), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
-        with children_at_normal_priority():
-            self._proc = subprocess.Popen([sys.executable, "-m", "runtime.deploy.verifier"], stdin=subprocess.PIPE,
-                                          stdout=subprocess.PIPE, env=env)
+        with children_at_normal_priority():  # isolated: code planted in the cwd never runs in the verifier
+            self._proc = subprocess.Popen(module_argv("runtime.deploy.verifier"), stdin=subprocess.PIPE,
+                                          stdout=subprocess.PIPE)
         self._lock = threading.Lock()
         self._call({"ping": True, "facts": dataclasses.asdict(facts),  # type: ignore[call-overload]
                     "trusted_keys": [str(p) for p in trusted_keys]})
