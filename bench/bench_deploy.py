@@ -47,10 +47,11 @@ rig = load_rig(lab["rig_toml"])
 dep = lab["pki"]["deployers"]["deployer"]
 facts = rig_facts(rig, rig.deploy)
 key = load_private_key(dep["signing_key"])
-arts = []
+arts = []  # (fis, compat): signed per deploy, each with the rig's next sequence (the rig refuses a replay)
 for i, level in enumerate((0.3, 0.9)):
     fis = example_fis(level_V=level, name=f"bench{i}", seed=i)
-    arts.append(sign_artifact(build_artifact(fis, validate(fis, facts, run_preflight=False).compat(facts)), key))
+    arts.append((fis, validate(fis, facts, run_preflight=False).compat(facts)))
+seq = 0
 out = []
 with DeployClient(rig.deploy["endpoint"], rig.name, lab["pki"]["ca"], dep["cert"], dep["key"]) as c:
     print(json.dumps({"ready": True}), flush=True)
@@ -61,7 +62,9 @@ with DeployClient(rig.deploy["endpoint"], rig.name, lab["pki"]["ca"], dep["cert"
         acks, t_end, i = [], time.monotonic() + window_s, 0
         start_tick = c.status()["runtime"]["tick"]
         while time.monotonic() < t_end:
-            ack = c.deploy(arts[i % 2]); i += 1
+            seq = max(seq, c.next_sequence() - 1) + 1
+            fis, compat = arts[i % 2]; i += 1
+            ack = c.deploy(sign_artifact(build_artifact(fis, compat, sequence=seq), key))
             acks.append({"rtt_ms": ack["round_trip_ms"], "ok": ack["ok"], "tick": ack.get("tick"),
                          "wall_ms": ack.get("cost", {}).get("wall_ms", float("nan")),
                          "inproc_cpu_ms": ack.get("cost", {}).get("inproc_cpu_ms", float("nan"))})
@@ -101,7 +104,8 @@ def bench_once(args: argparse.Namespace, idle_poll: bool) -> dict:
 
     duration_s = 4.0 + 2 * args.windows * args.window_s + 6.0  # arming, the windows, slack for slow acks
     with tempfile.TemporaryDirectory() as tmp:
-        lab = make_lab(Path(tmp) / "lab", rig_name="benchrig", base_rig=str(ROOT / "configs" / "rig.toml"))
+        lab = make_lab(Path(tmp) / "lab", rig_name="benchrig", base_rig=str(ROOT / "configs" / "rig.toml"),
+                       deploys_per_minute=6000)  # back-to-back deploys are the point here
         opts = RunOptions(rig=lab["rig_toml"], bus=f"virtual:bench-deploy-{os.getpid()}", controller="passive-off",
                           record="artificial", duration_s=duration_s, plant="thread", record_dir=str(Path(tmp) / "rec"),
                           quiet=True, rt=not args.no_rt, telemetry="process",

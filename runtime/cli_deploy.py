@@ -112,13 +112,13 @@ def _validation_text(verdict_compat: dict) -> str:
 
 
 def cmd_deploy(args: argparse.Namespace) -> int:
-    from runtime.deploy.artifact import build_artifact, content_hash
-    from runtime.deploy.signing import sign_artifact
+    from runtime.deploy.artifact import content_hash
     from runtime.deploy.validation import rig_facts, validate
     from runtime.deploy.zenoh_config import DeployConfig
 
     rig, section, base = load_rig_config(args.rig)
-    cfg = DeployConfig.from_section(section, base, need_server=False)
+    # a dry run sends nothing: the rig's facts are all it needs, not an endpoint, a CA or keys
+    cfg = DeployConfig.from_section(section, base, need_server=False, need_endpoint=not args.dry_run)
     facts = rig_facts(rig, section)
     fis = load_fis_file(args.file)
     try:
@@ -132,9 +132,9 @@ def cmd_deploy(args: argparse.Namespace) -> int:
         _emit(args, {"ok": True, "dry_run": True, "hash": digest, "compat": compat},
               f"{args.file}: {digest} passed every check (dry run, nothing sent)\n{_validation_text(compat)}")
         return 0
-    signed = sign_artifact(build_artifact(fis, compat, "shadow" if args.shadow else "swap"), _signing_key(args, cfg))
+    signing_key = _signing_key(args, cfg)
     with _client(args, cfg, facts.name) as client:
-        ack = client.deploy(signed)
+        ack = client.sign_and_deploy(fis, compat, signing_key, "shadow" if args.shadow else "swap")
     if not ack.get("ok"):
         _emit(args, {**ack, "stage": "rig"}, f"REJECTED by rig {facts.name!r}: {ack.get('error')}")
         return 1

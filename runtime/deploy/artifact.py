@@ -1,9 +1,15 @@
 """The deploy artifact: a FIS plus the facts that make it checkable and attributable.
 
-``{"schema", "fis", "hash", "compat", "deployed_by", "deployed_at", "mode", "signature"}``. ``hash`` is
-``sha256:`` + the SHA-256 of the FIS's canonical JSON, so the same controller has the same hash whoever
-built the artifact; the Ed25519 ``signature`` covers the canonical bytes of everything except itself,
-so neither the FIS nor its compatibility facts nor the deployer's name can change in transit.
+``{"schema", "fis", "hash", "compat", "deployed_by", "deployed_at", "expires_at", "sequence", "mode",
+"signature"}``. ``hash`` is ``sha256:`` + the SHA-256 of the FIS's canonical JSON, so the same controller
+has the same hash whoever built the artifact; the Ed25519 ``signature`` covers the canonical bytes of
+everything except itself, so neither the FIS nor its compatibility facts nor the deployer's name can
+change in transit.
+
+Why ``sequence`` and ``expires_at``: a valid signature says who made an artifact, not that it is wanted
+*now*. The rig keeps one counter per rig (every deploy and rollback it accepts raises it) and refuses a
+request whose signed ``sequence`` is not above it, so an old artifact or rollback replayed is refused; a
+signed request also expires (``[deploy] artifact_ttl_s``), so one captured and held back is refused later.
 """
 
 from __future__ import annotations
@@ -16,11 +22,13 @@ import socket
 
 from core.errors import DeployRejected
 
-SCHEMA = "quakeloop.deploy-artifact/1"
+SCHEMA = "quakeloop.deploy-artifact/2"
 MODES = ("swap", "shadow")
 MAX_ARTIFACT_BYTES = 1 << 20
 _FIELDS = {"schema": str, "fis": dict, "hash": str, "compat": dict, "deployed_by": str, "deployed_at": str,
-           "mode": str}
+           "expires_at": str, "sequence": int, "mode": str}
+#: how long a signed artifact or rollback stays valid by default (the rig's ``artifact_ttl_s`` caps it)
+DEFAULT_TTL_S = 300.0
 
 
 def canonical_json(obj: object) -> bytes:
@@ -45,13 +53,57 @@ def who_am_i() -> str:
     return f"{getpass.getuser()}@{socket.gethostname()}"
 
 
-def build_artifact(fis: dict, compat: dict, mode: str = "swap", deployed_by: str | None = None) -> dict:
-    """An unsigned artifact for fis (sign it with ``signing.sign_artifact``)."""
+def utc_now() -> dt.datetime:
+    return dt.datetime.now(dt.UTC)
+
+
+def stamp(when: dt.datetime) -> str:
+    return when.isoformat(timespec="milliseconds")
+
+
+def build_artifact(fis: dict, compat: dict, mode: str = "swap", deployed_by: str | None = None, *,
+                   sequence: int = 1, ttl_s: float = DEFAULT_TTL_S) -> dict:
+    """An unsigned artifact for fis (sign it with ``signing.sign_artifact``).
+
+    sequence: above the rig's current one (``quakeloop status`` shows it; ``DeployClient`` asks for it).
+    """
     if mode not in MODES:
         raise DeployRejected(f"deploy mode {mode!r} unknown; use one of {MODES}")
+    now = utc_now()
     return {"schema": SCHEMA, "fis": fis, "hash": content_hash(fis), "compat": compat,
-            "deployed_by": deployed_by or who_am_i(),
-            "deployed_at": dt.datetime.now(dt.UTC).isoformat(timespec="milliseconds"), "mode": mode}
+            "deployed_by": deployed_by or who_am_i(), "deployed_at": stamp(now),
+            "expires_at": stamp(now + dt.timedelta(seconds=ttl_s)), "sequence": int(sequence), "mode": mode}
+
+
+def check_fresh(request: dict, issued_key: str, min_sequence: int, max_ttl_s: float, what: str) -> int:
+    """The request's signed sequence, if it is at least min_sequence and the request is still valid.
+
+    Refused: a sequence already used (a replay, or a request overtaken by a newer one), an expired request,
+    one issued in the future (a clock off by more than a minute) or one valid for longer than the rig allows.
+    """
+    seq = request.get("sequence")
+    if not isinstance(seq, int) or isinstance(seq, bool) or seq < 1:
+        raise DeployRejected(f"{what} has no valid sequence number; rebuild it with this quakeloop version")
+    if seq < min_sequence:
+        raise DeployRejected(f"{what} sequence {seq} is not newer than the rig's {min_sequence - 1}: a replayed or "
+                             "overtaken request; build a new one (quakeloop asks the rig for its sequence)")
+    try:
+        issued = dt.datetime.fromisoformat(str(request.get(issued_key)))
+        expires = dt.datetime.fromisoformat(str(request.get("expires_at")))
+    except ValueError:
+        raise DeployRejected(f"{what} has no valid {issued_key} / expires_at times (ISO 8601, UTC)") from None
+    if issued.tzinfo is None or expires.tzinfo is None:
+        raise DeployRejected(f"{what} times must carry a UTC offset")
+    now = utc_now()
+    if issued > now + dt.timedelta(seconds=60):
+        ahead_s = (issued - now).total_seconds()
+        raise DeployRejected(f"{what} was issued {ahead_s:.0f} s in the future; check the clocks")
+    if now > expires:
+        raise DeployRejected(f"{what} expired at {stamp(expires)} (issued {stamp(issued)}); build and send a new one")
+    if (expires - issued).total_seconds() > max_ttl_s:
+        raise DeployRejected(f"{what} is valid for {(expires - issued).total_seconds():.0f} s, longer than this rig's "
+                             f"artifact_ttl_s = {max_ttl_s:g} s; build it with a shorter validity")
+    return seq
 
 
 def encode(artifact: dict) -> bytes:
@@ -71,6 +123,12 @@ def decode(payload: bytes) -> dict:
     check_schema(artifact)
     check_hash(artifact)
     return artifact
+
+
+def peek_size(payload_len: int) -> None:
+    """The size check that runs before anything is copied out of the transport (the rig's Zenoh callback)."""
+    if payload_len > MAX_ARTIFACT_BYTES:
+        raise DeployRejected(f"request is {payload_len} bytes, more than {MAX_ARTIFACT_BYTES}; a FIS is a few kB")
 
 
 def check_schema(artifact: dict) -> None:

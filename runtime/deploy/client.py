@@ -3,6 +3,10 @@
 A refused TLS handshake (no or foreign certificate) fails at ``open``; a certificate the rig's ACL
 does not allow on a key gets no reply at all (Zenoh drops the query silently), so "no reply" is
 reported as "not reachable or not authorized", naming the key and the certificate used.
+
+Deploys and rollbacks go to ``.../deploy/<CN>`` and ``.../rollback/<CN>``, CN being this client's own
+certificate's: the rig's ACL lets each certificate reach only its own keys. Each request carries the
+next sequence number, which the client reads from the rig's status just before signing.
 """
 
 from __future__ import annotations
@@ -13,12 +17,14 @@ import time
 from pathlib import Path
 
 import zenoh
+from cryptography import x509
+from cryptography.x509.oid import NameOID
 
-from core.errors import DeployRejected
-from runtime.deploy.artifact import encode, who_am_i
+from core.errors import ConfigError, DeployRejected
+from runtime.deploy.artifact import DEFAULT_TTL_S, build_artifact, encode, stamp, utc_now, who_am_i
 from runtime.deploy.service import ROLLBACK_SCHEMA
 from runtime.deploy.signing import sign_artifact
-from runtime.deploy.zenoh_config import client_config, key
+from runtime.deploy.zenoh_config import check_cn, client_config, key
 
 
 class DeployClient:
@@ -29,6 +35,7 @@ class DeployClient:
         """timeout_s: per query; connect_timeout_s: the TLS session's open (an emulated VM needs tens of s)."""
         self.endpoint, self.rig_name, self.cert = endpoint, rig_name, cert
         self.timeout_s = timeout_s
+        self.cn = certificate_cn(cert) if cert else None
         try:
             self.session = zenoh.open(client_config(endpoint, ca, cert, cert_key,
                                                     timeout_ms=round(connect_timeout_s * 1000)))
@@ -47,8 +54,8 @@ class DeployClient:
         self.close()
 
     def request(self, what: str, payload: bytes | None = None, timeout_s: float | None = None) -> dict:
-        """One query on quakeloop/rig/<rig>/<what>; the rig's JSON reply (``ok`` false for a refusal)."""
-        ke = key(self.rig_name, what)
+        """One query on quakeloop/rig/<rig>/<what>[/<CN>]; the rig's JSON reply (``ok`` false for a refusal)."""
+        ke = key(self.rig_name, what, self.cn if what in ("deploy", "rollback") else None)
         replies = self.session.get(ke, payload=payload, timeout=timeout_s or self.timeout_s)
         for reply in replies:
             if reply.ok is not None:
@@ -59,15 +66,26 @@ class DeployClient:
                              f"running a deploy service, or certificate {str(self.cert)!r} is not authorized for "
                              "this key by the rig's access control ([deploy] deployers / monitors)")
 
+    def next_sequence(self) -> int:
+        """One above the rig's newest accepted sequence: what the next signed request must carry."""
+        return int(self.status().get("sequence", 0)) + 1
+
     def deploy(self, signed_artifact: dict) -> dict:
         t0 = time.perf_counter()
         ack = self.request("deploy", encode(signed_artifact))
         ack["round_trip_ms"] = round((time.perf_counter() - t0) * 1e3, 2)
         return ack
 
-    def rollback(self, signing_key: object, expect_hash: str | None = None) -> dict:
+    def sign_and_deploy(self, fis: dict, compat: dict, signing_key: object, mode: str = "swap") -> dict:
+        """Build the artifact with the rig's next sequence, sign it, send it."""
+        artifact = build_artifact(fis, compat, mode, sequence=self.next_sequence())
+        return self.deploy(sign_artifact(artifact, signing_key))  # type: ignore[arg-type]
+
+    def rollback(self, signing_key: object, expect_hash: str | None = None, sequence: int | None = None) -> dict:
+        now = utc_now()
         req = {"schema": ROLLBACK_SCHEMA, "rig": self.rig_name, "requested_by": who_am_i(),
-               "requested_at": dt.datetime.now(dt.UTC).isoformat(timespec="milliseconds")}
+               "requested_at": stamp(now), "expires_at": stamp(now + dt.timedelta(seconds=DEFAULT_TTL_S)),
+               "sequence": sequence if sequence is not None else self.next_sequence()}
         if expect_hash:
             req["expect_hash"] = expect_hash
         t0 = time.perf_counter()
@@ -77,3 +95,15 @@ class DeployClient:
 
     def status(self) -> dict:
         return self.request("status", timeout_s=min(self.timeout_s, 5.0))
+
+
+def certificate_cn(cert: str | Path) -> str:
+    """The common name of a PEM certificate: the identity the rig's ACL knows this client by."""
+    try:
+        parsed = x509.load_pem_x509_certificate(Path(cert).read_bytes())
+    except (OSError, ValueError) as exc:
+        raise ConfigError(f"client certificate {cert}: cannot read a PEM certificate ({exc})") from None
+    names = parsed.subject.get_attributes_for_oid(NameOID.COMMON_NAME)
+    if not names:
+        raise ConfigError(f"client certificate {cert} has no common name; the rig identifies deployers by it")
+    return check_cn(str(names[0].value), f"client certificate {cert}")

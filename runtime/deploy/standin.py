@@ -123,9 +123,11 @@ def free_port() -> int:
 
 
 def make_lab(directory, rig_name: str = "testrig", port: int | None = None, base_rig: str | None = None,  # noqa: ANN001
-             **deploy_overrides) -> dict:
-    """A throwaway lab in directory: PKI (CA, rig, deployer, monitor, a foreign CA's look-alike deployer,
+             deployers: tuple[str, ...] = ("deployer",), **deploy_overrides) -> dict:
+    """A throwaway lab in directory: PKI (CA, rig, deployers, monitor, a foreign CA's look-alike deployer,
     a second signing key nobody trusts) and a rig dict with a [deploy] section on 127.0.0.1.
+
+    deployers: their CNs; each is mapped to its own signing key, the first is the client's.
 
     base_rig: a full rig config (e.g. configs/rig.toml) whose bus/floors/dampers the written rig.toml
     copies (paths made absolute), so ``drivers.rig_config.load_rig`` and ``quakeloop run`` accept it.
@@ -136,15 +138,16 @@ def make_lab(directory, rig_name: str = "testrig", port: int | None = None, base
     from runtime.deploy.pki import issue, make_ca, make_lab_pki, make_signing_key
 
     d = Path(directory)
-    pki = make_lab_pki(d / "pki", deployers=("deployer",), monitors=("monitor",))
+    pki = make_lab_pki(d / "pki", deployers=deployers, monitors=("monitor",))
     wrong_priv, _ = make_signing_key(d / "pki", "stranger")
     (d / "foreign").mkdir(parents=True, exist_ok=True)
     foreign_ca = make_ca(d / "foreign", cn="not-the-lab-ca")
     foreign = issue(foreign_ca, d / "foreign", "deployer", "deployer", server=False)
-    dep = pki["deployers"]["deployer"]
+    dep = pki["deployers"][deployers[0]]
     deploy = {"enabled": True, "endpoint": f"tls/127.0.0.1:{port or free_port()}", "ca": pki["ca"],
-              "cert": pki["rig_cert"], "key": pki["rig_key"], "deployers": ["deployer"], "monitors": ["monitor"],
-              "trusted_keys": [dep["signing_pub"]], "audit_log": str(d / "audit.jsonl"), "telemetry_hz": 50,
+              "cert": pki["rig_cert"], "key": pki["rig_key"],
+              "deployers": {cn: pki["deployers"][cn]["signing_pub"] for cn in deployers}, "monitors": ["monitor"],
+              "audit_log": str(d / "audit.jsonl"), "telemetry_hz": 50,
               "preflight_system": "miso", "client": {"cert": dep["cert"], "key": dep["key"],
                                                      "signing_key": dep["signing_key"]}}
     deploy.update(deploy_overrides)

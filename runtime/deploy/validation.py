@@ -202,47 +202,75 @@ class TimingReport:
                 "budget_us": self.budget_us, "n_inputs": self.n_inputs, "ok": self.ok}
 
 
-#: rounds of re-timing the inputs that came out over budget (5 ms apart)
+#: rounds of re-timing an input that came out over budget (5 ms apart)
 RETIME_ROUNDS = 3
+#: inputs timed between two looks at the validation deadline
+DEADLINE_EVERY = 32
 
 
-def measure_timing(controller: Controller, fis: FIS, rig: RigFacts, repeats: int = 3) -> TimingReport:
+class OverBudget(DeployRejected):
+    """The checks on an artifact ran out of their time budget (``[deploy] validation_budget_s``)."""
+
+
+def check_deadline(deadline: float | None, stage: str) -> None:
+    """Refuse once the validation's time budget (a ``time.monotonic`` instant) has passed."""
+    if deadline is not None and time.monotonic() > deadline:
+        raise OverBudget(f"validation ran out of its time budget during {stage}; the rig refuses controllers it "
+                         "cannot check in time (validation_budget_s): use fewer rules or inputs")
+
+
+def _best_us(controller: Controller, x: np.ndarray, repeats: int) -> tuple[float, np.ndarray]:
+    best, y = float("inf"), np.empty(0)
+    for _ in range(repeats):
+        t0 = time.perf_counter_ns()
+        y = controller.evaluate(x)
+        best = min(best, time.perf_counter_ns() - t0)
+    return best / 1e3, y
+
+
+def _confirmed_slow(controller: Controller, x: np.ndarray, us: float, budget_us: float, repeats: int) -> float:
+    """Re-time an input that came out over budget, RETIME_ROUNDS times 5 ms apart; its best time."""
+    for _ in range(RETIME_ROUNDS):
+        if us <= budget_us:
+            break
+        time.sleep(0.005)
+        us = min(us, _best_us(controller, x, repeats)[0])
+    return us
+
+
+def measure_timing(controller: Controller, fis: FIS, rig: RigFacts, repeats: int = 3,
+                   deadline: float | None = None) -> TimingReport:
     """Worst-case evaluation time over inputs; each input's time is the min of `repeats` calls.
 
     The min removes preemption by other processes (a shared machine), so max/p99 describe the
-    controller's input-dependent cost, which is what can make the loop miss its deadline. Inputs over
-    budget are timed again in up to RETIME_ROUNDS later rounds: a preemption that covered all
-    `repeats` calls (seen at load 3.6 on 2 cores: 365 us for a 10 us FIS) does not last, a real cost does.
-    Outputs are checked too: finite and inside 0..v_max for every input.
+    controller's input-dependent cost, which is what can make the loop miss its deadline. An input over
+    budget is timed again in up to RETIME_ROUNDS later rounds: a preemption that covered all `repeats`
+    calls (seen at load 3.6 on 2 cores: 365 us for a 10 us FIS) does not last, a real cost does. One
+    input still over budget after that ends the measurement (early exit: the controller is refused, and a
+    slow one cannot keep the rig busy timing the other inputs). Outputs are checked too: finite and inside
+    0..v_max for every input. deadline: a ``time.monotonic`` instant; past it the measurement is refused.
     """
     xs = timing_inputs(fis)
-    times = np.empty(len(xs))
+    times = np.zeros(len(xs))
     bad: list[str] = []
     for k, x in enumerate(xs):
-        best = float("inf")
-        for _ in range(repeats):
-            t0 = time.perf_counter_ns()
-            y = controller.evaluate(x)
-            best = min(best, time.perf_counter_ns() - t0)
-        times[k] = best / 1e3
+        if k % DEADLINE_EVERY == 0:
+            check_deadline(deadline, f"timing (input {k} of {len(xs)})")
+        us, y = _best_us(controller, x, repeats)
+        if us > rig.budget_us:
+            us = _confirmed_slow(controller, x, us, rig.budget_us, repeats)
+        times[k] = us
         if len(bad) < 3 and (not np.all(np.isfinite(y)) or np.any(y < -1e-9) or np.any(y > rig.v_max_V + 1e-9)):
             bad.append(f"input {np.round(x, 3).tolist()} -> {np.round(y, 4).tolist()} V")
-    for _ in range(RETIME_ROUNDS):  # an input over budget is timed again later: preemption passes, cost stays
-        slow = np.flatnonzero(times > rig.budget_us)
-        if not len(slow):
+        if us > rig.budget_us:  # confirmed: stop here, the report says which input and how slow
+            times = times[:k + 1]
             break
-        time.sleep(0.005)
-        for k in slow:
-            for _ in range(repeats):
-                t0 = time.perf_counter_ns()
-                controller.evaluate(xs[k])
-                times[k] = min(times[k], (time.perf_counter_ns() - t0) / 1e3)
     return TimingReport(float(times.max()), float(np.percentile(times, 99)), float(times.mean()), rig.budget_us,
-                        len(xs), bad)
+                        len(times), bad)
 
 
-def check_timing(controller: Controller, fis: FIS, rig: RigFacts) -> TimingReport:
-    rep = measure_timing(controller, fis, rig)
+def check_timing(controller: Controller, fis: FIS, rig: RigFacts, deadline: float | None = None) -> TimingReport:
+    rep = measure_timing(controller, fis, rig, deadline=deadline)
     if rep.out_of_range:
         raise DeployRejected(f"controller {fis.name!r} commands outside 0..{rig.v_max_V} V or NaN: "
                              + "; ".join(rep.out_of_range))
@@ -300,12 +328,18 @@ class Verdict:
                 "preflight": self.preflight}
 
 
-def validate(fis: object, rig: RigFacts, run_preflight: bool = True) -> Verdict:
-    """All checks in order (structure, compile, timing, pre-flight); the first failing stage raises."""
+def validate(fis: object, rig: RigFacts, run_preflight: bool = True, deadline: float | None = None) -> Verdict:
+    """All checks in order (structure, compile, timing, pre-flight); the first failing stage raises.
+
+    deadline: a ``time.monotonic`` instant (the rig's validation budget); each stage starts only before it.
+    """
     model = validate_structure(fis, rig)
+    check_deadline(deadline, "parsing")
     controller = build_controller(fis, len(rig.dampers))  # type: ignore[arg-type]
+    check_deadline(deadline, "compiling")
     controller.evaluate(np.zeros(model.n_inputs))  # first call: numba dispatch warm-up, not timed
-    timing = check_timing(controller, model, rig)
+    timing = check_timing(controller, model, rig, deadline)
+    check_deadline(deadline, "timing")
     pre = preflight(controller, rig) if run_preflight else None
     controller.reset()
     return Verdict(model, controller, timing, pre)

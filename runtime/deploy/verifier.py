@@ -7,7 +7,9 @@ runtime's ``__main__`` is.
 
 Protocol on the child's stdin/stdout, binary: each message is one JSON header line, then ``size`` raw
 bytes. Requests: ``{"ping", "facts", "trusted_keys"}`` (once: the rig's facts and trusted keys; loads the
-kernels) and ``{"admit", "preflight", "size"}`` + the artifact exactly as it came off the wire.
+kernels) and ``{"admit", "preflight", "policy", "size"}`` + the artifact exactly as it came off the wire.
+A child that does not answer within the policy's budget (plus a margin) is killed and a new one started:
+no artifact can keep the rig's deploy service busy for longer than that.
 Replies: ``{"ok", "result"|"error", "size"}`` + the pickled compiled controller (admit only). The pickle
 crosses only this private pipe, from this child the runtime started with its own code, to the runtime.
 The child writes nothing else to that stdout: its fd 1 is pointed at stderr once the pipe is taken.
@@ -19,6 +21,7 @@ import dataclasses
 import json
 import os
 import pickle
+import select
 import subprocess
 import sys
 import threading
@@ -28,25 +31,32 @@ from pathlib import Path
 
 from core.errors import DeployRejected, QuakeloopError
 from core.isolated_child import module_argv
-from runtime.deploy.admission import Admission
+from runtime.deploy.admission import Admission, Policy
 from runtime.fixed_rate import children_at_normal_priority
 
 NICE = 10
+#: the child's start (imports, kernels) and the slack over a request's own budget before it is killed
+START_TIMEOUT_S = 120.0
+BUDGET_MARGIN_S = 5.0
 
 
 class VerifierProcess:
     """One long-lived child; ``admit`` is serialized by a lock (the deploy worker is single anyway)."""
 
     def __init__(self, facts: object, trusted_keys: list[str | Path]) -> None:
-        """facts: the rig's RigFacts, trusted_keys: the paths of [deploy] trusted_keys; both sent once."""
+        """facts: the rig's RigFacts, trusted_keys: the paths of the deployers' keys; both sent once."""
+        self._facts, self._keys = facts, [str(p) for p in trusted_keys]
+        self._lock = threading.Lock()
+        self._start()
+
+    def _start(self) -> None:
         with children_at_normal_priority():  # isolated: code planted in the cwd never runs in the verifier
             self._proc = subprocess.Popen(module_argv("runtime.deploy.verifier"), stdin=subprocess.PIPE,
                                           stdout=subprocess.PIPE)
-        self._lock = threading.Lock()
-        self._call({"ping": True, "facts": dataclasses.asdict(facts),  # type: ignore[call-overload]
-                    "trusted_keys": [str(p) for p in trusted_keys]})
+        self._call({"ping": True, "facts": dataclasses.asdict(self._facts),  # type: ignore[call-overload]
+                    "trusted_keys": self._keys}, timeout_s=START_TIMEOUT_S)
 
-    def _call(self, header: dict, body: bytes = b"") -> tuple[dict, bytes]:
+    def _call(self, header: dict, body: bytes = b"", timeout_s: float | None = None) -> tuple[dict, bytes]:
         with self._lock:
             if self._proc.poll() is not None:
                 raise QuakeloopError(f"the deploy verifier process exited (code {self._proc.returncode})")
@@ -57,6 +67,13 @@ class VerifierProcess:
                 stdin.flush()  # type: ignore[union-attr]
             except BrokenPipeError:
                 raise QuakeloopError("the deploy verifier process died while checking an artifact") from None
+            # the child writes its reply line in one go after its work: nothing is buffered before it, so select
+            # on the pipe tells whether the reply has begun
+            ready, _, _ = select.select([stdout], [], [], timeout_s)
+            if not ready:
+                self._kill()
+                raise TimedOut(f"the rig's checks did not finish within {timeout_s:.0f} s, so the artifact was "
+                               "refused (validation_budget_s); use a smaller controller")
             line = stdout.readline()  # type: ignore[union-attr]
             if not line:
                 raise QuakeloopError("the deploy verifier process died while checking an artifact")
@@ -69,13 +86,28 @@ class VerifierProcess:
             raise DeployRejected(str(reply.get("error")))
         return reply, blob
 
-    def admit(self, payload: bytes, preflight: bool, idle: Callable[[], None] = lambda: None) -> Admission:
+    def _kill(self) -> None:
+        self._proc.kill()
+        self._proc.wait(timeout=5)
+        for pipe in (self._proc.stdin, self._proc.stdout):
+            pipe.close()  # type: ignore[union-attr]
+
+    def admit(self, payload: bytes, preflight: bool, idle: Callable[[], None] = lambda: None,
+              policy: Policy | None = None) -> Admission:
         """Every check on the artifact in the child; the compiled controller is unpickled here.
 
         idle: called before the unpickling (0.25 ms hot, 0.5-0.65 ms with cold caches on a slow day, half
         of it the FIS model's objects, half the 120 kB of arrays), so it runs while the loop sleeps.
+        A child over the policy's budget is replaced by a fresh one (the refusal is raised after that).
         """
-        reply, blob = self._call({"admit": True, "preflight": preflight}, payload)
+        policy = policy or Policy()
+        timeout = None if policy.budget_s is None else policy.budget_s + BUDGET_MARGIN_S
+        try:
+            reply, blob = self._call({"admit": True, "preflight": preflight, "policy": dataclasses.asdict(policy)},
+                                     payload, timeout)
+        except TimedOut as exc:
+            self._start()
+            raise DeployRejected(str(exc)) from None
         idle()
         controller = pickle.loads(blob)  # noqa: S301 - from our own child over a private pipe (module doc)
         return Admission(reply["result"]["meta"], reply["result"]["checks"], controller)
@@ -88,7 +120,12 @@ class VerifierProcess:
             except subprocess.TimeoutExpired:
                 self._proc.kill()
                 self._proc.wait(timeout=5)
-        self._proc.stdout.close()  # type: ignore[union-attr]
+        if not self._proc.stdout.closed:  # type: ignore[union-attr]
+            self._proc.stdout.close()  # type: ignore[union-attr]
+
+
+class TimedOut(QuakeloopError):
+    """The verifier child did not answer in time (it has been killed)."""
 
 
 def _facts(raw: dict) -> object:
@@ -99,9 +136,14 @@ def _facts(raw: dict) -> object:
     return RigFacts(**raw)
 
 
+def _ids(policy: dict) -> tuple[str, ...] | None:
+    ids = policy.get("key_ids")
+    return None if ids is None else tuple(ids)
+
+
 def _serve() -> None:
     """Reply to requests until stdin closes; runs niced so the loop's process keeps the CPU first."""
-    from runtime.deploy.admission import admit
+    from runtime.deploy.admission import Policy, admit
     from runtime.deploy.fisview import warm_up
     from runtime.deploy.signing import load_trusted_keys
     from runtime.fixed_rate import normal_scheduling
@@ -124,7 +166,8 @@ def _serve() -> None:
                 trusted = load_trusted_keys(req["trusted_keys"])
                 reply: dict = {"ok": True, "result": "pong"}
             else:
-                found = admit(body, trusted, facts, bool(req["preflight"]))  # type: ignore[arg-type]
+                policy = Policy(**{**req.get("policy", {}), "key_ids": _ids(req.get("policy", {}))})
+                found = admit(body, trusted, facts, bool(req["preflight"]), policy=policy)  # type: ignore[arg-type]
                 blob = pickle.dumps(found.controller, protocol=pickle.HIGHEST_PROTOCOL)
                 reply = {"ok": True, "result": {"meta": found.meta, "checks": found.checks}}
         except (QuakeloopError, LookupError) as exc:

@@ -76,7 +76,8 @@ def test_monitor_certificate_gets_status_but_cannot_reach_the_deploy_key(rig):
         with pytest.raises(DeployRejected, match="not authorized"):
             c.request("rollback", b"{}", timeout_s=2)
         # a raw get on the key, bypassing our client: still no reply
-        assert list(c.session.get(key("testrig", "deploy"), payload=b"x", timeout=2.0)) == []
+        for target in ("deployer", "monitor", "*"):
+            assert list(c.session.get(key("testrig", "deploy", target), payload=b"x", timeout=2.0)) == []
     assert rig["slot"].active.hash == "builtin:passive-off" and rig["slot"].swaps == 0
     assert rig["service"].counters["deploys"] == 0 and rig["service"].counters["rejected"] == 0
 

@@ -32,7 +32,7 @@ pytestmark = pytest.mark.timeout(180)
 def rig(request, tmp_path_factory):
     """Every test twice: artifacts admitted in the verifier process (the default) and in the runtime's own
     deploy thread (``[deploy] verify_in_subprocess = false``)."""
-    lab = make_lab(tmp_path_factory.mktemp("lab"))
+    lab = make_lab(tmp_path_factory.mktemp("lab"), deploys_per_minute=600)
     in_subprocess = request.param == "verifier-process"
     lab["rig"]["deploy"]["verify_in_subprocess"] = in_subprocess
     slot = ControllerSlot(Passive(1, 0.0), {"hash": "builtin:passive-off", "name": "passive-off"})
@@ -54,9 +54,10 @@ def rig(request, tmp_path_factory):
     loop.stop()
 
 
-def _artifact(rig, fis, mode="swap", key=None):
+def _artifact(rig, fis, mode="swap", key=None, sequence=None):
     compat = {**rig["facts"].as_dict(), "inputs": [v["name"] for v in fis.get("inputs", [])]}
-    return sign_artifact(build_artifact(fis, compat, mode), key or rig["signing_key"])
+    seq = sequence if sequence is not None else rig["client"].next_sequence()
+    return sign_artifact(build_artifact(fis, compat, mode, sequence=seq), key or rig["signing_key"])
 
 
 def _deploy(rig, fis, mode="swap"):
@@ -151,12 +152,16 @@ def test_two_deploys_at_once_are_serialized_and_rollback_restores_the_exact_prev
     first, second = example_fis(level_V=0.2, name="one", seed=5), example_fis(level_V=1.0, name="two", seed=6)
     acks: dict[str, dict] = {}
 
-    def go(name, fis):
-        acks[name] = _deploy(rig, fis)
+    seq = rig["client"].next_sequence()
+    signed = {"one": _artifact(rig, first, sequence=seq), "two": _artifact(rig, second, sequence=seq + 1)}
 
-    threads = [threading.Thread(target=go, args=("one", first)), threading.Thread(target=go, args=("two", second))]
-    for t in threads:
+    def go(name):
+        acks[name] = rig["client"].deploy(signed[name])
+
+    threads = [threading.Thread(target=go, args=(name,)) for name in ("one", "two")]
+    for t in threads:  # "two" is sent while "one" is being checked: it waits in the queue, then lands after it
         t.start()
+        time.sleep(0.02)
     for t in threads:
         t.join(timeout=60)
     assert acks["one"]["ok"] and acks["two"]["ok"], acks

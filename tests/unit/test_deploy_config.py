@@ -20,7 +20,7 @@ def lab(tmp_path_factory):
 
 def test_a_complete_section_loads_and_builds_zenoh_configs(lab, tmp_path):
     cfg = DeployConfig.from_section(lab["rig"]["deploy"], tmp_path)
-    assert cfg.enabled and cfg.endpoint.startswith("tls/127.0.0.1:") and cfg.deployers == ["deployer"]
+    assert cfg.enabled and cfg.endpoint.startswith("tls/127.0.0.1:") and list(cfg.deployers) == ["deployer"]
     conf = server_config(cfg, "testrig")
     assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
     assert json.loads(conf.get_json("scouting/gossip/enabled")) is False
@@ -35,8 +35,12 @@ def test_a_complete_section_loads_and_builds_zenoh_configs(lab, tmp_path):
 @pytest.mark.parametrize("change,message", [
     ({"endpoint": "tcp/127.0.0.1:7447"}, "must be a tls/HOST:PORT"),
     ({"ca": "/nonexistent/ca.pem"}, "does not exist"),
-    ({"deployers": []}, "nobody could deploy"),
-    ({"trusted_keys": []}, "trusted_keys"),
+    ({"deployers": {}}, "nobody could deploy"),
+    ({"deployers": ["deployer"]}, "map each certificate CN"),
+    ({"deployers": {"a/b": "x.pub"}}, "becomes a Zenoh key chunk"),
+    ({"monitors": ["deployer"]}, "a CN has one role"),
+    ({"trusted_keys": []}, "replaced by deployers"),
+    ({"queue_depth": -1}, "queue_depth"),
     ({"typo_key": 1}, "unknown key"),
 ])
 def test_bad_sections_are_config_errors(lab, tmp_path, change, message):
@@ -47,17 +51,22 @@ def test_bad_sections_are_config_errors(lab, tmp_path, change, message):
 
 
 def test_the_deploying_machine_needs_no_rig_key(lab, tmp_path):
-    section = {k: v for k, v in lab["rig"]["deploy"].items() if k not in ("cert", "key", "trusted_keys")}
+    section = {k: v for k, v in lab["rig"]["deploy"].items() if k not in ("cert", "key")}
     cfg = DeployConfig.from_section(section, tmp_path, need_server=False)
     assert cfg.client["signing_key"].endswith(".ed25519.key")
 
 
-def test_acl_gives_deploy_only_to_deployers():
-    rules = acl("r", ["dep"], ["mon"])
+def test_acl_lets_clients_only_ask_and_each_deployer_only_on_its_own_keys():
+    rules = acl("r", ["dep", "other"], ["mon"])
     by_id = {r["id"]: r for r in rules["rules"]}
-    assert by_id["deploy"]["key_exprs"] == [key("r", "deploy"), key("r", "rollback")]
-    policies = {p["subjects"][0]: p["rules"] for p in rules["policies"]}
-    assert policies == {"deployers": ["deploy", "monitor"], "monitors": ["monitor"]}
+    ingress = {m for r in rules["rules"] if "ingress" in r["flows"] for m in r["messages"]}
+    assert ingress == {"query", "declare_subscriber"}  # never declare_queryable or put from a client
+    assert all(r["flows"] in (["ingress"], ["egress"]) for r in rules["rules"])
+    assert by_id["ask-0"]["key_exprs"] == [key("r", "deploy", "dep"), key("r", "rollback", "dep")]
+    assert by_id["ask-1"]["key_exprs"] == [key("r", "deploy", "other"), key("r", "rollback", "other")]
+    policies = {p["subjects"][0]: set(p["rules"]) for p in rules["policies"]}
+    assert "ask-1" not in policies["deployer-0"] and "ask-0" not in policies["deployer-1"]
+    assert not any(r.startswith("ask-") and r != "ask-status" for r in policies["monitors"])
     assert rules["default_permission"] == "deny"
 
 
