@@ -253,7 +253,8 @@ class DeployService:
             self.audit.record({"event": f"{kind}_refused", "outcome": "refused", "cn": cn, "reason": str(exc),
                                "bytes": size, "active_hash": self.slot.active.hash})
             query.reply(query.key_expr, to_json_bytes({"ok": False, "error": str(exc), "event": f"{kind}_refused",
-                                                       "active_hash": self.slot.active.hash}))
+                                                       "active_hash": self.slot.active.hash,
+                                                       "service_ms": round((time.perf_counter() - t_recv) * 1e3, 2)}))
 
     def _run_worker(self, work: queue.Queue) -> None:
         while True:
