@@ -333,6 +333,33 @@ def _check_against_dbc(rig: RigConfig, where: str) -> None:
     for d in rig.dampers:
         if f"force_{d.name}_N" not in {s.name for s in db.get_message_by_name(TRUTH_FORCE_MSG).signals}:
             raise ConfigError(f"{where}: damper {d.name!r} has no force_{d.name}_N signal in {TRUTH_FORCE_MSG}")
+    for i, d in enumerate(rig.dampers):  # the wire's range is the driver's rating: the rig may only stay below it
+        rated = db.get_message_by_name(d.message_name).get_signal_by_name("cmd_V").maximum
+        if rated is not None and d.v_max_V > rated + 1e-12:
+            raise ConfigError(f"{where}: dampers[{i}].v_max_V={d.v_max_V:g} exceeds damper {d.name}'s rating: "
+                              f"{rig.dbc_path.name} {d.message_name}.cmd_V is 0..{rated:g} V; the rig's limit may "
+                              f"only be lower (set v_max_V <= {rated:g})")
+
+
+def damper_rating_V(model_path: Path) -> float | None:
+    """A damper's command rating (``[scaling] cmd_max_V`` of its model TOML), None if its file gives none."""
+    if model_path.suffix != ".toml" or not model_path.exists():
+        return None
+    value = _read_toml(model_path).get("scaling", {}).get("cmd_max_V")
+    return float(value) if isinstance(value, int | float) and not isinstance(value, bool) else None
+
+
+def _check_damper_ratings(rig: RigConfig, spath: Path, system: dict, where: str) -> None:
+    """The damper's rating belongs to the damper (its model file): a rig limit above it is refused."""
+    for i, (d, entry) in enumerate(zip(rig.dampers, system.get("dampers", []), strict=False)):
+        model = entry.get("model") if isinstance(entry, dict) else None
+        if not isinstance(model, str):
+            continue
+        rated = damper_rating_V((spath.parent / model).resolve())
+        if rated is not None and d.v_max_V > rated + 1e-12:
+            raise ConfigError(f"{where}: dampers[{i}].v_max_V={d.v_max_V:g} exceeds damper {d.name}'s rating "
+                              f"cmd_max_V={rated:g} V ({model}); the rig's limit may only be lower "
+                              f"(set v_max_V <= {rated:g})")
 
 
 def _check_against_system(rig: RigConfig, where: str) -> None:
@@ -352,6 +379,7 @@ def _check_against_system(rig: RigConfig, where: str) -> None:
         n = len(structure.get("masses_kg", []))
         if n and n != rig.n_floors:
             raise ConfigError(f"{where}: {rig.n_floors} [[floors]] but the structure of {rig.system!r} has {n}")
+    _check_damper_ratings(rig, spath, system, where)
     dt = system.get("dt_s", 0.001)
     if isinstance(dt, int | float) and not math.isclose(dt * rig.rate_hz, 1.0, rel_tol=1e-9):
         raise ConfigError(f"{where}: rate_hz={rig.rate_hz} but system {rig.system!r} steps dt_s={dt}; "

@@ -77,18 +77,32 @@ def _sensors(rig: object, deploy: dict) -> tuple[tuple[str, str], ...]:
     return DEFAULT_SENSORS
 
 
-def _v_max(rig: object, deploy: dict, dampers_raw: list) -> float:
-    """The lowest damper voltage limit: an output universe must fit every damper it may drive."""
-    if deploy.get("v_max_V") is not None:
-        return float(deploy["v_max_V"])
+def _rig_v_max(rig: object, dampers_raw: list) -> float:
     value = _get(rig, "v_max_V", "v_max")
     if isinstance(value, list | tuple) and value:
         return float(min(value))
-    if isinstance(value, int | float):
+    if isinstance(value, int | float) and not isinstance(value, bool):
         return float(value)
     per_damper = [float(v) for d in dampers_raw if not isinstance(d, str)
                   for v in [_get(d, "v_max_V", "v_max", "cmd_max_V")] if v is not None]
     return min(per_damper or [1.2])
+
+
+def _v_max(rig: object, deploy: dict, dampers_raw: list) -> float:
+    """The lowest damper voltage limit: an output universe must fit every damper it may drive.
+
+    ``[deploy] v_max_V`` may only tighten the rig's own limit (itself checked against the dampers' rating
+    when the rig config loads): a deploy check looser than what the rig's guard and dampers allow would
+    admit controllers the rig then clips.
+    """
+    limit = _rig_v_max(rig, dampers_raw)
+    override = deploy.get("v_max_V")
+    if override is None:
+        return limit
+    if isinstance(override, bool) or not isinstance(override, int | float) or not 0 < override <= limit + 1e-12:
+        raise ConfigError(f"[deploy] v_max_V = {override!r}: may only lower the rig's limit of {limit:g} V "
+                          f"(the dampers' rating); set it in 0 < v_max_V <= {limit:g} or remove it")
+    return float(override)
 
 
 def _system(rig: object, deploy: dict) -> str:
