@@ -101,6 +101,11 @@ class RigConfig:
     dampers: tuple[DriverNode, ...]
     runtime: RuntimeSettings
     deploy: dict[str, Any] = field(default_factory=dict)
+    #: CAN FD: frames are sent as FD frames, with bit-rate switch when data_bitrate is set (drivers/bus_load.py)
+    fd: bool = False
+    data_bitrate: int | None = None
+    #: the worst-case bus load a rig config may have (drivers/bus_load.py), in percent of the bus time
+    max_load_percent: float = 80.0
 
     @property
     def dt_s(self) -> float:
@@ -258,7 +263,7 @@ def load_rig(path: str | Path = DEFAULT_RIG) -> RigConfig:
     wb = f"{where}: [bus]"
     _reject_unknown(bus, {"channel", "bitrate", "rate_hz", "id_base", "id_mask", "heartbeat_id",
                           "heartbeat_every_ticks", "status_id", "truth_drift_id", "truth_force_id",
-                          "max_counter_gap"}, wb)
+                          "max_counter_gap", "fd", "data_bitrate", "max_load_percent"}, wb)
     deploy = data.get("deploy", {})
     if not isinstance(deploy, dict):
         raise ConfigError(f"{where}: [deploy] must be a table")
@@ -273,16 +278,27 @@ def load_rig(path: str | Path = DEFAULT_RIG) -> RigConfig:
         truth_force_id=_can_id(bus, "truth_force_id", wb), max_counter_gap=_get(bus, "max_counter_gap", int, wb, 2),
         floors=_floors(data, where), dampers=_dampers(data, where),
         runtime=_runtime(data.get("runtime", {}), where), deploy=dict(deploy),
+        fd=_get(bus, "fd", bool, wb, False), data_bitrate=_get(bus, "data_bitrate", int, wb, None),
+        max_load_percent=_get(bus, "max_load_percent", float, wb, 80.0),
     )
     _check_bus(rig, wb)
     _check_against_dbc(rig, where)
     _check_against_system(rig, where)
+    _check_bus_load(rig, where)
     return rig
 
 
 def _check_bus(rig: RigConfig, wb: str) -> None:
     if not 10_000 <= rig.bitrate <= 1_000_000:
-        raise ConfigError(f"{wb}.bitrate={rig.bitrate}: classic CAN runs 10 kbit/s .. 1 Mbit/s")
+        raise ConfigError(f"{wb}.bitrate={rig.bitrate}: the (nominal) CAN bitrate is 10 kbit/s .. 1 Mbit/s")
+    if rig.data_bitrate is not None and not rig.fd:
+        raise ConfigError(f"{wb}.data_bitrate={rig.data_bitrate}: only CAN FD has a data bitrate; set fd = true "
+                          "or remove data_bitrate")
+    if rig.data_bitrate is not None and not rig.bitrate <= rig.data_bitrate <= 8_000_000:
+        raise ConfigError(f"{wb}.data_bitrate={rig.data_bitrate}: the CAN FD data phase runs at bitrate "
+                          f"({rig.bitrate}) .. 8 Mbit/s")
+    if not (math.isfinite(rig.max_load_percent) and 0 < rig.max_load_percent <= 100):
+        raise ConfigError(f"{wb}.max_load_percent={rig.max_load_percent}: a percentage in (0, 100]")
     if not 1 <= rig.rate_hz <= 10_000:
         raise ConfigError(f"{wb}.rate_hz={rig.rate_hz}: expected 1..10000 Hz (1000 for the NCREE rig)")
     if rig.heartbeat_every_ticks < 1 or not 0 <= rig.max_counter_gap <= 100:
@@ -360,6 +376,13 @@ def _check_damper_ratings(rig: RigConfig, spath: Path, system: dict, where: str)
             raise ConfigError(f"{where}: dampers[{i}].v_max_V={d.v_max_V:g} exceeds damper {d.name}'s rating "
                               f"cmd_max_V={rated:g} V ({model}); the rig's limit may only be lower "
                               f"(set v_max_V <= {rated:g})")
+
+
+def _check_bus_load(rig: RigConfig, where: str) -> None:
+    """The rig's worst-case bus load (from the DBC's frame lengths and cycle times) must fit its limit."""
+    from drivers.bus_load import check_rig_bus_load
+
+    check_rig_bus_load(rig, where)
 
 
 def _check_against_system(rig: RigConfig, where: str) -> None:
