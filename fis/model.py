@@ -173,10 +173,17 @@ def _check_choice(field_name: str, value: str, allowed: tuple[str, ...]) -> None
         raise FISFileError(f"{field_name}={value!r} is not supported; use one of {', '.join(allowed)}")
 
 
+#: the largest universe bound accepted: far beyond any physical range in SI units, far below float overflow
+MAX_UNIVERSE = 1e9
+
+
 def _check_variable(where: str, var: Variable) -> None:
     lo, hi = var.range
     if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
         raise FISFileError(f"{where} ({var.name!r}) Range=[{lo:g} {hi:g}]: need finite lo < hi")
+    if max(abs(lo), abs(hi)) > MAX_UNIVERSE:  # hi - lo, grid sums and centroids overflow to inf/NaN
+        raise FISFileError(f"{where} ({var.name!r}) Range=[{lo:g} {hi:g}]: |lo| and |hi| must be <= "
+                           f"{MAX_UNIVERSE:g} (a physical quantity's range in its unit)")
     if not var.mfs:
         raise FISFileError(f"{where} ({var.name!r}) has no membership functions; set NumMFs >= 1 and add MF1=...")
 

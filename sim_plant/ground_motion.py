@@ -127,8 +127,9 @@ def artificial_earthquake(dt_s: float = 0.001, seed: int = 2006, duration_s: flo
 
 def load_record(name: str, dt_s: float, pga_gal: float, seed: int = 2006) -> GroundMotion:
     """A motion by name, on the step dt_s, scaled to pga_gal (gal = cm/s^2)."""
-    if pga_gal is None or not np.isfinite(pga_gal) or pga_gal < 0:
-        raise UsageError(f"--pga-gal {pga_gal}: the peak ground acceleration must be >= 0 gal")
+    if pga_gal is None or not np.isfinite(pga_gal) or pga_gal <= 0:  # 0: every J would be 0/0
+        raise UsageError(f"--pga-gal {pga_gal}: the PGA must be > 0 gal (J1-J4 are ratios to the passive-off "
+                         "response; 100 and 200 gal in the thesis)")
     if name == "artificial":
         motion = artificial_earthquake(dt_s=dt_s, seed=seed)
     elif name in RECORDED:
