@@ -55,6 +55,19 @@ def test_dry_run_rejects_a_controller_above_the_damper_voltage(lab):
     assert "REJECTED" in r.stdout and "0..1.2 V" in r.stdout
 
 
+@pytest.mark.parametrize("rig", ["rig.toml", "rig_mimo.toml"])
+def test_dry_run_with_the_shipped_rig_config_needs_no_deploy_endpoint(lab, tmp_path, rig):
+    """The shipped configs have an empty [deploy] section: validating a controller offline must still work."""
+    fis = example_fis(n_outputs=2 if "mimo" in rig else 1, level_V=0.7, name="offline")
+    path = tmp_path / "offline.fis.json"
+    path.write_text(json.dumps(fis))
+    r = _cli("deploy", str(path), "--rig", str(ROOT / "configs" / rig), "--dry-run", "--no-preflight", "--json")
+    assert r.returncode == 0, r.stderr + r.stdout
+    assert json.loads(r.stdout.strip().splitlines()[-1])["dry_run"] is True
+    sent = _cli("deploy", str(path), "--rig", str(ROOT / "configs" / rig), "--no-preflight")
+    assert sent.returncode == 2 and "tls/HOST:PORT" in sent.stderr  # sending still needs the endpoint
+
+
 def test_usage_and_config_errors_exit_2_with_a_message(lab, tmp_path):
     r = _cli("deploy", "missing.json", "--rig", lab["rig_toml"], "--dry-run")
     assert r.returncode == 2 and "no such file" in r.stderr
