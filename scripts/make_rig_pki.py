@@ -3,9 +3,9 @@
     python scripts/make_rig_pki.py OUT_DIR [--host 127.0.0.1 --host rig.lab] [--deployer NAME ...] [--monitor NAME ...]
 
 Writes ca.pem/ca.key (keep ca.key offline), rig.pem/rig.key (the rig's TLS server certificate, SANs
-= --host), NAME.pem/NAME.key (TLS client certificate, CN = NAME: list it in [deploy] deployers or
-monitors) and, per deployer, NAME.ed25519.key/.pub (artifact signing; the .pub goes into [deploy]
-trusted_keys on the rig, the .key stays with the deployer). Prints the paths as JSON.
+= --host), NAME.pem/NAME.key (TLS client certificate, CN = NAME: map it in [deploy.deployers] or list it in
+[deploy] monitors) and, per deployer, NAME.ed25519.key/.pub (artifact signing; the .pub is what
+[deploy.deployers] NAME = ... names on the rig, the .key stays with the deployer). Prints the paths as JSON.
 """
 
 from __future__ import annotations
