@@ -95,7 +95,7 @@ def _base_dir(rig: object) -> Path:
 
 
 class DeployService:
-    """Owns the Zenoh router session, the verifier process and the deploy worker thread."""
+    """Owns the Zenoh router session, the verifier process and the deploy and rollback worker threads."""
 
     def __init__(self, cfg: DeployConfig, facts: RigFacts, slot: ControllerSlot,
                  status_fn: Callable[[], dict] | None, audit: AuditLog,
