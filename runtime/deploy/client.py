@@ -21,7 +21,7 @@ from cryptography import x509
 from cryptography.x509.oid import NameOID
 
 from core.errors import ConfigError, DeployRejected
-from runtime.deploy.artifact import DEFAULT_TTL_S, build_artifact, encode, stamp, utc_now, who_am_i
+from runtime.deploy.artifact import DEFAULT_TTL_S, build_artifact, encode, peek_size, stamp, utc_now, who_am_i
 from runtime.deploy.service import ROLLBACK_SCHEMA
 from runtime.deploy.signing import sign_artifact
 from runtime.deploy.zenoh_config import check_cn, client_config, key
@@ -56,6 +56,8 @@ class DeployClient:
     def request(self, what: str, payload: bytes | None = None, timeout_s: float | None = None) -> dict:
         """One query on quakeloop/rig/<rig>/<what>[/<CN>]; the rig's JSON reply (``ok`` false for a refusal)."""
         ke = key(self.rig_name, what, self.cn if what in ("deploy", "rollback") else None)
+        if payload is not None:
+            peek_size(len(payload))  # the rig's links drop anything much larger without a reply: say why here
         replies = self.session.get(ke, payload=payload, timeout=timeout_s or self.timeout_s)
         for reply in replies:
             if reply.ok is not None:

@@ -11,13 +11,17 @@ from __future__ import annotations
 import contextlib
 import datetime as dt
 import json
+import subprocess
+import sys
 import threading
 import time
 from collections.abc import Iterator
+from pathlib import Path
 
 import pytest
 import zenoh
 
+from core.errors import DeployRejected
 from runtime.controller_slot import ControllerSlot
 from runtime.controllers import Passive
 from runtime.deploy import admission
@@ -225,14 +229,83 @@ def test_a_restarted_rig_still_refuses_what_it_accepted_before(tmp_path):
 def test_an_oversized_request_is_refused_before_it_is_queued(tmp_path):
     with running_rig(tmp_path) as rig:
         t0 = time.monotonic()
-        ack = rig["clients"]["deployer"].request("deploy", b" " * ((1 << 20) + 1000))
+        replies = list(rig["clients"]["deployer"].session.get(key(RIG, "deploy", "deployer"),
+                                                                payload=b" " * ((1 << 20) + 1000), timeout=10.0))
+        ack = json.loads(replies[0].ok.payload.to_bytes())
         assert not ack["ok"] and "more than" in ack["error"], ack
         assert time.monotonic() - t0 < 5
         assert _audit(rig)[-1]["event"] == "deploy_refused"
-        huge = b" " * (50 << 20)  # past the link layer's limit: never buffered by the rig at all
-        with pytest.raises(Exception):  # noqa: B017, PT011 - no reply (the link drops it) is the outcome
-            rig["clients"]["deployer2"].request("deploy", huge, timeout_s=5)
+        with pytest.raises(DeployRejected, match="more than"):  # the client says so before sending
+            rig["clients"]["deployer2"].request("deploy", b" " * (50 << 20))
+        huge = b" " * (50 << 20)  # sent raw: past the link layer's limit, never buffered by the rig at all
+        replies = list(rig["clients"]["deployer2"].session.get(key(RIG, "deploy", "deployer2"), payload=huge,
+                                                                 timeout=5.0))
+        assert all(r.ok is None for r in replies)
         assert rig["clients"]["deployer"].deploy(_signed(rig))["ok"]
+
+
+_RIG_PROCESS = """
+import json, sys
+from pathlib import Path
+from core.errors import DeployRejected
+from runtime.controller_slot import ControllerSlot
+from runtime.controllers import Passive
+from runtime.deploy.service import start_deploy_service
+from runtime.deploy.standin import StandInLoop, make_lab
+lab = make_lab(Path(sys.argv[1]), deployers=("deployer",))
+slot = ControllerSlot(Passive(1, 0.0), {"hash": "builtin:passive-off"})
+loop = StandInLoop(slot)
+service = start_deploy_service(lab["rig"], slot, loop.status, loop.add_tap, None)
+loop.start()
+print(json.dumps(lab, default=str), flush=True)
+sys.stdin.readline()
+service.close()
+loop.stop()
+"""
+
+
+def _rss_mb(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def test_eight_50_mb_requests_do_not_grow_the_rigs_memory(tmp_path):
+    """The runtime (its own process here) went from 212 MB to 976 MB RSS on these with an unbounded queue."""
+    proc = subprocess.Popen([sys.executable, "-c", _RIG_PROCESS, str(tmp_path)], stdin=subprocess.PIPE,
+                            stdout=subprocess.PIPE, text=True)
+    try:
+        lab = json.loads(proc.stdout.readline())  # type: ignore[union-attr]
+        pki, dep = lab["pki"], lab["pki"]["deployers"]["deployer"]
+        with DeployClient(lab["rig"]["deploy"]["endpoint"], RIG, pki["ca"], dep["cert"], dep["key"]) as c:
+            time.sleep(0.5)
+            before, peak, done = _rss_mb(proc.pid), 0.0, threading.Event()
+
+            def watch() -> None:
+                nonlocal peak
+                while not done.is_set():
+                    peak = max(peak, _rss_mb(proc.pid))
+                    time.sleep(0.005)
+
+            watcher = threading.Thread(target=watch)
+            watcher.start()
+            payload = b" " * (50 << 20)
+            senders = [threading.Thread(target=lambda: list(c.session.get(key(RIG, "deploy", "deployer"),
+                                                                          payload=payload, timeout=5.0)))
+                       for _ in range(8)]
+            for t in senders:
+                t.start()
+            for t in senders:
+                t.join(timeout=60)
+            done.set()
+            watcher.join()
+            assert c.status()["rig"] == RIG  # still serving
+        assert peak - before < 60, f"rig RSS {before:.0f} MB -> peak {peak:.0f} MB"
+    finally:
+        proc.stdin.write("\n")  # type: ignore[union-attr]
+        proc.stdin.flush()  # type: ignore[union-attr]
+        proc.wait(timeout=30)
 
 
 @pytest.fixture
