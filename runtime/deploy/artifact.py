@@ -99,7 +99,8 @@ def check_fresh(request: dict, issued_key: str, min_sequence: int, max_ttl_s: fl
         ahead_s = (issued - now).total_seconds()
         raise DeployRejected(f"{what} was issued {ahead_s:.0f} s in the future; check the clocks")
     if now > expires:
-        raise DeployRejected(f"{what} expired at {stamp(expires)} (issued {stamp(issued)}); build and send a new one")
+        raise DeployRejected(f"{what} expired at {stamp(expires)} (issued {stamp(issued)}); build and send a new one "
+                             "(or check the clocks)")
     if (expires - issued).total_seconds() > max_ttl_s:
         raise DeployRejected(f"{what} is valid for {(expires - issued).total_seconds():.0f} s, longer than this rig's "
                              f"artifact_ttl_s = {max_ttl_s:g} s; build it with a shorter validity")
