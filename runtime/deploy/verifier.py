@@ -50,6 +50,7 @@ class VerifierProcess:
         self._start()
 
     def _start(self) -> None:
+        self._killed = False
         with children_at_normal_priority():  # isolated: code planted in the cwd never runs in the verifier
             self._proc = subprocess.Popen(module_argv("runtime.deploy.verifier"), stdin=subprocess.PIPE,
                                           stdout=subprocess.PIPE)
@@ -87,6 +88,7 @@ class VerifierProcess:
         return reply, blob
 
     def _kill(self) -> None:
+        self._killed = True
         self._proc.kill()
         self._proc.wait(timeout=5)
         for pipe in (self._proc.stdin, self._proc.stdout):
@@ -98,21 +100,25 @@ class VerifierProcess:
 
         idle: called before the unpickling (0.25 ms hot, 0.5-0.65 ms with cold caches on a slow day, half
         of it the FIS model's objects, half the 120 kB of arrays), so it runs while the loop sleeps.
-        A child over the policy's budget is replaced by a fresh one (the refusal is raised after that).
+        A child over the policy's budget is killed (the refusal is raised at once) and replaced by a fresh one
+        before the next artifact.
         """
         policy = policy or Policy()
         timeout = None if policy.budget_s is None else policy.budget_s + BUDGET_MARGIN_S
+        if self._killed:  # replaced here, not at the kill: the refusal of the slow artifact is not delayed by it
+            self._start()
         try:
             reply, blob = self._call({"admit": True, "preflight": preflight, "policy": dataclasses.asdict(policy)},
                                      payload, timeout)
         except TimedOut as exc:
-            self._start()
             raise DeployRejected(str(exc)) from None
         idle()
         controller = pickle.loads(blob)  # noqa: S301 - from our own child over a private pipe (module doc)
         return Admission(reply["result"]["meta"], reply["result"]["checks"], controller)
 
     def close(self) -> None:
+        if self._killed:
+            return
         if self._proc.poll() is None:
             self._proc.stdin.close()  # type: ignore[union-attr]
             try:
