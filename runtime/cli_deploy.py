@@ -184,7 +184,7 @@ def status_text(st: dict) -> str:
              f" deployed by {ctl.get('deployed_by')} at {ctl.get('deployed_at')}",
              f"  previous {prev.get('hash') or '-'}; shadow {(st.get('shadow') or {}).get('hash') or '-'}; "
              f"swaps {st.get('swaps')} (last at tick {st.get('last_swap_tick')})",
-             f"  deploys {st.get('deploy')}"]
+             f"  deploys {st.get('deploy')}; sequence {st.get('sequence')}"]
     if "timing" in rt:  # the HIL loop's snapshot
         t, guard, faults = rt["timing"], rt.get("guard", {}), rt.get("faults", {})
         late = t.get("lateness_us", {})
