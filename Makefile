@@ -20,7 +20,7 @@ $(STAMP): pyproject.toml requirements.lock scripts/install_system.sh
 	touch $(STAMP)
 
 run: install
-	$(VENV)/bin/quakeloop run --rig configs/rig.toml --record el_centro --pga-gal 100 --rerun save runs/main.rrd --rt --idle-poll
+	$(VENV)/bin/quakeloop run --rig configs/rig.toml --record el_centro --pga-gal 100 --rerun save --rt --idle-poll
 
 lint: install
 	$(VENV)/bin/ruff check core runtime drivers sim_plant fis analysis tests bench scripts

@@ -38,7 +38,7 @@ from runtime.gc_pauses import frozen_heap
 from runtime.guard import GuardConfig, SafetyGuard
 from runtime.hil_loop import HILLoop, record_schema
 from runtime.idle_poll import idle_polling
-from runtime.recording import RecordingWriter, export_csv, read_recording, write_summary
+from runtime.recording import RecordingWriter, export, new_run_dir, new_run_id, read_recording, write_summary
 from runtime.ring import TickRing
 from runtime.telemetry import Telemetry
 
@@ -70,7 +70,10 @@ class RunOptions:
     lockstep: bool = False
     lockstep_timeout_s: float = 0.5         # lockstep: wait this long for a tick's frames, then run it stale
     rerun: list[str] | None = None         # ["save", "runs/main.rrd"], ["serve"], ["connect", URL], ["spawn"]
-    record_dir: str | None = "runs/latest"
+    #: None: a new runs_dir/<run id>/ (runs_dir/latest links to it); "": no recording; a path: exactly there
+    #: (refused when it already holds a recording: nothing is ever overwritten)
+    record_dir: str | None = None
+    runs_dir: str = "runs"
     export_csv: str | None = None
     rt: bool = False
     plant: str = "auto"                    # auto | thread | process | none (a real rig)
@@ -278,13 +281,16 @@ def run_hil(opts: RunOptions, *, out: Callable[[str], None] = print,
 
         # real time starts before the first frame arrives: begin safe, arm after healthy ticks (not an entry)
         guard = SafetyGuard(guard_config(rig), start_safe=not opts.lockstep)
-        record_dir = Path(opts.record_dir) if opts.record_dir else None
-        run_meta = {"rig": rig.name, "system": system.name, "record": opts.record, "pga_gal": opts.pga_gal,
-                    "rate_hz": rig.rate_hz, "bus": bus_spec, "lockstep": opts.lockstep,
+        run_id = new_run_id()
+        record_dir = _record_dir(opts, run_id)
+        run_meta = {"run_id": run_id, "rig": rig.name, "system": system.name, "record": opts.record,
+                    "pga_gal": opts.pga_gal, "rate_hz": rig.rate_hz, "bus": bus_spec, "lockstep": opts.lockstep,
                     "controller": controller.name, "controller_hash": meta["hash"],
                     "damper_names": list(rig.damper_names),
                     "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+        opts.rerun = _rerun_target(opts.rerun, record_dir)
         rerun_kwargs = {"n_floors": rig.n_floors, "damper_names": tuple(rig.damper_names), "n_rules": n_rules,
+                        "recording_id": run_id, "rate_hz": rig.rate_hz,
                         "recording_name": f"{opts.record} {opts.pga_gal:g} gal, {controller.name}"}
         period_s = 0.1 if opts.rerun else 0.05
         telemetry = _open_telemetry(opts, rig, schema, record_dir, run_meta, rerun_kwargs, period_s, stack, out)
@@ -334,7 +340,7 @@ def run_hil(opts: RunOptions, *, out: Callable[[str], None] = print,
         with frozen_heap() as gc_pauses:  # the imports' and set-up's objects are never scanned during the run
             loop.run(limit, fifo_priority=LOOP_FIFO_PRIORITY if opts.rt else None, lock_memory=opts.rt)
         walls["loop_s"] = time.monotonic() - t_start - walls["setup_s"]
-    summary = _summary(loop, telemetry, system, motion, record_dir, notices)
+    summary = {"run_id": run_id, **_summary(loop, telemetry, system, motion, record_dir, notices)}
     summary["gc"] = gc_pauses.summary()
     summary["idle_poll"] = idle["idle_poll"]
     walls["total_s"] = time.monotonic() - t_start
@@ -345,8 +351,31 @@ def run_hil(opts: RunOptions, *, out: Callable[[str], None] = print,
         write_summary(record_dir, summary)
     if record_dir is not None:
         if opts.export_csv:
-            export_csv(record_dir, opts.export_csv)  # type: ignore[arg-type]
+            export(record_dir, opts.export_csv)  # type: ignore[arg-type]
     return RunResult(summary, loop, record_dir, notices)
+
+
+def _record_dir(opts: RunOptions, run_id: str) -> Path | None:
+    """Where this run is recorded: its own new directory unless told (see RunOptions.record_dir)."""
+    if opts.record_dir == "":
+        return None
+    if opts.record_dir is None:
+        return new_run_dir(opts.runs_dir, run_id)
+    return Path(opts.record_dir)
+
+
+def _rerun_target(rerun: list[str] | None, record_dir: Path | None) -> list[str] | None:
+    """``--rerun save`` without a file saves into the run's directory; an existing .rrd is never overwritten."""
+    if not rerun or rerun[0] != "save":
+        return rerun
+    if len(rerun) == 1:
+        if record_dir is None:
+            raise UsageError("--rerun save without a file needs a recording directory; give --rerun save FILE.rrd")
+        return ["save", str(record_dir / "run.rrd")]
+    if Path(rerun[1]).exists():
+        raise UsageError(f"--rerun save {rerun[1]}: the file exists and is never overwritten; give a new name, or "
+                         "--rerun save alone (the run's directory then holds run.rrd)")
+    return rerun
 
 
 def _runtime_threads_realtime(stack: contextlib.ExitStack) -> str:
@@ -582,9 +611,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, default=None, help="seconds of the record to run (default: all)")
     p.add_argument("--lockstep", action="store_true", help="pace the loop by the plant's frames, not the clock")
     p.add_argument("--rerun", nargs="+", metavar=("MODE", "ARG"), default=None,
-                   help="spawn [PORT] | connect [URL] | serve [PORT] | save FILE.rrd (servers bind 127.0.0.1)")
-    p.add_argument("--record-dir", default="runs/latest", help="durable recording directory ('' for none)")
-    p.add_argument("--export-csv", default=None, help="also write the measured-data CSV of the run here")
+                   help="spawn [PORT] | connect [URL] | serve [PORT] | save [FILE.rrd] (default: run.rrd in the run's "
+                        "directory; servers bind 127.0.0.1)")
+    p.add_argument("--record-dir", default=None, help="recording directory (default: a new runs/<run id>/, "
+                                                      "runs/latest links to it; never overwritten; '' for none)")
+    p.add_argument("--export-csv", default=None, help="also export the run here: .csv (+ .meta.json), .parquet, .mat")
     p.add_argument("--plant", choices=("auto", "thread", "process", "none"), default="auto",
                    help="where the software plant runs (none: a real rig is on the bus)")
     p.add_argument("--telemetry", choices=TELEMETRY_MODES, default=None,
@@ -606,7 +637,7 @@ def main(argv: list[str]) -> int:
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     opts = RunOptions(rig=args.rig, bus=args.bus, controller=args.controller, record=args.record,
                       pga_gal=args.pga_gal, duration_s=args.duration, lockstep=args.lockstep, rerun=args.rerun,
-                      record_dir=args.record_dir or None, export_csv=args.export_csv, rt=args.rt, plant=args.plant,
+                      record_dir=args.record_dir, export_csv=args.export_csv, rt=args.rt, plant=args.plant,
                       telemetry=args.telemetry, idle_poll=args.idle_poll)
     out = (lambda line: print(line, file=sys.stderr)) if args.json else print
     result = run_hil(opts, out=out)

@@ -1,17 +1,19 @@
-"""Rerun output of a HIL run: sinks (spawn / connect / serve / save), the lab blueprint, batched logging.
+"""Rerun output of a HIL run: sinks (spawn / connect / serve / save), the lab blueprint, logging in columns.
 
-Everything here runs in the telemetry thread. Tick records arrive in batches (tens of ticks) and go
-out as one ``send_columns`` call per entity, which costs about as much as a single ``log`` call: logging
-three scalars per tick one call at a time would cost ~100 us of the tick thread's GIL time. The 3-D view
-of the swaying frame is decimated to ``frame_hz``.
+Everything here runs in the telemetry sink (a thread or the telemetry process). Tick records arrive in
+batches and go out as one ``send_columns`` call per entity, which costs about as much as a single ``log`` call.
+A saved file gets chunks of about ``SAVE_CHUNK_ROWS`` rows (Rerun's own compaction target), so the .rrd is
+compact without a post-processing step; a live viewer gets every batch as it comes (smooth scrolling).
+The 3-D view of the swaying frame is decimated to ``frame_hz``.
 
 Entity layout (``time`` timeline in seconds of plant time, ``tick`` sequence); each entity holds several
-series (a multi-column Scalars), because a send_columns call costs ~0.2 ms whatever its size:
-``sensors/accel`` (m/s^2, one series per floor), ``truth/drift`` (mm, per story), ``truth/ground_accel``,
-``commands/written``, ``commands/controller``, ``commands/shadow`` (V, per damper), ``forces`` (kN),
-``timing`` (us: lateness, tick work, controller), ``faults`` (safe, fault bits, frames rejected),
-``fis/firing`` (per rule), ``frame/floors`` (boxes) and ``frame/columns`` (line strips), displaced by the
-truth displacement times ``exaggeration``.
+series (a multi-column Scalars): ``sensors/accel`` (m/s^2, one series per floor), ``truth/ground_accel``
+(m/s^2, shown with the floors), ``truth/drift`` (mm, per story), ``commands/written``,
+``commands/controller``, ``commands/shadow`` (V, per damper), ``forces`` (kN), ``timing`` (us: lateness, tick
+work, controller), ``health/safe`` (1 while the safe state holds), ``health/counters`` (fault bits, frames
+rejected), ``events`` (a TextLog: safe state in/out with its reason, faults, deploys and rollbacks with the
+controller's hash), ``fis/firing`` (per rule), ``frame/ground``, ``frame/floors`` (boxes) and ``frame/columns``
+(line strips), displaced by the truth displacement times ``exaggeration``.
 
 Servers and viewers we start bind 127.0.0.1 (the rerun binary binds 0.0.0.0 unless told).
 """
@@ -36,22 +38,103 @@ from runtime.fixed_rate import children_at_normal_priority
 RERUN_MODES = ("spawn", "connect", "serve", "save")
 STORY_HEIGHT_M = 3.0
 FLOOR_HALF_SIZE_M = (2.0, 1.5, 0.1)
+#: rows per chunk in a saved .rrd: Rerun's default compaction target (RERUN_CHUNK_MAX_ROWS)
+SAVE_CHUNK_ROWS = 4096
+#: where the 3-D view's eye sits and looks: the whole frame, ground to roof, from the front and a little above
+EYE_POSITION_M = (10.0, -14.0, 8.0)
+#: panels whose y scale a saved file gets fitted to the run's peaks (the viewer labels only powers of ten,
+#: so an auto range of +-8 mm shows a single "0" tick; +-10 shows -10, 0, 10)
+FITTED_PANELS = ("accel", "drift", "force")
+
+#: event kind -> (TextLog level, text; {detail} is the event's detail)
+EVENT_TEXT = {
+    "safe_enter": ("WARN", "SAFE STATE entered: {detail}"),
+    "safe_leave": ("INFO", "safe state left: {detail}"),
+    "armed": ("INFO", "armed: the controller is in charge ({detail})"),
+    "swap": ("INFO", "deploy: controller {detail} active"),
+    "rollback": ("WARN", "rollback: controller {detail} active"),
+    "rollback_refused": ("WARN", "rollback refused: {detail}"),
+    "shadow": ("INFO", "shadow controller {detail} installed"),
+    "clear_shadow": ("INFO", "shadow controller cleared ({detail})"),
+    "bus_fault": ("ERROR", "bus fault: {detail}"),
+    "bus_ok": ("INFO", "bus ok: {detail}"),
+    "bus_reopened": ("WARN", "bus reopened: {detail}"),
+    "read_error": ("ERROR", "read error: {detail}"),
+    "controller_error": ("ERROR", "controller error: {detail}"),
+    "lockstep_timeout": ("WARN", "lockstep timeout: {detail}"),
+    "stop": ("INFO", "run stopped: {detail}"),
+}
 
 
-def blueprint(n_floors: int, damper_names: tuple[str, ...], has_firing: bool) -> object:
-    """The lab layout: signals on the left, the frame and the health of the loop on the right."""
+def event_line(kind: str, detail: str) -> tuple[str, str]:
+    """(level, text) of one loop event as the lab reads it in the Events panel."""
+    if kind == "audit":
+        return "INFO", "audit: " + _audit_text(detail)
+    level, text = EVENT_TEXT.get(kind, ("INFO", kind + ": {detail}"))
+    return level, text.format(detail=detail)
+
+
+def _audit_text(detail: str) -> str:
+    """The deploy service's audit record (JSON) as key=value pairs, scalars only."""
+    import json
+
+    try:
+        record = json.loads(detail)
+    except json.JSONDecodeError:
+        return detail
+    if not isinstance(record, dict):
+        return detail
+    return ", ".join(f"{k}={v}" for k, v in record.items() if isinstance(v, str | int | float | bool))
+
+
+def labelled_range(peak: float) -> tuple[float, float]:
+    """A symmetric y range around +-peak whose power-of-ten ticks the viewer labels (at least two besides 0)."""
+    if not np.isfinite(peak) or peak <= 0:
+        return (-1.0, 1.0)
+    decade = 10.0 ** np.floor(np.log10(peak))
+    for m in (1.0, 1.5, 2.0, 2.5, 10.0):
+        if peak * 1.05 <= m * decade:
+            return (-m * decade, m * decade)
+    return (-10.0 * decade, 10.0 * decade)
+
+
+def blueprint(n_floors: int, damper_names: tuple[str, ...], has_firing: bool,
+              y_ranges: dict[str, tuple[float, float]] | None = None) -> object:
+    """The wall-screen layout: signals left, the frame and rule firing in the middle, the loop's health right.
+
+    y_ranges: fixed y scales by FITTED_PANELS name (a saved file's final layout); else the viewer's auto range.
+    """
     import rerun.blueprint as rrb
 
-    left = [rrb.TimeSeriesView(origin="/sensors/accel", name="Floor acceleration (m/s²)"),
-            rrb.TimeSeriesView(origin="/truth/drift", name="Inter-story drift (mm, plant truth)"),
-            rrb.TimeSeriesView(origin="/commands", name="Damper commands (V): written, controller, shadow"),
-            rrb.TimeSeriesView(origin="/forces", name="Damper forces (kN)")]
-    right = [rrb.Spatial3DView(origin="/frame", name="Frame (displacement exaggerated)"),
-             rrb.TimeSeriesView(origin="/timing", name="Loop timing (us)"),
-             rrb.TimeSeriesView(origin="/faults", name="Faults / safe state")]
+    legend = rrb.PlotLegend(corner="RightTop", visible=True)
+    ranges = y_ranges or {}
+
+    def axis(panel: str) -> object:
+        return rrb.ScalarAxis(range=ranges[panel]) if panel in ranges else None
+
+    signals = [rrb.TimeSeriesView(origin="/", contents=["/truth/ground_accel", "/sensors/accel"],
+                                  name="Ground and floor acceleration (m/s²)", plot_legend=legend,
+                                  axis_y=axis("accel")),
+               rrb.TimeSeriesView(origin="/truth/drift", name="Inter-story drift (mm, plant truth)",
+                                  plot_legend=legend, axis_y=axis("drift")),
+               rrb.TimeSeriesView(origin="/forces", name="Damper force (kN)", plot_legend=legend,
+                                  axis_y=axis("force")),
+               rrb.TimeSeriesView(origin="/commands", name="Damper command (V): written, controller, shadow",
+                                  plot_legend=legend)]
+    eye = rrb.EyeControls3D(position=EYE_POSITION_M, look_target=(0.0, 0.0, n_floors * STORY_HEIGHT_M / 2),
+                            eye_up=(0.0, 0.0, 1.0))
+    middle: list = [rrb.Spatial3DView(origin="/frame", name="Frame (displacement exaggerated; red: safe state)",
+                                      eye_controls=eye)]
     if has_firing:
-        right.append(rrb.TimeSeriesView(origin="/fis", name="FIS rule firing strengths"))
-    return rrb.Blueprint(rrb.Horizontal(rrb.Vertical(*left), rrb.Vertical(*right), column_shares=[3, 2]),
+        middle.append(rrb.TimeSeriesView(origin="/fis", name="FIS rule firing strength (0..1)",
+                                         plot_legend=rrb.PlotLegend(corner="LeftTop", visible=True)))
+    health = [rrb.TextLogView(origin="/events", name="Events"),
+              rrb.TimeSeriesView(origin="/health/safe", name="Safe state (1 = safe)",
+                                 axis_y=rrb.ScalarAxis(range=(-0.1, 1.1)), plot_legend=rrb.PlotLegend(visible=False)),
+              rrb.TimeSeriesView(origin="/health/counters", name="Fault counters", plot_legend=legend),
+              rrb.TimeSeriesView(origin="/timing", name="Loop timing (µs)", plot_legend=legend)]
+    return rrb.Blueprint(rrb.Horizontal(rrb.Vertical(*signals), rrb.Vertical(*middle, row_shares=[3, 2][:len(middle)]),
+                                        rrb.Vertical(*health, row_shares=[2, 1, 1, 1]), column_shares=[5, 4, 4]),
                          collapse_panels=True)
 
 
@@ -86,7 +169,8 @@ class RerunSink:
 
     def __init__(self, mode: str, target: str | None, *, n_floors: int, damper_names: tuple[str, ...],
                  n_rules: int = 0, exaggeration: float = 50.0, frame_hz: float = 25.0,
-                 application_id: str = "quakeloop", recording_name: str = "") -> None:
+                 application_id: str = "quakeloop", recording_name: str = "", recording_id: str = "",
+                 rate_hz: float = 1000.0) -> None:
         import rerun as rr
 
         if mode not in RERUN_MODES:
@@ -97,9 +181,14 @@ class RerunSink:
         self.exaggeration = exaggeration
         self._frame_every_s = 1.0 / frame_hz
         self._next_frame_t = 0.0
+        self.rate_hz = float(rate_hz)
         self._proc: subprocess.Popen | None = None
+        self._pending: list[dict[str, np.ndarray]] = []
+        self._pending_rows = 0
+        self.chunk_rows = SAVE_CHUNK_ROWS if mode == "save" else 1
+        self.peaks = dict.fromkeys(FITTED_PANELS, 0.0)
         self.url = ""
-        self.rec = rr.RecordingStream(application_id, recording_id=str(uuid.uuid4()))
+        self.rec = rr.RecordingStream(application_id, recording_id=recording_id or str(uuid.uuid4()))
         bp = blueprint(n_floors, self.damper_names, n_rules > 0)
         if mode == "save":
             if not target:
@@ -131,24 +220,47 @@ class RerunSink:
         self._log_static()
 
     def _log_static(self) -> None:
-        """Series names, once: each entity carries several series (one send_columns per entity per batch)."""
+        """Series names, once: each entity carries several series (one send_columns per entity per chunk)."""
         rr, rec = self.rr, self.rec
         floors = [f"floor {i + 1}" for i in range(self.n_floors)]
         rec.log("sensors/accel", rr.SeriesLines(names=floors), static=True)
+        rec.log("truth/ground_accel", rr.SeriesLines(names="ground", colors=[(40, 40, 40)], widths=2.0), static=True)
         rec.log("truth/drift", rr.SeriesLines(names=[f"story {i + 1}" for i in range(self.n_floors)]), static=True)
-        rec.log("truth/ground_accel", rr.SeriesLines(names="ground"), static=True)
         rec.log("commands/written", rr.SeriesLines(names=[f"{n} written" for n in self.damper_names]), static=True)
         rec.log("commands/controller", rr.SeriesLines(names=[f"{n} controller" for n in self.damper_names]),
                 static=True)
         rec.log("commands/shadow", rr.SeriesLines(names=[f"{n} shadow" for n in self.damper_names]), static=True)
-        rec.log("forces", rr.SeriesLines(names=[f"{n} force" for n in self.damper_names]), static=True)
+        rec.log("forces", rr.SeriesLines(names=[f"damper {n}" for n in self.damper_names]), static=True)
         rec.log("timing", rr.SeriesLines(names=["lateness", "tick work", "controller"]), static=True)
-        rec.log("faults", rr.SeriesLines(names=["safe", "fault bits", "frames rejected"]), static=True)
+        rec.log("health/safe", rr.SeriesLines(names="safe state", colors=[(220, 80, 60)]), static=True)
+        rec.log("health/counters", rr.SeriesLines(names=["fault bits", "frames rejected"]), static=True)
         if self.n_rules:
             rec.log("fis/firing", rr.SeriesLines(names=[f"rule {r + 1}" for r in range(self.n_rules)]), static=True)
+        rec.log("frame", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        rec.log("frame/floors", rr.Boxes3D.from_fields(half_sizes=[FLOOR_HALF_SIZE_M] * self.n_floors,
+                                                       labels=floors), static=True)
+        rec.log("frame/columns", rr.LineStrips3D.from_fields(radii=0.05, colors=[(60, 60, 60)]), static=True)
+        ground = [FLOOR_HALF_SIZE_M[0] * 1.6, FLOOR_HALF_SIZE_M[1] * 1.6, 0.05]
+        rec.log("frame/ground", rr.Boxes3D(centers=[(0.0, 0.0, 0.0)], half_sizes=[ground], colors=[(140, 120, 90)],
+                                           labels=["ground"], fill_mode="solid"), static=True)
 
     def send(self, batch: dict[str, np.ndarray]) -> None:
-        """About eight send_columns calls for the whole batch, whatever its length (telemetry thread)."""
+        """Queue a batch; a chunk of ``chunk_rows`` rows (saved file) or every batch (live) goes out."""
+        self._pending.append(batch)
+        self._pending_rows += len(batch["tick"])
+        if self._pending_rows >= self.chunk_rows:
+            self._send_pending()
+
+    def _send_pending(self) -> None:
+        if not self._pending:
+            return
+        batches, self._pending, self._pending_rows = self._pending, [], 0
+        batch = batches[0] if len(batches) == 1 else {k: np.concatenate([b[k] for b in batches]) for k in batches[0]}
+        self._send_columns(batch)
+        self._send_frames(batch)
+
+    def _send_columns(self, batch: dict[str, np.ndarray]) -> None:
+        """About ten send_columns calls for the whole chunk, whatever its length."""
         rr, rec = self.rr, self.rec
         idx = [rr.TimeColumn("time", duration=batch["time_s"][:, 0]),
                rr.TimeColumn("tick", sequence=batch["tick"][:, 0].astype(np.int64))]
@@ -156,6 +268,7 @@ class RerunSink:
         def scalars(path: str, values: np.ndarray) -> None:
             rec.send_columns(path, indexes=idx, columns=rr.Scalars.columns(scalars=np.ascontiguousarray(values)))
 
+        self._track_peaks(batch)
         scalars("sensors/accel", batch["accel_mps2"])
         if np.isfinite(batch["truth_drift_m"]).any():
             scalars("truth/drift", batch["truth_drift_m"] * 1e3)
@@ -167,35 +280,70 @@ class RerunSink:
         if np.isfinite(batch["truth_force_N"]).any():
             scalars("forces", batch["truth_force_N"] * 1e-3)
         scalars("timing", np.column_stack([batch["lateness_us"], batch["tick_us"], batch["eval_us"]]))
-        scalars("faults", np.column_stack([batch["safe"], batch["faults"], batch["rejected_total"]]))
+        scalars("health/safe", batch["safe"])
+        scalars("health/counters", np.column_stack([batch["faults"], batch["rejected_total"]]))
         if self.n_rules and "firing" in batch:
             scalars("fis/firing", batch["firing"])
-        self._send_frames(batch)
+
+    def _track_peaks(self, batch: dict[str, np.ndarray]) -> None:
+        def peak(*arrays: np.ndarray) -> float:
+            finite = [np.abs(a[np.isfinite(a)]) for a in arrays]
+            return max((float(f.max()) for f in finite if f.size), default=0.0)
+
+        for panel, value in (("accel", peak(batch["accel_mps2"], batch["truth_ground_accel_mps2"])),
+                             ("drift", peak(batch["truth_drift_m"]) * 1e3),
+                             ("force", peak(batch["truth_force_N"]) * 1e-3)):
+            self.peaks[panel] = max(self.peaks[panel], value)
+
+    def fitted_blueprint(self) -> object:
+        """The layout with y scales fitted to the peaks seen so far (what a saved file opens with)."""
+        ranges = {k: labelled_range(v) for k, v in self.peaks.items() if v > 0}
+        return blueprint(self.n_floors, self.damper_names, self.n_rules > 0, ranges)
+
+    def log_events(self, events: list[tuple[int, str, str]]) -> None:
+        """Loop events as TextLog lines at their tick (one send_columns for the lot; events are rare)."""
+        if not events:
+            return
+        rr = self.rr
+        ticks = np.array([int(t) for t, _, _ in events], dtype=np.int64)
+        lines = [event_line(str(kind), str(detail)) for _, kind, detail in events]
+        self.rec.send_columns("events", indexes=[rr.TimeColumn("time", duration=ticks / self.rate_hz),
+                                                 rr.TimeColumn("tick", sequence=ticks)],
+                              columns=rr.TextLog.columns(text=[t for _, t in lines], level=[lv for lv, _ in lines]))
 
     def _send_frames(self, batch: dict[str, np.ndarray]) -> None:
-        """The swaying frame at frame_hz: floors as boxes, columns as line strips."""
+        """The swaying frame at frame_hz, in columns: floors as boxes, columns as line strips (4 per frame)."""
         rr, rec = self.rr, self.rec
         t = batch["time_s"][:, 0]
-        disp = batch["truth_disp_m"]
+        picks = []
         for k in range(len(t)):
-            if t[k] < self._next_frame_t:
-                continue
-            self._next_frame_t = t[k] + self._frame_every_s
-            d = disp[k] if np.isfinite(disp[k]).all() else np.zeros(self.n_floors)
-            x = np.concatenate([[0.0], d * self.exaggeration])
-            z = np.arange(self.n_floors + 1) * STORY_HEIGHT_M
-            rec.set_time("time", duration=float(t[k]))
-            rec.set_time("tick", sequence=int(batch["tick"][k, 0]))
-            centers = np.column_stack([x[1:], np.zeros(self.n_floors), z[1:]])
-            safe = bool(batch["safe"][k, 0])
-            rec.log("frame/floors", rr.Boxes3D(centers=centers, half_sizes=[FLOOR_HALF_SIZE_M] * self.n_floors,
-                                               colors=[(220, 80, 60)] if safe else [(90, 140, 220)],
-                                               labels=[f"floor {i + 1}" for i in range(self.n_floors)]))
-            hx, hy = FLOOR_HALF_SIZE_M[0] * 0.9, FLOOR_HALF_SIZE_M[1] * 0.9
-            strips = [np.column_stack([x + sx * hx, np.full(len(x), sy * hy), z]) for sx in (-1, 1) for sy in (-1, 1)]
-            rec.log("frame/columns", rr.LineStrips3D(strips, radii=0.05, colors=[(60, 60, 60)]))
+            if t[k] >= self._next_frame_t:
+                picks.append(k)
+                self._next_frame_t = t[k] + self._frame_every_s
+        if not picks:
+            return
+        n, m = self.n_floors, len(picks)
+        disp = batch["truth_disp_m"][picks]
+        disp = np.where(np.isfinite(disp).all(axis=1, keepdims=True), disp, 0.0)
+        x = np.column_stack([np.zeros(m), disp * self.exaggeration])  # (m, n + 1): ground, floors
+        z = np.arange(n + 1) * STORY_HEIGHT_M
+        centers = np.stack([x[:, 1:], np.zeros((m, n)), np.broadcast_to(z[1:], (m, n))], axis=-1).reshape(-1, 3)
+        safe = batch["safe"][picks, 0] > 0.5
+        colors = np.repeat(np.where(safe[:, None], [[220, 80, 60]], [[90, 140, 220]]), n, axis=0).astype(np.uint8)
+        idx = [rr.TimeColumn("time", duration=t[picks]),
+               rr.TimeColumn("tick", sequence=batch["tick"][picks, 0].astype(np.int64))]
+        rec.send_columns("frame/floors", indexes=idx,
+                         columns=rr.Boxes3D.columns(centers=centers, colors=colors).partition([n] * m))
+        hx, hy = FLOOR_HALF_SIZE_M[0] * 0.9, FLOOR_HALF_SIZE_M[1] * 0.9
+        strips = [np.column_stack([x[f] + sx * hx, np.full(n + 1, sy * hy), z])
+                  for f in range(m) for sx in (-1, 1) for sy in (-1, 1)]
+        rec.send_columns("frame/columns", indexes=idx,
+                         columns=rr.LineStrips3D.columns(strips=strips).partition([4] * m))
 
     def close(self) -> None:
+        self._send_pending()
+        if self.mode == "save":
+            self.rec.send_blueprint(self.fitted_blueprint(), make_active=True, make_default=True)
         self.rec.flush()
         if self.mode == "save":
             self.rec.disconnect()

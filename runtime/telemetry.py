@@ -117,6 +117,8 @@ class Telemetry:
         batch = self.ring.drain()
         if self.recorder is not None and events:
             self._guarded("recording", self.recorder.append_events, events)
+        if self.rerun is not None and events:
+            self._guarded("rerun", self.rerun.log_events, events)  # type: ignore[attr-defined]
         if batch is not None:
             self.rows += len(batch["tick"])
             self.batches += 1

@@ -242,6 +242,8 @@ class _Drainer:
                 kind, payload = msg
                 if kind == "events" and self.recorder is not None:
                     self._guarded("recording", self.recorder.append_events, payload)
+                if kind == "events" and self.sink is not None:
+                    self._guarded("rerun", self.sink.log_events, payload)
                 elif kind == "stop":
                     return "stop"
             self.drain()
