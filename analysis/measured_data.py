@@ -176,7 +176,9 @@ def validate_columns(cols: dict[str, np.ndarray], n_floors: int = N_FLOORS_DEFAU
     if missing:
         raise DataError(f"{source}: missing required column(s) {', '.join(missing)}; the contract needs "
                         f"{', '.join(required)} (found: {', '.join(cols) or 'none'})")
-    known = set(required) | {f"disp_{j}_m" for j in range(1, n_floors + 1)}
+    known = set(required) | {f"disp_{j}_m" for j in range(1, n_floors + 1)} | {"gap"}  # gap: a recording's export
+    if "gap" in cols and np.nansum(cols["gap"]) > 0:  # rows the run did not record: NaN, never interpolated there
+        warnings.append(f"{int(np.nansum(cols['gap']))} row(s) marked gap=1 (ticks the run did not record)")
     for c in list(cols):
         if c not in known and not (_FORCE_RE.match(c) or _CMD_RE.match(c)):
             warnings.append(f"column {c!r} is not part of the contract and was ignored")

@@ -367,15 +367,15 @@ def export_table(rec: Recording) -> ExportTable:
         filled = np.full(len(grid), np.nan)
         filled[slot] = v[first:last + 1]
         out[k] = filled
-    gap = np.ones(len(grid))
-    gap[slot] = 0.0
+    gap = np.ones(len(grid), dtype=np.int8)
+    gap[slot] = 0
     out[GAP_COLUMN] = gap
     return ExportTable(out, _export_meta(rec, out, rate_hz))
 
 
 def _export_meta(rec: Recording, cols: dict[str, np.ndarray], rate_hz: float) -> dict:
     gap = cols[GAP_COLUMN]
-    edges = np.diff(np.concatenate([[0.0], gap, [0.0]]))
+    edges = np.diff(np.concatenate([[0], gap.astype(np.int64), [0]]))
     spans = list(zip(np.flatnonzero(edges == 1), np.flatnonzero(edges == -1), strict=True))
     return {"source": "quakeloop HIL recording", "run_id": rec.run_id, "complete": rec.complete,
             "recording": str(rec.directory or ""), "rate_hz": rate_hz, "rows": len(gap),

@@ -1,4 +1,5 @@
-"""A HIL run's Rerun recording, read back (not just written): entities, series, values, timeline, blueprint."""
+"""A HIL run's Rerun recording, read back (not just written): entities, series, values, timeline, the wall layout
+(views, their contents, the 3-D camera, fitted scales), the event log, and a compact chunking."""
 
 from __future__ import annotations
 
@@ -9,13 +10,33 @@ import pytest
 from rerun.chunk import RrdReader
 
 from drivers.rig_config import CONFIG_DIR
-from runtime.cli_run import RunOptions, run_hil
+from runtime.cli_run import CONTROLLERS_DIR, RunOptions, run_hil
 from runtime.recording import read_recording
 
 pytestmark = pytest.mark.timeout(300)
 
 EXPECTED = {"/sensors/accel", "/truth/drift", "/truth/ground_accel", "/commands/written", "/commands/controller",
-            "/forces", "/timing", "/faults", "/frame/floors", "/frame/columns"}
+            "/forces", "/timing", "/health/safe", "/health/counters", "/fis/firing", "/frame/floors", "/frame/columns",
+            "/frame/ground"}
+WALL_VIEWS = {"Ground and floor acceleration (m/s²)", "Inter-story drift (mm, plant truth)", "Damper force (kN)",
+              "Damper command (V): written, controller, shadow", "Frame (displacement exaggerated; red: safe state)",
+              "FIS rule firing strength (0..1)", "Events", "Safe state (1 = safe)", "Fault counters",
+              "Loop timing (µs)"}
+
+
+def _views(reader: RrdReader, store: object) -> dict[str, dict]:
+    """The views of one blueprint store by title: origin, kind, contents query, y range, eye position."""
+    parts: dict[str, dict] = {}
+    for c in reader.stream(store=store):
+        rb = c.to_record_batch()
+        view_id = c.entity_path.split("/")[2] if c.entity_path.startswith("/view/") else None
+        if view_id is None:
+            continue
+        entry = parts.setdefault(view_id, {})
+        for col in rb.schema.names:
+            if col.split(":")[0] in ("ViewBlueprint", "ViewContents", "ScalarAxis", "EyeControls3D"):
+                entry[col] = rb.column(col).to_pylist()[-1]
+    return {v["ViewBlueprint:display_name"][0]: v for v in parts.values() if "ViewBlueprint:display_name" in v}
 
 
 def _scalars(chunks: list, entity: str) -> tuple[np.ndarray, np.ndarray]:
@@ -37,17 +58,31 @@ def _scalars(chunks: list, entity: str) -> tuple[np.ndarray, np.ndarray]:
 def test_rerun_recording_reads_back_with_the_run_values(tmp_path: Path, telemetry: str) -> None:
     """Same values whether the sinks run on a thread of the runtime or in the telemetry process."""
     rrd = tmp_path / "run.rrd"
-    opts = RunOptions(rig=str(CONFIG_DIR / "rig.toml"), bus=f"virtual:rr-{tmp_path.name}", controller="0.7",
-                      duration_s=1.0, lockstep=True, rerun=["save", str(rrd)], record_dir=str(tmp_path / "rec"),
-                      quiet=True, telemetry=telemetry)
+    opts = RunOptions(rig=str(CONFIG_DIR / "rig.toml"), bus=f"virtual:rr-{tmp_path.name}",
+                      controller=str(CONTROLLERS_DIR / "miso_designed.fis.json"), duration_s=1.0, lockstep=True,
+                      rerun=["save", str(rrd)], record_dir=str(tmp_path / "rec"), quiet=True, telemetry=telemetry)
     result = run_hil(opts, out=lambda _line: None)
     assert result.summary["ticks"] == 1001
     assert result.summary["telemetry"]["where"] == telemetry and result.summary["telemetry"]["rows"] == 1001
     rec = read_recording(tmp_path / "rec")
 
     reader = RrdReader(rrd)
-    assert reader.recordings() and reader.blueprints()  # the lab layout travels with the data
-    chunks = list(reader.stream())
+    assert [r.recording_id for r in reader.recordings()] == [result.summary["run_id"] == rec.run_id and rec.run_id]
+    blueprints = reader.blueprints()  # the lab layout travels with the data: the live one, then the fitted one
+    assert len(blueprints) == 2
+    for store in blueprints:
+        views = _views(reader, store)
+        assert set(views) == WALL_VIEWS
+        accel = views["Ground and floor acceleration (m/s²)"]["ViewContents:query"]
+        assert any("/truth/ground_accel" in q for q in accel) and any("/sensors/accel" in q for q in accel)
+        assert views["Events"]["ViewBlueprint:class_identifier"] == "TextLog"
+        eye = views["Frame (displacement exaggerated; red: safe state)"]
+        assert eye["ViewBlueprint:class_identifier"] == "3D" and eye["EyeControls3D:look_target"][0][2] == 4.5
+    fitted = _views(reader, blueprints[-1])
+    peak_drift_mm = float(np.nanmax(np.abs(rec["truth_drift_m"]))) * 1e3
+    lo, hi = fitted["Inter-story drift (mm, plant truth)"]["ScalarAxis:range"][0]
+    assert lo == -hi and peak_drift_mm <= hi <= 10 * peak_drift_mm
+    chunks = list(reader.stream(store=reader.recordings()[0]))
     entities = {c.entity_path for c in chunks}
     assert EXPECTED <= entities, EXPECTED - entities
 
@@ -73,5 +108,40 @@ def test_rerun_recording_reads_back_with_the_run_values(tmp_path: Path, telemetr
     floors = [c for c in chunks if c.entity_path == "/frame/floors"]
     n_frames = sum(c.num_rows for c in floors)
     assert 20 <= n_frames <= 30
-    centers = floors[0].to_record_batch().column("Boxes3D:centers").to_pylist()[0]
-    assert len(centers) == 3 and [round(p[2]) for p in centers] == [3, 6, 9]
+    centers = [c for c in floors if "Boxes3D:centers" in c.to_record_batch().schema.names][0]
+    first = centers.to_record_batch().column("Boxes3D:centers").to_pylist()[0]
+    assert len(first) == 3 and [round(p[2]) for p in first] == [3, 6, 9]
+    # compact: a 1001-tick run is one chunk per temporal entity (plus the static ones), not one per batch
+    temporal = [c for c in chunks if not c.is_static] if hasattr(chunks[0], "is_static") else chunks
+    per_entity = {e: sum(1 for c in temporal if c.entity_path == e) for e in EXPECTED - {"/frame/ground"}}
+    assert max(per_entity.values()) <= 2, per_entity
+
+
+def test_events_are_a_text_log_with_levels_reasons_and_hashes(tmp_path: Path) -> None:
+    """Events sent to the sink come back from the .rrd as TextLog rows at their tick, with level and text."""
+    from runtime.hil_loop import record_schema
+    from runtime.rerun_view import RerunSink
+
+    rrd = tmp_path / "events.rrd"
+    sink = RerunSink("save", str(rrd), n_floors=3, damper_names=("A",), rate_hz=1000.0)
+    schema = record_schema(3, 1, 0)
+    batch = {k: np.zeros((50, w)) for k, w in schema.items()}
+    batch["tick"][:, 0] = np.arange(50)
+    batch["time_s"][:, 0] = np.arange(50) * 1e-3
+    sink.send(batch)
+    sink.log_events([(3, "safe_enter", "stale_sensor"), (20, "armed", "healthy"), (30, "swap", "ab12cd34ef56"),
+                     (40, "rollback", "0011aa22bb33"), (45, "bus_fault", "write failed"),
+                     (47, "audit", '{"outcome": "accepted", "cn": "deployer-1", "hash": "ab12cd34ef56"}')])
+    sink.close()
+    rows = []
+    for c in RrdReader(rrd).stream():
+        rb = c.to_record_batch()
+        if c.entity_path == "/events" and "TextLog:text" in rb.schema.names:
+            rows += zip(rb.column("tick").to_pylist(), rb.column("TextLog:level").to_pylist(),
+                        rb.column("TextLog:text").to_pylist(), strict=True)
+    rows = [(t, lv[0], tx[0]) for t, lv, tx in sorted(rows)]
+    assert [t for t, _, _ in rows] == [3, 20, 30, 40, 45, 47]
+    assert rows[0] == (3, "WARN", "SAFE STATE entered: stale_sensor")
+    assert rows[2] == (30, "INFO", "deploy: controller ab12cd34ef56 active")
+    assert rows[3][1] == "WARN" and "0011aa22bb33" in rows[3][2] and rows[4][1] == "ERROR"
+    assert rows[5][2] == "audit: outcome=accepted, cn=deployer-1, hash=ab12cd34ef56"

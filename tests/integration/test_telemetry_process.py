@@ -86,11 +86,16 @@ def test_records_events_and_rerun_reach_the_child_and_taps_stay_in_process(tmp_p
     assert back["tick"][:, 0].tolist() == list(range(n))
     assert np.allclose(back["accel_mps2"][:, 0], np.sin(np.arange(n) * 1e-2))
     assert back.events == [{"tick": 100, "kind": "safe_leave", "detail": "armed"}]
-    assert back.meta == {"rig": "test"}
+    assert back.meta["rig"] == "test" and back.run_id  # the writer gives every recording a run id
     assert tapped and all(t % 500 == 0 for t in tapped) and tapped == sorted(set(tapped))
     # the Rerun file the child wrote, read back: every tick of the commands series is there
     series = _series(rrd, "/commands/written")
     assert len(series) == n and np.isclose(series[-1], 0.001 * ((n - 1) % 1000))
+    from rerun.chunk import RrdReader
+
+    texts = [rb.column("TextLog:text").to_pylist() for c in RrdReader(rrd).stream()
+             if c.entity_path == "/events" and "TextLog:text" in (rb := c.to_record_batch()).schema.names]
+    assert texts == [[["safe state left: armed"]]]  # the event reached the child's Rerun sink too
 
 
 def test_a_bad_rerun_option_is_the_childs_named_error(tmp_path: Path) -> None:
