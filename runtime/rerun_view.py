@@ -71,6 +71,8 @@ def event_line(kind: str, detail: str) -> tuple[str, str]:
     if kind == "audit":
         return "INFO", "audit: " + _audit_text(detail)
     level, text = EVENT_TEXT.get(kind, ("INFO", kind + ": {detail}"))
+    if not detail:  # e.g. "armed" with no reason: no empty ": " or "()"
+        text = text.replace(": {detail}", "").replace(" ({detail})", "")
     return level, text.format(detail=detail)
 
 
@@ -128,7 +130,12 @@ def blueprint(n_floors: int, damper_names: tuple[str, ...], has_firing: bool,
     if has_firing:
         middle.append(rrb.TimeSeriesView(origin="/fis", name="FIS rule firing strength (0..1)",
                                          plot_legend=rrb.PlotLegend(corner="LeftTop", visible=True)))
-    health = [rrb.TextLogView(origin="/events", name="Events"),
+    from rerun.blueprint.encodings import TextLogColumn, TimelineColumn
+
+    columns = rrb.TextLogColumns(  # time, level, text: the entity path is always /events
+        timeline_columns=[TimelineColumn("time"), TimelineColumn("tick", visible=False)],
+        text_log_columns=[TextLogColumn("loglevel"), TextLogColumn("body"), TextLogColumn("entitypath", visible=False)])
+    health = [rrb.TextLogView(origin="/events", name="Events", columns=columns),
               rrb.TimeSeriesView(origin="/health/safe", name="Safe state (1 = safe)",
                                  axis_y=rrb.ScalarAxis(range=(-0.1, 1.1)), plot_legend=rrb.PlotLegend(visible=False)),
               rrb.TimeSeriesView(origin="/health/counters", name="Fault counters", plot_legend=legend),

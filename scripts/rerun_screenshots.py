@@ -1,6 +1,9 @@
-"""PNG screenshots of the Rerun web viewer on a run's .rrd, taken with headless Chromium.
+"""PNG screenshots of the Rerun web viewer on a run's .rrd (or of an HTML page), taken with headless Chromium.
 
     .venv/bin/python scripts/rerun_screenshots.py [runs/latest/run.rrd] [--out docs/images/rerun_wall.png]
+    .venv/bin/python scripts/rerun_screenshots.py REPORT_DIR/index.html --out docs/images/diagnosis_report.png
+
+An .html argument is opened as a local file and captured whole (its full height).
 
 Serves the file with ``rerun --serve-web --bind 127.0.0.1`` (loopback only), opens the viewer in headless
 Chromium and drives it over the DevTools protocol on a pipe (``--remote-debugging-pipe``: no port, no
@@ -95,7 +98,8 @@ class DevTools:
         os.close(self._from_browser)
 
 
-def screenshot(url: str, out: Path, browser: str, width: int, height: int, settle_s: float) -> None:
+def screenshot(url: str, out: Path, browser: str, width: int, height: int, settle_s: float,
+               full_page: bool = False) -> None:
     tools = DevTools(browser, width, height)
     try:
         target = tools.call("Target.createTarget", url="about:blank")["targetId"]
@@ -104,7 +108,12 @@ def screenshot(url: str, out: Path, browser: str, width: int, height: int, settl
                    deviceScaleFactor=1, mobile=False)
         tools.call("Page.navigate", session, url=url)
         time.sleep(settle_s)
-        png = tools.call("Page.captureScreenshot", session, format="png")["data"]
+        params: dict = {"format": "png"}
+        if full_page:
+            size = tools.call("Page.getLayoutMetrics", session)["cssContentSize"]
+            params.update(captureBeyondViewport=True, clip={"x": 0, "y": 0, "width": width,
+                                                            "height": size["height"], "scale": 1})
+        png = tools.call("Page.captureScreenshot", session, **params)["data"]
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_bytes(base64.b64decode(png))
     finally:
@@ -143,6 +152,11 @@ def main(argv: list[str] | None = None) -> int:
               "scripts/install_system.sh --test)", file=sys.stderr)
         return 2
     width, height = (int(v) for v in args.size.lower().split("x"))
+    if rrd.suffix.lower() == ".html":
+        screenshot(rrd.resolve().as_uri(), Path(args.out), browser, width, height, min(args.settle_s, 5.0),
+                   full_page=True)
+        print(f"{args.out}: full-page screenshot of {rrd} at {width} px wide")
+        return 0
     proc, url = serve(rrd)
     try:
         screenshot(url, Path(args.out), browser, width, height, args.settle_s)

@@ -75,12 +75,14 @@ def test_rerun_recording_reads_back_with_the_run_values(tmp_path: Path, telemetr
         assert set(views) == WALL_VIEWS
         accel = views["Ground and floor acceleration (m/s²)"]["ViewContents:query"]
         assert any("/truth/ground_accel" in q for q in accel) and any("/sensors/accel" in q for q in accel)
-        assert views["Events"]["ViewBlueprint:class_identifier"] == "TextLog"
+        assert views["Events"]["ViewBlueprint:class_identifier"] == ["TextLog"]
         eye = views["Frame (displacement exaggerated; red: safe state)"]
-        assert eye["ViewBlueprint:class_identifier"] == "3D" and eye["EyeControls3D:look_target"][0][2] == 4.5
-    fitted = _views(reader, blueprints[-1])
+        assert eye["ViewBlueprint:class_identifier"] == ["3D"] and eye["EyeControls3D:look_target"][0][2] == 4.5
+    drift_view = "Inter-story drift (mm, plant truth)"
+    fitted = [v for v in map(lambda b: _views(reader, b), blueprints) if "ScalarAxis:range" in v[drift_view]]
+    assert len(fitted) == 1  # the live layout scales itself; the final one is fitted to the run
     peak_drift_mm = float(np.nanmax(np.abs(rec["truth_drift_m"]))) * 1e3
-    lo, hi = fitted["Inter-story drift (mm, plant truth)"]["ScalarAxis:range"][0]
+    lo, hi = fitted[0][drift_view]["ScalarAxis:range"][0]
     assert lo == -hi and peak_drift_mm <= hi <= 10 * peak_drift_mm
     chunks = list(reader.stream(store=reader.recordings()[0]))
     entities = {c.entity_path for c in chunks}
@@ -91,7 +93,7 @@ def test_rerun_recording_reads_back_with_the_run_values(tmp_path: Path, telemetr
     np.testing.assert_array_equal(accel, rec["accel_mps2"])
     _, cmd = _scalars(chunks, "/commands/written")
     np.testing.assert_array_equal(cmd[:, 0], rec["cmd_V"][:, 0])
-    assert cmd[-1, 0] == pytest.approx(0.7)
+    assert 0.0 <= cmd.min() and cmd.max() <= 1.2  # the designed FIS, within the damper's range
     _, drift = _scalars(chunks, "/truth/drift")
     np.testing.assert_allclose(drift[1:], rec["truth_drift_m"][1:] * 1e3)  # mm
     _, timing = _scalars(chunks, "/timing")
