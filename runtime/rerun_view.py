@@ -192,6 +192,7 @@ class RerunSink:
         self._proc: subprocess.Popen | None = None
         self._pending: list[dict[str, np.ndarray]] = []
         self._pending_rows = 0
+        self._pending_events: list[tuple[int, str, str]] = []
         self.chunk_rows = SAVE_CHUNK_ROWS if mode == "save" else 1
         self.peaks = dict.fromkeys(FITTED_PANELS, 0.0)
         self.url = ""
@@ -259,6 +260,7 @@ class RerunSink:
             self._send_pending()
 
     def _send_pending(self) -> None:
+        self._send_events()
         if not self._pending:
             return
         batches, self._pending, self._pending_rows = self._pending, [], 0
@@ -308,7 +310,13 @@ class RerunSink:
         return blueprint(self.n_floors, self.damper_names, self.n_rules > 0, ranges)
 
     def log_events(self, events: list[tuple[int, str, str]]) -> None:
-        """Loop events as TextLog lines at their tick (one send_columns for the lot; events are rare)."""
+        """Loop events as TextLog lines at their tick: live at once, in a saved file with the next chunk."""
+        self._pending_events += events
+        if self.chunk_rows == 1:
+            self._send_events()
+
+    def _send_events(self) -> None:
+        events, self._pending_events = self._pending_events, []
         if not events:
             return
         rr = self.rr

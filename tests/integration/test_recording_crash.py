@@ -13,6 +13,7 @@ from pathlib import Path
 
 import pytest
 
+from core.errors import DataError
 from runtime.recording import csv_sidecar, export, read_recording
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -32,10 +33,12 @@ def test_kill_9_of_a_run_leaves_every_flushed_batch_and_no_claim_of_completeness
     deadline = time.monotonic() + 300
     seen = 0
     while time.monotonic() < deadline and proc.poll() is None:
-        if (rec_dir / "ticks.arrow").exists():
+        try:
             seen = read_recording(rec_dir).chunks
-            if seen >= 5:  # a second or so of the loop is on disk, in several batches
-                break
+        except DataError:  # not created yet, or its schema not written yet
+            seen = 0
+        if seen >= 5:  # a second or so of the loop is on disk, in several batches
+            break
         time.sleep(0.2)
     assert proc.poll() is None, "the run ended before it could be killed"
     os.kill(proc.pid, signal.SIGKILL)

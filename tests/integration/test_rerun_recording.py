@@ -147,3 +147,35 @@ def test_events_are_a_text_log_with_levels_reasons_and_hashes(tmp_path: Path) ->
     assert rows[2] == (30, "INFO", "deploy: controller ab12cd34ef56 active")
     assert rows[3][1] == "WARN" and "0011aa22bb33" in rows[3][2] and rows[4][1] == "ERROR"
     assert rows[5][2] == "audit: outcome=accepted, cn=deployer-1, hash=ab12cd34ef56"
+
+
+def test_a_long_saved_run_is_compact_for_rerun_rrd_stats(tmp_path: Path) -> None:
+    """30 s at 1 kHz in 100-tick batches with 200 events: chunks of ~4096 rows, and `rerun rrd stats` (Rerun's
+    own judge) does not call the file unoptimized."""
+    import subprocess
+    import sys
+
+    from runtime.hil_loop import record_schema
+    from runtime.rerun_view import SAVE_CHUNK_ROWS, RerunSink
+
+    rrd = tmp_path / "long.rrd"
+    sink = RerunSink("save", str(rrd), n_floors=3, damper_names=("A",), n_rules=10)
+    schema = record_schema(3, 1, 10)
+    n, step = 30_000, 100
+    for k0 in range(0, n, step):
+        ticks = np.arange(k0, k0 + step)
+        batch = {k: np.sin(ticks[:, None] * 1e-3 + np.arange(w)) for k, w in schema.items()}
+        batch["tick"][:, 0], batch["time_s"][:, 0] = ticks, ticks * 1e-3
+        sink.send(batch)
+        if k0 % 300 == 0:
+            sink.log_events([(k0, "safe_enter", "overrun_streak"), (k0 + 50, "safe_leave", "overrun_streak")])
+    sink.close()
+    chunks = list(RrdReader(rrd).stream(store=RrdReader(rrd).recordings()[0]))
+    per_entity: dict[str, int] = {}
+    for c in chunks:
+        per_entity[c.entity_path] = per_entity.get(c.entity_path, 0) + 1
+    assert max(per_entity.values()) <= -(-n // SAVE_CHUNK_ROWS) + 1, per_entity
+    rerun = Path(sys.executable).with_name("rerun")
+    stats = subprocess.run([str(rerun), "rrd", "stats", str(rrd)], capture_output=True, text=True, timeout=120)
+    assert stats.returncode == 0 and "Optimization check" in stats.stdout + stats.stderr
+    assert "unoptimized" not in stats.stdout + stats.stderr
