@@ -132,8 +132,10 @@ def blueprint(n_floors: int, damper_names: tuple[str, ...], has_firing: bool,
                                          plot_legend=rrb.PlotLegend(corner="LeftTop", visible=True)))
     from rerun.blueprint.encodings import TextLogColumn, TimelineColumn
 
-    columns = rrb.TextLogColumns(  # time, level, text: the entity path is always /events
-        timeline_columns=[TimelineColumn("time"), TimelineColumn("tick", visible=False)],
+    # level and text only: the entity path is always /events, and the viewer cuts a time column to "+1..." in a
+    # panel this wide, so each line starts with its plant time instead
+    columns = rrb.TextLogColumns(
+        timeline_columns=[TimelineColumn("time", visible=False), TimelineColumn("tick", visible=False)],
         text_log_columns=[TextLogColumn("loglevel"), TextLogColumn("body"), TextLogColumn("entitypath", visible=False)])
     health = [rrb.TextLogView(origin="/events", name="Events", columns=columns),
               rrb.TimeSeriesView(origin="/health/safe", name="Safe state (1 = safe)",
@@ -322,6 +324,7 @@ class RerunSink:
         rr = self.rr
         ticks = np.array([int(t) for t, _, _ in events], dtype=np.int64)
         lines = [event_line(str(kind), str(detail)) for _, kind, detail in events]
+        lines = [(lv, f"{t / self.rate_hz:8.3f} s  {text}") for (lv, text), t in zip(lines, ticks, strict=True)]
         self.rec.send_columns("events", indexes=[rr.TimeColumn("time", duration=ticks / self.rate_hz),
                                                  rr.TimeColumn("tick", sequence=ticks)],
                               columns=rr.TextLog.columns(text=[t for _, t in lines], level=[lv for lv, _ in lines]))

@@ -143,10 +143,10 @@ def test_events_are_a_text_log_with_levels_reasons_and_hashes(tmp_path: Path) ->
                         rb.column("TextLog:text").to_pylist(), strict=True)
     rows = [(t, lv[0], tx[0]) for t, lv, tx in sorted(rows)]
     assert [t for t, _, _ in rows] == [3, 20, 30, 40, 45, 47]
-    assert rows[0] == (3, "WARN", "SAFE STATE entered: stale_sensor")
-    assert rows[2] == (30, "INFO", "deploy: controller ab12cd34ef56 active")
+    assert rows[0] == (3, "WARN", "   0.003 s  SAFE STATE entered: stale_sensor")
+    assert rows[2] == (30, "INFO", "   0.030 s  deploy: controller ab12cd34ef56 active")
     assert rows[3][1] == "WARN" and "0011aa22bb33" in rows[3][2] and rows[4][1] == "ERROR"
-    assert rows[5][2] == "audit: outcome=accepted, cn=deployer-1, hash=ab12cd34ef56"
+    assert rows[5][2].endswith("s  audit: outcome=accepted, cn=deployer-1, hash=ab12cd34ef56")
 
 
 def test_a_long_saved_run_is_compact_for_rerun_rrd_stats(tmp_path: Path) -> None:

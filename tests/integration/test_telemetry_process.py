@@ -95,7 +95,7 @@ def test_records_events_and_rerun_reach_the_child_and_taps_stay_in_process(tmp_p
 
     texts = [rb.column("TextLog:text").to_pylist() for c in RrdReader(rrd).stream()
              if c.entity_path == "/events" and "TextLog:text" in (rb := c.to_record_batch()).schema.names]
-    assert texts == [[["safe state left: armed"]]]  # the event reached the child's Rerun sink too
+    assert texts == [[["   0.100 s  safe state left: armed"]]]  # the event reached the child's Rerun sink too
 
 
 def test_a_bad_rerun_option_is_the_childs_named_error(tmp_path: Path) -> None:
