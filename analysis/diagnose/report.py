@@ -30,6 +30,21 @@ CAUSE_TEXT = {
     "none": "No change found: the nominal model explains the data down to the noise",
     "unexplained": "Unexplained: the nominal model does not explain the data, and no candidate cause does",
 }
+#: result keys whose meaning a label cannot guess from the name
+KEY_TEXT = {
+    "autocorr_fraction_outside_99": "share of autocorrelation lags outside the 99 % bound (–)",
+    "max_crosscorr": "largest |cross-correlation| with each input: value (–), lag (s)",
+    "bound_99": "99 % bound for white noise (–)",
+    "coherence_mean_0_10hz": "mean coherence ground → top floor, 0.3–10 Hz (–)",
+    "residual_tests": "residual tests (held-out part)",
+    "modes_measured": "modes, measured (ground → top-floor transfer)",
+    "modes_nominal_sim": "modes, nominal simulation",
+    "modes_nominal_model": "modes of the nominal frame",
+    "modes_identified": "modes identified from the data",
+    "modes_extended_model": "modes of the extended frame",
+    "frame_identification": "frame identified from the data (factors on the nominal values)",
+    "noise_sigma": "noise sigma (channel unit)",
+}
 #: comparison keys shown in their own section (everything else goes to "Details")
 _SECTIONED = {"channels", "split", "mode"}
 _CHANNEL_RE = re.compile(r"(accel_\d+_mps2|disp_\d+_m|damper_\w+?_(force_N|cmd_V)|ground_accel_mps2)")
@@ -49,6 +64,8 @@ figure{margin:1em 0} figcaption{color:#555;font-size:.9em} img{max-width:100%}""
 # -- values as text ----------------------------------------------------------------------------------------------
 def label(key: str) -> str:
     """A readable label for a result key or a channel name: accel_3_mps2 -> floor 3 acceleration (m/s²)."""
+    if key in KEY_TEXT:
+        return KEY_TEXT[key]
     m = re.fullmatch(r"accel_(\d+)_mps2", key)
     if m:
         return f"floor {m.group(1)} acceleration (m/s²)"
