@@ -195,8 +195,11 @@ class RerunSink:
         self._pending: list[dict[str, np.ndarray]] = []
         self._pending_rows = 0
         self._pending_events: list[tuple[int, str, str]] = []
-        self.chunk_rows = SAVE_CHUNK_ROWS if mode == "save" else 1
+        #: a live viewer (spawn / serve / connect) gets every batch at once and its scales refitted as peaks grow
+        self.live = mode != "save"
+        self.chunk_rows = 1 if self.live else SAVE_CHUNK_ROWS
         self.peaks = dict.fromkeys(FITTED_PANELS, 0.0)
+        self._ranges_shown: dict[str, tuple[float, float]] = {}
         self.url = ""
         self.rec = rr.RecordingStream(application_id, recording_id=recording_id or str(uuid.uuid4()))
         bp = blueprint(n_floors, self.damper_names, n_rules > 0)
@@ -242,8 +245,12 @@ class RerunSink:
         rec.log("commands/shadow", rr.SeriesLines(names=[f"{n} shadow" for n in self.damper_names]), static=True)
         rec.log("forces", rr.SeriesLines(names=[f"damper {n}" for n in self.damper_names]), static=True)
         rec.log("timing", rr.SeriesLines(names=["lateness", "tick work", "controller"]), static=True)
-        rec.log("health/safe", rr.SeriesLines(names="safe state", colors=[(220, 80, 60)]), static=True)
-        rec.log("health/counters", rr.SeriesLines(names=["fault bits", "frames rejected"]), static=True)
+        # zoomed out, the viewer aggregates samples per pixel: max keeps a short safe stretch or fault visible (an
+        # average would draw it as a 0.5 step), and a step line shows a 0/1 state as what it is
+        rec.log("health/safe", rr.SeriesLines(names="safe state", colors=[(220, 80, 60)], aggregation_policy="max",
+                                              interpolation_mode="stepafter"), static=True)
+        rec.log("health/counters", rr.SeriesLines(names=["fault bits", "frames rejected"], aggregation_policy="max",
+                                                  interpolation_mode="stepafter"), static=True)
         if self.n_rules:
             rec.log("fis/firing", rr.SeriesLines(names=[f"rule {r + 1}" for r in range(self.n_rules)]), static=True)
         rec.log("frame", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
@@ -269,6 +276,8 @@ class RerunSink:
         batch = batches[0] if len(batches) == 1 else {k: np.concatenate([b[k] for b in batches]) for k in batches[0]}
         self._send_columns(batch)
         self._send_frames(batch)
+        if self.live:
+            self._refit_live()
 
     def _send_columns(self, batch: dict[str, np.ndarray]) -> None:
         """About ten send_columns calls for the whole chunk, whatever its length."""
@@ -306,15 +315,26 @@ class RerunSink:
                              ("force", peak(batch["truth_force_N"]) * 1e-3)):
             self.peaks[panel] = max(self.peaks[panel], value)
 
+    def fitted_ranges(self) -> dict[str, tuple[float, float]]:
+        return {k: labelled_range(v) for k, v in self.peaks.items() if v > 0}
+
+    def _refit_live(self) -> None:
+        """Live: send the layout again when a peak outgrows its labelled range (a few times per run at most;
+        a wall screen has nobody resetting its scales by hand)."""
+        ranges = self.fitted_ranges()
+        if ranges != self._ranges_shown:
+            self._ranges_shown = ranges
+            self.rec.send_blueprint(self.fitted_blueprint(), make_active=True, make_default=True)
+
     def fitted_blueprint(self) -> object:
         """The layout with y scales fitted to the peaks seen so far (what a saved file opens with)."""
-        ranges = {k: labelled_range(v) for k, v in self.peaks.items() if v > 0}
+        ranges = self.fitted_ranges()
         return blueprint(self.n_floors, self.damper_names, self.n_rules > 0, ranges)
 
     def log_events(self, events: list[tuple[int, str, str]]) -> None:
         """Loop events as TextLog lines at their tick: live at once, in a saved file with the next chunk."""
         self._pending_events += events
-        if self.chunk_rows == 1:
+        if self.live:
             self._send_events()
 
     def _send_events(self) -> None:

@@ -179,3 +179,26 @@ def test_a_long_saved_run_is_compact_for_rerun_rrd_stats(tmp_path: Path) -> None
     stats = subprocess.run([str(rerun), "rrd", "stats", str(rrd)], capture_output=True, text=True, timeout=120)
     assert stats.returncode == 0 and "Optimization check" in stats.stdout + stats.stderr
     assert "unoptimized" not in stats.stdout + stats.stderr
+
+
+def test_a_live_view_gets_its_scales_refitted_when_a_peak_outgrows_them(tmp_path: Path) -> None:
+    """The live path (every batch sent at once), written to a file so it can be read back: one layout per new
+    labelled range (+-1 mm, then +-10 mm), not one per batch."""
+    from runtime.hil_loop import record_schema
+    from runtime.rerun_view import RerunSink
+
+    rrd = tmp_path / "live.rrd"
+    sink = RerunSink("save", str(rrd), n_floors=3, damper_names=("A",))
+    sink.live, sink.chunk_rows = True, 1
+    schema = record_schema(3, 1, 0)
+    for k0, drift_mm in ((0, 0.5), (100, 0.6), (200, 3.0), (300, 2.0)):
+        batch = {k: np.full((100, w), 0.1) for k, w in schema.items()}
+        batch["tick"][:, 0] = np.arange(k0, k0 + 100)
+        batch["time_s"][:, 0] = batch["tick"][:, 0] * 1e-3
+        batch["truth_drift_m"][:] = drift_mm * 1e-3
+        sink.send(batch)
+    sink.close()
+    reader = RrdReader(rrd)
+    drift = [v["Inter-story drift (mm, plant truth)"].get("ScalarAxis:range") for v in
+             (_views(reader, b) for b in reader.blueprints())]
+    assert sorted(map(str, drift)) == sorted(map(str, [None, [[-1.0, 1.0]], [[-10.0, 10.0]], [[-10.0, 10.0]]]))
