@@ -69,7 +69,7 @@ class RunOptions:
     duration_s: float | None = None
     lockstep: bool = False
     lockstep_timeout_s: float = 0.5         # lockstep: wait this long for a tick's frames, then run it stale
-    rerun: list[str] | None = None         # ["save", "runs/main.rrd"], ["serve"], ["connect", URL], ["spawn"]
+    rerun: list[str] | None = None         # ["save"] (run.rrd in the run dir), ["save", FILE], ["serve"], ...
     #: None: a new runs_dir/<run id>/ (runs_dir/latest links to it); "": no recording; a path: exactly there
     #: (refused when it already holds a recording: nothing is ever overwritten)
     record_dir: str | None = None
@@ -288,7 +288,7 @@ def run_hil(opts: RunOptions, *, out: Callable[[str], None] = print,
                     "controller": controller.name, "controller_hash": meta["hash"],
                     "damper_names": list(rig.damper_names),
                     "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
-        opts.rerun = _rerun_target(opts.rerun, record_dir)
+        opts.rerun = _rerun_target(opts.rerun, record_dir)  # the resolved file, also for the caller's report
         rerun_kwargs = {"n_floors": rig.n_floors, "damper_names": tuple(rig.damper_names), "n_rules": n_rules,
                         "recording_id": run_id, "rate_hz": rig.rate_hz,
                         "recording_name": f"{opts.record} {opts.pga_gal:g} gal, {controller.name}"}

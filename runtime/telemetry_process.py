@@ -240,10 +240,11 @@ class _Drainer:
                 return "parent gone (pipe closed)"
             if msg is not None:
                 kind, payload = msg
-                if kind == "events" and self.recorder is not None:
-                    self._guarded("recording", self.recorder.append_events, payload)
-                if kind == "events" and self.sink is not None:
-                    self._guarded("rerun", self.sink.log_events, payload)
+                if kind == "events":
+                    if self.recorder is not None:
+                        self._guarded("recording", self.recorder.append_events, payload)
+                    if self.sink is not None:
+                        self._guarded("rerun", self.sink.log_events, payload)
                 elif kind == "stop":
                     return "stop"
             self.drain()
