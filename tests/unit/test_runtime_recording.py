@@ -133,6 +133,11 @@ def test_each_run_gets_its_own_directory_and_latest_follows(tmp_path: Path) -> N
     latest = tmp_path / "runs" / "latest"
     assert latest.is_symlink() and latest.resolve() == second.resolve()
     assert sorted(p.name for p in (tmp_path / "runs").iterdir()) == sorted([first.name, second.name, "latest"])
+    old = tmp_path / "old" / "latest"  # the older layout: runs/latest was a real directory
+    old.mkdir(parents=True)
+    (old / "ticks.qlr").write_bytes(b"kept")
+    third = new_run_dir(tmp_path / "old", new_run_id())
+    assert third.is_dir() and not old.is_symlink() and (old / "ticks.qlr").read_bytes() == b"kept"
 
 
 def test_the_older_qlr_format_is_still_read(tmp_path: Path) -> None:
