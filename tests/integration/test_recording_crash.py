@@ -52,6 +52,9 @@ def test_kill_9_of_a_run_leaves_every_flushed_batch_and_no_claim_of_completeness
     meta = json.loads(csv_sidecar(out).read_text())
     assert meta["complete"] is False and meta["run_id"] == rec.run_id
     assert 0 < meta["rows"] - meta["gap_rows"] <= rec.n_ticks  # recorded rows, and only those, carry data
+    cli = subprocess.run([sys.executable, "-m", "runtime.recording", str(rec_dir), str(tmp_path / "c.mat"),
+                          str(tmp_path / "c.parquet")], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert cli.returncode == 0 and cli.stdout.count("incomplete (no summary of this run") == 2, cli.stderr
 
     again = _run(["--duration", "1", "--record-dir", str(rec_dir)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                  text=True)
