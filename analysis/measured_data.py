@@ -27,6 +27,11 @@ N_FLOORS_DEFAULT = 3
 MAX_GAP_SAMPLES = 5
 #: relative jitter of the time step above which the data are refused (resample them first)
 MAX_STEP_JITTER = 1e-3
+#: a sample step longer than this (10 Hz) is time in ms/us/ns, not s: the tools need >= 100 Hz data
+MAX_STEP_S = 0.1
+#: every acceleration below this peak (m/s^2) means the columns are in g (a record in m/s^2 this weak
+#: carries no usable excitation either)
+G_SUSPECT_PEAK_MPS2 = 0.2
 
 _ACCEL_RE = re.compile(r"^accel_(\d+)_mps2$")
 _DISP_RE = re.compile(r"^disp_(\d+)_m$")
@@ -133,11 +138,15 @@ def load_measured_csv(path: str | Path, n_floors: int = N_FLOORS_DEFAULT) -> Mea
     """Read and check a measured-data CSV; DataError names the column and the fix."""
     path = Path(path)
     try:
-        text = path.read_text()
+        text = path.read_text(encoding="utf-8-sig")  # -sig: spreadsheets put a BOM before time_s
     except FileNotFoundError:
         raise DataError(f"measured data {path} not found") from None
+    except IsADirectoryError:
+        raise DataError(f"measured data {path} is a directory; give the CSV file") from None
     except UnicodeDecodeError:
-        raise DataError(f"{path}: not a text CSV file") from None
+        raise DataError(f"{path}: not a text CSV file (UTF-8 expected)") from None
+    except OSError as exc:
+        raise DataError(f"measured data {path} cannot be read ({exc.strerror}); check the path") from None
     comments, rows = [], []
     for line in text.splitlines():
         if line.startswith("#"):
@@ -146,13 +155,15 @@ def load_measured_csv(path: str | Path, n_floors: int = N_FLOORS_DEFAULT) -> Mea
             rows.append(line)
     if len(rows) < 2:
         raise DataError(f"{path}: needs a header row and at least one data row")
-    header = [h.strip().strip('"') for h in rows[0].rstrip(",").split(",")]
-    table = _parse_rows(rows[1:], len(header), path)
+    header = [h.strip().strip('"').lstrip("\ufeff") for h in rows[0].rstrip(",").split(",")]
+    table = _parse_rows(rows[1:], header, path)
     cols = {name: table[:, i] for i, name in enumerate(header) if name}
     return validate_columns(cols, n_floors, comments, str(path))
 
 
-def _parse_rows(rows: list[str], n_cols: int, path: Path) -> np.ndarray:
+def _parse_rows(rows: list[str], header: list[str], path: Path) -> np.ndarray:
+    """Numbers as a CSV writes them; Python's literal forms (``1_0`` = 10) are refused, not read."""
+    n_cols = len(header)
     out = np.empty((len(rows), n_cols))
     for i, line in enumerate(rows):
         fields = line.rstrip().rstrip(",").split(",")
@@ -161,9 +172,12 @@ def _parse_rows(rows: list[str], n_cols: int, path: Path) -> np.ndarray:
         for j, f in enumerate(fields):
             f = f.strip()
             try:
+                if "_" in f:
+                    raise ValueError(f)
                 out[i, j] = float(f) if f and f.lower() not in ("nan", "na") else np.nan
             except ValueError:
-                raise DataError(f"{path}: row {i + 2}, field {j + 1} ({f!r}) is not a number") from None
+                raise DataError(f"{path}: row {i + 2}, column {header[j] or j + 1}: {f[:40]!r} is not a number; "
+                                "write plain decimals (e.g. 10 or 1.0e1, no '_' separators)") from None
     return out
 
 
@@ -207,11 +221,16 @@ def _check_time(t: np.ndarray, source: str) -> None:
         bad = int(np.flatnonzero(~np.isfinite(t))[0])
         raise DataError(f"{source}: time_s is NaN at sample {bad}; every row needs a time")
     dt = np.diff(t)
+    step_s = float(np.median(dt))
+    if step_s > MAX_STEP_S:
+        unit, per_s = ("ms", "1e3") if step_s < 1e2 else (("us", "1e6") if step_s < 1e5 else ("ns", "1e9"))
+        raise DataError(f"{source}: time_s steps by {step_s:.6g} per sample ({1 / step_s:.3g} Hz if seconds): it "
+                        f"looks like {unit}; time_s must be in seconds (divide it by {per_s})")
     if np.any(dt <= 0):
         i = int(np.flatnonzero(dt <= 0)[0])
         raise DataError(f"{source}: time_s is not increasing at sample {i + 1} (t={t[i]:.6g} -> {t[i + 1]:.6g} s);"
                         " sort the rows and remove duplicates")
-    step = float(np.median(dt))
+    step = step_s
     jitter = np.max(np.abs(dt - step)) / step
     if jitter > MAX_STEP_JITTER:
         i = int(np.argmax(np.abs(dt - step)))
@@ -261,16 +280,19 @@ def _check_units(cols: dict[str, np.ndarray], n_floors: int, source: str, warnin
         if p > 50.0:
             raise DataError(f"{source}: column {c} peaks at {p:.4g} m/s^2 (> 5 g): it looks like cm/s^2 (gal) or "
                             "mm/s^2; convert to m/s^2 (gal / 100)")
-    if 0 < max(peaks.values()) < 0.2:
-        warnings.append(f"every acceleration column peaks below 0.2 m/s^2 (max {max(peaks.values()):.3g}): the "
-                        "columns ground_accel_mps2, accel_*_mps2 look like g; multiply by 9.80665 if so")
+    if 0 < max(peaks.values()) < G_SUSPECT_PEAK_MPS2:
+        raise DataError(f"{source}: every acceleration column peaks below {G_SUSPECT_PEAK_MPS2} m/s^2 (max "
+                        f"{max(peaks.values()):.3g}): ground_accel_mps2, accel_*_mps2 look like g; multiply by 9.80665")
     floor_peaks = [peaks[f"accel_{j}_mps2"] for j in range(1, n_floors + 1)]
     for j, p in enumerate(floor_peaks, start=1):
         others = [q for i, q in enumerate(floor_peaks, start=1) if i != j]
         ref = float(np.median(others)) if others else 0.0
-        if ref > 0 and 0 < p < ref / 5.0:
-            warnings.append(f"column accel_{j}_mps2 peaks at {p:.3g} m/s^2, about 1/{ref / p:.1f} of the other "
-                            "floors: is it in g? (multiply by 9.80665)")
+        if ref > 0 and ref / 30.0 < p < ref / 5.0:
+            raise DataError(f"{source}: column accel_{j}_mps2 peaks at {p:.3g} m/s^2, about 1/{ref / p:.1f} of the "
+                            "other floors: it looks like g; multiply it by 9.80665")
+        if ref > 0 and 0 < p <= ref / 30.0:
+            warnings.append(f"column accel_{j}_mps2 peaks at {p:.3g} m/s^2, 1/{ref / p:.0f} of the other floors: "
+                            "is the sensor working?")
     for j in range(1, n_floors + 1):
         c = f"disp_{j}_m"
         if c in cols and _peak(cols[c]) > 1.0:

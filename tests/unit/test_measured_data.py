@@ -97,20 +97,50 @@ def test_long_nan_stretch_in_an_optional_column_drops_it_with_a_warning(tmp_path
     assert any("damper_A_force_N" in w and "dropped" in w for w in back.warnings)
 
 
-def test_accelerations_in_g_get_a_warning(tmp_path):
+def test_accelerations_in_g_are_an_error(tmp_path):
     data = _data(with_optional=False)
     g = MeasuredData(data.time_s, data.ground_accel_mps2 / 9.81, data.accel_mps2 / 9.81)
-    back = load_measured_csv(write_measured_csv(tmp_path / "r.csv", g))
-    assert any("look like g" in w for w in back.warnings)
+    with pytest.raises(DataError, match=r"look like g; multiply by 9\.80665"):
+        load_measured_csv(write_measured_csv(tmp_path / "r.csv", g))
 
 
-def test_one_floor_in_g_is_named(tmp_path):
+def test_one_floor_in_g_is_an_error_naming_it(tmp_path):
     data = _data(with_optional=False)
     acc = data.accel_mps2.copy()
     acc[:, 1] /= 9.81
-    back = load_measured_csv(write_measured_csv(tmp_path / "r.csv", MeasuredData(data.time_s, data.ground_accel_mps2,
-                                                                                   acc)))
-    assert any("accel_2_mps2" in w and "in g" in w for w in back.warnings)
+    with pytest.raises(DataError, match="accel_2_mps2 .* looks like g"):
+        load_measured_csv(write_measured_csv(tmp_path / "r.csv", MeasuredData(data.time_s, data.ground_accel_mps2,
+                                                                                acc)))
+
+
+@pytest.mark.parametrize(("scale", "unit"), [(1e3, "ms"), (1e6, "us"), (1e9, "ns")])
+def test_time_not_in_seconds_is_refused_naming_the_unit(tmp_path, scale, unit):
+    data = _data(n=20, with_optional=False)
+    cols = data.columns()
+    cols["time_s"] = cols["time_s"] * scale
+    _write_rows(tmp_path / "r.csv", list(cols), np.column_stack(list(cols.values())))
+    with pytest.raises(DataError, match=f"time_s .* looks like {unit}"):
+        load_measured_csv(tmp_path / "r.csv")
+
+
+def test_a_byte_order_mark_before_time_s_is_read(tmp_path):
+    path = write_measured_csv(tmp_path / "r.csv", _data(with_optional=False), comments=[])
+    path.write_bytes(b"\xef\xbb\xbf" + path.read_bytes())
+    assert load_measured_csv(path).n_samples == 2000
+
+
+def test_python_digit_separators_are_not_numbers(tmp_path):
+    cols = _data(with_optional=False).columns()
+    lines = [",".join(cols)] + [",".join(f"{v:.9g}" for v in row) for row in np.column_stack(list(cols.values()))]
+    lines[5] = lines[5].split(",", 1)[0] + ",1_0," + lines[5].split(",", 2)[2]
+    (tmp_path / "r.csv").write_text("\n".join(lines) + "\n")
+    with pytest.raises(DataError, match="row 6, column ground_accel_mps2: '1_0' is not a number"):
+        load_measured_csv(tmp_path / "r.csv")
+
+
+def test_a_directory_is_a_one_line_error(tmp_path):
+    with pytest.raises(DataError, match="is a directory"):
+        load_measured_csv(tmp_path)
 
 
 def test_accelerations_in_gal_are_an_error(tmp_path):
