@@ -1,95 +1,157 @@
-"""``quakeloop identify DATA.csv``: GA system identification of the bare frame (thesis section 5, App. C).
+"""``quakeloop identify DATA.csv``: the frame's story stiffnesses and damping from a shake-table test.
 
-Unknowns k1, k2, k3 (searched +-50 % around the closed-form 2,000 kN/m) and zeta (0.01-0.1); masses
-from the config's structure. Training data: the uncontrolled response (no dampers) to a recorded
-ground motion (the thesis: El Centro at 100 gal) in the measured-data CSV layout. Objectives: max
-over floors of RMS error / RMS measured for displacement, velocity and acceleration; the compromise
-(smallest sum of the three, or smallest worst) of the final first front is reported.
+Needs the ground and floor accelerations (displacements, damper forces: used when present). A
+ground-driven test identifies stiffness per unit mass, so the masses come from the config's
+structure or ``--masses`` and every stiffness scales with them. The chain (docs/IDENTIFICATION.md):
+modes from the measured transfer functions, stiffnesses that match them, the thesis's NSGA-II CE
+around that start, a least-squares polish. ``--out FILE.toml`` writes a system config that
+``sim``, ``diagnose`` and ``identify`` accept as it is: a bare frame when the data have no damper
+columns, else with the config's dampers.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 
 import numpy as np
 
-from analysis.design.nsga2 import NSGA2CE, compromise_index
-from analysis.design.sysid_problem import OBJECTIVE_NAMES, SysidData, SysidProblem, structure_toml
+from analysis.design.sysid_problem import SysidData
+from analysis.identify.run import Identification, identify_frame, rayleigh_pair
+from analysis.identify.system_toml import system_toml
 from analysis.measured_data import load_measured_csv
 from core.errors import UsageError
-from sim_plant.plant import load_system
+from sim_plant.plant import System, load_system
+from sim_plant.structure import ShearBuilding
+
+MAX_POP = 1000
+MAX_GEN = 1000
 
 
 def parse_args(argv: list[str]) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="quakeloop identify", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("data", type=Path, help="measured-data CSV of the uncontrolled (bare-frame) test")
-    p.add_argument("--config", default="miso", help="system config whose structure gives the masses")
-    p.add_argument("--pop", type=int, default=40, help="population size (even, >= 4)")
-    p.add_argument("--gen", type=int, default=50, help="number of generations")
-    p.add_argument("--seed", type=int, default=None, help="GA seed")
-    p.add_argument("--compromise", choices=("sum", "minmax"), default="sum",
-                   help="pick from the first front: smallest sum (default) or smallest worst error")
-    p.add_argument("--velocity-cutoff-hz", type=float, default=20.0,
-                   help="zero-phase low-pass on the differentiated displacement (0 = none)")
-    p.add_argument("--out", type=Path, help="write the identified structure as a structure TOML")
-    p.add_argument("--plots", type=Path, metavar="DIR", help="write the Pareto-front PNG into DIR")
+    p.add_argument("data", type=Path, help="measured-data CSV of a test (ground + floor accelerations at least)")
+    p.add_argument("--config", default="miso",
+                   help="system config: its structure gives the masses, its dampers are kept if the data have them")
+    p.add_argument("--masses", metavar="M1,M2,..", help="floor masses in kg, ground up (overrides the config's)")
+    p.add_argument("--pop", type=int, default=40, help="GA population size (even, 4..1000)")
+    p.add_argument("--gen", type=int, default=30, help="GA generations (1..1000)")
+    p.add_argument("--seed", type=int, default=0, help="GA seed")
+    p.add_argument("--out", type=Path, help="write the identified system config here (.toml)")
+    p.add_argument("--plots", type=Path, metavar="DIR", help="write the GA's Pareto-front PNG into DIR")
     p.add_argument("--json", action="store_true", help="print the result as one JSON object")
     return p.parse_args(argv)
 
 
+def parse_masses(text: str) -> np.ndarray:
+    try:
+        masses = np.array([float(v) for v in text.split(",")])
+    except ValueError:
+        raise UsageError(f"--masses {text!r}: floor masses in kg, comma separated (e.g. 1.2,1.2,1.0)") from None
+    if len(masses) < 2 or not np.all(np.isfinite(masses)) or np.any(masses <= 0):
+        raise UsageError(f"--masses {text!r}: need two or more positive, finite masses in kg")
+    return masses
+
+
+def _check_args(args: argparse.Namespace) -> None:
+    if not (4 <= args.pop <= MAX_POP) or args.pop % 2:
+        raise UsageError(f"--pop {args.pop}: use an even population from 4 to {MAX_POP}")
+    if not 1 <= args.gen <= MAX_GEN:
+        raise UsageError(f"--gen {args.gen}: use 1 to {MAX_GEN} generations")
+    if args.out is not None and (args.out.suffix != ".toml" or args.out.is_dir()):
+        raise UsageError(f"--out {args.out}: give a file name ending in .toml (the system config to write)")
+
+
 def main(argv: list[str]) -> int:
     args = parse_args(argv)
-    if args.pop < 4 or args.pop % 2:
-        raise UsageError(f"--pop {args.pop}: use an even population of at least 4")
-    if args.gen < 1:
-        raise UsageError(f"--gen {args.gen}: need at least one generation")
+    _check_args(args)
     system = load_system(args.config)
-    data = SysidData.from_measured(load_measured_csv(args.data, system.n_floors), args.velocity_cutoff_hz)
-    problem = SysidProblem(system.structure, data, system.ground_hold)
-    algo = NSGA2CE(problem, pop_size=args.pop, n_gen=args.gen, seed=args.seed)
+    if args.masses:
+        masses, source = parse_masses(args.masses), "--masses"
+    else:
+        masses, source = np.array(system.structure.masses_kg), f"the structure of --config {args.config}"
+    n = len(masses)
+    data = load_measured_csv(args.data, n)
+    stories = {d.name: d.story for d in system.dampers if d.story <= n}
+    sysid = SysidData.from_measured(data, stories)
+    configured = system.structure.rayleigh_modes if system.n_floors == n else None
     bar = None
     if not args.json:
         from tqdm import tqdm
 
         bar = tqdm(total=args.gen + 1, desc="identify", unit="gen", file=sys.stderr)
-    pop = algo.run((lambda _a: bar.update(1)) if bar is not None else None)
+    ident = identify_frame(sysid, masses, source, rayleigh_pair(n, configured), args.pop, args.gen, args.seed,
+                           progress=(lambda _a: bar.update(1)) if bar is not None else None)
     if bar is not None:
         bar.close()
-    front = np.flatnonzero(pop.rank == 0)
-    best = int(front[compromise_index(pop.F[front], args.compromise)])
-    x, F = pop.X[best], pop.F[best]
-    n = system.n_floors
-    result = {"story_stiffness_N_per_m": [float(k) for k in x[:n]], "damping_ratio": float(x[n]),
-              "objectives": [float(f) for f in F], "objective_names": list(OBJECTIVE_NAMES),
-              "pareto_size": int(front.size), "pop": args.pop, "gen": args.gen, "seed": args.seed,
-              "data": str(args.data), "dt_s": data.dt_s}
-    identified = problem.structure_of(x).with_changes(name=f"identified from {args.data.name}")
+    ident.warnings = list(data.warnings) + ident.warnings
+    result = ident.to_json() | {"data": str(args.data), "config": args.config, "pop": args.pop, "gen": args.gen,
+                                "seed": args.seed}
     if args.out is not None:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        note = (f"quakeloop identify {args.data} (pop {args.pop}, gen {args.gen}, seed {args.seed}); "
-                f"objectives {F.round(5).tolist()}")
-        args.out.write_text(structure_toml(identified, note))
-        result["out"] = str(args.out)
+        result["out"] = str(write_system(args, ident, system, data.force_N.keys()))
     if args.plots is not None:
-        from analysis.design.plots import pareto_pairs
-
-        result["plots"] = [str(pareto_pairs(pop.F, pop.rank, OBJECTIVE_NAMES, args.plots / "pareto_sysid.png",
-                                            "quakeloop identify", best))]
+        result["plots"] = [str(_plot(ident, args.plots))]
     if args.json:
-        print(json.dumps(result, indent=2))
+        print(json.dumps(result, indent=2, allow_nan=False, default=_finite))
         return 0
-    w, _ = identified.undamped_modes()
-    print(f"identified from {args.data} ({data.disp_m.shape[0]} samples at {data.dt_s * 1e3:g} ms), "
-          f"pop {args.pop} x gen {args.gen}")
-    print("story stiffness (kN/m): " + " / ".join(f"{k / 1e3:.1f}" for k in x[:n])
-          + f"; zeta {x[n]:.4f}; modes (Hz): " + " / ".join(f"{f:.2f}" for f in w / (2 * np.pi)))
-    errors = ", ".join(f"{name} {f:.4f}" for name, f in zip(OBJECTIVE_NAMES, F, strict=True))
-    print(f"RMS error / RMS measured: {errors}")
+    _print_text(result, ident)
+    return 0
+
+
+def _finite(value: object) -> object:
+    return None if isinstance(value, float) and not math.isfinite(value) else value
+
+
+def identified_structure(ident: Identification, base: ShearBuilding, name: str) -> ShearBuilding:
+    n = len(ident.masses_kg)
+    return ShearBuilding(tuple(float(m) for m in ident.masses_kg),
+                         tuple(float(k) for k in ident.rayleigh.k_N_per_m), float(ident.rayleigh.zeta),
+                         ident.rayleigh_modes, base.story_height_m if base.n_floors == n else 3.0, name)
+
+
+def write_system(args: argparse.Namespace, ident: Identification, system: System, damper_columns) -> Path:
+    name = f"identified from {args.data.name}"
+    dampers = tuple(d for d in system.dampers if d.name in set(damper_columns))
+    comment = (f"quakeloop identify {args.data.name} --config {args.config}"
+               + (f" --masses {args.masses}" if args.masses else "")
+               + f"\nmasses from {ident.masses_from}: the stiffnesses scale with them"
+               + f"\nmodes (Hz): {', '.join(f'{f:.4g}' for f in ident.model_modes_hz())}; acceleration NRMSE "
+               + ", ".join(f"{v:.3g}" for v in ident.rayleigh.nrmse))
+    text = system_toml(name, identified_structure(ident, system.structure, name), system, dampers,
+                       args.out.parent, comment)
+    try:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(text)
+    except OSError as exc:
+        raise UsageError(f"--out {args.out}: cannot write it ({exc.strerror})") from None
+    return args.out
+
+
+def _plot(ident: Identification, directory: Path) -> Path:
+    from analysis.design.plots import pareto_pairs
+
+    try:
+        return pareto_pairs(ident.ga_F, ident.ga_rank, ident.objective_names, directory / "pareto_sysid.png",
+                            "quakeloop identify", ident.ga_best)
+    except OSError as exc:
+        raise UsageError(f"--plots {directory}: cannot write there ({exc.strerror})") from None
+
+
+def _print_text(result: dict, ident: Identification) -> None:
+    print(f"identified from {result['data']} ({ident.n_samples} samples at {ident.dt_s * 1e3:.4g} ms); masses "
+          f"from {ident.masses_from} (the stiffnesses scale with them)")
+    print("modes (Hz):          " + " / ".join(f"{f:.4g}" for f in result["modes_hz"])
+          + "   damping ratios: " + " / ".join(f"{z:.4f}" for z in result["damping_ratios"]))
+    print("story stiffness:     " + " / ".join(f"{k / 1e3:.4g}" for k in result["story_stiffness_N_per_m"])
+          + f" kN/m; Rayleigh zeta {result['damping_ratio']:.4f} (modes {ident.rayleigh_modes[0]} and "
+          f"{ident.rayleigh_modes[1]})")
+    print("acceleration NRMSE:  " + ", ".join(f"{v:.4f}" for v in result["model"]["accel_nrmse"]) + " per floor")
+    for w in result["warnings"]:
+        print(f"warning: {w}", file=sys.stderr)
     for key in ("out", "plots"):
         if key in result:
             print(f"wrote {result[key]}")
-    return 0

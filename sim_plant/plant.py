@@ -31,7 +31,7 @@ from numba import njit, prange
 from core.errors import ConfigError
 from sim_plant import mr_damper
 from sim_plant.mr_damper import N_STATE, BoucWenParams, bw_advance, bw_force, load_bouc_wen
-from sim_plant.structure import DiscreteModel, ShearBuilding, load_structure
+from sim_plant.structure import DiscreteModel, ShearBuilding, load_structure, structure_from_dict
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
 SYSTEMS_DIR = CONFIG_DIR / "systems"
@@ -141,8 +141,13 @@ def load_system(name_or_path: str | Path, damper_models: dict[str, str] | None =
     if unknown:
         raise ConfigError(f"{path}: unknown key(s) {sorted(unknown)}; known keys: {sorted(known)}")
     if "structure" not in data:
-        raise ConfigError(f"{path}: missing key 'structure' (path to a structure TOML)")
-    structure = load_structure((path.parent / data["structure"]).resolve())
+        raise ConfigError(f"{path}: missing key 'structure' (path to a structure TOML, or a [structure] table)")
+    if isinstance(data["structure"], dict):  # inline, as `quakeloop identify --out` writes it
+        structure = structure_from_dict(data["structure"], f"{path} [structure]")
+    elif isinstance(data["structure"], str):
+        structure = load_structure((path.parent / data["structure"]).resolve())
+    else:
+        raise ConfigError(f"{path}: structure must be a path to a structure TOML or a [structure] table")
     dampers = []
     for i, entry in enumerate(data.get("dampers", [])):
         for key in ("name", "story", "model"):
