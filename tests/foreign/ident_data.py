@@ -27,6 +27,7 @@ class Frame:
     masses_kg: tuple[float, ...]
     stiffness_N_per_m: tuple[float, ...]
     zeta_modes: tuple[float, ...]          # damping ratio of each mode (ascending frequency)
+    story1_damper_Ns_per_m: float = 0.0    # a viscous damper in story 1 whose force a load cell measures
 
     def matrices(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         m = np.asarray(self.masses_kg, float)
@@ -99,7 +100,10 @@ def simulate(frame: Frame, motion: GroundMotion, rate_hz: float, noise: float = 
     n = M.shape[0]
     Minv = np.linalg.inv(M)
     ag = motion.build()
-    A = np.block([[np.zeros((n, n)), np.eye(n)], [-Minv @ K, -Minv @ C]])
+    c_d = frame.story1_damper_Ns_per_m
+    Cd = np.zeros((n, n))
+    Cd[0, 0] = c_d
+    A = np.block([[np.zeros((n, n)), np.eye(n)], [-Minv @ K, -Minv @ (C + Cd)]])
 
     def rhs(t: float, x: np.ndarray) -> np.ndarray:
         dx = A @ x
@@ -115,18 +119,23 @@ def simulate(frame: Frame, motion: GroundMotion, rate_hz: float, noise: float = 
     if not sol.success:
         raise RuntimeError(f"solve_ivp failed: {sol.message}")
     x = sol.sol(t_fine).T
-    a_abs = x @ np.hstack([-Minv @ K, -Minv @ C]).T        # u'' + ag = -Minv (K u + C u')
+    a_abs = x @ np.hstack([-Minv @ K, -Minv @ (C + Cd)]).T        # u'' + ag = -Minv (K u + C u' - f)
     channels = {"ground_accel_mps2": np.nan_to_num(ag(t_fine))}
     for j in range(n):
         channels[f"accel_{j + 1}_mps2"] = a_abs[:, j]
-        if with_disp:
+    if with_disp:
+        for j in range(n):
             channels[f"disp_{j + 1}_m"] = x[:, j]
+    if c_d > 0:
+        channels["damper_A_force_N"] = -c_d * x[:, n]            # on floor 1, resisting its velocity
     sos = signal.butter(8, 0.4 * rate_hz, fs=fine_hz, output="sos")   # the card's anti-alias filter
     rng = np.random.default_rng(seed)
     out = {"time_s": t_fine[::oversample]}
     for name, v in channels.items():
         y = signal.sosfilt(sos, v)[::oversample]
         out[name] = y + noise * np.sqrt(np.mean(y**2)) * rng.standard_normal(len(y))
+    if c_d > 0:
+        out["damper_A_cmd_V"] = np.zeros(len(out["time_s"]))  # passive-off, as sent
     return out
 
 

@@ -1,102 +1,125 @@
-"""GA system identification: recover k1..k3 and zeta from noisy synthetic bare-frame data (and the CLI)."""
+"""Identification building blocks: the frequency-domain frame response, modal peaks, the polish, the CLI's
+argument checks, and system configs with an inline structure. Oracles are independent: scipy's
+continuous-time ``lsim`` and the frame matrices written out here."""
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
 import pytest
+from scipy import signal
 
-from analysis.design.nsga2 import NSGA2CE, compromise_index
-from analysis.design.sysid_problem import SysidData, SysidProblem, backward_difference_4, discretize_bare
-from analysis.measured_data import MeasuredData, load_measured_csv, write_measured_csv
-from analysis.simulation import simulate
+from analysis.design.sysid_problem import SysidData
+from analysis.identify.frame_model import frame_inputs, predict, rayleigh_zetas
+from analysis.identify.modal import modal_peaks, stiffness_from_modes
+from analysis.identify.polish import polish
+from analysis.measured_data import MeasuredData
+from core.errors import ConfigError, DataError
 from runtime.cli import dispatch
-from runtime.controllers import Uncontrolled
-from sim_plant.ground_motion import load_record
 from sim_plant.plant import load_system
 
-DT_S = 0.005  # a coarser step than the rig's 1 ms keeps the test fast; the method does not depend on it
-TRUE_K = (1000.0e3, 1750.2e3, 1998.3e3)
-TRUE_ZETA = 0.0525
-NOISE = 0.02  # sensor noise, fraction of each channel's RMS
+MASSES = np.array([2.0, 1.5, 1.0])
+K = np.array([9000.0, 7000.0, 5000.0])
+ZETAS = np.array([0.02, 0.015, 0.01])
 
 
-def synthetic_test(seed: int = 3) -> MeasuredData:
-    """The bare frame's response to El Centro at 100 gal, with white sensor noise."""
-    system = load_system("miso").replace(dt_s=DT_S).without_dampers()
-    structure = system.structure.with_changes(story_stiffness_N_per_m=TRUE_K, damping_ratio=TRUE_ZETA)
-    system = system.replace(structure=structure)
-    r = simulate(system, Uncontrolled(0), load_record("el_centro", DT_S, 100.0))
+def _state_space(masses: np.ndarray, k: np.ndarray, zetas: np.ndarray) -> signal.StateSpace:
+    """Ground acceleration -> absolute floor accelerations, the frame written out by hand."""
+    n = len(masses)
+    Kmat = np.array([[k[0] + k[1], -k[1], 0], [-k[1], k[1] + k[2], -k[2]], [0, -k[2], k[2]]])[:n, :n]
+    M = np.diag(masses)
+    w2, phi = np.linalg.eig(np.linalg.solve(M, Kmat))
+    order = np.argsort(w2)
+    w, phi = np.sqrt(w2[order]), phi[:, order]
+    phi = phi / np.sqrt(np.diag(phi.T @ M @ phi))
+    C = M @ phi @ np.diag(2 * zetas * w) @ phi.T @ M
+    Minv = np.linalg.inv(M)
+    A = np.block([[np.zeros((n, n)), np.eye(n)], [-Minv @ Kmat, -Minv @ C]])
+    B = np.concatenate([np.zeros(n), -np.ones(n)])[:, None]
+    Cout = np.hstack([-Minv @ Kmat, -Minv @ C])
+    return signal.StateSpace(A, B, Cout, np.zeros((n, 1)))
+
+
+def _band_limited_ground(n: int, dt: float, seed: int = 1) -> np.ndarray:
     rng = np.random.default_rng(seed)
-
-    def noisy(x: np.ndarray) -> np.ndarray:
-        return x + NOISE * np.sqrt(np.mean(x**2, axis=0)) * rng.standard_normal(x.shape)
-
-    return MeasuredData(r.t_s, r.ground_accel_mps2, noisy(r.accel_mps2), noisy(r.disp_m), source="synthetic")
-
-
-@pytest.fixture(scope="module")
-def measured_csv(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    path = tmp_path_factory.mktemp("sysid") / "bare_el_centro_100gal.csv"
-    return write_measured_csv(path, synthetic_test(), ["synthetic bare-frame test for tests/unit/test_sysid.py"])
+    x = signal.sosfiltfilt(signal.butter(6, 30.0, fs=1 / dt, output="sos"), rng.standard_normal(n))
+    x[: n // 20] *= np.linspace(0, 1, n // 20)
+    x[-n // 4:] = 0.0  # quiet tail: the frame rings down inside the record
+    return x
 
 
-def test_backward_difference_is_exact_for_quartics() -> None:
-    t = np.arange(20) * 0.01
-    x = 3 * t**4 - t**3 + 2 * t
-    v = backward_difference_4(x[:, None], 0.01)[:, 0]
-    np.testing.assert_allclose(v[4:], (12 * t**3 - 3 * t**2 + 2)[4:], rtol=1e-9, atol=1e-9)
+def test_frequency_domain_response_matches_a_continuous_time_simulation() -> None:
+    dt = 0.002
+    ag = _band_limited_ground(8000, dt)
+    t = np.arange(len(ag)) * dt
+    _, ref, _ = signal.lsim(_state_space(MASSES, K, ZETAS), ag, t, interp=True)
+    accel, _ = predict(frame_inputs(ag, dt, 5.0), MASSES, K, ZETAS)
+    ref = ref - ref.mean(axis=0)
+    err = np.sqrt(np.mean((accel - accel.mean(axis=0) - ref) ** 2, axis=0) / np.mean(ref**2, axis=0))
+    # lsim interpolates the input linearly between samples, off by ~(pi f dt)^2 / 6 (0.6 % at 30 Hz)
+    assert np.all(err < 5e-3), err
 
 
-def test_objectives_are_smallest_at_the_truth(measured_csv: Path) -> None:
-    data = SysidData.from_measured(load_measured_csv(measured_csv))
-    problem = SysidProblem(load_system("miso").structure, data)
-    truth = np.array([*TRUE_K, TRUE_ZETA])
-    off = truth * np.array([1.1, 1.0, 1.0, 1.0])
-    F = problem.evaluate(np.vstack([truth, off]))
-    assert np.all(F[0] < F[1])
-    assert F[0, 0] < 3 * NOISE and F[0, 2] < 3 * NOISE  # only the sensor noise is left
+def test_rayleigh_zetas_hold_the_ratio_in_both_chosen_modes() -> None:
+    w = np.array([10.0, 30.0, 50.0])
+    z = rayleigh_zetas(w, 0.04, (1, 3))
+    assert z[0] == pytest.approx(0.04) and z[2] == pytest.approx(0.04) and z[1] < 0.04
 
 
-def test_identifies_stiffness_and_damping(measured_csv: Path) -> None:
-    data = SysidData.from_measured(load_measured_csv(measured_csv))
-    problem = SysidProblem(load_system("miso").structure, data)
-    pop = NSGA2CE(problem, pop_size=40, n_gen=40, seed=11).run()
-    front = np.flatnonzero(pop.rank == 0)
-    x = pop.X[front[compromise_index(pop.F[front], "sum")]]
-    np.testing.assert_allclose(x[:3], TRUE_K, rtol=0.03)
-    assert x[3] == pytest.approx(TRUE_ZETA, rel=0.10)
+def _measured(noise: float = 0.01, seed: int = 2) -> MeasuredData:
+    dt = 0.002
+    ag = _band_limited_ground(15000, dt, seed)
+    t = np.arange(len(ag)) * dt
+    _, acc, _ = signal.lsim(_state_space(MASSES, K, ZETAS), ag, t, interp=True)
+    rng = np.random.default_rng(seed)
+    acc = acc + noise * acc.std(axis=0) * rng.standard_normal(acc.shape)
+    return MeasuredData(t, ag, acc, source="lsim")
 
 
-def test_identify_cli_prints_json_and_writes_a_structure(measured_csv: Path, tmp_path: Path,
-                                                         capsys: pytest.CaptureFixture[str]) -> None:
-    out = tmp_path / "identified.toml"
-    code = dispatch(["identify", str(measured_csv), "--pop", "20", "--gen", "15", "--seed", "2", "--json",
-                     "--out", str(out)])
-    assert code == 0
-    result = json.loads(capsys.readouterr().out)
-    assert len(result["story_stiffness_N_per_m"]) == 3 and len(result["objectives"]) == 3
-    assert 0.01 <= result["damping_ratio"] <= 0.1
-    from sim_plant.structure import load_structure
-
-    identified = load_structure(out)
-    np.testing.assert_allclose(identified.story_stiffness_N_per_m, result["story_stiffness_N_per_m"], rtol=1e-5)
+def test_modal_peaks_find_the_frames_modes_and_stiffness_matches_them() -> None:
+    data = SysidData.from_measured(_measured())
+    est = modal_peaks(data.ground_accel_mps2, data.accel_mps2, data.dt_s, 3)
+    w_true = np.sqrt(np.sort(np.linalg.eigvals(np.linalg.solve(np.diag(MASSES), np.array(
+        [[K[0] + K[1], -K[1], 0], [-K[1], K[1] + K[2], -K[2]], [0, -K[2], K[2]]]))).real))
+    np.testing.assert_allclose(est.freqs_hz, w_true / (2 * np.pi), rtol=0.03)
+    k0 = stiffness_from_modes(MASSES, est)
+    np.testing.assert_allclose(k0, K, rtol=0.1)
 
 
-def test_identify_cli_reports_bad_input_in_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    assert dispatch(["identify", str(tmp_path / "missing.csv"), "--json"]) == 2
+def test_polish_reaches_the_truth_and_reports_a_bound_it_is_held_at() -> None:
+    data = SysidData.from_measured(_measured())
+    inputs = frame_inputs(data.ground_accel_mps2, data.dt_s, 10.0)
+    free = polish(data, inputs, MASSES, K * 1.1, ZETAS * 1.5, (K / 3, K * 3), (1e-4, 0.5), None)
+    np.testing.assert_allclose(free.k_N_per_m, K, rtol=3e-3)
+    np.testing.assert_allclose(free.zeta_modes, ZETAS, rtol=0.05)
+    assert free.at_bounds == []
+    held = polish(data, inputs, MASSES, K * 1.1, ZETAS, (K * 1.05, K * 3), (1e-4, 0.5), None)
+    assert "k1" in held.at_bounds
+
+
+def test_damper_commands_without_forces_are_refused() -> None:
+    d = _measured()
+    d.cmd_V["A"] = np.zeros(d.n_samples)
+    with pytest.raises(DataError, match="damper_X_force_N"):
+        SysidData.from_measured(d, {"A": 1})
+
+
+def test_a_system_config_may_hold_its_structure_inline(tmp_path: Path) -> None:
+    path = tmp_path / "bare.toml"
+    path.write_text('name = "bare"\ndt_s = 0.001\n[structure]\nmasses_kg = [1.0, 1.0, 1.0]\n'
+                    "story_stiffness_N_per_m = [3000.0, 2000.0, 1000.0]\ndamping_ratio = 0.02\n")
+    system = load_system(path)
+    assert system.n_dampers == 0 and system.structure.story_stiffness_N_per_m == (3000.0, 2000.0, 1000.0)
+    path.write_text('name = "bad"\nstructure = 3\n')
+    with pytest.raises(ConfigError, match="structure must be a path"):
+        load_system(path)
+
+
+@pytest.mark.parametrize("args", [["--pop", "100000000"], ["--pop", "7"], ["--gen", "0"], ["--masses", "1,abc,2"],
+                                  ["--masses", "1,-2,3"], ["--out", "x.txt"]])
+def test_identify_cli_refuses_bad_arguments_in_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                                                        args: list[str]) -> None:
+    assert dispatch(["identify", str(tmp_path / "missing.csv"), *args, "--json"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("quakeloop identify: error:")
-
-
-@pytest.mark.parametrize("hold", ["foh", "zoh"])
-def test_fast_discretization_matches_the_plant(hold: str) -> None:
-    structure = load_system("miso").structure.with_changes(story_stiffness_N_per_m=(1.4e6, 2.2e6, 2.9e6),
-                                                           damping_ratio=0.03)
-    for dt in (0.001, 0.005, 0.02):
-        dm = structure.discretize(dt, (), hold)
-        Ad, Bg0, Bg1, Ca = discretize_bare(structure, dt, hold)
-        for ours, theirs in ((Ad, dm.Ad), (Bg0, dm.Bg0), (Bg1, dm.Bg1), (Ca, dm.Ca)):
-            np.testing.assert_allclose(ours, theirs, rtol=1e-10, atol=1e-13)
