@@ -20,8 +20,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import fft, linalg
 
-#: the padding lets the slowest mode decay by e^-PAD_TIME_CONSTANTS before it wraps around
-PAD_TIME_CONSTANTS = 8.0
+#: the padding lets the slowest mode decay by e^-PAD_TIME_CONSTANTS (0.25 %) before it wraps around
+PAD_TIME_CONSTANTS = 6.0
 
 
 @dataclass(frozen=True)

@@ -15,8 +15,8 @@ import numpy as np
 
 from analysis.design.nsga2 import NSGA2CE, compromise_index
 from analysis.design.sysid_problem import SysidData, SysidProblem
-from analysis.identify.frame_model import frame_inputs, modes
-from analysis.identify.modal import ModalEstimate, modal_peaks, stiffness_from_modes
+from analysis.identify.frame_model import FrameInputs, frame_inputs, modes
+from analysis.identify.modal import ModalEstimate, modal_peaks, stiffness_from_modes, uniform_stiffness
 from analysis.identify.polish import Fit, polish
 
 #: the GA searches k within this factor of the modal estimate, the polish within POLISH_K_FACTOR
@@ -28,6 +28,8 @@ GA_PAD_MIN_ZETA = 0.01
 POLISH_PAD_MIN_ZETA = 0.002
 #: a fit whose mean acceleration NRMSE is above this does not describe the data
 POOR_FIT_NRMSE = 0.3
+#: ... and above this the polish is restarted from other starts
+RETRY_NRMSE = 0.2
 #: the Rayleigh model (what a system config holds) vs the per-mode fit: warn beyond these
 MODE_MISMATCH = 0.01
 ZETA_MISMATCH = 0.3
@@ -52,6 +54,7 @@ class Identification:
     dt_s: float
     n_samples: int
     warnings: list[str] = field(default_factory=list)
+    ga_at_bounds: list[str] = field(default_factory=list)
 
     @property
     def modes_hz(self) -> np.ndarray:
@@ -79,7 +82,8 @@ class Identification:
             "transfer_function_peaks_hz": r(self.modal.freqs_hz, 5),
             "start_story_stiffness_N_per_m": r(self.k_start_N_per_m),
             "ga": {"story_stiffness_N_per_m": r(self.ga_k_N_per_m), "damping_ratio": float(f"{self.ga_zeta:.6g}"),
-                   "pareto_size": self.pareto_size},
+                   "pareto_size": self.pareto_size, "at_bounds": list(self.ga_at_bounds),
+                   "search_k_factor": GA_K_FACTOR},
             "dt_s": self.dt_s, "n_samples": self.n_samples, "warnings": list(self.warnings),
         }
 
@@ -97,7 +101,7 @@ def identify_frame(data: SysidData, masses_kg: np.ndarray, masses_from: str, ray
     w1 = modes(m, k0)[0][0]
     # the GA pads for a decay time from the rough half-power zeta (floored: the padding is what costs);
     # the polish pads again from the GA's zeta, which is better known
-    inputs = frame_inputs(data.ground_accel_mps2, data.dt_s, 1.0 / (max(zeta0 / 3, GA_PAD_MIN_ZETA) * w1),
+    inputs = frame_inputs(data.ground_accel_mps2, data.dt_s, 1.0 / (max(zeta0 / 2, GA_PAD_MIN_ZETA) * w1),
                           data.force_N, data.force_stories)
     ga_zeta_range = (max(zeta0 / 5, 1e-3), min(zeta0 * 5, 0.3))
     problem = SysidProblem(m, data, inputs, k0, GA_K_FACTOR, ga_zeta_range, rayleigh_modes)
@@ -111,17 +115,17 @@ def identify_frame(data: SysidData, masses_kg: np.ndarray, masses_from: str, ray
     best = int(front[compromise_index(popn.F[front], "sum")])
     x = popn.X[best]
     k_ga, zeta_ga = problem.parameters(x)
+    # the GA's box is only where the search starts: a pick at its edge is reported (ga.at_bounds), and
+    # only a polished value at the polish's wider bound is a warning
     edge = np.minimum(x - problem.xl, problem.xu - x) < 0.01 * (problem.xu - problem.xl)
-    if edge.any():
-        names = [f"k{j + 1}" for j in range(n)] + ["zeta"]
-        warnings.append("the GA's pick sat at its search bound for " + ", ".join(np.array(names)[edge])
-                        + f" (k within x{GA_K_FACTOR:g} of the modal estimate); the polish searched "
-                        f"x{POLISH_K_FACTOR:g}")
+    ga_at_bounds = [nm for nm, e in zip([f"k{j + 1}" for j in range(n)] + ["zeta"], edge, strict=True) if e]
     k_bounds = (k0 / POLISH_K_FACTOR, k0 * POLISH_K_FACTOR)
     w1 = modes(m, k_ga)[0][0]
     inputs = frame_inputs(data.ground_accel_mps2, data.dt_s, 1.0 / (max(zeta_ga / 2, POLISH_PAD_MIN_ZETA) * w1),
                           data.force_N, data.force_stories)
     ray = polish(data, inputs, m, k_ga, np.array([zeta_ga]), k_bounds, ZETA_BOUNDS, rayleigh_modes)
+    if float(np.mean(ray.nrmse)) > RETRY_NRMSE:
+        ray, k_bounds = _restart(data, inputs, m, est, ray, k_bounds, zeta_ga, rayleigh_modes, warnings)
     per = polish(data, inputs, m, ray.k_N_per_m, ray.zeta_modes, k_bounds, ZETA_BOUNDS, None)
     for label, fit in (("Rayleigh-damped", ray), ("per-mode damped", per)):
         if fit.at_bounds:
@@ -135,9 +139,32 @@ def identify_frame(data: SysidData, masses_kg: np.ndarray, masses_from: str, ray
                         "shear frame with these masses, or a column is not what its name says")
     ident = Identification(m, masses_from, est, k0, k_ga, zeta_ga, ray, per, rayleigh_modes, int(front.size),
                            popn.F, popn.rank, best, problem.objective_names, data.dt_s,
-                           len(data.ground_accel_mps2), warnings)
+                           len(data.ground_accel_mps2), warnings, ga_at_bounds)
     _compare_models(ident)
     return ident
+
+
+def _restart(data: SysidData, inputs: FrameInputs, m: np.ndarray, est: ModalEstimate, fit: Fit,
+             k_bounds: tuple[np.ndarray, np.ndarray], zeta: float, rayleigh_modes: tuple[int, int],
+             warnings: list[str]) -> tuple[Fit, tuple[np.ndarray, np.ndarray]]:
+    """Polish again from uniform stiffnesses with mode 1 at each peak (and below the lowest); keep the best.
+
+    Peaks mislead on short records (a few cycles of the slowest mode, still ringing at the end):
+    a spurious or a missed peak gives a start in another basin of the sample-by-sample error.
+    """
+    starts = [uniform_stiffness(m, f) for f in (*est.freqs_hz, 0.5 * est.freqs_hz.min(initial=2.0))]
+    best, best_bounds = fit, k_bounds
+    for k_start in starts:
+        bounds = (np.minimum(k_bounds[0], k_start / POLISH_K_FACTOR),
+                  np.maximum(k_bounds[1], k_start * POLISH_K_FACTOR))
+        alt = polish(data, inputs, m, k_start, np.array([zeta]), bounds, ZETA_BOUNDS, rayleigh_modes)
+        if np.mean(alt.nrmse) < np.mean(best.nrmse):
+            best, best_bounds = alt, bounds
+    if best is not fit:
+        warnings.append("the transfer-function peaks gave a poor start (acceleration NRMSE "
+                        f"{np.mean(fit.nrmse):.3g}); the fit restarted from uniform stiffnesses and reached "
+                        f"{np.mean(best.nrmse):.3g}: a longer record that ends at rest gives a surer start")
+    return best, best_bounds
 
 
 def _compare_models(ident: Identification) -> None:

@@ -24,6 +24,7 @@ NCREE_CASES = [
     ("500Hz+disp", (0.94, 1.08, 0.95), 500.0, 20.0, True),
     ("1kHz", (1.10, 0.95, 1.06), 1000.0, 16.0, False),
     ("2kHz", (0.92, 1.06, 1.09), 2000.0, 12.0, False),
+    ("1kHz-5s", (1.07, 0.93, 1.05), 1000.0, 5.0, False),   # five cycles of mode 1, still ringing at the end
 ]
 SMALL_MASSES_KG = (1.2, 1.2, 1.0)
 SMALL_ZETAS = (0.02, 0.01, 0.01)
@@ -81,6 +82,16 @@ def test_measured_damper_force_is_an_input_and_the_damper_is_kept(tmp_path: Path
     system = tomllib.loads(out.read_text())
     assert [d["name"] for d in system["dampers"]] == ["A"] and system["dampers"][0]["story"] == 1
     assert (out.parent / system["dampers"][0]["model"]).resolve().is_file()
+
+
+def test_light_frame_at_100_hz_short_record(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    frame = small_frame(SMALL_CASES["soft"], SMALL_MASSES_KG, SMALL_ZETAS)
+    cols = simulate(frame, GroundMotion((0.3, 35.0), 8.0, 2.0, seed=40), 100.0, noise=0.01, seed=41)
+    csv = write_csv(tmp_path / "soft_100Hz.csv", cols)
+    result = _identify(csv, tmp_path / "soft.toml", capsys, "--masses", ",".join(f"{m:g}" for m in SMALL_MASSES_KG))
+    mode_err = np.array(result["modes_hz"]) / frame.modes_hz() - 1
+    _show(capsys, f"light soft   100 Hz 8 s  modes error % {np.round(100 * mode_err, 3).tolist()}")
+    assert np.all(np.abs(mode_err) < 0.03), mode_err
 
 
 @pytest.fixture(scope="module")
