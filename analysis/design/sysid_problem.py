@@ -61,6 +61,8 @@ class SysidData:
             return np.ascontiguousarray(x - x.mean(axis=0))
 
         accel = demean(data.accel_mps2)
+        if not np.any(demean(data.ground_accel_mps2)):
+            raise DataError(f"{src}: ground_accel_mps2 is constant: the record has no excitation to identify from")
         if np.any(np.sqrt(np.mean(accel**2, axis=0)) <= 0):
             raise DataError(f"{src}: a floor acceleration column is constant; check accel_J_mps2")
         force = np.column_stack([data.force_N[nm] for nm in names]) if names else None

@@ -105,6 +105,13 @@ def test_damper_commands_without_forces_are_refused() -> None:
         SysidData.from_measured(d, {"A": 1})
 
 
+def test_a_record_without_ground_motion_is_refused() -> None:
+    d = _measured()
+    d.ground_accel_mps2 = np.full(d.n_samples, 0.3)
+    with pytest.raises(DataError, match="no excitation"):
+        SysidData.from_measured(d)
+
+
 def test_a_system_config_may_hold_its_structure_inline(tmp_path: Path) -> None:
     path = tmp_path / "bare.toml"
     path.write_text('name = "bare"\ndt_s = 0.001\n[structure]\nmasses_kg = [1.0, 1.0, 1.0]\n'
