@@ -96,14 +96,21 @@ def main(argv: list[str]) -> int:
     if args.plots is not None:
         result["plots"] = [str(_plot(ident, args.plots))]
     if args.json:
-        print(json.dumps(result, indent=2, allow_nan=False, default=_finite))
+        print(json.dumps(_finite(result), indent=2, allow_nan=False))
         return 0
     _print_text(result, ident)
     return 0
 
 
 def _finite(value: object) -> object:
-    return None if isinstance(value, float) and not math.isfinite(value) else value
+    """JSON has no NaN: a value that could not be computed is null."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _finite(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_finite(v) for v in value]
+    return value
 
 
 def identified_structure(ident: Identification, base: ShearBuilding, name: str) -> ShearBuilding:
