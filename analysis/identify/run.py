@@ -12,6 +12,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy import signal
 
 from analysis.design.nsga2 import NSGA2CE, compromise_index
 from analysis.design.sysid_problem import SysidData, SysidProblem
@@ -30,6 +31,9 @@ POLISH_PAD_MIN_ZETA = 0.002
 POOR_FIT_NRMSE = 0.3
 #: ... and above this the polish is restarted from other starts
 RETRY_NRMSE = 0.2
+#: a record is fitted at no less than this many times the top of its excited band (and the highest peak)
+DECIMATE_TO_BAND = 10.0
+MIN_DECIMATED_SAMPLES = 1000
 #: the Rayleigh model (what a system config holds) vs the per-mode fit: warn beyond these
 MODE_MISMATCH = 0.01
 ZETA_MISMATCH = 0.3
@@ -55,6 +59,7 @@ class Identification:
     n_samples: int
     warnings: list[str] = field(default_factory=list)
     ga_at_bounds: list[str] = field(default_factory=list)
+    fit_dt_s: float = 0.0                # the step the fit ran at (coarser when the record was decimated)
 
     @property
     def modes_hz(self) -> np.ndarray:
@@ -84,7 +89,8 @@ class Identification:
             "ga": {"story_stiffness_N_per_m": r(self.ga_k_N_per_m), "damping_ratio": float(f"{self.ga_zeta:.6g}"),
                    "pareto_size": self.pareto_size, "at_bounds": list(self.ga_at_bounds),
                    "search_k_factor": GA_K_FACTOR},
-            "dt_s": self.dt_s, "n_samples": self.n_samples, "warnings": list(self.warnings),
+            "dt_s": self.dt_s, "n_samples": self.n_samples, "fit_rate_hz": round(1.0 / self.fit_dt_s, 6),
+            "warnings": list(self.warnings),
         }
 
 
@@ -96,6 +102,8 @@ def identify_frame(data: SysidData, masses_kg: np.ndarray, masses_from: str, ray
     n = len(m)
     est = modal_peaks(data.ground_accel_mps2, data.accel_mps2, data.dt_s, n)
     warnings = list(est.warnings)
+    dt_s, n_samples = data.dt_s, len(data.ground_accel_mps2)
+    data = decimated(data, est)
     k0 = stiffness_from_modes(m, est)
     zeta0 = float(np.median(est.zetas)) if len(est.zetas) else 0.02
     w1 = modes(m, k0)[0][0]
@@ -138,10 +146,30 @@ def identify_frame(data: SysidData, masses_kg: np.ndarray, masses_from: str, ray
                         f"{', '.join(f'{v:.3g}' for v in ray.nrmse)} per floor): the structure is not a "
                         "shear frame with these masses, or a column is not what its name says")
     ident = Identification(m, masses_from, est, k0, k_ga, zeta_ga, ray, per, rayleigh_modes, int(front.size),
-                           popn.F, popn.rank, best, problem.objective_names, data.dt_s,
-                           len(data.ground_accel_mps2), warnings, ga_at_bounds)
+                           popn.F, popn.rank, best, problem.objective_names, dt_s, n_samples, warnings,
+                           ga_at_bounds, data.dt_s)
     _compare_models(ident)
     return ident
+
+
+def decimated(data: SysidData, est: ModalEstimate) -> SysidData:
+    """The record at a lower rate when it was sampled far above what the test excited.
+
+    Every channel goes through the same linear-phase anti-alias FIR (resample_poly), so the ground
+    to floor relation is kept; a 5 kHz record of a frame excited to 25 Hz then costs what a 200 Hz
+    one does, and the noise above the band leaves with the samples.
+    """
+    top_hz = max(est.band_hz[1], 1.5 * float(np.max(est.freqs_hz, initial=0.0)))
+    q = int(1.0 / (data.dt_s * DECIMATE_TO_BAND * top_hz)) if top_hz > 0 else 1
+    q = min(q, len(data.ground_accel_mps2) // MIN_DECIMATED_SAMPLES)
+    if q < 2:
+        return data
+
+    def down(x: np.ndarray | None) -> np.ndarray | None:
+        return None if x is None else np.ascontiguousarray(signal.resample_poly(x, 1, q, axis=0))
+
+    return SysidData(data.dt_s * q, down(data.ground_accel_mps2), down(data.accel_mps2), down(data.disp_m),
+                     down(data.force_N), data.force_stories)
 
 
 def _restart(data: SysidData, inputs: FrameInputs, m: np.ndarray, est: ModalEstimate, fit: Fit,

@@ -1,6 +1,6 @@
 """``quakeloop identify`` on data this project did not make (tests/foreign/ident_data.py: solve_ivp,
 anti-aliased sensors, 1 % noise), through the CLI: the benchmark frame with its stiffnesses 5-10 %
-off nominal at 200 Hz-2 kHz (k within 1 %, zeta within 5 %), and two light 3-story frames recorded
+off nominal at 200 Hz-5 kHz (k within 1 %, zeta within 5 %), and two light 3-story frames recorded
 at 120 Hz with four accelerometers (modes within 3 %), whose identified configs run in sim and diagnose.
 """
 
@@ -25,6 +25,7 @@ NCREE_CASES = [
     ("1kHz", (1.10, 0.95, 1.06), 1000.0, 16.0, False),
     ("2kHz", (0.92, 1.06, 1.09), 2000.0, 12.0, False),
     ("1kHz-5s", (1.07, 0.93, 1.05), 1000.0, 5.0, False),   # five cycles of mode 1, still ringing at the end
+    ("5kHz-6s", (0.95, 1.07, 0.93), 5000.0, 6.0, False),
 ]
 SMALL_MASSES_KG = (1.2, 1.2, 1.0)
 SMALL_ZETAS = (0.02, 0.01, 0.01)
