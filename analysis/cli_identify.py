@@ -159,6 +159,6 @@ def _print_text(result: dict, ident: Identification) -> None:
     print("acceleration NRMSE:  " + ", ".join(f"{v:.4f}" for v in result["model"]["accel_nrmse"]) + " per floor")
     for w in result["warnings"]:
         print(f"warning: {w}", file=sys.stderr)
-    for key in ("out", "plots"):
-        if key in result:
-            print(f"wrote {result[key]}")
+    for path in [result.get("out"), *result.get("plots", [])]:
+        if path:
+            print(f"wrote {path}")

@@ -191,7 +191,8 @@ def _restart(data: SysidData, inputs: FrameInputs, m: np.ndarray, est: ModalEsti
     if best is not fit:
         warnings.append("the transfer-function peaks gave a poor start (acceleration NRMSE "
                         f"{np.mean(fit.nrmse):.3g}); the fit restarted from uniform stiffnesses and reached "
-                        f"{np.mean(best.nrmse):.3g}: a longer record that ends at rest gives a surer start")
+                        f"{np.mean(best.nrmse):.3g}: a longer record that ends at rest, and masses in the right "
+                        "ratios, give a surer start")
     return best, best_bounds
 
 
