@@ -41,6 +41,8 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     p.add_argument("--pop", type=int, default=40, help="GA population size (even, 4..1000)")
     p.add_argument("--gen", type=int, default=30, help="GA generations (1..1000)")
     p.add_argument("--seed", type=int, default=0, help="GA seed")
+    p.add_argument("--resample", action="store_true",
+                   help="interpolate a jittery time_s (a logger's timestamps) onto its median step instead of refusing")
     p.add_argument("--out", type=Path, help="write the identified system config here (.toml)")
     p.add_argument("--plots", type=Path, metavar="DIR", help="write the GA's Pareto-front PNG into DIR")
     p.add_argument("--json", action="store_true", help="print the result as one JSON object")
@@ -75,7 +77,7 @@ def main(argv: list[str]) -> int:
     else:
         masses, source = np.array(system.structure.masses_kg), f"the structure of --config {args.config}"
     n = len(masses)
-    data = load_measured_csv(args.data, n)
+    data = load_measured_csv(args.data, n, resample=args.resample)
     stories = {d.name: d.story for d in system.dampers if d.story <= n}
     sysid = SysidData.from_measured(data, stories)
     configured = system.structure.rayleigh_modes if system.n_floors == n else None

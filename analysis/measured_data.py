@@ -27,6 +27,8 @@ N_FLOORS_DEFAULT = 3
 MAX_GAP_SAMPLES = 5
 #: relative jitter of the time step above which the data are refused (resample them first)
 MAX_STEP_JITTER = 1e-3
+#: with resampling, a single step up to this many median steps is interpolated over; a longer one is a gap
+MAX_RESAMPLE_STEP = 2.5
 #: a sample step longer than this (10 Hz) is time in ms/us/ns, not s: the tools need >= 100 Hz data
 MAX_STEP_S = 0.1
 #: every acceleration below this peak (m/s^2) means the columns are in g (a record in m/s^2 this weak
@@ -134,8 +136,12 @@ def write_measured_csv(path: str | Path, data: MeasuredData, comments: list[str]
     return path
 
 
-def load_measured_csv(path: str | Path, n_floors: int = N_FLOORS_DEFAULT) -> MeasuredData:
-    """Read and check a measured-data CSV; DataError names the column and the fix."""
+def load_measured_csv(path: str | Path, n_floors: int = N_FLOORS_DEFAULT, resample: bool = False) -> MeasuredData:
+    """Read and check a measured-data CSV; DataError names the column and the fix.
+
+    resample: a jittery time_s (a logger's timestamps) is interpolated onto its median step instead of
+    refused (with a warning); gaps longer than MAX_RESAMPLE_STEP steps are still refused.
+    """
     path = Path(path)
     try:
         text = path.read_text(encoding="utf-8-sig")  # -sig: spreadsheets put a BOM before time_s
@@ -158,7 +164,7 @@ def load_measured_csv(path: str | Path, n_floors: int = N_FLOORS_DEFAULT) -> Mea
     header = [h.strip().strip('"').lstrip("\ufeff") for h in rows[0].rstrip(",").split(",")]
     table = _parse_rows(rows[1:], header, path)
     cols = {name: table[:, i] for i, name in enumerate(header) if name}
-    return validate_columns(cols, n_floors, comments, str(path))
+    return validate_columns(cols, n_floors, comments, str(path), resample)
 
 
 def _parse_rows(rows: list[str], header: list[str], path: Path) -> np.ndarray:
@@ -182,7 +188,7 @@ def _parse_rows(rows: list[str], header: list[str], path: Path) -> np.ndarray:
 
 
 def validate_columns(cols: dict[str, np.ndarray], n_floors: int = N_FLOORS_DEFAULT,
-                     comments: list[str] | None = None, source: str = "data") -> MeasuredData:
+                     comments: list[str] | None = None, source: str = "data", resample: bool = False) -> MeasuredData:
     """The checks of the contract, shared by the CSV reader and by in-memory producers."""
     warnings: list[str] = []
     required = ["time_s", "ground_accel_mps2", *[f"accel_{j}_mps2" for j in range(1, n_floors + 1)]]
@@ -197,7 +203,7 @@ def validate_columns(cols: dict[str, np.ndarray], n_floors: int = N_FLOORS_DEFAU
         if c not in known and not (_FORCE_RE.match(c) or _CMD_RE.match(c)):
             warnings.append(f"column {c!r} is not part of the contract and was ignored")
             del cols[c]
-    _check_time(cols["time_s"], source)
+    jittery = _check_time(cols["time_s"], source, resample)
     for c in list(cols):
         if c == "time_s":
             continue
@@ -206,6 +212,8 @@ def validate_columns(cols: dict[str, np.ndarray], n_floors: int = N_FLOORS_DEFAU
             del cols[c]
         else:
             cols[c] = repaired
+    if jittery:
+        _resample_uniform(cols, warnings)
     disp_present = [c for c in cols if _DISP_RE.match(c)]
     if disp_present and len(disp_present) != n_floors:
         warnings.append(f"only {', '.join(disp_present)} of the displacement columns present; displacements "
@@ -216,7 +224,8 @@ def validate_columns(cols: dict[str, np.ndarray], n_floors: int = N_FLOORS_DEFAU
     return from_columns(cols, warnings, comments or [], source)
 
 
-def _check_time(t: np.ndarray, source: str) -> None:
+def _check_time(t: np.ndarray, source: str, resample: bool = False) -> bool:
+    """Refuse what no step can fix; True when the step is jittery and resample allows fixing it."""
     if len(t) < 16:
         raise DataError(f"{source}: only {len(t)} samples; a diagnosis needs at least a few seconds of data")
     if not np.all(np.isfinite(t)):
@@ -234,10 +243,27 @@ def _check_time(t: np.ndarray, source: str) -> None:
                         " sort the rows and remove duplicates")
     step = step_s
     jitter = np.max(np.abs(dt - step)) / step
-    if jitter > MAX_STEP_JITTER:
-        i = int(np.argmax(np.abs(dt - step)))
-        raise DataError(f"{source}: time_s is not uniform (step {dt[i]:.6g} s at sample {i + 1} vs median "
-                        f"{step:.6g} s); resample the data onto a uniform step first")
+    if jitter <= MAX_STEP_JITTER:
+        return False
+    i = int(np.argmax(np.abs(dt - step)))
+    if resample and dt[i] <= MAX_RESAMPLE_STEP * step:
+        return True
+    what = "a gap" if dt[i] > MAX_RESAMPLE_STEP * step else "not uniform"
+    raise DataError(f"{source}: time_s is {what} (step {dt[i]:.6g} s at sample {i + 1} vs median "
+                    f"{step:.6g} s); resample the data onto a uniform step first"
+                    + ("" if what == "a gap" else " (quakeloop identify --resample interpolates it)"))
+
+
+def _resample_uniform(cols: dict[str, np.ndarray], warnings: list[str]) -> None:
+    """Every column linearly interpolated onto the median step (the same operation on every channel)."""
+    t = cols["time_s"]
+    dt = np.diff(t)
+    step = float(np.median(dt))
+    grid = t[0] + step * np.arange(int(np.floor((t[-1] - t[0]) / step + 1e-9)) + 1)
+    for c in list(cols):
+        cols[c] = grid if c == "time_s" else np.interp(grid, t, cols[c])
+    warnings.append(f"time_s steps vary by up to {100 * np.max(np.abs(dt - step)) / step:.2g} % of the median "
+                    f"{step:.6g} s: every column was resampled onto that uniform step (linear interpolation)")
 
 
 def _nan_runs(x: np.ndarray) -> list[tuple[int, int]]:

@@ -67,6 +67,27 @@ def test_non_uniform_step_is_an_error(tmp_path):
         load_measured_csv(tmp_path / "r.csv")
 
 
+def test_jittery_time_is_resampled_only_when_asked(tmp_path):
+    cols = _data().columns()
+    rng = np.random.default_rng(1)
+    cols["time_s"] = cols["time_s"] + rng.uniform(-0.2, 0.2, len(cols["time_s"])) * 0.002  # a logger's clock
+    cols["ground_accel_mps2"] = 0.8 * np.sin(2 * np.pi * 1.1 * cols["time_s"])  # sampled at those times
+    _write_rows(tmp_path / "r.csv", list(cols), np.column_stack(list(cols.values())))
+    with pytest.raises(DataError, match="not uniform .*--resample"):
+        load_measured_csv(tmp_path / "r.csv")
+    back = load_measured_csv(tmp_path / "r.csv", resample=True)
+    assert np.ptp(np.diff(back.time_s)) < 1e-9 and any("resampled" in w for w in back.warnings)
+    np.testing.assert_allclose(back.ground_accel_mps2, 0.8 * np.sin(2 * np.pi * 1.1 * back.time_s), atol=1e-4)
+
+
+def test_a_gap_in_time_is_refused_even_when_resampling(tmp_path):
+    cols = _data().columns()
+    cols["time_s"] = cols["time_s"] + np.where(np.arange(len(cols["time_s"])) > 500, 0.01, 0.0)
+    _write_rows(tmp_path / "r.csv", list(cols), np.column_stack(list(cols.values())))
+    with pytest.raises(DataError, match="time_s is a gap"):
+        load_measured_csv(tmp_path / "r.csv", resample=True)
+
+
 def test_short_nan_gap_is_interpolated_with_a_warning_naming_the_column(tmp_path):
     cols = _data().columns()
     cols["accel_3_mps2"] = cols["accel_3_mps2"].copy()
