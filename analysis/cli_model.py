@@ -20,10 +20,19 @@ def model_summary(structure: ShearBuilding) -> dict:
             "story_stiffness_N_per_m": [float(k) for k in structure.story_stiffness_N_per_m]}
 
 
+def damping_line(structure: ShearBuilding) -> str:
+    """How the config gives C: Rayleigh coefficients, or one ratio per mode."""
+    if structure.damping_form == "modal":
+        return ("modal damping C = M Phi diag(2 zeta_i w_i) Phi^T M: zeta = "
+                + " / ".join(f"{z:g}" for z in structure.modal_damping_ratios()) + " in modes 1..n")
+    alpha, beta = structure.rayleigh_coefficients()
+    return (f"Rayleigh damping C = alpha M + beta K: alpha = {alpha:.5f} 1/s, beta = {beta:.3e} s "
+            f"(zeta = {structure.damping_ratio} in modes {list(structure.rayleigh_modes)})")
+
+
 def format_table(structure: ShearBuilding, dampers: list[tuple[str, int]]) -> str:
     s = model_summary(structure)
     _, phi = structure.undamped_modes()
-    alpha, beta = structure.rayleigh_coefficients()
     lines = [structure.name, "",
              f"{'mode':>4}  {'f (Hz)':>8}  {'zeta':>7}  shape (floors 1..n, top = 1)"]
     for i, (f, z) in enumerate(zip(s["modes_hz"], s["damping_ratios"], strict=True)):
@@ -32,8 +41,7 @@ def format_table(structure: ShearBuilding, dampers: list[tuple[str, int]]) -> st
     lines += ["", f"{'floor':>5}  {'mass (kg)':>10}  {'story k (kN/m)':>14}"]
     for i, (m, k) in enumerate(zip(s["masses_kg"], s["story_stiffness_N_per_m"], strict=True)):
         lines.append(f"{i + 1:>5}  {m:10.1f}  {k / 1e3:14.1f}")
-    lines += ["", f"Rayleigh damping C = alpha M + beta K: alpha = {alpha:.5f} 1/s, beta = {beta:.3e} s "
-              f"(zeta = {structure.damping_ratio} in modes {list(structure.rayleigh_modes)})"]
+    lines += ["", damping_line(structure)]
     if dampers:
         lines.append("dampers: " + ", ".join(f"{name} in story {story}" for name, story in dampers))
     return "\n".join(lines)

@@ -126,7 +126,10 @@ class AugmentedBuilding(ShearBuilding):
 
     def _main(self) -> ShearBuilding:
         return ShearBuilding(self.masses_kg[:-1], self.story_stiffness_N_per_m[:-1], self.damping_ratio,
-                             self.rayleigh_modes, self.story_height_m, self.name)
+                             self.rayleigh_modes, self.story_height_m, self.name, self.damping_ratios)
+
+    def _n_frame_modes(self) -> int:
+        return self.n_floors - 1
 
     def stiffness_matrix(self) -> np.ndarray:
         n = self.n_floors
@@ -168,6 +171,7 @@ def with_secondary_oscillator(building: ShearBuilding, floor: int, hz: float, ma
     return AugmentedBuilding(masses_kg=(*building.masses_kg, m),
                              story_stiffness_N_per_m=(*building.story_stiffness_N_per_m, m * w * w),
                              damping_ratio=building.damping_ratio, rayleigh_modes=building.rayleigh_modes,
+                             damping_ratios=building.damping_ratios,
                              story_height_m=building.story_height_m, name=f"{building.name} + {hz:.3g} Hz mode",
                              attach_floor=floor, appendage_damping_Ns_per_m=2 * zeta * m * w)
 
@@ -189,7 +193,7 @@ def change_structure(building: ShearBuilding, kind: str, params: dict) -> ShearB
         m[params["floor"] - 1] *= float(params["factor"])
         return building.with_changes(masses_kg=tuple(m))
     if kind == "damping_change":
-        return building.with_changes(damping_ratio=building.damping_ratio * float(params["factor"]))
+        return building.with_damping_scaled(float(params["factor"]))
     if kind == "unmodeled_mode":
         return with_secondary_oscillator(building, int(params["floor"]), float(params["hz"]),
                                          float(params["mass_ratio"]), float(params["zeta"]))

@@ -9,6 +9,11 @@ Discretization is exact for the input holds we use: the damper force is held ove
 it is computed at the start of the step) and the ground acceleration is interpolated linearly
 between samples (first-order hold), because measured ground motion is a sampled continuous signal
 and a ZOH would add half a step of delay that a diagnosis would later "find".
+
+Damping comes in one of two forms, and every consumer (simulation, compiled plant, diagnosis) gets
+C from ``damping_matrix()``: Rayleigh (``damping_ratio`` in the two ``rayleigh_modes``), or modal
+(``damping_ratios``, one per mode) because a measured frame's modes rarely follow C = a M + b K and
+a Rayleigh config of such a frame starts every later comparison from a wrong model.
 """
 
 from __future__ import annotations
@@ -25,7 +30,11 @@ from core.errors import ConfigError
 
 @dataclass(frozen=True)
 class ShearBuilding:
-    """Lumped-mass shear building; floors are numbered 1..n from the ground up."""
+    """Lumped-mass shear building; floors are numbered 1..n from the ground up.
+
+    damping_ratios (one per mode, ascending frequency) selects modal damping; damping_ratio is then
+    0 (the Rayleigh form is off).
+    """
 
     masses_kg: tuple[float, ...]
     story_stiffness_N_per_m: tuple[float, ...]
@@ -33,6 +42,7 @@ class ShearBuilding:
     rayleigh_modes: tuple[int, int] = (1, 3)
     story_height_m: float = 3.0
     name: str = "shear building"
+    damping_ratios: tuple[float, ...] | None = None
 
     def __post_init__(self) -> None:
         n = len(self.masses_kg)
@@ -50,6 +60,27 @@ class ShearBuilding:
         if not (1 <= lo <= n and 1 <= hi <= n and lo != hi):
             raise ConfigError(f"structure: rayleigh_modes={list(self.rayleigh_modes)} must be two "
                               f"different modes in 1..{n}")
+        if self.damping_ratios is not None:
+            self._check_damping_ratios()
+
+    def _check_damping_ratios(self) -> None:
+        ratios, n = self.damping_ratios or (), self._n_frame_modes()
+        if len(ratios) != n:
+            raise ConfigError(f"structure: damping_ratios has {len(ratios)} entries; give one per mode ({n})")
+        if any(not np.isfinite(z) or not 0.0 < z < 1.0 for z in ratios):
+            raise ConfigError(f"structure: every damping_ratios entry must be in (0, 1), got {list(ratios)}")
+        if self.damping_ratio != 0.0:
+            raise ConfigError("structure: give damping_ratio (Rayleigh) or damping_ratios (one per mode), "
+                              "not both")
+
+    def _n_frame_modes(self) -> int:
+        """How many modes damping_ratios describes (the frame's; a subclass may add undamped DOFs)."""
+        return self.n_floors
+
+    @property
+    def damping_form(self) -> str:
+        """'modal' (damping_ratios per mode) or 'rayleigh' (damping_ratio in rayleigh_modes)."""
+        return "rayleigh" if self.damping_ratios is None else "modal"
 
     @property
     def n_floors(self) -> int:
@@ -76,16 +107,26 @@ class ShearBuilding:
 
     def rayleigh_coefficients(self) -> tuple[float, float]:
         """alpha, beta of C = alpha M + beta K giving damping_ratio in the two chosen modes."""
+        if self.damping_ratios is not None:
+            raise ConfigError(f"structure {self.name!r} has modal damping (damping_ratios): it has no Rayleigh "
+                              "coefficients")
         w, _ = self.undamped_modes()
         wi, wj = w[self.rayleigh_modes[0] - 1], w[self.rayleigh_modes[1] - 1]
         z = self.damping_ratio
         return 2 * z * wi * wj / (wi + wj), 2 * z / (wi + wj)
 
     def damping_matrix(self) -> np.ndarray:
+        if self.damping_ratios is not None:
+            # classical damping: Phi^T C Phi = diag(2 zeta_i w_i) with Phi^T M Phi = I
+            w, phi = self.undamped_modes()
+            M = self.mass_matrix()
+            return M @ phi @ np.diag(2 * np.asarray(self.damping_ratios) * w) @ phi.T @ M
         a, b = self.rayleigh_coefficients()
         return a * self.mass_matrix() + b * self.stiffness_matrix()
 
     def modal_damping_ratios(self) -> np.ndarray:
+        if self.damping_ratios is not None:
+            return np.asarray(self.damping_ratios, dtype=float)
         a, b = self.rayleigh_coefficients()
         w, _ = self.undamped_modes()
         return a / (2 * w) + b * w / 2
@@ -122,6 +163,12 @@ class ShearBuilding:
     def discretize(self, dt_s: float, stories: list[int] | tuple[int, ...] = (),
                    ground_hold: str = "foh") -> DiscreteModel:
         return self.continuous(stories).discretize(dt_s, ground_hold)
+
+    def with_damping_scaled(self, factor: float) -> ShearBuilding:
+        """A copy with every damping ratio times factor, in whichever form the building holds."""
+        if self.damping_ratios is not None:
+            return self.with_changes(damping_ratios=tuple(z * factor for z in self.damping_ratios))
+        return self.with_changes(damping_ratio=self.damping_ratio * factor)
 
     def with_changes(self, **changes: object) -> ShearBuilding:
         """A copy with some fields replaced (used by system identification and diagnosis)."""
@@ -196,25 +243,45 @@ def load_structure(path: str | Path) -> ShearBuilding:
 
 
 def structure_from_dict(data: dict, where: str = "structure") -> ShearBuilding:
-    known = {"name", "masses_kg", "story_stiffness_N_per_m", "damping_ratio", "rayleigh_modes",
+    known = {"name", "masses_kg", "story_stiffness_N_per_m", "damping_ratio", "damping_ratios", "rayleigh_modes",
              "story_height_m"}
     unknown = set(data) - known
     if unknown:
         raise ConfigError(f"{where}: unknown key(s) {sorted(unknown)}; known keys: {sorted(known)}")
-    for key in ("masses_kg", "story_stiffness_N_per_m", "damping_ratio"):
+    for key in ("masses_kg", "story_stiffness_N_per_m"):
         if key not in data:
             raise ConfigError(f"{where}: missing key {key!r}")
+    _check_damping_keys(data, where)
     try:
+        ratios = data.get("damping_ratios")
         return ShearBuilding(
             masses_kg=tuple(float(m) for m in data["masses_kg"]),
             story_stiffness_N_per_m=tuple(float(k) for k in data["story_stiffness_N_per_m"]),
-            damping_ratio=float(data["damping_ratio"]),
+            damping_ratio=float(data.get("damping_ratio", 0.0)),
             rayleigh_modes=tuple(int(i) for i in data.get("rayleigh_modes", (1, 3))),  # type: ignore[arg-type]
             story_height_m=float(data.get("story_height_m", 3.0)),
             name=str(data.get("name", where)),
+            damping_ratios=None if ratios is None else tuple(float(z) for z in ratios),
         )
+    except ConfigError:
+        raise
     except (TypeError, ValueError) as exc:
-        if isinstance(exc, ConfigError):
-            raise
         raise ConfigError(f"{where}: a value has the wrong type ({exc}); numbers and lists of numbers"
                           " are expected") from None
+
+
+def _check_damping_keys(data: dict, where: str) -> None:
+    """Exactly one damping form: damping_ratio (Rayleigh) or damping_ratios (a list, one per mode)."""
+    has_rayleigh, has_modal = "damping_ratio" in data, "damping_ratios" in data
+    if has_rayleigh and has_modal:
+        raise ConfigError(f"{where}: give damping_ratio (Rayleigh, with rayleigh_modes) or damping_ratios "
+                          "(one per mode), not both")
+    if not (has_rayleigh or has_modal):
+        raise ConfigError(f"{where}: missing key 'damping_ratio' (Rayleigh) or 'damping_ratios' (one per mode)")
+    if has_modal and "rayleigh_modes" in data:
+        raise ConfigError(f"{where}: rayleigh_modes only goes with damping_ratio; damping_ratios already gives "
+                          "every mode")
+    if has_modal and (not isinstance(data["damping_ratios"], list)
+                      or len(data["damping_ratios"]) != len(data.get("masses_kg", []))):
+        raise ConfigError(f"{where}: damping_ratios must be a list with one ratio per mode "
+                          f"({len(data.get('masses_kg', []))} for this structure)")

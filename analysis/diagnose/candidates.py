@@ -230,8 +230,8 @@ def frame_identification(nom: Variant) -> Candidate:
 
     def structure(x: np.ndarray):
         k = [ki * float(np.exp(xi)) for ki, xi in zip(s0.story_stiffness_N_per_m[:n], x[:n], strict=True)]
-        return s0.with_changes(story_stiffness_N_per_m=(*k, *s0.story_stiffness_N_per_m[n:]),
-                               damping_ratio=s0.damping_ratio * float(np.exp(x[n])))
+        return s0.with_changes(story_stiffness_N_per_m=(*k, *s0.story_stiffness_N_per_m[n:])).with_damping_scaled(
+            float(np.exp(x[n])))
 
     def report(x: np.ndarray) -> dict:
         out = {f"k{i + 1}_factor": float(np.exp(x[i])) for i in range(n)}

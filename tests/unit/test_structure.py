@@ -147,3 +147,91 @@ def test_bad_discretization_arguments_are_config_errors(building: ShearBuilding)
         building.discretize(0.001, ground_hold="cubic")
     with pytest.raises(ConfigError, match="story 4"):
         building.influence((4,))
+
+
+# ----------------------------------------------------------------------------------------------
+# Modal damping (one ratio per mode) and the Rayleigh form kept as it was.
+
+MODAL_RATIOS = (0.02, 0.01, 0.015)
+
+
+def _modal(building: ShearBuilding, ratios: tuple[float, ...] = MODAL_RATIOS) -> ShearBuilding:
+    return building.with_changes(damping_ratio=0.0, damping_ratios=ratios)
+
+
+def _state_matrix_zetas(A: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(|lambda|, -Re(lambda)/|lambda|) of the oscillatory poles, ascending: numpy's eig, not scipy's eigh."""
+    lam = np.linalg.eig(A).eigenvalues
+    lam = lam[lam.imag > 0]
+    lam = lam[np.argsort(np.abs(lam))]
+    return np.abs(lam), -lam.real / np.abs(lam)
+
+
+def test_modal_damping_gives_the_requested_ratio_in_every_mode(building: ShearBuilding) -> None:
+    modal = _modal(building)
+    wn, zeta = _state_matrix_zetas(modal.continuous().A)
+    np.testing.assert_allclose(zeta, MODAL_RATIOS, rtol=1e-9)
+    # classical damping leaves the undamped frequencies where K and M put them
+    np.testing.assert_allclose(wn, building.undamped_modes()[0], rtol=1e-9)
+    assert modal.damping_form == "modal" and building.damping_form == "rayleigh"
+
+
+def test_the_discretized_plant_holds_the_modal_damping(tmp_path) -> None:
+    """A system config with damping_ratios: the plant's discrete Ad, mapped back by log, has the ratios."""
+    path = tmp_path / "modal.toml"
+    path.write_text('name = "modal"\ndt_s = 0.002\n[structure]\nmasses_kg = [5800.0, 5800.0, 6840.0]\n'
+                    "story_stiffness_N_per_m = [1.0e6, 1.75e6, 2.0e6]\ndamping_ratios = [0.02, 0.01, 0.015]\n")
+    system = load_system(path)
+    assert system.structure.damping_ratios == MODAL_RATIOS
+    lam = np.log(np.linalg.eigvals(system.discrete().Ad).astype(complex)) / system.dt_s
+    lam = lam[lam.imag > 0]
+    lam = lam[np.argsort(np.abs(lam))]
+    np.testing.assert_allclose(-lam.real / np.abs(lam), MODAL_RATIOS, rtol=1e-9)
+    assert _free_decay_zeta(system.structure, 2) == pytest.approx(MODAL_RATIOS[1], rel=1e-3)
+
+
+@pytest.mark.parametrize("config", ["miso", "mimo"])
+def test_rayleigh_configs_keep_their_damping_matrix(config: str) -> None:
+    """C = a M + b K with zeta in modes 1 and 3, from numpy's eig of M^-1 K (not the structure's eigh)."""
+    s = load_system(config).structure
+    M, K = np.diag(s.masses_kg), s.stiffness_matrix()
+    w = np.sqrt(np.sort(np.linalg.eigvals(np.linalg.inv(M) @ K).real))
+    wi, wj = w[s.rayleigh_modes[0] - 1], w[s.rayleigh_modes[1] - 1]
+    a, b = 2 * s.damping_ratio * wi * wj / (wi + wj), 2 * s.damping_ratio / (wi + wj)
+    C = s.damping_matrix()
+    np.testing.assert_allclose(C, a * M + b * K, rtol=1e-12, atol=1e-12 * np.max(np.abs(C)))
+    # and the modal form given Rayleigh's own ratios is the same matrix (Rayleigh damping is classical)
+    C_modal = _modal(s, tuple(s.modal_damping_ratios())).damping_matrix()
+    np.testing.assert_allclose(C_modal, C, rtol=1e-9, atol=1e-9 * np.max(np.abs(C)))
+
+
+def test_damping_change_and_an_appended_mode_keep_the_modal_form(building: ShearBuilding) -> None:
+    from sim_plant.effects import change_structure
+
+    modal = _modal(building)
+    scaled = change_structure(modal, "damping_change", {"factor": 2.0})
+    np.testing.assert_allclose(scaled.modal_damping_ratios(), 2 * np.array(MODAL_RATIOS), rtol=1e-12)
+    aug = change_structure(modal, "unmodeled_mode", {"floor": 3, "hz": 9.0, "mass_ratio": 1e-4, "zeta": 0.02})
+    frame_C = aug.damping_matrix()[:3, :3].copy()
+    frame_C[2, 2] -= aug.appendage_damping_Ns_per_m  # the oscillator's dashpot acts on floor 3
+    np.testing.assert_allclose(frame_C, modal.damping_matrix(), rtol=1e-12)
+
+
+@pytest.mark.parametrize("change, key", [
+    ({"damping_ratios": [0.02, 0.01]}, "damping_ratios"),
+    ({"damping_ratios": [0.02, 0.0, 0.01]}, "damping_ratios"),
+    ({"damping_ratios": [0.02, 1.0, 0.01]}, "damping_ratios"),
+    ({"damping_ratios": 0.02}, "damping_ratios"),
+    ({"damping_ratios": [0.02, 0.01, 0.01], "damping_ratio": 0.05}, "not both"),
+    ({"damping_ratios": [0.02, 0.01, 0.01], "rayleigh_modes": [1, 3]}, "rayleigh_modes"),
+])
+def test_bad_modal_damping_names_the_key(change: dict, key: str) -> None:
+    data = {"masses_kg": [1.0, 1.0, 1.0], "story_stiffness_N_per_m": [1.0, 1.0, 1.0]}
+    data.update(change)
+    with pytest.raises(ConfigError, match=key):
+        structure_from_dict(data)
+
+
+def test_a_structure_without_damping_names_both_keys() -> None:
+    with pytest.raises(ConfigError, match="damping_ratio.*damping_ratios"):
+        structure_from_dict({"masses_kg": [1.0, 1.0], "story_stiffness_N_per_m": [1.0, 1.0]})
