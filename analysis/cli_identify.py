@@ -116,10 +116,14 @@ def _finite(value: object) -> object:
 
 
 def identified_structure(ident: Identification, base: ShearBuilding, name: str) -> ShearBuilding:
+    """The fit the identification chose (ident.damping_form) as a structure: Rayleigh or one ratio per mode."""
     n = len(ident.masses_kg)
-    return ShearBuilding(tuple(float(m) for m in ident.masses_kg),
-                         tuple(float(k) for k in ident.rayleigh.k_N_per_m), float(ident.rayleigh.zeta),
-                         ident.rayleigh_modes, base.story_height_m if base.n_floors == n else 3.0, name)
+    fit = ident.written
+    modal = ident.damping_form == "modal"
+    return ShearBuilding(tuple(float(m) for m in ident.masses_kg), tuple(float(k) for k in fit.k_N_per_m),
+                         0.0 if modal else float(ident.rayleigh.zeta), ident.rayleigh_modes,
+                         base.story_height_m if base.n_floors == n else 3.0, name,
+                         tuple(float(z) for z in fit.zeta_modes) if modal else None)
 
 
 def write_system(args: argparse.Namespace, ident: Identification, system: System, damper_columns) -> Path:
@@ -129,7 +133,9 @@ def write_system(args: argparse.Namespace, ident: Identification, system: System
                + (f" --masses {args.masses}" if args.masses else "")
                + f"\nmasses from {ident.masses_from}: the stiffnesses scale with them"
                + f"\nmodes (Hz): {', '.join(f'{f:.4g}' for f in ident.model_modes_hz())}; acceleration NRMSE "
-               + ", ".join(f"{v:.3g}" for v in ident.rayleigh.nrmse))
+               + ", ".join(f"{v:.3g}" for v in ident.written.nrmse)
+               + f"\ndamping: {'one ratio per mode' if ident.damping_form == 'modal' else 'Rayleigh'} (the better "
+               + "fit of the two)")
     text = system_toml(name, identified_structure(ident, system.structure, name), system, dampers,
                        args.out.parent, comment)
     try:
@@ -158,7 +164,8 @@ def _print_text(result: dict, ident: Identification) -> None:
     print("story stiffness:     " + " / ".join(f"{k / 1e3:.4g}" for k in result["story_stiffness_N_per_m"])
           + f" kN/m; Rayleigh zeta {result['damping_ratio']:.4f} (modes {ident.rayleigh_modes[0]} and "
           f"{ident.rayleigh_modes[1]})")
-    print("acceleration NRMSE:  " + ", ".join(f"{v:.4f}" for v in result["model"]["accel_nrmse"]) + " per floor")
+    print("acceleration NRMSE:  " + ", ".join(f"{v:.4f}" for v in result["model"]["accel_nrmse"]) + " per floor"
+          + f" with {'per-mode' if ident.damping_form == 'modal' else 'Rayleigh'} damping (what the config holds)")
     for w in result["warnings"]:
         print(f"warning: {w}", file=sys.stderr)
     for path in [result.get("out"), *result.get("plots", [])]:

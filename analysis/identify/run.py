@@ -34,9 +34,12 @@ RETRY_NRMSE = 0.2
 #: a record is fitted at no less than this many times the top of its excited band (and the highest peak)
 DECIMATE_TO_BAND = 10.0
 MIN_DECIMATED_SAMPLES = 1000
-#: the Rayleigh model (what a system config holds) vs the per-mode fit: warn beyond these
+#: a written Rayleigh model vs the per-mode fit: warn beyond these
 MODE_MISMATCH = 0.01
 ZETA_MISMATCH = 0.3
+#: the config gets one damping ratio per mode when that fit's mean acceleration NRMSE is below this
+#: fraction of the Rayleigh fit's: a clear gain, not the noise-level wobble of one more free parameter
+PER_MODE_GAIN = 0.7
 
 
 @dataclass
@@ -60,13 +63,19 @@ class Identification:
     warnings: list[str] = field(default_factory=list)
     ga_at_bounds: list[str] = field(default_factory=list)
     fit_dt_s: float = 0.0                # the step the fit ran at (coarser when the record was decimated)
+    damping_form: str = "rayleigh"       # what the system config holds: "rayleigh" or "modal" (per mode)
+
+    @property
+    def written(self) -> Fit:
+        """The fit the system config holds (see damping_form)."""
+        return self.per_mode if self.damping_form == "modal" else self.rayleigh
 
     @property
     def modes_hz(self) -> np.ndarray:
         return modes(self.masses_kg, self.per_mode.k_N_per_m)[0] / (2 * np.pi)
 
     def model_modes_hz(self) -> np.ndarray:
-        return modes(self.masses_kg, self.rayleigh.k_N_per_m)[0] / (2 * np.pi)
+        return modes(self.masses_kg, self.written.k_N_per_m)[0] / (2 * np.pi)
 
     def to_json(self) -> dict:
         def r(v: np.ndarray, digits: int = 6) -> list[float]:
@@ -74,14 +83,17 @@ class Identification:
 
         return {
             "modes_hz": r(self.modes_hz), "damping_ratios": r(self.per_mode.zeta_modes),
-            "story_stiffness_N_per_m": r(self.rayleigh.k_N_per_m), "damping_ratio": float(f"{self.rayleigh.zeta:.6g}"),
-            "rayleigh_modes": list(self.rayleigh_modes),
+            "story_stiffness_N_per_m": r(self.written.k_N_per_m), "damping_ratio": float(f"{self.rayleigh.zeta:.6g}"),
+            "rayleigh_modes": list(self.rayleigh_modes), "damping_form": self.damping_form,
             "masses_kg": r(self.masses_kg), "masses_from": self.masses_from,
             "identifiable": "stiffness per unit mass and damping ratios: the stiffnesses scale with the masses "
                             f"given ({self.masses_from})",
-            "model": {"modes_hz": r(self.model_modes_hz()), "damping_ratios": r(self.rayleigh.zeta_modes),
-                      "accel_nrmse": r(self.rayleigh.nrmse, 4),
-                      "disp_nrmse": None if self.rayleigh.disp_nrmse is None else r(self.rayleigh.disp_nrmse, 4)},
+            "model": {"damping_form": self.damping_form, "modes_hz": r(self.model_modes_hz()),
+                      "damping_ratios": r(self.written.zeta_modes), "accel_nrmse": r(self.written.nrmse, 4),
+                      "disp_nrmse": None if self.written.disp_nrmse is None else r(self.written.disp_nrmse, 4)},
+            "rayleigh_fit": {"story_stiffness_N_per_m": r(self.rayleigh.k_N_per_m),
+                             "damping_ratio": float(f"{self.rayleigh.zeta:.6g}"),
+                             "accel_nrmse": r(self.rayleigh.nrmse, 4)},
             "per_mode_fit": {"story_stiffness_N_per_m": r(self.per_mode.k_N_per_m),
                              "accel_nrmse": r(self.per_mode.nrmse, 4)},
             "transfer_function_peaks_hz": r(self.modal.freqs_hz, 5),
@@ -141,15 +153,25 @@ def identify_frame(data: SysidData, masses_kg: np.ndarray, masses_from: str, ray
                             f"x{POLISH_K_FACTOR:g} of the modal estimate, zeta {ZETA_BOUNDS[0]:g}.."
                             f"{ZETA_BOUNDS[1]:g}); "
                             "the value is not identified: check the masses and the columns")
-    if float(np.mean(ray.nrmse)) > POOR_FIT_NRMSE:
+    form = damping_form(ray, per)
+    written = per if form == "modal" else ray
+    if float(np.mean(written.nrmse)) > POOR_FIT_NRMSE:
         warnings.append(f"the identified frame explains the data poorly (acceleration NRMSE "
-                        f"{', '.join(f'{v:.3g}' for v in ray.nrmse)} per floor): the structure is not a "
+                        f"{', '.join(f'{v:.3g}' for v in written.nrmse)} per floor): the structure is not a "
                         "shear frame with these masses, or a column is not what its name says")
     ident = Identification(m, masses_from, est, k0, k_ga, zeta_ga, ray, per, rayleigh_modes, int(front.size),
                            popn.F, popn.rank, best, problem.objective_names, dt_s, n_samples, warnings,
-                           ga_at_bounds, data.dt_s)
-    _compare_models(ident)
+                           ga_at_bounds, data.dt_s, form)
+    if form == "rayleigh":
+        _compare_models(ident)
     return ident
+
+
+def damping_form(rayleigh: Fit, per_mode: Fit) -> str:
+    """'modal' when one ratio per mode explains the data clearly better than Rayleigh damping does."""
+    if per_mode.at_bounds:
+        return "rayleigh"  # a ratio at its search bound is not identified: do not write it
+    return "modal" if float(np.mean(per_mode.nrmse)) < PER_MODE_GAIN * float(np.mean(rayleigh.nrmse)) else "rayleigh"
 
 
 def decimated(data: SysidData, est: ModalEstimate) -> SysidData:

@@ -23,6 +23,14 @@ def _floats(values: tuple[float, ...]) -> str:
     return "[" + ", ".join(f"{v:.8g}" for v in values) + "]"
 
 
+def _damping_lines(structure: ShearBuilding) -> list[str]:
+    """The structure's damping in its own form: one ratio per mode, or Rayleigh's zeta and modes."""
+    if structure.damping_form == "modal":
+        return [f"damping_ratios = {_floats(tuple(structure.modal_damping_ratios()))}"]
+    return [f"damping_ratio = {structure.damping_ratio:.8g}",
+            f"rayleigh_modes = [{structure.rayleigh_modes[0]}, {structure.rayleigh_modes[1]}]"]
+
+
 def system_toml(name: str, structure: ShearBuilding, base: System, dampers: tuple[DamperSlot, ...],
                 out_dir: Path, comment: str = "") -> str:
     """TOML text of a system: base's step and holds, the identified structure, the given dampers."""
@@ -32,8 +40,7 @@ def system_toml(name: str, structure: ShearBuilding, base: System, dampers: tupl
               f"name = {_str(structure.name)}",
               f"masses_kg = {_floats(structure.masses_kg)}",
               f"story_stiffness_N_per_m = {_floats(structure.story_stiffness_N_per_m)}",
-              f"damping_ratio = {structure.damping_ratio:.8g}",
-              f"rayleigh_modes = [{structure.rayleigh_modes[0]}, {structure.rayleigh_modes[1]}]",
+              *_damping_lines(structure),
               f"story_height_m = {structure.story_height_m:g}"]
     for slot in dampers:
         model = Path(slot.source).resolve()

@@ -130,3 +130,32 @@ def test_identify_cli_refuses_bad_arguments_in_one_line(tmp_path: Path, capsys: 
     assert dispatch(["identify", str(tmp_path / "missing.csv"), *args, "--json"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("quakeloop identify: error:")
+
+
+@pytest.mark.parametrize("ratios", [None, (0.02, 0.015, 0.01)])
+def test_system_toml_round_trips_either_damping_form(tmp_path: Path, ratios: tuple[float, ...] | None) -> None:
+    from analysis.identify.system_toml import system_toml
+    from sim_plant.structure import ShearBuilding
+
+    structure = ShearBuilding(tuple(MASSES), tuple(K), 0.0 if ratios else 0.03, (1, 2), 2.5, "frame",
+                              ratios)
+    base = load_system("miso")
+    path = tmp_path / "frame.toml"
+    path.write_text(system_toml("frame", structure, base, (), tmp_path))
+    back = load_system(path).structure
+    assert back.damping_form == ("modal" if ratios else "rayleigh")
+    assert back.damping_ratios == ratios and back.damping_ratio == structure.damping_ratio
+    np.testing.assert_allclose(back.damping_matrix(), structure.damping_matrix(), rtol=1e-7)
+
+
+def test_identification_writes_per_mode_damping_only_for_a_clear_gain() -> None:
+    from analysis.identify.polish import Fit
+    from analysis.identify.run import PER_MODE_GAIN, damping_form
+
+    def fit(nrmse: float, at_bounds: list[str] | None = None) -> Fit:
+        return Fit(K, ZETAS, None, np.full(3, nrmse), None, at_bounds or [], 1)
+
+    assert damping_form(fit(0.15), fit(0.011)) == "modal"
+    assert damping_form(fit(0.0105), fit(0.0100)) == "rayleigh"  # one more parameter fitting the noise
+    assert damping_form(fit(0.1), fit(0.1 * PER_MODE_GAIN * 1.01)) == "rayleigh"
+    assert damping_form(fit(0.15), fit(0.011, ["zeta3"])) == "rayleigh"  # a ratio at its bound is not known
