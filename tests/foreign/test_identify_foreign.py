@@ -1,7 +1,8 @@
 """``quakeloop identify`` on data this project did not make (tests/foreign/ident_data.py: solve_ivp,
 anti-aliased sensors, 1 % noise), through the CLI: the benchmark frame with its stiffnesses 5-10 %
 off nominal at 200 Hz-5 kHz (k within 1 %, zeta within 5 %), and two light 3-story frames recorded
-at 120 Hz with four accelerometers (modes within 3 %), whose identified configs run in sim and diagnose.
+at 120 Hz with four accelerometers (modes within 3 %) and 2/1/1 % damping, whose identified configs hold
+one damping ratio per mode, reproduce the record to near its noise, and run in sim and diagnose.
 """
 
 from __future__ import annotations
@@ -15,6 +16,8 @@ import pytest
 from ident_data import Frame, GroundMotion, ncree_like, simulate, small_frame, write_csv
 
 from runtime.cli import dispatch
+from sim_plant.plant import load_system
+from sim_plant.structure import ShearBuilding
 
 GA = ["--pop", "20", "--gen", "10", "--seed", "3"]
 TRUE_ZETA = 0.0525
@@ -30,6 +33,32 @@ NCREE_CASES = [
 SMALL_MASSES_KG = (1.2, 1.2, 1.0)
 SMALL_ZETAS = (0.02, 0.01, 0.01)
 SMALL_CASES = {"stiff": (8.0, 25.0, 40.0), "soft": (3.7, 11.0, 17.0)}
+
+
+def _read_csv(path: Path) -> dict[str, np.ndarray]:
+    lines = [line for line in path.read_text().splitlines() if line and not line.startswith("#")]
+    values = np.array([[float(v) for v in line.split(",")] for line in lines[1:]])
+    return {name: values[:, j] for j, name in enumerate(lines[0].split(","))}
+
+
+def _response_nrmse(structure: ShearBuilding, table: dict[str, np.ndarray]) -> np.ndarray:
+    """Per-floor NRMSE of the structure's absolute accelerations, driven by the recorded ground, against the record.
+
+    The response is computed from the structure's own state matrices in the frequency domain (exact for
+    the band-limited, anti-aliased channels; a time-stepping hold would distort a 120 Hz record), with
+    enough zero padding for the lightest mode to ring down.
+    """
+    cm = structure.continuous()
+    ag = table["ground_accel_mps2"]
+    dt_s = float(np.median(np.diff(table["time_s"])))
+    n_fft = int(2 ** np.ceil(np.log2(4 * len(ag))))
+    omega = 2 * np.pi * np.fft.rfftfreq(n_fft, dt_s)
+    ns = cm.A.shape[0]
+    X = np.linalg.solve(1j * omega[:, None, None] * np.eye(ns) - cm.A, np.broadcast_to(cm.Bg, (len(omega), ns, 1)))
+    H = (cm.Ca @ X)[:, :, 0]                                   # ground -> absolute floor acceleration
+    pred = np.fft.irfft(H * np.fft.rfft(ag, n_fft)[:, None], n_fft, axis=0)[:len(ag)]
+    meas = np.column_stack([table[f"accel_{j + 1}_mps2"] for j in range(structure.n_floors)])
+    return np.sqrt(np.mean((pred - meas) ** 2, axis=0) / np.mean(meas**2, axis=0))
 
 
 def _show(capsys: pytest.CaptureFixture[str], line: str) -> None:
@@ -121,6 +150,20 @@ def test_light_frame_at_120_hz_from_accelerations_alone(small_frames: dict, tmp_
     assert result["masses_kg"] == list(SMALL_MASSES_KG) and result["masses_from"] == "--masses"
     for key in ("modes_hz", "damping_ratios", "story_stiffness_N_per_m", "damping_ratio", "warnings"):
         assert key in result
+    # a 2/1/1 % frame is not Rayleigh-damped: the config holds the per-mode ratios, and its model, run
+    # on the recorded ground motion, gives the floors to near the 1 % noise, where Rayleigh's cannot
+    assert result["damping_form"] == "modal"
+    written = load_system(out).structure
+    assert written.damping_form == "modal"
+    table = _read_csv(csv)
+    ray = written.with_changes(story_stiffness_N_per_m=tuple(result["rayleigh_fit"]["story_stiffness_N_per_m"]),
+                               damping_ratio=result["damping_ratio"], rayleigh_modes=tuple(result["rayleigh_modes"]),
+                               damping_ratios=None)
+    nrmse = {label: _response_nrmse(s, table) for label, s in (("per-mode", written), ("Rayleigh", ray))}
+    _show(capsys, f"light {name:<6} 120 Hz  config response NRMSE per floor: per-mode "
+                 f"{np.round(nrmse['per-mode'], 4).tolist()}, Rayleigh {np.round(nrmse['Rayleigh'], 4).tolist()}")
+    assert np.all(nrmse["per-mode"] < 0.025), nrmse
+    assert np.mean(nrmse["per-mode"]) < 0.5 * np.mean(nrmse["Rayleigh"]), nrmse
     # the file is a system config the other commands take as it is
     assert dispatch(["sim", "--config", str(out), "--controller", "uncontrolled", "--json"]) == 0
     sim = json.loads(capsys.readouterr().out)
