@@ -94,6 +94,8 @@ def test_benchmark_frame_off_nominal(tmp_path: Path, capsys: pytest.CaptureFixtu
     assert "--config miso" in result["masses_from"]
     system = tomllib.loads((tmp_path / "id.toml").read_text())
     assert "dampers" not in system  # bare-frame data give a bare frame
+    # a Rayleigh-damped frame keeps the Rayleigh form: per-mode ratios would only fit the noise
+    assert result["damping_form"] == "rayleigh" and "damping_ratios" not in system["structure"]
 
 
 def test_measured_damper_force_is_an_input_and_the_damper_is_kept(tmp_path: Path,
