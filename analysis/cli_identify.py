@@ -162,7 +162,7 @@ def _print_text(result: dict, ident: Identification) -> None:
     print("modes (Hz):          " + " / ".join(f"{f:.4g}" for f in result["modes_hz"])
           + "   damping ratios: " + " / ".join(f"{z:.4f}" for z in result["damping_ratios"]))
     print("story stiffness:     " + " / ".join(f"{k / 1e3:.4g}" for k in result["story_stiffness_N_per_m"])
-          + f" kN/m; Rayleigh zeta {result['damping_ratio']:.4f} (modes {ident.rayleigh_modes[0]} and "
+          + f" kN/m; Rayleigh fit zeta {result['damping_ratio']:.4f} (modes {ident.rayleigh_modes[0]} and "
           f"{ident.rayleigh_modes[1]})")
     print("acceleration NRMSE:  " + ", ".join(f"{v:.4f}" for v in result["model"]["accel_nrmse"]) + " per floor"
           + f" with {'per-mode' if ident.damping_form == 'modal' else 'Rayleigh'} damping (what the config holds)")
