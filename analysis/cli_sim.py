@@ -15,8 +15,10 @@ from pathlib import Path
 
 from analysis.evaluation import Scores, score
 from analysis.simulation import Response, simulate
+from control.registry import LAWS
+from control.registry import build_controller as build_named_controller
 from core.errors import UsageError
-from runtime.controllers import Controller, Passive, make_controller
+from runtime.controllers import Controller, Passive
 from sim_plant.ground_motion import RECORD_NAMES, load_record
 from sim_plant.plant import System, load_system
 
@@ -35,7 +37,7 @@ def build_controller(spec: str, system: System) -> Controller:
     if spec.endswith((".json", ".fis")) and not Path(spec).is_file():
         raise UsageError(f"controller file {spec} not found; give an existing .json/.fis FIS file")
     try:
-        return make_controller(spec, system.n_dampers)
+        return build_named_controller(spec, system)
     except ImportError as exc:
         raise UsageError(f"controller {spec}: the FIS engine is not available ({exc}); install the fis package"
                          " or use a passive controller") from None
@@ -67,7 +69,8 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--config", default="miso", help="system config: miso, mimo or a .toml path")
     parser.add_argument("--controller", default="passive-on",
-                        help="uncontrolled, passive-off, passive-on, a voltage (e.g. 0.8) or a FIS file")
+                        help="uncontrolled, passive-off, passive-on, a voltage (e.g. 0.8), a FIS file, "
+                        f"{', '.join(LAWS)} or a law's .toml")
     parser.add_argument("--record", default="artificial", help=f"ground motion: {', '.join(RECORD_NAMES)}")
     parser.add_argument("--pga-gal", type=float, default=100.0, help="peak ground acceleration (gal)")
     parser.add_argument("--seed", type=int, default=2006, help="seed of the artificial earthquake")

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from control.base import ForceSensing
 from core.errors import UsageError
 from runtime.controllers import Controller
 from sim_plant.ground_motion import GroundMotion
@@ -88,6 +89,7 @@ def simulate(system: System, controller: Controller, motion: GroundMotion, progr
     delay = system.command_delay_ticks
     pending = [np.zeros(nd) for _ in range(delay)]  # commands in flight; 0 V before the first arrives
     bar = _progress(N, f"sim {controller.name}", progress)
+    senses_force = isinstance(controller, ForceSensing)
     for k in range(N):
         if bar is not None and k % PROGRESS_TICKS == 0 and k:
             bar.update(PROGRESS_TICKS)
@@ -99,6 +101,8 @@ def simulate(system: System, controller: Controller, motion: GroundMotion, progr
             cmd = pending.pop(0)
         accel, drift, f = plant.outputs(cmd)
         out["accel"][k] = accel[0]
+        if senses_force:  # the dampers' load cells, read in the same tick as the accelerometers
+            controller.sense_force(f[0])  # type: ignore[union-attr]
         if cmd is None:  # zero delay: the command of this tick uses this tick's sensors
             cmd = controller.evaluate(accel[0]).copy()
         elif constant is None:

@@ -16,6 +16,7 @@ from core.errors import QuakeloopError
 COMMANDS: dict[str, tuple[str, str]] = {
     "model": ("analysis.cli_model", "print the structure model (modes, damping, masses, stiffness)"),
     "sim": ("analysis.cli_sim", "simulate a controller on a record offline; J1-J4 table, plots"),
+    "evaluate": ("analysis.cli_evaluate", "Table 8/10: a controller vs both passive cases, 4 records x 2 PGAs"),
     "sweep": ("analysis.cli_sweep", "passive-voltage sweep 0-1.2 V: best voltage for drift and accel"),
     "fis": ("fis.cli", "evaluate or convert a FIS file (.json / MATLAB .fis)"),
     "characterize": ("analysis.cli_characterize", "damper tests RD1/RD2 -> ANFIS damper model, Table 7"),

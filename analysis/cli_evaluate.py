@@ -1,0 +1,102 @@
+"""``quakeloop evaluate``: the thesis's Table 8/10 for any controller.
+
+Every record of the evaluation set at every PGA (default: El Centro, Kobe, TCU076, TCU082 at 100
+and 200 gal; 32 cases, a case being one J of one excitation) is simulated with the controller,
+passive-on (1.2 V) and passive-off (0 V). J's are relative to passive-off (so passive-off is 1). The
+shares count the cases the controller beats passive-off, passive-on and both, strictly and by a 1 %
+margin (J < 0.99 min(1, J_on)): a near-passive controller "wins" many cases by a hair, the margin
+does not reward that.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+
+from analysis.cli_sim import build_controller
+from analysis.evaluation import EVALUATION_PGAS_GAL, EVALUATION_RECORDS, EvaluationTable, evaluate_controller
+from control.registry import LAWS
+from core.errors import UsageError
+from sim_plant.plant import load_system
+
+
+def _finite_or_none(value: object) -> object:
+    """JSON has no NaN: an undefined J (zero passive-off response) becomes null, in nested lists too."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _finite_or_none(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_finite_or_none(v) for v in value]
+    return value
+
+
+def parse_args(argv: list[str]) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="quakeloop evaluate", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--config", default="miso", help="system config: miso, mimo or a .toml path")
+    p.add_argument("--controller", required=True,
+                   help=f"a FIS file, {', '.join(LAWS)}, a law's .toml, passive-on/off or a voltage")
+    p.add_argument("--records", default=",".join(EVALUATION_RECORDS),
+                   help="comma-separated records (default: the thesis's evaluation set)")
+    p.add_argument("--pga-gal", default=",".join(f"{g:g}" for g in EVALUATION_PGAS_GAL),
+                   help="comma-separated peak ground accelerations (gal)")
+    p.add_argument("--json", action="store_true", help="print the table as one JSON object")
+    p.add_argument("--plot", type=Path, metavar="DIR", help="write a heat map and J bar charts as PNG")
+    return p.parse_args(argv)
+
+
+def _list(text: str, what: str) -> list[str]:
+    items = [t.strip() for t in text.split(",") if t.strip()]
+    if not items:
+        raise UsageError(f"--{what} is empty; give a comma-separated list")
+    return items
+
+
+def _pgas(text: str) -> tuple[float, ...]:
+    try:
+        values = tuple(float(t) for t in _list(text, "pga-gal"))
+    except ValueError:
+        raise UsageError(f"--pga-gal {text!r}: give numbers in gal, e.g. 100,200") from None
+    if any(not 0 < v < 2000 for v in values):
+        raise UsageError(f"--pga-gal {text!r}: each PGA must be in (0, 2000) gal")
+    return values
+
+
+def format_table(table: EvaluationTable) -> str:
+    lines = [f"{table.controller} on {table.system} (J relative to passive-off; * beats both, ** by >= 1 %)",
+             f"{'record':<12} {'PGA':>5}  {'J':<3} {'ctrl':>7} {'p-on':>7} {'p-off':>6}"]
+    for c in table.cases:
+        mark = "**" if c.beats_both(0.01) else ("*" if c.beats_both() else "")
+        lines.append(f"{c.record:<12} {c.pga_gal:5g}  {c.J:<3} {c.controller:7.3f} {c.passive_on:7.3f} "
+                     f"{c.passive_off:6.3f} {mark}")
+    s = table.shares()
+    n = len(table.cases)
+    lines.append(f"beats passive-off {s['beats_passive_off_share']:.0%}, passive-on {s['beats_passive_on_share']:.0%}, "
+                 f"both {s['beats_both_passive_share']:.0%} ({round(s['beats_both_passive_share'] * n)}/{n}); "
+                 f"by >= 1 %: off {s['beats_passive_off_share_1pct']:.0%}, on {s['beats_passive_on_share_1pct']:.0%}, "
+                 f"both {s['beats_both_passive_share_1pct']:.0%} ({round(s['beats_both_passive_share_1pct'] * n)}/{n})")
+    return "\n".join(lines)
+
+
+def main(argv: list[str]) -> int:
+    args = parse_args(argv)
+    system = load_system(args.config)
+    records, pgas = tuple(_list(args.records, "records")), _pgas(args.pga_gal)
+    controller = build_controller(args.controller, system)
+    progress = None if args.json else (lambda what: print(f"evaluate: {what}", file=sys.stderr))
+    table = evaluate_controller(system, controller, records, pgas, progress=progress)
+    if args.json:
+        print(json.dumps(_finite_or_none(table.as_dict())))
+    else:
+        print(format_table(table))
+    if args.plot is not None:
+        from analysis.evaluation_plots import bars, heat_map
+
+        for path in (heat_map(table, args.plot / "evaluation_heatmap.png"),
+                     bars(table, args.plot / "evaluation_J.png")):
+            print(f"wrote {path}", file=sys.stderr)
+    return 0

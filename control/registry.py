@@ -1,0 +1,89 @@
+"""Controller names and files -> objects: the baselines by name or TOML, everything else as before.
+
+``clipped-optimal``, ``skyhook`` and ``lyapunov`` read ``configs/controllers/<law>_<system>.toml``
+when it exists (e.g. ``clipped_optimal_miso.toml``, the weights picked on the training quake), else
+the law's defaults; a ``.toml`` path names its law with ``law = "..."``. Any other spec (passive,
+a voltage, a FIS file) goes to ``runtime.controllers.make_controller``.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+
+from control.base import ObserverController
+from control.clipped_optimal import ClippedOptimal, LQRWeights
+from control.lyapunov import Lyapunov
+from control.observer import ObserverConfig
+from control.skyhook import Skyhook
+from core.errors import ConfigError
+from runtime.controllers import V_MAX_DEFAULT, Controller, make_controller
+from sim_plant.plant import CONFIG_DIR, System
+
+CONTROLLERS_DIR = CONFIG_DIR / "controllers"
+LAWS = ("clipped-optimal", "skyhook", "lyapunov")
+_SECTIONS = {"clipped-optimal": {"observer", "lqr"}, "skyhook": {"observer", "skyhook"}, "lyapunov": {"observer"}}
+
+
+def law_config_path(law: str, system: System) -> Path | None:
+    """The shipped config of a law for this system, if any."""
+    path = CONTROLLERS_DIR / f"{law.replace('-', '_')}_{system.name}.toml"
+    return path if path.is_file() else None
+
+
+def _section(data: dict, key: str, cls: type, where: str) -> object:
+    values = data.get(key, {})
+    if not isinstance(values, dict):
+        raise ConfigError(f"{where}: [{key}] must be a table")
+    known = set(cls.__dataclass_fields__)
+    unknown = set(values) - known
+    if unknown:
+        raise ConfigError(f"{where}: unknown key(s) {sorted(unknown)} in [{key}]; known: {sorted(known)}")
+    try:
+        return cls(**{k: float(v) for k, v in values.items()})
+    except (TypeError, ValueError):
+        raise ConfigError(f"{where}: [{key}] values must be numbers") from None
+
+
+def _read(path: Path) -> dict:
+    try:
+        return tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"controller config {path} not found") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML ({exc})") from None
+
+
+def law_from_config(data: dict, system: System, where: str, law: str | None = None) -> ObserverController:
+    """Build a baseline from a parsed config (keys: law, v_max_V, [observer], [lqr], [skyhook])."""
+    law = law or data.get("law")
+    if law not in LAWS:
+        raise ConfigError(f"{where}: law={law!r}; choose one of {', '.join(LAWS)}")
+    known = {"law", "v_max_V", "description", "system"} | _SECTIONS[law]
+    unknown = set(data) - known
+    if unknown:
+        raise ConfigError(f"{where}: unknown key(s) {sorted(unknown)}; known keys for {law}: {sorted(known)}")
+    v_max = float(data.get("v_max_V", V_MAX_DEFAULT))
+    if not 0 < v_max <= V_MAX_DEFAULT:
+        raise ConfigError(f"{where}: v_max_V={v_max} must be in (0, {V_MAX_DEFAULT}] V")
+    observer = _section(data, "observer", ObserverConfig, where)
+    if law == "clipped-optimal":
+        weights = _section(data, "lqr", LQRWeights, where)
+        return ClippedOptimal(system, v_max, weights, observer)  # type: ignore[arg-type]
+    if law == "skyhook":
+        sky = data.get("skyhook", {})
+        if set(sky) - {"leak_Hz"}:
+            raise ConfigError(f"{where}: [skyhook] knows only leak_Hz")
+        return Skyhook(system, v_max, float(sky.get("leak_Hz", 0.1)), observer)  # type: ignore[arg-type]
+    return Lyapunov(system, v_max, observer)  # type: ignore[arg-type]
+
+
+def build_controller(spec: str, system: System) -> Controller:
+    """A controller for system from a law name, a law .toml, or anything make_controller knows."""
+    if spec in LAWS:
+        path = law_config_path(spec, system)
+        data = _read(path) if path is not None else {}
+        return law_from_config(data, system, str(path or spec), law=spec)
+    if spec.endswith(".toml"):
+        return law_from_config(_read(Path(spec)), system, spec)
+    return make_controller(spec, system.n_dampers)
