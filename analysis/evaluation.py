@@ -152,14 +152,14 @@ def evaluate_controller(system: System, controller: Controller, records: tuple[s
     """
     load = motions or load_record
     off_ctrl, on_ctrl = Passive(system.n_dampers, 0.0), Passive(system.n_dampers, V_MAX_DEFAULT)
+    # every motion is loaded before the first simulation, so a bad record name fails at once
+    excitations = [(record, pga, load(record, system.dt_s, pga)) for record in records for pga in pgas_gal]
     cases: list[Case] = []
-    for record in records:
-        for pga in pgas_gal:
-            if progress is not None:
-                progress(f"{record} {pga:g} gal")
-            motion = load(record, system.dt_s, pga)
-            off = simulate(system, off_ctrl, motion)
-            on = simulate(system, on_ctrl, motion)
-            ctrl = simulate(system, controller, motion)
-            cases += cases_of(record, pga, score(ctrl, off), score(on, off))
+    for record, pga, motion in excitations:
+        if progress is not None:
+            progress(f"{record} {pga:g} gal")
+        off = simulate(system, off_ctrl, motion)
+        on = simulate(system, on_ctrl, motion)
+        ctrl = simulate(system, controller, motion)
+        cases += cases_of(record, pga, score(ctrl, off), score(on, off))
     return EvaluationTable(system.name, controller.name, cases)

@@ -40,9 +40,13 @@ def _section(data: dict, key: str, cls: type, where: str) -> object:
     if unknown:
         raise ConfigError(f"{where}: unknown key(s) {sorted(unknown)} in [{key}]; known: {sorted(known)}")
     try:
-        return cls(**{k: float(v) for k, v in values.items()})
+        numbers = {k: float(v) for k, v in values.items()}
     except (TypeError, ValueError):
         raise ConfigError(f"{where}: [{key}] values must be numbers") from None
+    try:
+        return cls(**numbers)
+    except ConfigError as exc:
+        raise ConfigError(f"{where}: {exc}") from None
 
 
 def _read(path: Path) -> dict:
