@@ -1,5 +1,14 @@
 """``quakeloop tune``: design a Mamdani FIS controller with NSGA-II CE on J1-J4 (thesis sections 4 and 6).
 
+``--objective thesis`` (default) is the thesis's design on one record; ``--objective margin`` trains on
+a set of seeded artificial quakes (``--training``, at ``--training-pga``), minimizes per J the mean of
+J / min(J_off, J_on), widens the input universes to the training PGA and picks the member of the
+final population that wins the most training cases by >= 1 % against both passive cases.
+Populations are evaluated on every core (``--engine processes``, default), on a Dask cluster
+(``--engine dask``: an embedded LocalCluster on 127.0.0.1, or ``--scheduler ADDRESS``) or here
+(``serial``); every engine gives the same objectives. ``--checkpoint FILE`` is rewritten after each
+generation; ``--resume FILE`` continues such a run to the result it would have had uninterrupted.
+
 Genes: 10 rules x (3 inputs + n_dampers outputs) Gaussian MFs x (center, sigma); inputs are the
 absolute floor accelerations on [-1, 1] m/s^2 (saturated), outputs the damper commands on [0, 1.2] V.
 Objectives J1..J4 (peak/RMS drift and acceleration, max over floors, over passive-off) on the training
@@ -18,7 +27,11 @@ from pathlib import Path
 import numpy as np
 
 from analysis.design.controller_problem import OBJECTIVE_NAMES, ControllerDesignProblem
-from analysis.design.nsga2 import CROSSOVERS, NSGA2CE
+from analysis.design.engines import ENGINES, make_engine
+from analysis.design.margin_problem import CaseRatioView, MarginDesignProblem, margin_wins, most_margin_wins
+from analysis.design.nsga2 import CROSSOVERS, NSGA2CE, Population
+from analysis.design.population_fis import ControllerLayout
+from analysis.design.training_set import load_training_motion, training_records
 from analysis.design.tuning import (
     ChromosomeController,
     DesignResult,
@@ -32,7 +45,14 @@ from core.errors import UsageError
 from sim_plant.ground_motion import RECORD_NAMES, GroundMotion, load_record
 from sim_plant.plant import System, load_system
 
-DEFAULT_OUT = Path("configs/controllers/miso_designed.fis.json")
+CONTROLLERS_OUT_DIR = Path("configs/controllers")
+#: options that do not change the design (may differ between a run and its resume)
+NOT_IN_FINGERPRINT = {"out", "plots", "json", "no_validate", "checkpoint", "resume", "engine", "workers", "scheduler"}
+
+
+def default_out(system_name: str) -> Path:
+    """configs/controllers/<config>_designed.fis.json: a MIMO design never overwrites the MISO one."""
+    return CONTROLLERS_OUT_DIR / f"{system_name}_designed.fis.json"
 
 
 def parse_args(argv: list[str]) -> argparse.Namespace:
@@ -54,7 +74,20 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     p.add_argument("--mutation-shape", type=float, default=1.0, help="shape b of the dynamic mutation")
     p.add_argument("--compromise", choices=("minmax", "sum"), default="minmax",
                    help="how the controller is picked from the final first front")
-    p.add_argument("--out", type=Path, default=DEFAULT_OUT, help="FIS JSON to write")
+    p.add_argument("--objective", choices=("thesis", "margin"), default="thesis",
+                   help="thesis: J1-J4 on --record; margin: J / best passive over the training set")
+    p.add_argument("--training", default=",".join(training_records()),
+                   help="margin: comma-separated training records (artificial-SEED or built-in names)")
+    p.add_argument("--training-pga", default="100,200", help="margin: comma-separated training PGAs (gal)")
+    p.add_argument("--input-range-mps2", type=float, default=None,
+                   help="input universe +-R (default: 1 for thesis, 2 x the largest training PGA for margin)")
+    p.add_argument("--engine", choices=ENGINES, default="processes", help="where populations are evaluated")
+    p.add_argument("--workers", type=int, default=None, help="processes / LocalCluster workers (default: all cores)")
+    p.add_argument("--scheduler", default=None, help="Dask scheduler address (tcp://HOST:PORT); implies --engine dask")
+    p.add_argument("--checkpoint", type=Path, default=None, help="rewrite this checkpoint after every generation")
+    p.add_argument("--resume", type=Path, default=None, help="continue the run checkpointed in this file")
+    p.add_argument("--out", type=Path, default=None,
+                   help="FIS JSON to write (default: configs/controllers/<config>_designed.fis.json)")
     p.add_argument("--plots", type=Path, metavar="DIR", help="write Pareto-front PNGs into DIR")
     p.add_argument("--no-validate", action="store_true", help="skip the re-simulation of the pick")
     p.add_argument("--json", action="store_true", help="print a JSON summary instead of text")
@@ -107,30 +140,99 @@ def _plots(args: argparse.Namespace, result: DesignResult, title: str) -> list[s
     return [str(path)]
 
 
+def _truncated(motion: GroundMotion, duration_s: float | None) -> GroundMotion:
+    if duration_s is None:
+        return motion
+    n = min(len(motion.accel_mps2), int(round(duration_s / motion.dt_s)) + 1)
+    return GroundMotion(motion.name, motion.dt_s, motion.accel_mps2[:n].copy(), motion.source)
+
+
+def _pgas(text: str) -> list[float]:
+    try:
+        values = [float(t) for t in text.split(",") if t.strip()]
+    except ValueError:
+        raise UsageError(f"--training-pga {text!r}: give numbers in gal, e.g. 100,200") from None
+    if not values or any(not 0 < v < 2000 for v in values):
+        raise UsageError(f"--training-pga {text!r}: each PGA must be in (0, 2000) gal")
+    return values
+
+
+def margin_setup(args: argparse.Namespace, system: System, ga_system: System) -> MarginDesignProblem:
+    """The training set at the GA step (each motion cut to --duration-s) and the widened layout."""
+    records = [r.strip() for r in args.training.split(",") if r.strip()]
+    if not records:
+        raise UsageError("--training is empty; give training records, e.g. artificial-2006,artificial-2007")
+    pgas = _pgas(args.training_pga)
+    motions = [_truncated(load_training_motion(r, system.dt_s, g), args.duration_s).resampled(ga_system.dt_s)
+               for r in records for g in pgas]
+    return MarginDesignProblem(ga_system, motions, _layout(args, system, max(pgas)))
+
+
+def _layout(args: argparse.Namespace, system: System, pga_gal: float) -> ControllerLayout:
+    r = args.input_range_mps2 if args.input_range_mps2 is not None else (
+        2.0 * pga_gal / 100.0 if args.objective == "margin" else 1.0)
+    if not 0 < r < 100:
+        raise UsageError(f"--input-range-mps2 {r}: the universe half-width must be in (0, 100) m/s^2")
+    return ControllerLayout(n_inputs=system.n_floors, n_outputs=system.n_dampers, input_range=(-r, r))
+
+
+def fingerprint(args: argparse.Namespace) -> dict:
+    """The options that define a design run (a checkpoint of other options is refused on resume)."""
+    return {k: (str(v) if isinstance(v, Path) else v) for k, v in sorted(vars(args).items())
+            if k not in NOT_IN_FINGERPRINT}
+
+
 def main(argv: list[str]) -> int:
     args = parse_args(argv)
     system, ga_system, full, train = training_setup(args)
-    problem = ControllerDesignProblem(ga_system, train)
+    if args.resume is not None and not args.resume.is_file():
+        raise UsageError(f"--resume {args.resume}: no such checkpoint file")
+    problem = (margin_setup(args, system, ga_system) if args.objective == "margin"
+               else ControllerDesignProblem(ga_system, train, _layout(args, system, args.pga_gal)))
+    engine = make_engine(args.engine, args.workers, args.scheduler)
     step, bar = _progress_bar(args.gen, not args.json)
-    result = run_design(problem, args.pop, args.gen, args.seed, args.compromise, step,
-                        crossover=args.crossover, mutation_rate=args.mutation_rate,
-                        mutation_shape_b=args.mutation_shape)
-    if bar is not None:
-        bar.close()
-    description = (f"NSGA-II CE design: config {system.name}, record {args.record} at {args.pga_gal:g} gal, "
-                   f"pop {args.pop}, gen {args.gen}, seed {args.seed}, compromise {args.compromise}; "
-                   f"GA objectives J1-J4 = {np.round(result.chosen_F, 4).tolist()}")
-    out = write_fis_json(problem.layout, result.chosen_x, args.out, description, system.damper_names)
+    training_ratios: np.ndarray | None = None
+    try:
+        pick = None
+        if isinstance(problem, MarginDesignProblem):
+            view = CaseRatioView(problem)
+
+            def pick(pop: Population) -> int:
+                nonlocal training_ratios
+                training_ratios = engine.evaluate(view, pop.X)
+                return most_margin_wins(training_ratios)
+
+        result = run_design(problem, args.pop, args.gen, args.seed, args.compromise, step, engine=engine,
+                            checkpoint_path=args.checkpoint, resume_path=args.resume, fingerprint=fingerprint(args),
+                            pick=pick, crossover=args.crossover, mutation_rate=args.mutation_rate,
+                            mutation_shape_b=args.mutation_shape)
+    finally:
+        engine.close()
+        if bar is not None:
+            bar.close()
+    out = args.out or default_out(system.name)
+    what = (f"training set {args.training} at {args.training_pga} gal, objective J / best passive"
+            if args.objective == "margin" else f"record {args.record} at {args.pga_gal:g} gal")
+    description = (f"NSGA-II CE design: config {system.name}, {what}, "
+                   f"pop {args.pop}, gen {args.gen}, seed {args.seed}, pick {result.compromise}; "
+                   f"GA objectives = {np.round(result.chosen_F, 4).tolist()}")
+    out = write_fis_json(problem.layout, result.chosen_x, out, description, system.damper_names)
     summary: dict = {
-        "config": system.name, "record": args.record, "pga_gal": args.pga_gal, "pop": args.pop, "gen": args.gen,
-        "seed": args.seed, "ga_dt_s": ga_system.dt_s, "training_duration_s": train.duration_s,
+        "config": system.name, "objective": args.objective, "record": args.record, "pga_gal": args.pga_gal,
+        "pop": args.pop, "gen": args.gen, "seed": args.seed, "ga_dt_s": ga_system.dt_s,
+        "engine": engine.name, "workers": engine.n_workers, "training_duration_s": train.duration_s,
         "seconds_total": result.seconds_total,
         "seconds_per_generation": float(np.mean(result.seconds_per_generation)),
         "pareto_size": int((result.population.rank == 0).sum()),
         "pareto_J": result.population.F[result.population.rank == 0].tolist(),
-        "chosen": {"index": result.chosen, "compromise": args.compromise, "J_ga": objective_table(result.chosen_F)},
+        "chosen": {"index": result.chosen, "compromise": result.compromise,
+                   "J_ga": objective_table(result.chosen_F)},
         "out": str(out),
     }
+    if training_ratios is not None:
+        wins = margin_wins(training_ratios)
+        summary["chosen"]["training_cases_won_1pct"] = int(wins[result.chosen])
+        summary["chosen"]["training_cases"] = int(training_ratios.shape[1])
     if not args.no_validate:
         controller = deployed_controller(out, system.n_dampers) or ChromosomeController(
             problem.layout, result.chosen_x, problem.n_grid)

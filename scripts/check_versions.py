@@ -11,7 +11,7 @@ from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 
 PINNED = ["numpy", "scipy", "numba", "python-can", "cantools", "eclipse-zenoh", "rerun-sdk",
-          "scikit-fuzzy", "matplotlib", "cryptography"]
+          "scikit-fuzzy", "matplotlib", "cryptography", "distributed"]
 
 
 def main() -> int:

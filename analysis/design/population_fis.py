@@ -57,10 +57,14 @@ class ControllerLayout:
         """(xl, xu) per gene: centers in the variable's universe, sigmas in [sigma_min, sigma_max]."""
         lo = np.zeros((self.n_rules, self.n_vars, 2))
         hi = np.zeros_like(lo)
+        # input sigmas scale with the universe's half-width (1 on the thesis's +-1 m/s^2), so a universe
+        # widened to the training PGA keeps the thesis's MF shapes relative to it
+        half_width = (self.input_range[1] - self.input_range[0]) / 2
         for v in range(self.n_vars):
             a, b = self.input_range if v < self.n_inputs else self.output_range
+            scale = half_width if v < self.n_inputs else 1.0
             lo[:, v, 0], hi[:, v, 0] = a, b
-            lo[:, v, 1], hi[:, v, 1] = self.sigma_min, self.sigma_max
+            lo[:, v, 1], hi[:, v, 1] = self.sigma_min * scale, self.sigma_max * scale
         return lo.ravel(), hi.ravel()
 
     def decode(self, X: np.ndarray) -> np.ndarray:

@@ -15,9 +15,12 @@ from pathlib import Path
 
 import numpy as np
 
-from analysis.design.controller_problem import OBJECTIVE_NAMES, ControllerDesignProblem
+from analysis.design import checkpoint
+from analysis.design.controller_problem import OBJECTIVE_NAMES
+from analysis.design.engines import Engine, SerialEngine
 from analysis.design.nsga2 import NSGA2CE, Population, compromise_index
 from analysis.design.population_fis import ControllerLayout, PopulationFIS, individual_to_fis
+from analysis.design.problem import Problem
 from analysis.evaluation import score
 from analysis.simulation import simulate
 from core.errors import UsageError
@@ -63,17 +66,43 @@ class DesignResult:
         return self.population.F[self.chosen]
 
 
-def run_design(problem: ControllerDesignProblem, pop_size: int, n_gen: int, seed: int | None,
+def run_design(problem: Problem, pop_size: int, n_gen: int, seed: int | None,
                compromise: str = "minmax", progress: Callable[[NSGA2CE], None] | None = None,
+               engine: Engine | None = None, checkpoint_path: Path | None = None, resume_path: Path | None = None,
+               fingerprint: dict | None = None, pick: Callable[[Population], int] | None = None,
                **algo_options: object) -> DesignResult:
-    """NSGA-II CE on the problem; the compromise is picked from the final first front."""
+    """NSGA-II CE on the problem; the compromise is picked from the final first front.
+
+    engine evaluates each population (default: this process); checkpoint_path is rewritten after
+    every generation, resume_path continues a checkpointed run (same options: fingerprint) to the
+    same result an uninterrupted run gives. pick overrides the compromise (index into the final
+    population, e.g. the most training cases won by a margin).
+    """
     algo = NSGA2CE(problem, pop_size=pop_size, n_gen=n_gen, seed=seed, **algo_options)  # type: ignore[arg-type]
+    fingerprint = fingerprint or {}
+    if resume_path is not None:
+        checkpoint.restore(algo, resume_path, fingerprint)
+    eng = engine or SerialEngine()
     t0 = time.perf_counter()
-    pop = algo.run(progress)
+    per_gen: list[float] = []
+    while not algo.done:
+        t_gen = time.perf_counter()
+        algo.tell(eng.evaluate(problem, algo.ask()))
+        per_gen.append(time.perf_counter() - t_gen)
+        if checkpoint_path is not None:
+            checkpoint.save(algo, checkpoint_path, fingerprint)
+        if progress is not None:
+            progress(algo)
     total = time.perf_counter() - t0
-    front = np.flatnonzero(pop.rank == 0)
-    chosen = int(front[compromise_index(pop.F[front], compromise)])
-    return DesignResult(pop, chosen, compromise, total, list(problem.eval_seconds), algo.history)
+    pop = algo.pop
+    if pop is None:
+        raise UsageError("the design produced no population")
+    if pick is not None:
+        chosen = pick(pop)
+    else:
+        front = np.flatnonzero(pop.rank == 0)
+        chosen = int(front[compromise_index(pop.F[front], compromise)])
+    return DesignResult(pop, chosen, compromise if pick is None else "pick", total, per_gen, algo.history)
 
 
 def deployed_controller(fis_path: Path, n_dampers: int) -> Controller | None:
