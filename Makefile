@@ -23,7 +23,7 @@ run: install
 	$(VENV)/bin/quakeloop run --rig configs/rig.toml --record el_centro --pga-gal 100 --rerun save runs/main.rrd --rt --idle-poll
 
 lint: install
-	$(VENV)/bin/ruff check core runtime drivers sim_plant fis analysis tests bench scripts
+	$(VENV)/bin/ruff check core runtime drivers sim_plant fis analysis control tests bench scripts
 
 test-unit: install
 	$(PY) -m pytest -q -m "not vcan" tests
