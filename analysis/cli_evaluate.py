@@ -17,6 +17,7 @@ import sys
 from pathlib import Path
 
 from analysis.cli_sim import build_controller
+from analysis.design.training_set import load_training_motion
 from analysis.evaluation import EVALUATION_PGAS_GAL, EVALUATION_RECORDS, EvaluationTable, evaluate_controller
 from control.registry import LAWS
 from core.errors import UsageError
@@ -41,7 +42,8 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     p.add_argument("--controller", required=True,
                    help=f"a FIS file, {', '.join(LAWS)}, a law's .toml, passive-on/off or a voltage")
     p.add_argument("--records", default=",".join(EVALUATION_RECORDS),
-                   help="comma-separated records (default: the thesis's evaluation set)")
+                   help="comma-separated records (default: the thesis's evaluation set); artificial-SEED is "
+                        "the artificial quake with that seed (the design's training set)")
     p.add_argument("--pga-gal", default=",".join(f"{g:g}" for g in EVALUATION_PGAS_GAL),
                    help="comma-separated peak ground accelerations (gal)")
     p.add_argument("--json", action="store_true", help="print the table as one JSON object")
@@ -88,7 +90,7 @@ def main(argv: list[str]) -> int:
     records, pgas = tuple(_list(args.records, "records")), _pgas(args.pga_gal)
     controller = build_controller(args.controller, system)
     progress = None if args.json else (lambda what: print(f"evaluate: {what}", file=sys.stderr))
-    table = evaluate_controller(system, controller, records, pgas, progress=progress)
+    table = evaluate_controller(system, controller, records, pgas, motions=load_training_motion, progress=progress)
     if args.json:
         print(json.dumps(_finite_or_none(table.as_dict())))
     else:

@@ -35,3 +35,12 @@ def test_evaluate_bad_input_is_one_line_and_exit_2() -> None:
         assert p.returncode == 2, p.stderr
         assert word in p.stderr and "Traceback" not in p.stderr
         assert len(p.stderr.strip().splitlines()) == 1, p.stderr
+
+
+def test_evaluate_on_a_seeded_training_quake() -> None:
+    p = run("--config", "miso", "--controller", "passive-off", "--records", "artificial-7", "--pga-gal", "200",
+            "--json")
+    assert p.returncode == 0, p.stderr
+    table = json.loads(p.stdout)
+    assert {c["record"] for c in table["cases"]} == {"artificial-7"}
+    assert all(c["controller"] == 1.0 for c in table["cases"])
