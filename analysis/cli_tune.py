@@ -211,10 +211,11 @@ def main(argv: list[str]) -> int:
         if bar is not None:
             bar.close()
     out = args.out or default_out(system.name)
+    pick_text = "most training cases won by >= 1 %" if args.objective == "margin" else args.compromise
     what = (f"training set {args.training} at {args.training_pga} gal, objective J / best passive"
             if args.objective == "margin" else f"record {args.record} at {args.pga_gal:g} gal")
     description = (f"NSGA-II CE design: config {system.name}, {what}, "
-                   f"pop {args.pop}, gen {args.gen}, seed {args.seed}, pick {result.compromise}; "
+                   f"pop {args.pop}, gen {args.gen}, seed {args.seed}, pick {pick_text}; "
                    f"GA objectives = {np.round(result.chosen_F, 4).tolist()}")
     out = write_fis_json(problem.layout, result.chosen_x, out, description, system.damper_names)
     summary: dict = {
