@@ -32,10 +32,10 @@ $(TEST_STAMP): $(STAMP)
 	touch $(TEST_STAMP)
 
 run: install
-	$(VENV)/bin/quakeloop run --rig configs/rig.toml --record el_centro --pga-gal 100 --rerun save runs/main.rrd --rt --idle-poll
+	$(VENV)/bin/quakeloop run --rig configs/rig.toml --record el_centro --pga-gal 100 --rerun save --rt --idle-poll
 
 lint: install-test
-	$(VENV)/bin/ruff check core runtime drivers sim_plant fis analysis tests bench scripts
+	$(VENV)/bin/ruff check core runtime drivers sim_plant fis analysis control tests bench scripts
 
 test-unit: install-test
 	$(PY) -m pytest -q -m "not vcan" tests

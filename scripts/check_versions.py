@@ -11,7 +11,7 @@ from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 
 PINNED = ["numpy", "scipy", "numba", "python-can", "cantools", "eclipse-zenoh", "rerun-sdk",
-          "scikit-fuzzy", "matplotlib", "cryptography"]
+          "scikit-fuzzy", "matplotlib", "cryptography", "distributed", "pyarrow"]
 #: the test-only extras (``make test``; ``--dev``)
 PINNED_DEV = ["pytest", "pytest-timeout", "ruff", "virtme-ng"]
 

@@ -155,8 +155,9 @@ def load_record(spec: str, dt_s: float | None = None, pga_gal: float | None = No
     pga_gal (gal = cm/s^2) None plays a record as recorded (the artificial quake has no unit of its own
     and needs one); units (g, mps2, gal) and record_dt_s are for files only (``sim_plant.record_files``).
     """
-    if pga_gal is not None and (not np.isfinite(pga_gal) or pga_gal < 0):
-        raise UsageError(f"--pga-gal {pga_gal}: the peak ground acceleration must be >= 0 gal")
+    if pga_gal is not None and (not np.isfinite(pga_gal) or pga_gal <= 0):  # 0: every J would be 0/0
+        raise UsageError(f"--pga-gal {pga_gal}: the PGA must be > 0 gal (J1-J4 are ratios to the passive-off "
+                         "response; 100 and 200 gal in the thesis)")
     if is_record_name(spec) and (units is not None or record_dt_s is not None):
         raise UsageError(f"--record {spec}: --record-units and --record-dt-s are for record files, not built-ins")
     if spec == "artificial":
