@@ -9,6 +9,7 @@
 #       the octave package is ~240 MB installed)
 #     - where this kernel has no CAN support: qemu-system-x86 + Debian's kernel + busybox, so the vcan tests
 #       boot a VM (virtme-ng, from the dev extras) with real SocketCAN
+#     - chromium: headless, for scripts/rerun_screenshots.py (the Rerun web viewer's screenshots in docs/images/)
 #     - test_tools: add further test-only packages there (one `need_cmd`/`need_path` line each)
 #
 # Without root or apt-get it names what is missing and exits 0 (the tests that need a package skip or say so).
@@ -29,6 +30,7 @@ run_tools() {
 test_tools() {
   need_cmd octave-cli octave
   need_path "/usr/share/octave/packages/fuzzy-logic-toolkit-*" octave-fuzzy-logic-toolkit
+  command -v chromium-browser >/dev/null 2>&1 || need_cmd chromium chromium
   local native_vcan=0
   if [ -d /sys/module/vcan ] || modprobe -n vcan >/dev/null 2>&1; then native_vcan=1; fi
   if [ "$native_vcan" = 0 ]; then
