@@ -1,10 +1,10 @@
 """Python's cyclic garbage collector during a real-time run: freeze the heap, count every pause.
 
 A collection holds the GIL for as long as it scans, and it runs in whichever thread happens to allocate
-past the threshold: often the tick thread. Measured in a 15 s HIL run (El Centro, plant thread, telemetry
-process): 20 generation-1 collections of 0.9 ms (up to 1.5 ms) and one generation-2 collection of 41 ms,
-all in the loop thread, over the ~130,000 objects that the imports (numba, scipy, Zenoh), the compiled
-kernels and the plant leave alive. None of those objects will ever be garbage. ``gc.freeze()`` moves
+past the threshold: often the tick thread. Without a freeze a HIL run's collections scan the ~10^5 objects
+that the imports (numba, scipy, Zenoh), the compiled kernels and the plant leave alive: each
+generation-1 collection then costs about a tick and a generation-2 one tens of ticks, all inside the loop
+(the run's summary counts them: ``gc``). None of those objects will ever be garbage. ``gc.freeze()`` moves
 them to a permanent generation that no collection scans, so the pauses shrink to what the run itself
 allocates. Automatic collection stays on (the tick path creates no cycles, but a deploy, an exception's
 traceback or a Zenoh callback may).

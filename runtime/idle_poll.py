@@ -10,9 +10,9 @@ So both are held for the run: the PM QoS request (where the kernel has idle stat
 *poller* process per CPU the runtime may run on, pinned there at SCHED_IDLE. A SCHED_IDLE task runs only
 when nothing else wants that CPU (weight 3 against a nice-0 task's 1024, and zero against SCHED_FIFO) and
 any waking task preempts it at once, so the CPU never halts and the loop's wake-up is an interrupt into a
-running vCPU. Measured here (bench_loop's bare fixed-rate loop at SCHED_FIFO 50, 3 x 5 s each way, the
-same run): lateness p99 644-1,143 us with 29-56 overruns per 5,000 ticks while halting, 38-41 us with
-0-1 overruns polling. The cost is what ``idle=poll`` costs: those CPUs show 100 % busy while the run lasts.
+running vCPU: the wake-up no longer waits for the host, which on a busy host is what puts the loop's
+lateness tail above a tick (``bench/bench_loop.py --idle-poll both`` measures both ways in one run, see
+docs/BENCHMARKS.md). The cost is what ``idle=poll`` costs: those CPUs show 100 % busy while the run lasts.
 
 A poller exits by itself within ~0.1 s of its parent's death (it watches ``getppid``), so a SIGKILLed
 runtime leaves no spinning processes behind. Started as ``python -m runtime.idle_poll CPU PARENT_PID READY_FD``
@@ -33,7 +33,8 @@ from core.errors import PlatformError
 
 QOS_DEVICE = "/dev/cpu_dma_latency"
 CPUIDLE_DRIVER = "/sys/devices/system/cpu/cpuidle/current_driver"
-#: the poller looks at its parent every this many loop turns (~30-80 ms here)
+#: the poller looks at its parent every this many loop turns (tens of ms: a dead parent is noticed quickly,
+#: and the check costs nothing against the turns)
 CHECK_EVERY = 1 << 20
 START_TIMEOUT_S = 10.0
 

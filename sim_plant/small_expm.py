@@ -1,7 +1,8 @@
 """Matrix exponential of small matrices (the Van Loan blocks of a 3-6 DOF structure), in plain loops.
 
-Why not scipy.linalg.expm: for 8-12 x 8-12 matrices its BLAS calls dominate, and with a threaded BLAS on
-a loaded 2-core machine one call was measured at 5-30 ms against ~0.02-0.05 ms here. System
+Why not scipy.linalg.expm: for 8-12 x 8-12 matrices its fixed cost per call (argument checks, BLAS calls,
+and with a threaded BLAS the hand-off between threads, which grows with the machine's load) is hundreds of
+times the arithmetic, which plain compiled loops do in a few microseconds. System
 identification (one discretization per individual per generation) and the diagnosis fits (thousands
 of candidate structures) call it in loops; the plant's own one-off discretization keeps scipy's expm.
 Checked against scipy in tests/unit/test_diagnose_model.py and tests/unit/test_sysid.py.
