@@ -15,6 +15,7 @@ swings negative by more than a little is refused as being a velocity.
 from __future__ import annotations
 
 import csv
+import io
 import math
 import re
 from dataclasses import dataclass
@@ -23,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from core.errors import DataError, UsageError
+from core.textfile import MAX_CSV_BYTES, read_text
 
 QUANTITIES = ("time", "disp", "vel", "volt", "force")
 
@@ -156,8 +158,8 @@ def _find_columns(names: list[str], explicit: dict[str, str]) -> dict[str, int]:
 
 def _read_rows(path: Path) -> tuple[list[str], list[list[str]]]:
     try:
-        with path.open(newline="") as fh:
-            rows = [r for r in csv.reader(fh) if r and any(cell.strip() for cell in r)]
+        text = read_text(path, "damper data file", DataError, MAX_CSV_BYTES)
+        rows = [r for r in csv.reader(io.StringIO(text, newline="")) if r and any(cell.strip() for cell in r)]
     except FileNotFoundError:
         raise DataError(f"damper data file {path} not found") from None
     except UnicodeDecodeError:

@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from core.errors import DataError
+from core.textfile import MAX_CSV_BYTES, read_text
 
 G_MPS2 = 9.80665
 N_FLOORS_DEFAULT = 3
@@ -133,7 +134,7 @@ def load_measured_csv(path: str | Path, n_floors: int = N_FLOORS_DEFAULT) -> Mea
     """Read and check a measured-data CSV; DataError names the column and the fix."""
     path = Path(path)
     try:
-        text = path.read_text()
+        text = read_text(path, "measured data", DataError, MAX_CSV_BYTES)
     except FileNotFoundError:
         raise DataError(f"measured data {path} not found") from None
     except UnicodeDecodeError:

@@ -8,6 +8,7 @@ from pathlib import Path
 import cantools
 
 from core.errors import ConfigError
+from core.textfile import MAX_DBC_BYTES, check_readable
 
 DEFAULT_DBC = Path(__file__).resolve().parent.parent / "configs" / "quakeloop.dbc"
 
@@ -16,6 +17,7 @@ DEFAULT_DBC = Path(__file__).resolve().parent.parent / "configs" / "quakeloop.db
 def _load(path: Path) -> cantools.database.can.Database:
     if not path.exists():
         raise ConfigError(f"DBC file {path} not found; the rig config's `dbc` key names it (default quakeloop.dbc)")
+    check_readable(path, "DBC file", ConfigError, MAX_DBC_BYTES)  # a directory, unreadable or huge: one line
     try:
         return cantools.database.load_file(str(path), database_format="dbc", strict=True)
     except (cantools.database.UnsupportedDatabaseFormatError, ValueError) as exc:

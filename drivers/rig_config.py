@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from core.errors import ConfigError
+from core.textfile import read_text
 
 SAFE_STATES = ("passive-off", "passive-on", "hold-ramp")
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
@@ -76,6 +77,10 @@ class RuntimeSettings:
 
 
 TELEMETRY_MODES = ("auto", "process", "thread")
+#: upper bounds of the [runtime] integers: a stale limit of many seconds of ticks is no guard at all (10,000
+#: leaves room for an emulated machine), and the telemetry queue is allocated whole (a slot is a few hundred bytes)
+RUNTIME_INT_LIMITS = {"stale_ticks": 10_000, "overrun_streak": 1_000_000, "telemetry_queue": 1 << 20}
+MAX_HOLD_RAMP_S = 60.0
 
 
 @dataclass(frozen=True)
@@ -229,11 +234,12 @@ def _runtime(section: dict, where: str) -> RuntimeSettings:
     )
     if settings.telemetry not in TELEMETRY_MODES:
         raise ConfigError(f"{w}.telemetry={settings.telemetry!r}: choose one of {', '.join(TELEMETRY_MODES)}")
-    for key in ("stale_ticks", "overrun_streak", "telemetry_queue"):
-        if getattr(settings, key) < 1:
-            raise ConfigError(f"{w}.{key}={getattr(settings, key)} must be >= 1")
-    if settings.hold_ramp_s < 0:
-        raise ConfigError(f"{w}.hold_ramp_s={settings.hold_ramp_s} must be >= 0 s")
+    for key, most in RUNTIME_INT_LIMITS.items():
+        if not 1 <= getattr(settings, key) <= most:
+            raise ConfigError(f"{w}.{key}={getattr(settings, key)} must be in 1..{most}")
+    if not 0 <= settings.hold_ramp_s <= MAX_HOLD_RAMP_S:  # also refuses nan and inf
+        raise ConfigError(f"{w}.hold_ramp_s={settings.hold_ramp_s} must be a number of seconds in "
+                          f"0..{MAX_HOLD_RAMP_S:g}")
     return settings
 
 
@@ -241,7 +247,7 @@ def _read_toml(path: Path) -> dict:
     if not path.exists():
         raise ConfigError(f"rig config {path} not found; pass --rig configs/rig.toml (or rig_mimo.toml)")
     try:
-        return tomllib.loads(path.read_text())
+        return tomllib.loads(read_text(path, "rig config"))
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML ({exc})") from None
 

@@ -1,7 +1,7 @@
 """``quakeloop fis``: evaluate a FIS file on one input vector, or convert between .fis and .json.
 
-    quakeloop fis eval FILE --inputs 0.3,-0.2,0.5 [--json] [--rules]
-    quakeloop fis convert IN OUT        (format from each extension: .fis or .json)
+    quakeloop fis eval FILE --inputs -0.3,0.2,0.5 [--json] [--rules]
+    quakeloop fis convert IN OUT [--json]   (format from each extension: .fis or .json)
 """
 
 from __future__ import annotations
@@ -11,28 +11,24 @@ import json
 import math
 
 import fis as fis_files
+from core.cli_common import Parser, add_output_options, check_output_file, notice
 from core.errors import UsageError
 from fis.compiled import CompiledFIS
 
 
-class _Parser(argparse.ArgumentParser):
-    """argparse that raises UsageError (one line, exit 2 via the dispatcher) instead of exiting."""
-
-    def error(self, message: str) -> None:  # type: ignore[override]
-        raise UsageError(message)
-
-
 def _parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="quakeloop fis", description="evaluate or convert a FIS file (.json / MATLAB .fis)")
-    sub = parser.add_subparsers(dest="action", required=True, parser_class=_Parser)
+    parser = Parser(prog="quakeloop fis", description="evaluate or convert a FIS file (.json / MATLAB .fis)")
+    sub = parser.add_subparsers(dest="action", required=True, parser_class=Parser)
     ev = sub.add_parser("eval", help="evaluate the FIS on one input vector")
     ev.add_argument("file", help="FIS file (.json or .fis)")
-    ev.add_argument("--inputs", required=True, help="comma-separated input values, e.g. 0.3,-0.2,0.5")
+    ev.add_argument("--inputs", required=True, help="comma-separated input values, e.g. -0.3,0.2,0.5")
     ev.add_argument("--json", action="store_true", help='print {"outputs": [...]} as JSON')
     ev.add_argument("--rules", action="store_true", help="also print the per-rule firing strengths")
+    add_output_options(ev)
     cv = sub.add_parser("convert", help="convert between .fis and .json (by extension)")
     cv.add_argument("src", help="input FIS file")
     cv.add_argument("dst", help="output FIS file")
+    add_output_options(cv, json_help='print {"wrote": ..., "type": ..., ...} as JSON')
     return parser
 
 
@@ -70,9 +66,15 @@ def _eval(args: argparse.Namespace) -> int:
 
 
 def _convert(args: argparse.Namespace) -> int:
+    check_output_file(args.dst, "convert OUT")
     fis = fis_files.load(args.src)
     fis_files.save(fis, args.dst)
-    print(f"wrote {args.dst} ({fis.type}, {fis.n_inputs} inputs, {fis.n_outputs} outputs, {fis.n_rules} rules)")
+    if args.json:
+        print(json.dumps({"wrote": str(args.dst), "type": fis.type, "inputs": fis.n_inputs,
+                          "outputs": fis.n_outputs, "rules": fis.n_rules}))
+    else:
+        notice(args, f"wrote {args.dst} ({fis.type}, {fis.n_inputs} inputs, {fis.n_outputs} outputs, "
+                     f"{fis.n_rules} rules)")
     return 0
 
 

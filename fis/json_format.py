@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from core.errors import FISFileError
+from core.textfile import MAX_FIS_BYTES, read_text
 from fis.model import FIS, MF, Rule, Variable
 
 FORMAT_NAME = "quakeloop-fis"
@@ -57,10 +58,7 @@ def save_json(fis: FIS, path: str | Path) -> None:
 
 def load_json(path: str | Path) -> FIS:
     """Read and validate a quakeloop-fis JSON file."""
-    try:
-        text = Path(path).read_text(encoding="utf-8")
-    except OSError as exc:
-        raise FISFileError(f"{path}: cannot read ({exc.strerror}); check the path") from exc
+    text = read_text(path, "FIS file", FISFileError, MAX_FIS_BYTES)
     return loads_json(text, source=str(path))
 
 
@@ -69,6 +67,10 @@ def loads_json(text: str, source: str = "<json>") -> FIS:
         doc = json.loads(text)
     except json.JSONDecodeError as exc:
         raise FISFileError(f"{source}:{exc.lineno}:{exc.colno}: invalid JSON ({exc.msg})") from exc
+    except RecursionError:
+        raise FISFileError(f"{source}: JSON nested too deeply; a FIS file is a few levels deep") from None
+    except ValueError as exc:  # e.g. an integer of more digits than Python converts (sys.get_int_max_str_digits)
+        raise FISFileError(f"{source}: invalid JSON number ({str(exc)[:80]}); use ordinary numbers") from None
     return from_dict(doc, source)
 
 
@@ -159,6 +161,6 @@ class _Reader:
         if isinstance(weight, bool) or not isinstance(weight, int | float):
             raise self.fail(f"{where}.weight", f"must be a number in [0, 1], got {weight!r}")
         connection = obj.get("connection", "and")
-        if connection not in _CONNECTIONS:
+        if not isinstance(connection, str) or connection not in _CONNECTIONS:
             raise self.fail(f"{where}.connection", f"must be \"and\" or \"or\", got {connection!r}")
         return Rule(tuple(antecedent), tuple(consequent), float(weight), _CONNECTIONS[connection])

@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from core.errors import FISFileError
+from core.textfile import MAX_FIS_BYTES, read_bytes, short
 from fis.model import FIS, MF, Rule, Variable
 
 _SECTION = re.compile(r"^\[(System|Input(\d+)|Output(\d+)|Rules)\]$")
@@ -92,10 +93,8 @@ def save_fis(fis: FIS, path: str | Path) -> None:
 
 def load_fis(path: str | Path) -> FIS:
     """Read and validate a MATLAB .fis file; errors name the file, line and field."""
-    try:
-        text = Path(path).read_text(encoding="utf-8", errors="replace")
-    except OSError as exc:
-        raise FISFileError(f"{path}: cannot read ({exc.strerror}); check the path") from exc
+    # MATLAB writes descriptions in the platform's code page: a non-UTF-8 byte there is not an error
+    text = read_bytes(path, "FIS file", FISFileError, MAX_FIS_BYTES).decode("utf-8", errors="replace")
     return loads_fis(text, source=str(path))
 
 
@@ -179,9 +178,9 @@ class _Parser:
                     table[int(number)] = current
                 continue
             if line.startswith("["):
-                raise self.fail(lineno, f"unknown section {line!r}; use [System], [InputN], [OutputN] or [Rules]")
+                raise self.fail(lineno, f"unknown section {short(line)}; use [System], [InputN], [OutputN] or [Rules]")
             if current is None:
-                raise self.fail(lineno, f"{line!r} is outside any section; put it under [System]")
+                raise self.fail(lineno, f"{short(line)} is outside any section; put it under [System]")
             self._line(current, line, lineno)
         return description, system, inputs, outputs, rules
 
@@ -191,7 +190,7 @@ class _Parser:
             return
         kv = _KEYVAL.match(line)
         if not kv:
-            raise self.fail(lineno, f"expected Key=value in [{section.kind}], got {line!r}")
+            raise self.fail(lineno, f"expected Key=value in [{section.kind}], got {short(line)}")
         key, value = kv.group(1), kv.group(2).strip()
         mf_key = re.fullmatch(r"MF(\d+)", key)
         if mf_key and section.kind != "System":
@@ -203,8 +202,8 @@ class _Parser:
         section.order.append(key)
 
     def _check_numbering(self, kind: str, table: dict[int, _Section], count: int, system: _Section) -> None:
-        expected = set(range(1, count + 1))
-        if set(table) != expected:
+        # the count is compared before any range is built from it: Num...=100000000 must not allocate 1e8
+        if count != len(table) or set(table) != set(range(1, count + 1)):
             line = system.values.get(f"Num{kind}s", ("", system.line))[1]
             found = ", ".join(f"[{kind}{k}]" for k in sorted(table)) or "none"
             raise self.fail(line, f"Num{kind}s={count} but the file has sections {found}; "
@@ -216,7 +215,7 @@ class _Parser:
         value, line = section.values[key]
         m = re.fullmatch(r"'((?:[^']|'')*)'", value)
         if not m:
-            raise self.fail(line, f"{key}={value}: expected a quoted string like {key}='{default}'")
+            raise self.fail(line, f"{key}={short(value)}: expected a quoted string like {key}='{default}'")
         return m.group(1).replace("''", "'")
 
     def _int(self, section: _Section, key: str, default: int) -> int:
@@ -224,7 +223,7 @@ class _Parser:
             return default
         value, line = section.values[key]
         if not re.fullmatch(r"\d+", value):
-            raise self.fail(line, f"{key}={value}: expected a non-negative integer")
+            raise self.fail(line, f"{key}={short(value)}: expected a non-negative integer")
         return int(value)
 
     def _vector(self, text: str, line: int, where: str) -> list[float]:
@@ -251,7 +250,7 @@ class _Parser:
             raise self.fail(range_line, f"[{where}] Range=[{rng[0]:g} {rng[1]:g}]: need lo < hi")
         n_mf = self._int(section, "NumMFs", 0)
         numbers = [k for k, _, _ in section.mfs]
-        if sorted(numbers) != list(range(1, n_mf + 1)):
+        if n_mf != len(numbers) or sorted(numbers) != list(range(1, n_mf + 1)):
             raise self.fail(section.values["NumMFs"][1], f"[{where}] NumMFs={n_mf} but MF lines are numbered "
                                                          f"{numbers}; give exactly MF1..MF{n_mf}")
         mfs = [self._mf(text, line, f"[{where}] MF{k}") for k, text, line in sorted(section.mfs)]
@@ -275,11 +274,11 @@ class _Parser:
             self.lines[f"rule {r}"] = line
             m = _RULE.fullmatch(text)
             if not m:
-                raise self.fail(line, f"rule line {text!r}: expected 'i1 ... in, o1 ... om (weight) : 1|2'")
+                raise self.fail(line, f"rule line {short(text)}: expected 'i1 ... in, o1 ... om (weight) : 1|2'")
             ante = [int(t) for t in m.group(1).split()]
             cons = [int(t) for t in m.group(2).split()]
             if len(ante) != n_in or len(cons) != n_out:
-                raise self.fail(line, f"rule line {text!r} has {len(ante)} input and {len(cons)} output indices; "
+                raise self.fail(line, f"rule line {short(text)} has {len(ante)} input and {len(cons)} output indices; "
                                       f"the FIS has {n_in} inputs and {n_out} outputs")
             try:
                 weight = float(m.group(3))

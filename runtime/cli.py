@@ -8,8 +8,10 @@ independently. A module named here exposes ``main(argv: list[str]) -> int``.
 from __future__ import annotations
 
 import importlib
+import importlib.metadata
 import sys
 
+from core.cli_common import error_json, os_error_message
 from core.errors import QuakeloopError
 
 #: subcommand -> (module, one-line help)
@@ -32,30 +34,53 @@ COMMANDS: dict[str, tuple[str, str]] = {
 
 def _usage() -> str:
     width = max(len(name) for name in COMMANDS)
-    lines = ["usage: quakeloop COMMAND [ARGS...]", "", "commands:"]
+    lines = ["usage: quakeloop [--version] COMMAND [ARGS...]", "", "commands:"]
     lines += [f"  {name:<{width}}  {text}" for name, (_, text) in COMMANDS.items()]
-    lines += ["", "`quakeloop COMMAND --help` shows a command's options."]
+    lines += ["", "`quakeloop COMMAND --help` shows a command's options. Every command takes --json (results,",
+              "and errors as {\"error\", \"hint\"}, as JSON on stdout), --no-progress, --quiet and --verbose."]
     return "\n".join(lines)
 
 
+def version() -> str:
+    """The installed package's version (pyproject.toml), or the source tree's when not installed."""
+    try:
+        return importlib.metadata.version("quakeloop")
+    except importlib.metadata.PackageNotFoundError:
+        return "unknown (not installed; run `make install`)"
+
+
+def _fail(name: str, message: str, as_json: bool) -> int:
+    """The one-line error (stderr), or with --json the error object on stdout; exit code 2."""
+    if as_json:
+        print(error_json(message, name), flush=True)
+    else:
+        print(f"{' '.join(('quakeloop', name)).strip()}: error: {message}", file=sys.stderr, flush=True)
+    return 2
+
+
 def dispatch(argv: list[str]) -> int:
-    """Run one subcommand; QuakeloopError becomes a one-line message and exit code 2."""
+    """Run one subcommand; bad input becomes a one-line message (or JSON with --json) and exit code 2."""
     if not argv or argv[0] in ("-h", "--help"):
         print(_usage())
         return 0 if argv else 2
+    if argv[0] in ("-V", "--version"):
+        print(f"quakeloop {version()}")
+        return 0
     name, rest = argv[0], argv[1:]
+    as_json = "--json" in rest
     if name not in COMMANDS:
-        print(f"quakeloop: error: unknown command {name!r}; choose one of: {', '.join(COMMANDS)}",
-              file=sys.stderr)
-        return 2
+        return _fail("", f"unknown command {name!r}; choose one of: {', '.join(COMMANDS)}", as_json)
     module = importlib.import_module(COMMANDS[name][0])
     try:
         if name in ("rollback", "status", "deploy"):
             return int(module.main([name, *rest]))
         return int(module.main(rest))
     except QuakeloopError as exc:
-        print(f"quakeloop {name}: error: {exc}", file=sys.stderr)
-        return 2
+        return _fail(name, str(exc), as_json)
+    except OSError as exc:  # a path the command was given (a directory, no permission) failed where it was used
+        if exc.filename is None:
+            raise
+        return _fail(name, os_error_message(exc), as_json)
     except KeyboardInterrupt:
         print(f"quakeloop {name}: interrupted", file=sys.stderr)
         return 130

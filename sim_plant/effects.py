@@ -40,6 +40,7 @@ import numpy as np
 
 from analysis.measured_data import MeasuredData, from_columns
 from core.errors import ConfigError, UsageError
+from core.textfile import read_text
 from runtime.controllers import Controller, Replay
 from sim_plant.ground_motion import GroundMotion
 from sim_plant.mr_damper import BoucWenParams
@@ -437,7 +438,7 @@ def load_extended_system(path: str | Path) -> tuple[System, EffectSet]:
 
     path = Path(path)
     try:
-        data = tomllib.loads(path.read_text())
+        data = tomllib.loads(read_text(path, "extended model"))
     except FileNotFoundError:
         raise ConfigError(f"extended model {path} not found") from None
     except tomllib.TOMLDecodeError as exc:

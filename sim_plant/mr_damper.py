@@ -38,6 +38,7 @@ import numpy as np
 from numba import njit
 
 from core.errors import ConfigError
+from core.textfile import read_text
 
 # Index of each parameter in the packed float64 vector the kernels read.
 P_C0A, P_C0B, P_K0, P_C1A, P_C1B, P_K1, P_ALPHA_A, P_ALPHA_B = range(8)
@@ -113,7 +114,7 @@ def load_bouc_wen(path: str | Path) -> BoucWenParams:
     """Read configs/dampers/*.toml (``model = "bouc_wen"``); errors name the key."""
     path = Path(path)
     try:
-        data = tomllib.loads(path.read_text())
+        data = tomllib.loads(read_text(path, "damper file"))
     except FileNotFoundError:
         raise ConfigError(f"damper file {path} not found") from None
     except tomllib.TOMLDecodeError as exc:

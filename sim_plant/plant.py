@@ -29,6 +29,7 @@ import numpy as np
 from numba import njit, prange
 
 from core.errors import ConfigError
+from core.textfile import read_text
 from sim_plant import mr_damper
 from sim_plant.mr_damper import N_STATE, BoucWenParams, bw_advance, bw_force, load_bouc_wen
 from sim_plant.structure import DiscreteModel, ShearBuilding, load_structure
@@ -133,7 +134,7 @@ def load_system(name_or_path: str | Path, damper_models: dict[str, str] | None =
     """Read a system config (``miso``, ``mimo`` or a path); damper_models overrides model files by name."""
     path = resolve_system_path(name_or_path)
     try:
-        data = tomllib.loads(path.read_text())
+        data = tomllib.loads(read_text(path, "system config"))
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML ({exc})") from None
     known = {"name", "structure", "dt_s", "ground_hold", "command_delay_ticks", "dampers", "description"}

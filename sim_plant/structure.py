@@ -21,6 +21,7 @@ import numpy as np
 from scipy.linalg import eigh, expm
 
 from core.errors import ConfigError
+from core.textfile import read_text
 
 
 @dataclass(frozen=True)
@@ -187,7 +188,7 @@ def load_structure(path: str | Path) -> ShearBuilding:
     """Read a structure TOML (see configs/structures/); errors name the key."""
     path = Path(path)
     try:
-        data = tomllib.loads(path.read_text())
+        data = tomllib.loads(read_text(path, "structure file"))
     except FileNotFoundError:
         raise ConfigError(f"structure file {path} not found") from None
     except tomllib.TOMLDecodeError as exc:

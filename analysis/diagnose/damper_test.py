@@ -22,6 +22,7 @@ from scipy.optimize import least_squares
 from analysis.diagnose.compare import noise_sigma
 from analysis.diagnose.run import MIN_IMPROVEMENT
 from core.errors import DataError
+from core.textfile import MAX_CSV_BYTES, read_text
 from sim_plant.mr_damper import BoucWenParams, bw_prescribed
 
 FIT_PARAMS = ("c0a", "c0b", "k0", "c1a", "c1b", "k1", "alpha_a", "alpha_b", "gamma", "A")
@@ -52,7 +53,8 @@ def default_damper_test_path() -> Path:
 def load_damper_test(path: str | Path) -> DamperTest:
     path = Path(path)
     try:
-        lines = [ln for ln in path.read_text().splitlines() if ln.strip() and not ln.startswith("#")]
+        text = read_text(path, "damper test", DataError, MAX_CSV_BYTES)
+        lines = [ln for ln in text.splitlines() if ln.strip() and not ln.startswith("#")]
     except FileNotFoundError:
         raise DataError(f"damper test {path} not found") from None
     header = [h.strip().strip('"') for h in lines[0].rstrip(",").split(",")]

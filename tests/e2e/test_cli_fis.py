@@ -39,7 +39,7 @@ def test_convert_round_trip_keeps_the_fis(tmp_path: Path, capsys: pytest.Capture
     assert dispatch(["fis", "convert", str(fis_path), str(json_path)]) == 0
     assert fis_path.read_text().splitlines()[0].startswith("%")
     assert fis_files.load(json_path) == fis_files.load(STARTER)
-    assert "wrote" in capsys.readouterr().out
+    assert "wrote" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize(("argv", "needle"), [
