@@ -17,6 +17,7 @@ import numpy as np
 
 from analysis import characterize as ch
 from analysis.damper_data import DamperTest, load_damper_csv, resample
+from core.cli_common import Parser, add_output_options, check_output_dir, check_output_file, notice, show_progress
 from core.errors import UsageError
 from fis.anfis import AnfisModel, TrainingHistory
 
@@ -24,7 +25,7 @@ DAMPER_DIR = Path(__file__).resolve().parent.parent / "configs" / "dampers"
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="quakeloop characterize", description=__doc__.splitlines()[0])
+    p = Parser(prog="quakeloop characterize", description=__doc__.splitlines()[0])
     p.add_argument("--damper", required=True,
                    help="A or B (truth model configs/dampers/damper_X.toml), a Bouc-Wen .toml path, or with --data "
                         "just the device's name")
@@ -45,6 +46,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--plots", help="directory for PNG plots (surfaces, predicted vs measured, error curves)")
     p.add_argument("--json", action="store_true", help="print the validation result as JSON")
     p.add_argument("--no-progress", action="store_true", help="no tqdm progress bar")
+    add_output_options(p)
     return p
 
 
@@ -98,12 +100,14 @@ def _progress(enabled: bool, epochs: int):
 
 def main(argv: list[str]) -> int:
     args = build_parser().parse_args(argv)
+    check_output_file(args.out, "--out")
+    check_output_dir(args.plots, "--plots")
     options = ch.FitOptions(structure=ch.parse_structure(args.structure), epochs=args.epochs,
                             step_size=args.step_size, trim_mm=args.trim_mm)
     if args.epochs < 1 or not args.step_size > 0:
         raise UsageError("--epochs must be >= 1 and --step-size > 0")
     train_tests, val_tests, provenance = _tests(args)
-    hook, bar = _progress(not args.no_progress, args.epochs)
+    hook, bar = _progress(show_progress(args), args.epochs)
     try:
         fit = ch.fit_damper(train_tests, val_tests, options, progress=hook)
     finally:
@@ -115,7 +119,7 @@ def main(argv: list[str]) -> int:
     ch.save_damper_fis(args.out, fit, name, provenance, result, training)
     if args.plots:
         for png in ch.write_plots(Path(args.plots), name, fit.model, fit.history, val_tests):
-            print(f"wrote {png}", file=sys.stderr)
+            notice(args, f"wrote {png}")
     if args.json:
         print(json.dumps({"validation": result["validation"], "per_test": result["per_test"],
                           "training": training["validation"], "structure": args.structure,

@@ -22,11 +22,12 @@ import json  # noqa: E402
 import sys  # noqa: E402
 from pathlib import Path  # noqa: E402
 
+from core.cli_common import Parser, add_output_options, check_output_dir  # noqa: E402
 from core.errors import ConfigError, UsageError  # noqa: E402
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="quakeloop diagnose", description=__doc__.split("\n\n")[0])
+    p = Parser(prog="quakeloop diagnose", description=__doc__.split("\n\n")[0])
     p.add_argument("data", nargs="?", help="measured-data CSV (time_s, ground_accel_mps2, accel_N_mps2, ...)")
     p.add_argument("--config", default="miso", help="system: miso, mimo, miso_fis, mimo_fis or a .toml path")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of text")
@@ -37,6 +38,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--fit-fraction", type=float, default=0.6, help="leading part of the record used for fitting")
     p.add_argument("--damper-test", nargs="?", const="", metavar="CSV",
                    help="diagnose a damper test alone (default: the Dyke/NEES test in analysis/data/)")
+    add_output_options(p)
     return p
 
 
@@ -59,6 +61,7 @@ def load_diagnosis_system(name: str):
 
 def main(argv: list[str]) -> int:
     args = _parser().parse_args(argv)
+    check_output_dir(args.report, "--report")
     if args.damper_test is not None:
         return _damper_test(args)
     if not args.data:
@@ -97,7 +100,7 @@ def _print_text(diag, report: str | None) -> None:
     for w in diag.warnings:
         print(f"warning:    {w}", file=sys.stderr)
     if report:
-        print(f"report:     {Path(report) / 'index.html'}")
+        print(f"report:     {Path(report) / 'index.html'}", file=sys.stderr)
 
 
 def _damper_test(args: argparse.Namespace) -> int:

@@ -19,18 +19,31 @@ import numpy as np
 from analysis.design.nsga2 import NSGA2CE, compromise_index
 from analysis.design.sysid_problem import OBJECTIVE_NAMES, SysidData, SysidProblem, structure_toml
 from analysis.measured_data import load_measured_csv
+from core.cli_common import (
+    Parser,
+    add_output_options,
+    check_output_dir,
+    check_output_file,
+    int_in,
+    notice,
+    seed_int,
+    show_progress,
+)
 from core.errors import UsageError
 from sim_plant.plant import load_system
 
+#: bounds that keep a mistyped --pop / --gen from allocating a population larger than memory
+MAX_POP, MAX_GEN = 10_000, 100_000
+
 
 def parse_args(argv: list[str]) -> argparse.Namespace:
-    p = argparse.ArgumentParser(prog="quakeloop identify", description=__doc__,
+    p = Parser(prog="quakeloop identify", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("data", type=Path, help="measured-data CSV of the uncontrolled (bare-frame) test")
     p.add_argument("--config", default="miso", help="system config whose structure gives the masses")
-    p.add_argument("--pop", type=int, default=40, help="population size (even, >= 4)")
-    p.add_argument("--gen", type=int, default=50, help="number of generations")
-    p.add_argument("--seed", type=int, default=None, help="GA seed")
+    p.add_argument("--pop", type=int_in(4, MAX_POP), default=40, help=f"population size (even, 4..{MAX_POP})")
+    p.add_argument("--gen", type=int_in(1, MAX_GEN), default=50, help=f"number of generations (1..{MAX_GEN})")
+    p.add_argument("--seed", type=seed_int, default=None, help="GA seed")
     p.add_argument("--compromise", choices=("sum", "minmax"), default="sum",
                    help="pick from the first front: smallest sum (default) or smallest worst error")
     p.add_argument("--velocity-cutoff-hz", type=float, default=20.0,
@@ -38,7 +51,11 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     p.add_argument("--out", type=Path, help="write the identified structure as a structure TOML")
     p.add_argument("--plots", type=Path, metavar="DIR", help="write the Pareto-front PNG into DIR")
     p.add_argument("--json", action="store_true", help="print the result as one JSON object")
-    return p.parse_args(argv)
+    add_output_options(p)
+    args = p.parse_args(argv)
+    check_output_file(args.out, "--out")
+    check_output_dir(args.plots, "--plots")
+    return args
 
 
 def main(argv: list[str]) -> int:
@@ -52,7 +69,7 @@ def main(argv: list[str]) -> int:
     problem = SysidProblem(system.structure, data, system.ground_hold)
     algo = NSGA2CE(problem, pop_size=args.pop, n_gen=args.gen, seed=args.seed)
     bar = None
-    if not args.json:
+    if show_progress(args):
         from tqdm import tqdm
 
         bar = tqdm(total=args.gen + 1, desc="identify", unit="gen", file=sys.stderr)
@@ -91,5 +108,5 @@ def main(argv: list[str]) -> int:
     print(f"RMS error / RMS measured: {errors}")
     for key in ("out", "plots"):
         if key in result:
-            print(f"wrote {result[key]}")
+            notice(args, f"wrote {result[key]}")
     return 0

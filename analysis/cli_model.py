@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-import argparse
 import json
 
 import numpy as np
 
+from core.cli_common import Parser, add_output_options
 from sim_plant.plant import load_system
 from sim_plant.structure import ShearBuilding
 
@@ -40,9 +40,10 @@ def format_table(structure: ShearBuilding, dampers: list[tuple[str, int]]) -> st
 
 
 def main(argv: list[str]) -> int:
-    parser = argparse.ArgumentParser(prog="quakeloop model", description=__doc__)
+    parser = Parser(prog="quakeloop model", description=__doc__)
     parser.add_argument("--config", default="miso", help="system config: miso, mimo or a .toml path")
     parser.add_argument("--json", action="store_true", help="print the model as JSON")
+    add_output_options(parser)
     args = parser.parse_args(argv)
     system = load_system(args.config)
     if args.json:

@@ -10,11 +10,11 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import sys
 from pathlib import Path
 
 from analysis.evaluation import Scores, score
 from analysis.simulation import Response, simulate
+from core.cli_common import Parser, add_output_options, check_output_dir, notice, seed_int, show_progress
 from core.errors import UsageError
 from runtime.controllers import Controller, Passive, make_controller
 from sim_plant.ground_motion import RECORD_NAMES, load_record
@@ -63,17 +63,20 @@ def write_plots(directory: Path, response: Response, reference: Response, system
 
 
 def parse_args(argv: list[str]) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(prog="quakeloop sim", description=__doc__,
+    parser = Parser(prog="quakeloop sim", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--config", default="miso", help="system config: miso, mimo or a .toml path")
     parser.add_argument("--controller", default="passive-on",
                         help="uncontrolled, passive-off, passive-on, a voltage (e.g. 0.8) or a FIS file")
     parser.add_argument("--record", default="artificial", help=f"ground motion: {', '.join(RECORD_NAMES)}")
     parser.add_argument("--pga-gal", type=float, default=100.0, help="peak ground acceleration (gal)")
-    parser.add_argument("--seed", type=int, default=2006, help="seed of the artificial earthquake")
+    parser.add_argument("--seed", type=seed_int, default=2006, help="seed of the artificial earthquake")
     parser.add_argument("--json", action="store_true", help="print the scores as one JSON object")
     parser.add_argument("--plot", type=Path, metavar="DIR", help="write time histories and hysteresis PNGs")
-    return parser.parse_args(argv)
+    add_output_options(parser)
+    args = parser.parse_args(argv)
+    check_output_dir(args.plot, "--plot")
+    return args
 
 
 def main(argv: list[str]) -> int:
@@ -81,7 +84,7 @@ def main(argv: list[str]) -> int:
     system = load_system(args.config)
     motion = load_record(args.record, system.dt_s, args.pga_gal, seed=args.seed)
     controller = build_controller(args.controller, system)
-    progress = not args.json
+    progress = show_progress(args)
     response = simulate(system, controller, motion, progress=progress)
     is_off = isinstance(controller, Passive) and controller.volts == 0.0
     off = response if is_off else simulate(system, Passive(system.n_dampers, 0.0), motion, progress=progress)
@@ -94,5 +97,5 @@ def main(argv: list[str]) -> int:
         print(format_table(rows, title + " (J relative to passive-off)"))
     if args.plot is not None:
         for path in write_plots(args.plot, response, off, system, f"{controller.name}, {title}"):
-            print(f"wrote {path}", file=sys.stderr)
+            notice(args, f"wrote {path}")
     return 0

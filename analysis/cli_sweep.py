@@ -9,10 +9,10 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import sys
 from pathlib import Path
 
 from analysis.sweep import J_NAMES, SweepResult, passive_sweep
+from core.cli_common import Parser, add_output_options, check_output_dir, notice, seed_int, show_progress
 from sim_plant.ground_motion import RECORD_NAMES, load_record
 from sim_plant.plant import load_system
 
@@ -40,18 +40,20 @@ def _json_safe(obj: object) -> object:
 
 
 def main(argv: list[str]) -> int:
-    parser = argparse.ArgumentParser(prog="quakeloop sweep", description=__doc__,
+    parser = Parser(prog="quakeloop sweep", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--config", default="miso", help="system config: miso, mimo or a .toml path")
     parser.add_argument("--record", default="artificial", help=f"ground motion: {', '.join(RECORD_NAMES)}")
     parser.add_argument("--pga-gal", type=float, default=100.0, help="peak ground acceleration (gal)")
-    parser.add_argument("--seed", type=int, default=2006, help="seed of the artificial earthquake")
+    parser.add_argument("--seed", type=seed_int, default=2006, help="seed of the artificial earthquake")
     parser.add_argument("--json", action="store_true", help="print the sweep as one JSON object")
     parser.add_argument("--plot", type=Path, metavar="DIR", help="write sweep.png (J vs voltage) into DIR")
+    add_output_options(parser)
     args = parser.parse_args(argv)
+    check_output_dir(args.plot, "--plot")
     system = load_system(args.config)
     motion = load_record(args.record, system.dt_s, args.pga_gal, seed=args.seed)
-    result = passive_sweep(system, motion, progress=not args.json)
+    result = passive_sweep(system, motion, progress=show_progress(args))
     title = f"passive sweep, {system.name}, {motion.name} at {args.pga_gal:g} gal (J relative to 0 V)"
     if args.json:
         print(json.dumps(_json_safe({"config": system.name, **result.as_dict()})))
@@ -62,5 +64,5 @@ def main(argv: list[str]) -> int:
 
         path = sweep_plot(result.volts_V, result.J, args.plot / "sweep.png", result.best_drift_V,
                           result.best_accel_V, title)
-        print(f"wrote {path}", file=sys.stderr)
+        notice(args, f"wrote {path}")
     return 0

@@ -28,23 +28,36 @@ from analysis.design.tuning import (
     validate,
     write_fis_json,
 )
+from core.cli_common import (
+    Parser,
+    add_output_options,
+    check_output_dir,
+    check_output_file,
+    int_in,
+    notice,
+    seed_int,
+    show_progress,
+)
 from core.errors import UsageError
 from sim_plant.ground_motion import RECORD_NAMES, GroundMotion, load_record
 from sim_plant.plant import System, load_system
 
 DEFAULT_OUT = Path("configs/controllers/miso_designed.fis.json")
 
+#: bounds that keep a mistyped --pop / --gen from allocating a population larger than memory
+MAX_POP, MAX_GEN = 10_000, 100_000
+
 
 def parse_args(argv: list[str]) -> argparse.Namespace:
-    p = argparse.ArgumentParser(prog="quakeloop tune", description=__doc__,
+    p = Parser(prog="quakeloop tune", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--config", default="miso", help="system config: miso, mimo or a .toml path")
     p.add_argument("--record", default="artificial", help=f"training motion: {', '.join(RECORD_NAMES)}")
     p.add_argument("--pga-gal", type=float, default=100.0, help="training PGA (gal); the thesis trains at 100")
-    p.add_argument("--pop", type=int, default=20, help="population size N (even, >= 4)")
-    p.add_argument("--gen", type=int, default=20, help="number of generations")
-    p.add_argument("--seed", type=int, default=None, help="GA seed (omit for a random run)")
-    p.add_argument("--record-seed", type=int, default=2006, help="seed of the artificial earthquake")
+    p.add_argument("--pop", type=int_in(4, MAX_POP), default=20, help=f"population size N (even, 4..{MAX_POP})")
+    p.add_argument("--gen", type=int_in(1, MAX_GEN), default=20, help=f"number of generations (1..{MAX_GEN})")
+    p.add_argument("--seed", type=seed_int, default=None, help="GA seed (omit for a random run)")
+    p.add_argument("--record-seed", type=seed_int, default=2006, help="seed of the artificial earthquake")
     p.add_argument("--duration-s", type=float, default=None,
                    help="train on the first DURATION seconds only (the validation uses the full record)")
     p.add_argument("--ga-dt-s", type=float, default=None,
@@ -58,7 +71,11 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     p.add_argument("--plots", type=Path, metavar="DIR", help="write Pareto-front PNGs into DIR")
     p.add_argument("--no-validate", action="store_true", help="skip the re-simulation of the pick")
     p.add_argument("--json", action="store_true", help="print a JSON summary instead of text")
-    return p.parse_args(argv)
+    add_output_options(p)
+    args = p.parse_args(argv)
+    check_output_file(args.out, "--out")
+    check_output_dir(args.plots, "--plots")
+    return args
 
 
 def training_setup(args: argparse.Namespace) -> tuple[System, System, GroundMotion, GroundMotion]:
@@ -111,7 +128,7 @@ def main(argv: list[str]) -> int:
     args = parse_args(argv)
     system, ga_system, full, train = training_setup(args)
     problem = ControllerDesignProblem(ga_system, train)
-    step, bar = _progress_bar(args.gen, not args.json)
+    step, bar = _progress_bar(args.gen, show_progress(args))
     result = run_design(problem, args.pop, args.gen, args.seed, args.compromise, step,
                         crossover=args.crossover, mutation_rate=args.mutation_rate,
                         mutation_shape_b=args.mutation_shape)
@@ -142,6 +159,8 @@ def main(argv: list[str]) -> int:
         print(json.dumps(summary, indent=2))
     else:
         print(_text(summary))
+        for path in [summary["out"], *summary.get("plots", [])]:
+            notice(args, f"wrote {path}")
     return 0
 
 
@@ -155,6 +174,4 @@ def _text(s: dict) -> str:
         for name in ("controller", "passive_on"):
             lines.append(f"validated {name:<10} ({v['evaluator']}, dt {v['dt_s'] * 1e3:g} ms, {v['duration_s']:g} s): "
                          + ", ".join(f"{k} {x:.3f}" for k, x in v[name].items()))
-    lines.append(f"wrote {s['out']}")
-    lines += [f"plot {p}" for p in s.get("plots", [])]
     return "\n".join(lines)

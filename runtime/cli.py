@@ -50,11 +50,10 @@ def version() -> str:
 
 
 def _fail(name: str, message: str, as_json: bool) -> int:
-    """The one-line error (stderr), or with --json the error object on stdout; exit code 2."""
+    """The one-line error on stderr and, with --json, the error object on stdout (where a script reads); exit 2."""
     if as_json:
         print(error_json(message, name), flush=True)
-    else:
-        print(f"{' '.join(('quakeloop', name)).strip()}: error: {message}", file=sys.stderr, flush=True)
+    print(f"{' '.join(('quakeloop', name)).strip()}: error: {message}", file=sys.stderr, flush=True)
     return 2
 
 

@@ -15,6 +15,7 @@ import sys
 import tomllib
 from pathlib import Path
 
+from core.cli_common import Parser, add_output_options
 from core.errors import ConfigError, DeployRejected, UsageError
 
 
@@ -58,7 +59,7 @@ def load_fis_file(path: str) -> dict:
 
 
 def _parser(cmd: str) -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog=f"quakeloop {cmd}")
+    ap = Parser(prog=f"quakeloop {cmd}")
     if cmd == "deploy":
         ap.add_argument("file", help="controller FIS (.json, or MATLAB .fis with the FIS engine)")
         ap.add_argument("--dry-run", action="store_true", help="validate, time and pre-flight only; send nothing")
@@ -73,6 +74,7 @@ def _parser(cmd: str) -> argparse.ArgumentParser:
     ap.add_argument("--endpoint", help="the rig's Zenoh endpoint (default: [deploy] endpoint)")
     ap.add_argument("--timeout", type=float, default=30.0, help="seconds to wait for the rig's ack")
     ap.add_argument("--json", action="store_true", help="print one JSON object instead of text")
+    add_output_options(ap)
     return ap
 
 

@@ -9,12 +9,16 @@ heartbeat and then for every command, so the run is deterministic (see sim_plant
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import importlib.util
+import json
 import logging
+import sys
 from typing import TYPE_CHECKING
 
 import can
 
+from core.cli_common import Parser, add_output_options, seed_int
 from core.errors import UsageError
 from drivers.bus import open_bus
 from drivers.rig_config import DEFAULT_RIG, RigConfig, load_rig
@@ -24,20 +28,21 @@ if TYPE_CHECKING:
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="quakeloop plant", description=__doc__.split("\n\n")[0])
+    p = Parser(prog="quakeloop plant", description=__doc__.split("\n\n")[0])
     p.add_argument("--rig", default=str(DEFAULT_RIG), help="rig config (default configs/rig.toml)")
     p.add_argument("--bus", default=None, help="CAN interface (vcan0, can0) or virtual[:NAME]; default: the rig's")
     p.add_argument("--lockstep", action="store_true", help="wait for the runtime's command every tick")
     p.add_argument("--wait-start", action="store_true", help="real time: start on the runtime's first heartbeat")
     p.add_argument("--record", default="el_centro", help="ground motion: artificial, el_centro, kobe, tcu076, tcu082")
     p.add_argument("--pga-gal", type=float, default=100.0, help="scale the record to this peak (gal), default 100")
-    p.add_argument("--seed", type=int, default=2006, help="seed of the artificial earthquake")
+    p.add_argument("--seed", type=seed_int, default=2006, help="seed of the artificial earthquake")
     p.add_argument("--duration", type=float, default=None, metavar="S", help="play only the first S seconds")
     p.add_argument("--effect", action="append", default=[], metavar="SPEC",
                    help="hidden effect kind:key=value,... (sim_plant.effects); repeatable")
     p.add_argument("--lockstep-timeout-s", type=float, default=2.0, help="wait per command in lockstep (s)")
     p.add_argument("--start-timeout-s", type=float, default=60.0, help="wait for the first heartbeat (s)")
     p.add_argument("--quiet", action="store_true", help="only errors")
+    add_output_options(p, json_help="print the plant's run result as one JSON object")
     return p
 
 
@@ -53,7 +58,8 @@ def _effects(specs: list[str]) -> object | None:
 
 def main(argv: list[str]) -> int:
     args = _parser().parse_args(argv)
-    logging.basicConfig(level=logging.ERROR if args.quiet else logging.INFO, format="%(name)s: %(message)s")
+    level = logging.ERROR if args.quiet else logging.DEBUG if args.verbose else logging.INFO
+    logging.basicConfig(level=level, format="%(name)s: %(message)s")
     if args.duration is not None and args.duration <= 0:
         raise UsageError(f"--duration {args.duration}: must be > 0 s")
     rig = load_rig(args.rig)
@@ -63,7 +69,10 @@ def main(argv: list[str]) -> int:
         result = _run(args, rig, effects, bus)
     finally:
         bus.shutdown()
-    print(result.summary(), flush=True)
+    if args.json:
+        print(json.dumps(dataclasses.asdict(result), default=str), flush=True)
+    else:
+        print(result.summary(), flush=True)
     return 0 if result.state in ("done", "stopped") else 1
 
 
@@ -82,6 +91,6 @@ def _run(args: argparse.Namespace, rig: RigConfig, effects: object | None, bus: 
     if not args.quiet:
         mode = "lockstep" if args.lockstep else "real time"
         print(f"plant: {system.name} on {args.bus or rig.can_channel}, {motion.name} {args.pga_gal:g} gal, "
-              f"{node.n_samples} samples, {mode}", flush=True)
+              f"{node.n_samples} samples, {mode}", file=sys.stderr, flush=True)
     with frozen_heap():  # as the runtime does: collections during the run scan only what the run allocates
         return node.run()
