@@ -29,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
+from core.cli_common import Parser, add_output_options, check_output_dir, check_output_file, notice, show_progress
 from core.errors import BusError, UsageError
 from drivers.rig_config import TELEMETRY_MODES
 from runtime.controller_slot import ControllerSlot, warm_up
@@ -40,6 +41,7 @@ from runtime.hil_loop import HILLoop, record_schema
 from runtime.idle_poll import idle_polling
 from runtime.recording import RecordingWriter, export_csv, read_recording, write_summary
 from runtime.ring import TickRing
+from runtime.run_report import RunTalk, summary_json, summary_text
 from runtime.telemetry import Telemetry
 
 log = logging.getLogger("quakeloop.runtime")
@@ -222,8 +224,12 @@ def _truncate(motion: object, duration_s: float | None) -> object:
 
 
 def run_hil(opts: RunOptions, *, out: Callable[[str], None] = print,
-            on_start: Callable[[HILLoop, PlantHandle | None], None] | None = None) -> RunResult:
-    """The whole job; returns the summary (also written to the recording's summary.json)."""
+            on_start: Callable[[HILLoop, PlantHandle | None], None] | None = None,
+            talk: RunTalk | None = None) -> RunResult:
+    """The whole job; returns the summary (also written to the recording's summary.json).
+
+    ``talk`` says the setup stages and "loop started" (and runs the live status line); by default through ``out``.
+    """
     from drivers.codec import RigCodec
     from drivers.commands import CommandWriter
     from drivers.health import BusHealth
@@ -233,6 +239,7 @@ def run_hil(opts: RunOptions, *, out: Callable[[str], None] = print,
     from sim_plant.plant import load_system
 
     t_start = time.monotonic()
+    talk = talk if talk is not None else RunTalk(out)
     walls: dict[str, float] = {}
     notices: list[str] = []
     rig = load_rig(opts.rig)
@@ -253,6 +260,7 @@ def run_hil(opts: RunOptions, *, out: Callable[[str], None] = print,
         notices.append(notice)
     for line in notices:
         out(line)
+    talk.stage("loading the rig, system, record and controller")
 
     with contextlib.ExitStack() as stack:  # cleanup in reverse order of creation, also on errors
         if opts.rt:  # every thread created from here on (telemetry relay, Zenoh, deploy worker) inherits FIFO
@@ -264,13 +272,13 @@ def run_hil(opts: RunOptions, *, out: Callable[[str], None] = print,
                               on_failure=health.note_failure)
         writer = CommandWriter(health.bus, codec, rig, on_failure=health.note_failure)
         health.attach(reader, writer)
+        talk.stage(f"opening the bus ({bus_spec}), compiling the frame codec")
 
         firing = getattr(controller, "firing", None)
         n_rules = 0 if firing is None else len(firing)
         schema = record_schema(rig.n_floors, rig.n_dampers, n_rules)
-        warm_s = warm_up(controller, rig.n_floors)  # JIT / first-call work now, not in tick 0
-        if warm_s > 0.5:
-            out(f"controller: compiled in {warm_s:.1f} s (before the loop)")
+        warm_up(controller, rig.n_floors)  # JIT / first-call work now, not in tick 0
+        talk.stage(f"compiling the controller's kernels ({controller.name})")
         slot = ControllerSlot(controller, meta, n_inputs=rig.n_floors)
 
         def heartbeat(tick: int, safe: bool, faults: int) -> None:
@@ -299,6 +307,7 @@ def run_hil(opts: RunOptions, *, out: Callable[[str], None] = print,
             stack.callback(deploy.close)
         telemetry.start()
         stack.callback(telemetry.stop)
+        talk.stage(f"starting the telemetry ({'process' if telemetry.process is not None else 'thread'})")
 
         mode = opts.plant
         if mode == "auto":
@@ -314,6 +323,7 @@ def run_hil(opts: RunOptions, *, out: Callable[[str], None] = print,
         if plant is not None:
             stack.callback(plant.stop)
             _await_plant(reader, plant, timeout_s=180.0)  # a plant process imports numba, scipy: slow in a VM
+            talk.stage(f"starting the plant ({'process' if plant.proc is not None else 'thread'}) and its kernels")
         stack.callback(_send_stopped, writer, codec, loop)
         stack.callback(_restore_signal_handlers, _install_signal_handlers(loop))
         stack.callback(sys.setswitchinterval, sys.getswitchinterval())
@@ -331,12 +341,18 @@ def run_hil(opts: RunOptions, *, out: Callable[[str], None] = print,
         if plant is not None and plant.proc is not None:  # a plant process that dies never says "done"
             threading.Thread(target=lambda: (plant.proc.wait(), loop.limit_to(n_ticks)), daemon=True,
                              name="quakeloop-plant-watch").start()
+        talk.loop_started(loop, n_ticks, rig.rate_hz)
         with frozen_heap() as gc_pauses:  # the imports' and set-up's objects are never scanned during the run
-            loop.run(limit, fifo_priority=LOOP_FIFO_PRIORITY if opts.rt else None, lock_memory=opts.rt)
+            try:
+                loop.run(limit, fifo_priority=LOOP_FIFO_PRIORITY if opts.rt else None, lock_memory=opts.rt)
+            finally:
+                talk.loop_ended()
         walls["loop_s"] = time.monotonic() - t_start - walls["setup_s"]
     summary = _summary(loop, telemetry, system, motion, record_dir, notices)
     summary["gc"] = gc_pauses.summary()
     summary["idle_poll"] = idle["idle_poll"]
+    summary.update({"lockstep": opts.lockstep, "rate_hz": rig.rate_hz, "record": opts.record,
+                    "pga_gal": opts.pga_gal, "setup_stages_s": dict(talk.stages_s)})
     walls["total_s"] = time.monotonic() - t_start
     summary["wall_s"] = {k: round(v, 2) for k, v in walls.items()}
     if telemetry.recorder is not None:
@@ -492,6 +508,9 @@ def scores_from_recording(rec_dir: Path, system: object, motion: object, whole_r
     force = rec["truth_force_N"][ok]
     out.update({"scored_ticks": int(ok.sum()), "peak_drift_mm": round(run[0] * 1e3, 3),
                 "peak_accel_mps2": round(run[1], 3),
+                # where the peaks are, 1-based: drift column i is story i, acceleration column i is floor i
+                "peak_drift_story": int(np.argmax(d.max(axis=0))) + 1,
+                "peak_accel_floor": int(np.argmax(np.abs(a).max(axis=0))) + 1,
                 "peak_force_kN": {name: round(float(np.nanmax(np.abs(force[:, j]))) / 1e3, 2)
                                   for j, name in enumerate(system.damper_names)}})  # type: ignore[attr-defined]
     return out
@@ -535,43 +554,8 @@ def _summary(loop: HILLoop, telemetry: Telemetry, system: object, motion: object
     return summary
 
 
-def _print_summary(s: dict, out: Callable[[str], None]) -> None:
-    late, tick = s["lateness_us"], s["tick_us"]
-    w = s.get("wall_s", {})
-    out(f"run: {s['ticks']} ticks, stop: {s['stop_reason']}; controller {s['controller']}; wall: setup "
-        f"{w.get('setup_s')} s, loop {w.get('loop_s')} s, total {w.get('total_s')} s")
-    out(f"timing: overruns {s['overruns']} (skipped {s['skipped_slots']} slots), lateness p50 {late['p50']} us "
-        f"p99 {late['p99']} us max {late['max']} us; tick work p50 {tick['p50']} us p99 {tick['p99']} us; "
-        f"{s['compiled_ticks']} ticks on the compiled path (runtime/fused_tick.py)")
-    if s.get("idle_poll", "off") != "off":
-        out(f"idle poll: {s['idle_poll']}")
-    gc = s.get("gc")
-    if gc:
-        out(f"gc: {gc['frozen_objects']} objects frozen before the loop; collections during it (gen 0/1/2) "
-            f"{'/'.join(map(str, gc['collections']))}, longest {max(gc['max_us'])} us")
-    out(f"faults: frames rejected {s['frames_rejected']} {s['frames_rejected_by_reason']}, safe-state entries "
-        f"{s['safe_state_entries']}, telemetry dropped {s['telemetry_dropped']}")
-    if s.get("J1") is not None:
-        out(f"J1 {s['J1']:.3f}  J2 {s['J2']:.3f}  J3 {s['J3']:.3f}  J4 {s['J4']:.3f}   (vs offline passive-off; "
-            f"peak drift {s['peak_drift_mm']} mm, peak accel {s['peak_accel_mps2']} m/s^2)")
-
-
-def _no_nan(value: object) -> object:
-    """NaN (e.g. lateness in lockstep, where there is no clock) as null: strict JSON has no NaN."""
-    if isinstance(value, float) and value != value:
-        return None
-    if isinstance(value, dict):
-        return {k: _no_nan(v) for k, v in value.items()}
-    return value
-
-
-def json_line(s: dict) -> str:
-    keys = ("ticks", "overruns", "lateness_us", "frames_rejected", "safe_state_entries", "J1", "J2", "J3", "J4")
-    return json.dumps({k: _no_nan(s.get(k)) for k in keys})
-
-
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="quakeloop run", description=__doc__.split("\n\n")[0])
+    p = Parser(prog="quakeloop run", description=__doc__.split("\n\n")[0])
     p.add_argument("--rig", default="configs/rig.toml", help="rig config (default configs/rig.toml)")
     p.add_argument("--bus", default=None, help="vcan0 / can0 (socketcan) or virtual[:NAME]; default: the rig's "
                                                "channel, falling back to the virtual bus where there is no vcan")
@@ -595,26 +579,69 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--idle-poll", action=argparse.BooleanOptionalAction, default=None,
                    help="keep idle CPUs polling during the run, not halting (the loop's wake-up then does not "
                         "wait for a halted CPU; they show 100%% busy); default: the rig's [runtime] idle_poll")
-    p.add_argument("--json", action="store_true", help="print one JSON line of results")
+    p.add_argument("--json", action="store_true", help="print the whole run summary as one JSON line")
+    add_output_options(p)
     return p
+
+
+def _check_rerun(rerun: list[str] | None) -> None:
+    """--rerun MODE [ARG]: the mode known, a port a port, a save file writable, before anything starts."""
+    if not rerun:
+        return
+    mode, arg = rerun[0], rerun[1:]
+    if mode not in ("spawn", "connect", "serve", "save"):
+        raise UsageError(f"--rerun {mode}: choose spawn, connect, serve or save")
+    if len(arg) > 1:
+        raise UsageError(f"--rerun {' '.join(rerun)}: give at most one argument after the mode")
+    if mode in ("spawn", "serve") and arg and not (arg[0].isdigit() and 1 <= int(arg[0]) <= 65535):
+        raise UsageError(f"--rerun {mode} {arg[0]}: the argument is a TCP port 1..65535 (servers bind 127.0.0.1)")
+    if mode == "save":
+        if not arg:
+            raise UsageError("--rerun save needs a file name, e.g. --rerun save runs/main.rrd")
+        check_output_file(arg[0], "--rerun save")
+
+
+def _export(result: RunResult, path: str) -> str | None:
+    """The measured-data CSV of the run; None, or the one-line error (the run and its summary stand)."""
+    try:
+        export_csv(result.record_dir, path)  # type: ignore[arg-type]
+    except OSError as exc:
+        return f"--export-csv {path}: {exc.strerror or exc}; the run is recorded in {result.record_dir}"
+    return None
 
 
 def main(argv: list[str]) -> int:
     args = build_parser().parse_args(argv)
-    if args.rerun and args.rerun[0] not in ("spawn", "connect", "serve", "save"):
-        raise UsageError(f"--rerun {args.rerun[0]}: choose spawn, connect, serve or save")
-    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    _check_rerun(args.rerun)
+    check_output_dir(args.record_dir, "--record-dir")
+    check_output_file(args.export_csv, "--export-csv")
+    if args.export_csv and not args.record_dir:
+        raise UsageError("--export-csv needs the recording; drop --record-dir '' or --export-csv")
+    if args.duration is not None and args.duration <= 0:
+        raise UsageError(f"--duration {args.duration}: must be > 0 s")
+    level = logging.INFO if args.verbose else logging.ERROR if args.quiet else logging.WARNING
+    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
     opts = RunOptions(rig=args.rig, bus=args.bus, controller=args.controller, record=args.record,
                       pga_gal=args.pga_gal, duration_s=args.duration, lockstep=args.lockstep, rerun=args.rerun,
-                      record_dir=args.record_dir or None, export_csv=args.export_csv, rt=args.rt, plant=args.plant,
-                      telemetry=args.telemetry, idle_poll=args.idle_poll)
-    out = (lambda line: print(line, file=sys.stderr)) if args.json else print
-    result = run_hil(opts, out=out)
+                      record_dir=args.record_dir or None, export_csv=None, rt=args.rt, plant=args.plant,
+                      telemetry=args.telemetry, idle_poll=args.idle_poll, quiet=args.quiet)
+
+    def say(line: str) -> None:  # setup stages, notices: stderr, so stdout holds only the result
+        notice(args, line)
+
+    result = run_hil(opts, out=say, talk=RunTalk(say, live=show_progress(args)))
+    export_error = _export(result, args.export_csv) if args.export_csv else None
+    if export_error is not None:
+        result.summary["export_error"] = export_error
+    result.summary["record_dir"] = None if result.record_dir is None else str(result.record_dir)
     if args.json:
-        print(json_line(result.summary))
+        print(summary_json(result.summary), flush=True)
     else:
-        _print_summary(result.summary, out)
+        print(summary_text(result.summary, int(result.summary.get("rate_hz") or 1000), verbose=args.verbose),
+              flush=True)
         if result.record_dir is not None:
-            out(f"recording: {result.record_dir}" + (f"; rerun: {opts.rerun[1]}" if opts.rerun and
-                                                     len(opts.rerun) > 1 and opts.rerun[0] == "save" else ""))
+            saved = opts.rerun[1] if opts.rerun and len(opts.rerun) > 1 and opts.rerun[0] == "save" else None
+            say(f"recording: {result.record_dir}" + (f"; rerun: {saved}" if saved else ""))
+    if export_error is not None:
+        raise UsageError(export_error)  # after the summary: the run's results are never lost to a bad path
     return 0

@@ -24,7 +24,7 @@ def test_quakeloop_run_json_recording_and_csv(tmp_path: Path) -> None:
     proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=240)
     assert proc.returncode == 0, proc.stderr
     result = json.loads(proc.stdout.strip().splitlines()[-1])
-    assert set(result) == {"ticks", "overruns", "lateness_us", "frames_rejected", "safe_state_entries",
+    assert set(result) >= {"ticks", "overruns", "lateness_us", "frames_rejected", "safe_state_entries",
                            "J1", "J2", "J3", "J4"}
     assert result["ticks"] == 1001 and result["overruns"] == 0 and result["safe_state_entries"] == 0
     assert result["lateness_us"] == {"p50": None, "p99": None, "max": None}  # lockstep: no clock
