@@ -23,7 +23,10 @@ import sys  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 from core.cli_common import Parser, add_output_options, check_output_dir  # noqa: E402
-from core.errors import ConfigError, UsageError  # noqa: E402
+from core.errors import ConfigError, DataError, UsageError  # noqa: E402
+
+#: shortest record a diagnosis is made on (its held-out residual tests need several lags of data)
+MIN_DIAGNOSIS_S = 2.0
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -73,6 +76,9 @@ def main(argv: list[str]) -> int:
 
     system, notes = load_diagnosis_system(args.config)
     data = load_measured_csv(args.data, n_floors=system.n_floors)
+    if data.n_samples * data.dt_s < MIN_DIAGNOSIS_S:  # the held-out part's residual tests need a few periods
+        raise DataError(f"{args.data}: {data.n_samples * data.dt_s:.3g} s of data; a diagnosis needs at least "
+                        f"{MIN_DIAGNOSIS_S:g} s (fit on the first part, judge on the rest)")
     diag = diagnose(system, data, force_hold=args.force_hold, fit_fraction=args.fit_fraction)
     diag.warnings = notes + diag.warnings
     if args.report:

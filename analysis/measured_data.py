@@ -26,6 +26,8 @@ G_MPS2 = 9.80665
 N_FLOORS_DEFAULT = 3
 #: longest NaN run (samples) that is interpolated with a warning instead of an error
 MAX_GAP_SAMPLES = 5
+#: plausible sample steps of a shake-table test (1 MHz .. 10 Hz)
+MIN_STEP_S, MAX_STEP_S = 1e-6, 0.1
 #: relative jitter of the time step above which the data are refused (resample them first)
 MAX_STEP_JITTER = 1e-3
 
@@ -213,6 +215,9 @@ def _check_time(t: np.ndarray, source: str) -> None:
         raise DataError(f"{source}: time_s is not increasing at sample {i + 1} (t={t[i]:.6g} -> {t[i + 1]:.6g} s);"
                         " sort the rows and remove duplicates")
     step = float(np.median(dt))
+    if not MIN_STEP_S <= step <= MAX_STEP_S:  # e.g. time written in ms or ns: every rate downstream would be wrong
+        raise DataError(f"{source}: time_s step {step:.6g} s is outside {MIN_STEP_S:g}..{MAX_STEP_S:g} s "
+                        "(time in ms, us or ns?); give time_s in seconds")
     jitter = np.max(np.abs(dt - step)) / step
     if jitter > MAX_STEP_JITTER:
         i = int(np.argmax(np.abs(dt - step)))
