@@ -20,9 +20,10 @@ MAX_DBC_BYTES = 4 << 20
 MAX_CSV_BYTES = 256 << 20         # measured-data and damper-test CSVs
 
 
-def short(text: str, limit: int = 60) -> str:
+def short(value: object, limit: int = 60) -> str:
     """``repr`` of a piece of user input, cut so an error message stays one short line."""
-    return repr(text) if len(text) <= limit else repr(text[:limit]) + f"... ({len(text)} characters)"
+    text = repr(value)
+    return text if len(text) <= limit else text[:limit] + f"... ({len(text)} characters)"
 
 
 def check_readable(path: str | Path, what: str, error: type[QuakeloopError] = ConfigError,

@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from core.errors import FISFileError
-from core.textfile import MAX_FIS_BYTES, read_text
+from core.textfile import MAX_FIS_BYTES, read_text, short
 from fis.model import FIS, MF, Rule, Variable
 
 FORMAT_NAME = "quakeloop-fis"
@@ -79,10 +79,10 @@ def from_dict(doc: Any, source: str = "<json>") -> FIS:
     if not isinstance(doc, dict):
         raise FISFileError(f"{source}: top level must be an object with \"format\": \"{FORMAT_NAME}\"")
     if doc.get("format") != FORMAT_NAME:
-        raise FISFileError(f"{source}: \"format\" is {doc.get('format')!r}; expected \"{FORMAT_NAME}\" "
+        raise FISFileError(f"{source}: \"format\" is {short(doc.get('format'))}; expected \"{FORMAT_NAME}\" "
                            "(MATLAB files use the .fis extension)")
     if doc.get("version") != FORMAT_VERSION:
-        raise FISFileError(f"{source}: \"version\" {doc.get('version')!r} is not supported; this reader knows "
+        raise FISFileError(f"{source}: \"version\" {short(doc.get('version'))} is not supported; this reader knows "
                            f"version {FORMAT_VERSION}")
     reader = _Reader(source)
     fis = FIS(
@@ -125,7 +125,7 @@ class _Reader:
             return default
         value = self.field(obj, key, where)
         if not isinstance(value, str):
-            raise self.fail(f"{where}.{key}" if where else key, f"must be a string, got {value!r}")
+            raise self.fail(f"{where}.{key}" if where else key, f"must be a string, got {short(value)}")
         return value
 
     def array(self, obj: dict[str, Any], key: str, where: str = "") -> list[Any]:
@@ -140,7 +140,7 @@ class _Reader:
             ok = isinstance(v, int) if integer else isinstance(v, int | float)
             if isinstance(v, bool) or not ok or (not integer and not math.isfinite(v)):
                 kind = "an integer" if integer else "a finite number"
-                raise self.fail(f"{where}.{key}[{j}]", f"must be {kind}, got {v!r}")
+                raise self.fail(f"{where}.{key}[{j}]", f"must be {kind}, got {short(v)}")
         return values
 
     def variable(self, obj: Any, where: str) -> Variable:
@@ -159,8 +159,8 @@ class _Reader:
         consequent = self.numbers(obj, "then", where, integer=True)
         weight = obj.get("weight", 1.0)
         if isinstance(weight, bool) or not isinstance(weight, int | float):
-            raise self.fail(f"{where}.weight", f"must be a number in [0, 1], got {weight!r}")
+            raise self.fail(f"{where}.weight", f"must be a number in [0, 1], got {short(weight)}")
         connection = obj.get("connection", "and")
         if not isinstance(connection, str) or connection not in _CONNECTIONS:
-            raise self.fail(f"{where}.connection", f"must be \"and\" or \"or\", got {connection!r}")
+            raise self.fail(f"{where}.connection", f"must be \"and\" or \"or\", got {short(connection)}")
         return Rule(tuple(antecedent), tuple(consequent), float(weight), _CONNECTIONS[connection])

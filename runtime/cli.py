@@ -14,6 +14,9 @@ import sys
 from core.cli_common import error_json, os_error_message
 from core.errors import QuakeloopError
 
+#: longest error line: a message that quotes a user's huge value is cut in the middle
+MAX_ERROR_CHARS = 400
+
 #: subcommand -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
     "model": ("analysis.cli_model", "print the structure model (modes, damping, masses, stiffness)"),
@@ -49,8 +52,17 @@ def version() -> str:
         return "unknown (not installed; run `make install`)"
 
 
+def one_line(message: str, limit: int = MAX_ERROR_CHARS) -> str:
+    """A message as one line of bounded length: its start (what is wrong) and its end (the fix) kept."""
+    text = " ".join(message.split())
+    if len(text) <= limit:
+        return text
+    return f"{text[:limit * 2 // 3]} ... {text[-(limit // 3):]}"
+
+
 def _fail(name: str, message: str, as_json: bool) -> int:
     """The one-line error on stderr and, with --json, the error object on stdout (where a script reads); exit 2."""
+    message = one_line(message)
     if as_json:
         print(error_json(message, name), flush=True)
     print(f"{' '.join(('quakeloop', name)).strip()}: error: {message}", file=sys.stderr, flush=True)
