@@ -116,10 +116,13 @@ def add_output_options(parser: Parser, *, json_help: str = "print the result as 
 
 
 def show_progress(args: argparse.Namespace) -> bool:
-    """Progress bars and live status: not with --no-progress, --quiet or --json, and only to a terminal."""
-    if getattr(args, "no_progress", False) or getattr(args, "quiet", False) or getattr(args, "json", False):
-        return False
-    return sys.stderr.isatty()
+    """Progress bars (on stderr, so also with --json): off with --no-progress or --quiet."""
+    return not (getattr(args, "no_progress", False) or getattr(args, "quiet", False))
+
+
+def show_live_status(args: argparse.Namespace) -> bool:
+    """A status line rewritten in place: only on a terminal (in a log it would be noise), as progress allows."""
+    return show_progress(args) and sys.stderr.isatty()
 
 
 def notice(args: argparse.Namespace, text: str) -> None:

@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from core.cli_common import Parser, add_output_options, check_output_dir, check_output_file, notice, show_progress
+from core.cli_common import Parser, add_output_options, check_output_dir, check_output_file, notice, show_live_status
 from core.errors import BusError, UsageError
 from drivers.rig_config import TELEMETRY_MODES
 from runtime.controller_slot import ControllerSlot, warm_up
@@ -629,7 +629,7 @@ def main(argv: list[str]) -> int:
     def say(line: str) -> None:  # setup stages, notices: stderr, so stdout holds only the result
         notice(args, line)
 
-    result = run_hil(opts, out=say, talk=RunTalk(say, live=show_progress(args)))
+    result = run_hil(opts, out=say, talk=RunTalk(say, live=show_live_status(args)))
     export_error = _export(result, args.export_csv) if args.export_csv else None
     if export_error is not None:
         result.summary["export_error"] = export_error

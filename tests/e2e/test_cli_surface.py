@@ -15,7 +15,7 @@ from types import SimpleNamespace
 
 import pytest
 
-from core.cli_common import Parser, show_progress
+from core.cli_common import Parser, show_live_status, show_progress
 from runtime.cli import COMMANDS, dispatch
 from runtime.run_report import RunTalk, status_line, summary_json, summary_text, timing_verdict
 
@@ -115,11 +115,13 @@ def test_results_on_stdout_notices_on_stderr(tmp_path: Path, capsys: pytest.Capt
     assert (tmp_path / "c.fis").read_text() == (tmp_path / "a.fis").read_text()
 
 
-def test_progress_is_off_when_stderr_is_not_a_terminal() -> None:
-    args = SimpleNamespace(no_progress=False, quiet=False, json=False)
-    assert sys.stderr.isatty() is False  # pytest captures it
-    assert show_progress(args) is False
+def test_progress_off_with_no_progress_or_quiet_and_live_status_only_on_a_terminal() -> None:
+    args = SimpleNamespace(no_progress=False, quiet=False, json=True)
+    assert show_progress(args) is True  # bars go to stderr: --json on stdout stays clean
     assert show_progress(SimpleNamespace(no_progress=True)) is False
+    assert show_progress(SimpleNamespace(quiet=True)) is False
+    assert sys.stderr.isatty() is False  # pytest captures it
+    assert show_live_status(args) is False
 
 
 # -- what `run` says -------------------------------------------------------------------------------------------
