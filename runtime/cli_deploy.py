@@ -15,7 +15,7 @@ import sys
 import tomllib
 from pathlib import Path
 
-from core.cli_common import Parser, add_output_options
+from core.cli_common import Parser, add_output_options, split_hint
 from core.errors import ConfigError, DeployRejected, UsageError
 
 
@@ -79,6 +79,8 @@ def _parser(cmd: str) -> argparse.ArgumentParser:
 
 
 def _emit(args: argparse.Namespace, obj: dict, text: str) -> None:
+    if args.json and obj.get("error") and "hint" not in obj:  # a refusal reads like every other JSON error
+        obj = {**obj, "hint": split_hint(str(obj["error"]), args.command)[1]}
     print(json.dumps(obj, indent=None, default=str) if args.json else text)
 
 
@@ -203,6 +205,7 @@ def main(argv: list[str]) -> int:
     if not argv or argv[0] not in ("deploy", "rollback", "status"):
         raise UsageError("runtime.cli_deploy.main expects deploy, rollback or status first")
     args = _parser(argv[0]).parse_args(argv[1:])
+    args.command = argv[0]
     handler = {"deploy": cmd_deploy, "rollback": cmd_rollback, "status": cmd_status}[argv[0]]
     try:
         return handler(args)

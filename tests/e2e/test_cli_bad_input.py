@@ -274,3 +274,9 @@ def test_half_a_second_of_measured_data_is_too_short_to_diagnose(tmp_path: Path,
              for k in range(500)]
     path.write_text("\n".join(rows) + "\n")
     bad(["diagnose", str(path)], capsys, "0.5 s of data", "at least")
+
+
+def test_writing_where_the_kernel_refuses_is_one_line(capsys: pytest.CaptureFixture[str]) -> None:
+    """A path that passes the up-front checks but fails when written (here /proc) is still one line."""
+    bad(["fis", "convert", str(STARTER_JSON), "/proc/quakeloop-convert.fis"], capsys,
+        "/proc/quakeloop-convert.fis")
