@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import importlib
 import importlib.metadata
+import logging
 import sys
 
 from core.cli_common import error_json, os_error_message
@@ -81,6 +82,8 @@ def dispatch(argv: list[str]) -> int:
     as_json = "--json" in rest
     if name not in COMMANDS:
         return _fail("", f"unknown command {name!r}; choose one of: {', '.join(COMMANDS)}", as_json)
+    if "--verbose" in rest or "-v" in rest:  # every command: the libraries' INFO logs on stderr
+        logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     module = importlib.import_module(COMMANDS[name][0])
     try:
         if name in ("rollback", "status", "deploy"):
