@@ -16,7 +16,8 @@ import tomllib
 from pathlib import Path
 
 from core.cli_common import Parser, add_output_options, split_hint
-from core.errors import ConfigError, DeployRejected, UsageError
+from core.errors import ConfigError, DeployRejected, FISFileError, UsageError
+from core.textfile import MAX_FIS_BYTES, read_text
 
 
 def load_rig_config(path: str) -> tuple[object, dict, Path]:
@@ -51,10 +52,13 @@ def load_fis_file(path: str) -> dict:
         from fis.json_format import to_dict
 
         return to_dict(fis.load(p))
+    text = read_text(p, "controller file", FISFileError, MAX_FIS_BYTES)  # a directory, huge, not UTF-8: one line
     try:
-        data = json.loads(p.read_text())
+        data = json.loads(text)
     except json.JSONDecodeError as exc:
         raise DeployRejected(f"{path}: not valid JSON ({exc})") from None
+    except (RecursionError, ValueError):  # nested too deeply, or an integer of thousands of digits
+        raise DeployRejected(f"{path}: not a FIS JSON document (nested too deeply or a number too long)") from None
     return data
 
 

@@ -280,3 +280,16 @@ def test_writing_where_the_kernel_refuses_is_one_line(capsys: pytest.CaptureFixt
     """A path that passes the up-front checks but fails when written (here /proc) is still one line."""
     bad(["fis", "convert", str(STARTER_JSON), "/proc/quakeloop-convert.fis"], capsys,
         "/proc/quakeloop-convert.fis")
+
+
+def test_directory_as_damper_data(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    bad(["characterize", "--damper", "x", "--data", str(tmp_path), "--out", str(tmp_path / "d.json")], capsys,
+        "directory")
+
+
+def test_non_utf8_controller_for_deploy(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from runtime.deploy.standin import make_lab  # a rig with a [deploy] section and a throwaway PKI
+
+    lab = make_lab(tmp_path / "lab", base_rig=str(CONFIGS / "rig.toml"))
+    path = latin1(tmp_path, "c.fis.json", STARTER_JSON)
+    bad(["deploy", str(path), "--rig", str(lab["rig_toml"]), "--dry-run"], capsys, "UTF-8", "c.fis.json")
