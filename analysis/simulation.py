@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from control.base import ForceSensing
 from core.errors import UsageError
 from runtime.controllers import Controller
 from sim_plant.ground_motion import GroundMotion
@@ -124,6 +125,7 @@ def simulate(system: System, controller: Controller, motion: GroundMotion, progr
     delay = system.command_delay_ticks
     pending = [np.zeros(nd) for _ in range(delay)]  # commands in flight; 0 V before the first arrives
     bar = _progress(N, f"sim {controller.name}", progress)
+    senses_force = isinstance(controller, ForceSensing)
     for k in range(N):
         if bar is not None and k % PROGRESS_TICKS == 0 and k:
             bar.update(PROGRESS_TICKS)
@@ -135,6 +137,8 @@ def simulate(system: System, controller: Controller, motion: GroundMotion, progr
             cmd = pending.pop(0)
         accel, drift, f = plant.outputs(cmd)
         out["accel"][k] = accel[0]
+        if senses_force:  # the dampers' load cells, read in the same tick as the accelerometers
+            controller.sense_force(f[0])  # type: ignore[union-attr]
         if cmd is None:  # zero delay: the command of this tick uses this tick's sensors
             cmd = _clamp(controller.evaluate(accel[0]), v_max, controller.name, k, system.dt_s)
         elif constant is None:
