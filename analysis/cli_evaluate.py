@@ -20,6 +20,7 @@ from analysis.cli_sim import build_controller
 from analysis.design.training_set import load_training_motion
 from analysis.evaluation import EVALUATION_PGAS_GAL, EVALUATION_RECORDS, EvaluationTable, evaluate_controller
 from control.registry import LAWS
+from core.cli_common import Parser, add_output_options, check_output_dir, notice, show_progress
 from core.errors import UsageError
 from sim_plant.plant import load_system
 
@@ -36,8 +37,7 @@ def _finite_or_none(value: object) -> object:
 
 
 def parse_args(argv: list[str]) -> argparse.Namespace:
-    p = argparse.ArgumentParser(prog="quakeloop evaluate", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = Parser(prog="quakeloop evaluate", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--config", default="miso", help="system config: miso, mimo or a .toml path")
     p.add_argument("--controller", required=True,
                    help=f"a FIS file, {', '.join(LAWS)}, a law's .toml, passive-on/off or a voltage")
@@ -48,7 +48,10 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
                    help="comma-separated peak ground accelerations (gal)")
     p.add_argument("--json", action="store_true", help="print the table as one JSON object")
     p.add_argument("--plot", type=Path, metavar="DIR", help="write a heat map and J bar charts as PNG")
-    return p.parse_args(argv)
+    add_output_options(p)
+    args = p.parse_args(argv)
+    check_output_dir(args.plot, "--plot")
+    return args
 
 
 def _list(text: str, what: str) -> list[str]:
@@ -89,7 +92,7 @@ def main(argv: list[str]) -> int:
     system = load_system(args.config)
     records, pgas = tuple(_list(args.records, "records")), _pgas(args.pga_gal)
     controller = build_controller(args.controller, system)
-    progress = None if args.json else (lambda what: print(f"evaluate: {what}", file=sys.stderr))
+    progress = (lambda what: print(f"evaluate: {what}", file=sys.stderr)) if show_progress(args) else None
     table = evaluate_controller(system, controller, records, pgas, motions=load_training_motion, progress=progress)
     if args.json:
         print(json.dumps(_finite_or_none(table.as_dict())))
@@ -100,5 +103,5 @@ def main(argv: list[str]) -> int:
 
         for path in (heat_map(table, args.plot / "evaluation_heatmap.png"),
                      bars(table, args.plot / "evaluation_J.png")):
-            print(f"wrote {path}", file=sys.stderr)
+            notice(args, f"wrote {path}")
     return 0

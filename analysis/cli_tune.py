@@ -57,12 +57,14 @@ from sim_plant.plant import System, load_system
 
 CONTROLLERS_OUT_DIR = Path("configs/controllers")
 #: options that do not change the design (may differ between a run and its resume)
-NOT_IN_FINGERPRINT = {"out", "plots", "json", "no_validate", "checkpoint", "resume", "engine", "workers", "scheduler"}
+NOT_IN_FINGERPRINT = {"out", "plots", "json", "no_validate", "checkpoint", "resume", "engine", "workers", "scheduler",
+                      "no_progress", "quiet", "verbose"}
 
 
 def default_out(system_name: str) -> Path:
     """configs/controllers/<config>_designed.fis.json: a MIMO design never overwrites the MISO one."""
     return CONTROLLERS_OUT_DIR / f"{system_name}_designed.fis.json"
+
 
 #: bounds that keep a mistyped --pop / --gen from allocating a population larger than memory
 MAX_POP, MAX_GEN = 10_000, 100_000
