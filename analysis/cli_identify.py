@@ -23,6 +23,15 @@ from analysis.design.sysid_problem import SysidData
 from analysis.identify.run import Identification, identify_frame, rayleigh_pair
 from analysis.identify.system_toml import system_toml
 from analysis.measured_data import load_measured_csv
+from core.cli_common import (
+    Parser,
+    add_output_options,
+    check_output_dir,
+    check_output_file,
+    int_in,
+    seed_int,
+    show_progress,
+)
 from core.errors import UsageError
 from sim_plant.plant import System, load_system
 from sim_plant.structure import ShearBuilding
@@ -32,21 +41,25 @@ MAX_GEN = 1000
 
 
 def parse_args(argv: list[str]) -> argparse.Namespace:
-    p = argparse.ArgumentParser(prog="quakeloop identify", description=__doc__,
+    p = Parser(prog="quakeloop identify", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("data", type=Path, help="measured-data CSV of a test (ground + floor accelerations at least)")
     p.add_argument("--config", default="miso",
                    help="system config: its structure gives the masses, its dampers are kept if the data have them")
     p.add_argument("--masses", metavar="M1,M2,..", help="floor masses in kg, ground up (overrides the config's)")
-    p.add_argument("--pop", type=int, default=40, help="GA population size (even, 4..1000)")
-    p.add_argument("--gen", type=int, default=30, help="GA generations (1..1000)")
-    p.add_argument("--seed", type=int, default=0, help="GA seed")
+    p.add_argument("--pop", type=int_in(4, MAX_POP), default=40, help=f"GA population size (even, 4..{MAX_POP})")
+    p.add_argument("--gen", type=int_in(1, MAX_GEN), default=30, help=f"GA generations (1..{MAX_GEN})")
+    p.add_argument("--seed", type=seed_int, default=0, help="GA seed")
     p.add_argument("--resample", action="store_true",
                    help="interpolate a jittery time_s (a logger's timestamps) onto its median step instead of refusing")
     p.add_argument("--out", type=Path, help="write the identified system config here (.toml)")
     p.add_argument("--plots", type=Path, metavar="DIR", help="write the GA's Pareto-front PNG into DIR")
     p.add_argument("--json", action="store_true", help="print the result as one JSON object")
-    return p.parse_args(argv)
+    add_output_options(p)
+    args = p.parse_args(argv)
+    check_output_file(args.out, "--out")
+    check_output_dir(args.plots, "--plots")
+    return args
 
 
 def parse_masses(text: str) -> np.ndarray:
@@ -82,7 +95,7 @@ def main(argv: list[str]) -> int:
     sysid = SysidData.from_measured(data, stories)
     configured = system.structure.rayleigh_modes if system.n_floors == n else None
     bar = None
-    if not args.json:
+    if show_progress(args):
         from tqdm import tqdm
 
         bar = tqdm(total=args.gen + 1, desc="identify", unit="gen", file=sys.stderr)
@@ -170,4 +183,4 @@ def _print_text(result: dict, ident: Identification) -> None:
         print(f"warning: {w}", file=sys.stderr)
     for path in [result.get("out"), *result.get("plots", [])]:
         if path:
-            print(f"wrote {path}")
+            print(f"wrote {path}", file=sys.stderr)  # a notice: stdout holds the result

@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from core.errors import DataError
+from core.textfile import MAX_CSV_BYTES, read_text
 
 G_MPS2 = 9.80665
 N_FLOORS_DEFAULT = 3
@@ -136,7 +137,8 @@ def load_measured_csv(path: str | Path, n_floors: int = N_FLOORS_DEFAULT, resamp
     """
     path = Path(path)
     try:
-        text = path.read_text(encoding="utf-8-sig")  # -sig: spreadsheets put a BOM before time_s
+        # size and UTF-8 checked before anything is parsed; the BOM spreadsheets put before time_s dropped
+        text = read_text(path, "measured data", DataError, MAX_CSV_BYTES).removeprefix("\ufeff")
     except FileNotFoundError:
         raise DataError(f"measured data {path} not found") from None
     except IsADirectoryError:

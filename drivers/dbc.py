@@ -9,6 +9,7 @@ import cantools
 
 from core.errors import ConfigError
 from core.paths import config_path
+from core.textfile import MAX_DBC_BYTES, check_readable
 
 DEFAULT_DBC = config_path("quakeloop.dbc")
 
@@ -17,6 +18,7 @@ DEFAULT_DBC = config_path("quakeloop.dbc")
 def _load(path: Path) -> cantools.database.can.Database:
     if not path.exists():
         raise ConfigError(f"DBC file {path} not found; the rig config's `dbc` key names it (default quakeloop.dbc)")
+    check_readable(path, "DBC file", ConfigError, MAX_DBC_BYTES)  # a directory, unreadable or huge: one line
     try:
         return cantools.database.load_file(str(path), database_format="dbc", strict=True)
     except (cantools.database.UnsupportedDatabaseFormatError, ValueError) as exc:

@@ -15,7 +15,9 @@ import sys
 import tomllib
 from pathlib import Path
 
-from core.errors import ConfigError, DeployRejected, UsageError
+from core.cli_common import Parser, add_output_options, split_hint
+from core.errors import ConfigError, DeployRejected, FISFileError, UsageError
+from core.textfile import MAX_FIS_BYTES, read_text
 
 
 def load_rig_config(path: str) -> tuple[object, dict, Path]:
@@ -50,15 +52,18 @@ def load_fis_file(path: str) -> dict:
         from fis.json_format import to_dict
 
         return to_dict(fis.load(p))
+    text = read_text(p, "controller file", FISFileError, MAX_FIS_BYTES)  # a directory, huge, not UTF-8: one line
     try:
-        data = json.loads(p.read_text())
+        data = json.loads(text)
     except json.JSONDecodeError as exc:
         raise DeployRejected(f"{path}: not valid JSON ({exc})") from None
+    except (RecursionError, ValueError):  # nested too deeply, or an integer of thousands of digits
+        raise DeployRejected(f"{path}: not a FIS JSON document (nested too deeply or a number too long)") from None
     return data
 
 
 def _parser(cmd: str) -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog=f"quakeloop {cmd}")
+    ap = Parser(prog=f"quakeloop {cmd}")
     if cmd == "deploy":
         ap.add_argument("file", help="controller FIS (.json, or MATLAB .fis with the FIS engine)")
         ap.add_argument("--dry-run", action="store_true", help="validate, time and pre-flight only; send nothing")
@@ -73,10 +78,13 @@ def _parser(cmd: str) -> argparse.ArgumentParser:
     ap.add_argument("--endpoint", help="the rig's Zenoh endpoint (default: [deploy] endpoint)")
     ap.add_argument("--timeout", type=float, default=30.0, help="seconds to wait for the rig's ack")
     ap.add_argument("--json", action="store_true", help="print one JSON object instead of text")
+    add_output_options(ap)
     return ap
 
 
 def _emit(args: argparse.Namespace, obj: dict, text: str) -> None:
+    if args.json and obj.get("error") and "hint" not in obj:  # a refusal reads like every other JSON error
+        obj = {**obj, "hint": split_hint(str(obj["error"]), args.command)[1]}
     print(json.dumps(obj, indent=None, default=str) if args.json else text)
 
 
@@ -201,6 +209,7 @@ def main(argv: list[str]) -> int:
     if not argv or argv[0] not in ("deploy", "rollback", "status"):
         raise UsageError("runtime.cli_deploy.main expects deploy, rollback or status first")
     args = _parser(argv[0]).parse_args(argv[1:])
+    args.command = argv[0]
     handler = {"deploy": cmd_deploy, "rollback": cmd_rollback, "status": cmd_status}[argv[0]]
     try:
         return handler(args)
