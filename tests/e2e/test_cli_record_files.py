@@ -70,4 +70,4 @@ def test_plant_loads_a_record_file(tmp_path: Path) -> None:
     proc = _quakeloop("plant", "--bus", f"virtual:pl-{tmp_path.name}", "--record",
                       str(RECORDS / "example_elcentro_ns.AT2"), "--pga-gal", "100", "--wait-start",
                       "--start-timeout-s", "0.5")
-    assert "example_elcentro_ns 100 gal, 31181 samples" in proc.stdout, proc.stdout + proc.stderr
+    assert "example_elcentro_ns 100 gal, 31181 samples" in proc.stderr, proc.stdout + proc.stderr  # notices: stderr
