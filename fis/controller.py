@@ -12,9 +12,9 @@ import numpy as np
 
 import fis as fis_files
 from core.errors import ConfigError
+from core.interfaces import Controller
 from fis.compiled import DEFAULT_GRID_POINTS, CompiledFIS
 from fis.model import FIS
-from runtime.controllers import Controller
 
 #: the thesis controller reads the absolute accelerations of floors 1, 2, 3
 N_FLOOR_INPUTS = 3

@@ -35,7 +35,7 @@ from runtime.controller_slot import ControllerSlot, warm_up
 from runtime.controllers import Controller, make_controller
 from runtime.fixed_rate import children_at_normal_priority
 from runtime.gc_pauses import frozen_heap
-from runtime.guard import GuardConfig, SafetyGuard
+from runtime.guard import SafetyGuard, guard_config
 from runtime.hil_loop import HILLoop, record_schema
 from runtime.idle_poll import idle_polling
 from runtime.recording import RecordingWriter, export_csv, read_recording, write_summary
@@ -190,13 +190,6 @@ class PlantHandle:
 
 
 # -- building and running --------------------------------------------------------------------------------
-def guard_config(rig: object) -> GuardConfig:
-    rt = rig.runtime  # type: ignore[attr-defined]
-    return GuardConfig(v_max_V=tuple(rig.v_max_V), dt_s=rig.dt_s,  # type: ignore[attr-defined]
-                       slew_V_per_s=rt.slew_V_per_s, safe_state=rt.safe_state, hold_ramp_s=rt.hold_ramp_s,
-                       stale_ticks=rt.stale_ticks, overrun_streak=rt.overrun_streak)
-
-
 def _controller(spec: str | None, system: object, rig: object) -> tuple[Controller, dict, str]:
     notice = ""
     if spec is None:

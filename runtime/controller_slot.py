@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from runtime.controllers import Controller
+from core.interfaces import Controller
 
 
 def warm_up(controller: Controller, n_inputs: int, calls: int = 3) -> float:

@@ -1,48 +1,19 @@
 """Controllers behind one interface, so one object runs offline, in the GA and in the HIL loop.
 
-``evaluate(accel_mps2) -> cmd_V``: absolute floor accelerations (m/s^2, floors 1..n) in, one voltage
-per damper out. ``reset()`` clears any internal state before a run. Implementations here are the
-simple ones; the compiled FIS controller lives in ``fis.controller`` and plugs in the same way.
+The interface is ``core.interfaces.Controller`` (re-exported here): ``evaluate(accel_mps2) -> cmd_V``, absolute
+floor accelerations (m/s^2, floors 1..n) in, one voltage per damper out; ``reset()`` clears any internal state
+before a run. Implementations here are the simple ones; the compiled FIS controller lives in
+``fis.controller`` and plugs in the same way.
 """
 
 from __future__ import annotations
 
-from abc import ABC, abstractmethod
-
 import numpy as np
 
 from core.errors import UsageError
+from core.interfaces import Controller
 
 V_MAX_DEFAULT = 1.2
-
-
-class Controller(ABC):
-    """One voltage per damper from the floor accelerations of one tick."""
-
-    #: name shown in tables and telemetry
-    name: str = "controller"
-    #: True when the controller needs no dampers at all (the bare frame)
-    bare_frame: bool = False
-
-    def __init__(self, n_dampers: int) -> None:
-        self.n_dampers = n_dampers
-        self._out = np.zeros(n_dampers)
-
-    def reset(self) -> None:  # noqa: B027 - optional hook, most controllers are stateless
-        """Clear internal state before a run."""
-
-    @abstractmethod
-    def evaluate(self, accel_mps2: np.ndarray) -> np.ndarray:
-        """Voltages (V), one per damper; the returned array may be reused by the next call."""
-
-    def evaluate_batch(self, accel_mps2: np.ndarray) -> np.ndarray:
-        """(P, n_floors) -> (P, n_dampers); default loops, fast controllers override."""
-        return np.stack([self.evaluate(row).copy() for row in np.atleast_2d(accel_mps2)])
-
-    @property
-    def constant_command(self) -> np.ndarray | None:
-        """The command when it never changes (lets simulations take the compiled passive path)."""
-        return None
 
 
 class Uncontrolled(Controller):
@@ -96,6 +67,9 @@ class Replay(Controller):
         row = self._trace[min(self._k, len(self._trace) - 1)]
         self._k += 1
         return row
+
+
+__all__ = ["V_MAX_DEFAULT", "Controller", "Passive", "Replay", "Uncontrolled", "make_controller"]
 
 
 def make_controller(spec: str, n_dampers: int, v_max: float = V_MAX_DEFAULT) -> Controller:

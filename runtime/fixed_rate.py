@@ -22,9 +22,10 @@ import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
-from typing import Protocol
 
 import numpy as np
+
+from core.interfaces import Clock
 
 log = logging.getLogger("quakeloop.runtime")
 
@@ -32,12 +33,6 @@ CLOCK_MONOTONIC = 1
 TIMER_ABSTIME = 1
 PR_SET_TIMERSLACK = 29
 MCL_CURRENT, MCL_FUTURE = 1, 2
-
-
-class Clock(Protocol):
-    def now_ns(self) -> int: ...
-
-    def sleep_until_ns(self, deadline_ns: int) -> None: ...
 
 
 class _Timespec(ctypes.Structure):

@@ -276,7 +276,7 @@ def compile_kernels(rig_path: str | None = None) -> None:
     from drivers.rig_config import CONFIG_DIR, load_rig
     from drivers.sensors import SensorReader
     from fis.controller import FISController
-    from runtime.cli_run import guard_config
+    from runtime.guard import guard_config
     from runtime.controller_slot import ControllerSlot
     from runtime.guard import SafetyGuard
     from runtime.hil_loop import HILLoop, record_schema

@@ -21,11 +21,15 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numba as nb
 import numpy as np
 
 from core.errors import ConfigError
+
+if TYPE_CHECKING:
+    from drivers.rig_config import RigConfig
 
 SAFE_STATES = ("passive-off", "passive-on", "hold-ramp")
 
@@ -59,6 +63,14 @@ class GuardConfig:
             raise ConfigError(f"slew_V_per_s {self.slew_V_per_s} must be > 0 (use inf for no slew limit)")
         if self.hold_ramp_s < 0 or self.stale_ticks < 1 or self.overrun_streak < 1 or self.recover_ticks < 1:
             raise ConfigError("hold_ramp_s must be >= 0; stale_ticks, overrun_streak, recover_ticks >= 1")
+
+
+def guard_config(rig: RigConfig) -> GuardConfig:
+    """The guard of a rig: its dampers' limits and its ``[runtime]`` table's safety keys."""
+    rt = rig.runtime
+    return GuardConfig(v_max_V=tuple(rig.v_max_V), dt_s=rig.dt_s, slew_V_per_s=rt.slew_V_per_s,
+                       safe_state=rt.safe_state, hold_ramp_s=rt.hold_ramp_s, stale_ticks=rt.stale_ticks,
+                       overrun_streak=rt.overrun_streak)
 
 
 class SafetyGuard:

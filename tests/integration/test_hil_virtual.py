@@ -25,9 +25,9 @@ from analysis.simulation import simulate
 from drivers.bus import open_bus
 from drivers.codec import RigCodec, frame_crc
 from drivers.rig_config import CONFIG_DIR, load_rig
-from runtime.cli_run import PlantHandle, RunOptions, guard_config, run_hil
+from runtime.cli_run import PlantHandle, RunOptions, run_hil
 from runtime.controllers import Controller
-from runtime.guard import SafetyGuard
+from runtime.guard import SafetyGuard, guard_config
 from runtime.recording import read_recording
 from sim_plant.ground_motion import load_record
 from sim_plant.plant import load_system

@@ -21,11 +21,10 @@ from drivers.codec import RigCodec
 from drivers.commands import CommandWriter
 from drivers.sensors import SensorReader
 from fis.controller import FISController
-from runtime.cli_run import guard_config
 from runtime.controller_slot import ControllerSlot
 from runtime.controllers import Passive
 from runtime.fixed_rate import FixedRateScheduler
-from runtime.guard import SafetyGuard
+from runtime.guard import SafetyGuard, guard_config
 from runtime.hil_loop import HILLoop, record_schema
 from runtime.ring import TickRing
 
