@@ -24,8 +24,8 @@ The plant uses ``apply_to_system(system)`` once (structure and damper changes), 
 reports and ``ground_accel(ag)`` on the motion it plays. The unmodeled mode is a secondary
 oscillator (mass ratio mu, frequency hz, damping zeta) attached at a floor: the System returned by
 ``apply_to_system`` then has one extra degree of freedom (the last one), which ``sensors`` drops, so
-the plant still reports one acceleration per floor. ``generate_measured`` runs a whole record and
-returns ``MeasuredData`` (the diagnosis's test data).
+the plant still reports one acceleration per floor. ``analysis.synthetic_measured.generate_measured`` runs a
+whole record through the truth plant and returns what a lab would record (the diagnosis's test data).
 """
 
 from __future__ import annotations
@@ -38,12 +38,9 @@ from pathlib import Path
 
 import numpy as np
 
-from analysis.measured_data import MeasuredData, from_columns
 from core.errors import ConfigError, UsageError
-from runtime.controllers import Controller, Replay
-from sim_plant.ground_motion import GroundMotion
 from sim_plant.mr_damper import BoucWenParams
-from sim_plant.plant import DamperSlot, SimulatedPlant, System
+from sim_plant.plant import DamperSlot, System
 from sim_plant.structure import ShearBuilding
 
 #: kind -> (required keys, optional keys with defaults)
@@ -350,87 +347,10 @@ def random_command_trace(n_samples: int, n_dampers: int, dt_s: float, seed: int 
     return out
 
 
-def generate_measured(system: System, motion: GroundMotion, controller: Controller | None = None,
-                      effects: EffectSet | None = None, noise: float = 0.01, seed: int = 0,
-                      with_disp: bool = True, with_force: bool = True, with_cmd: bool = True) -> MeasuredData:
-    """Run the truth plant (system + effects) on motion and return what a lab would record.
-
-    noise is white measurement noise on every channel as a fraction of that channel's RMS (the
-    command column is what the runtime sent, so it is exact). The controller sees the measured
-    accelerations, as in the HIL loop; default: a random command trace (``random_command_trace``).
-    """
-    effects = effects if effects is not None else EffectSet()
-    truth = effects.apply_to_system(system)
-    motion = motion.resampled(system.dt_s)
-    ag = motion.accel_mps2
-    N, n, nd = len(ag), effects._floors, system.n_dampers
-    if controller is None:
-        controller = Replay(random_command_trace(N, nd, system.dt_s, seed + 1))
-    controller.reset()
-    plant = SimulatedPlant(truth)
-    ag_true = np.asarray(effects.ground_accel(ag), dtype=float)
-    rec = {"acc": np.zeros((N, n)), "disp": np.zeros((N, n)), "force": np.zeros((N, nd)),
-           "cmd": np.zeros((N, nd)), "ground": np.zeros(N)}
-    pending = [np.zeros(nd) for _ in range(system.command_delay_ticks)]
-    for k in range(N):
-        arriving = pending.pop(0) if pending else None
-        applied = effects.commands(arriving, k) if arriving is not None else None
-        acc, _, force = plant.outputs(applied)
-        meas_acc = effects.sensors(acc[0], k)
-        sent = np.asarray(controller.evaluate(meas_acc), dtype=float).copy()
-        if applied is None:  # zero command delay: this tick's command acts over this step
-            applied = effects.commands(sent, k)
-            acc, _, force = plant.outputs(applied)
-        else:
-            pending.append(sent)
-        rec["acc"][k] = meas_acc
-        rec["disp"][k] = [effects.measure(f"disp_{j + 1}_m", plant.displacement_m[0, j], k) for j in range(n)]
-        rec["force"][k] = [effects.measure(f"damper_{d}_force_N", force[0, j], k)
-                           for j, d in enumerate(system.damper_names)]
-        rec["ground"][k] = effects.measure("ground_accel_mps2", ag[k], k)
-        rec["cmd"][k] = sent
-        if k + 1 < N:
-            plant.advance(ag_true[k], ag_true[k + 1], applied[None, :])
-    data = _assemble(rec, system, noise, seed, effects, motion)
-    return drop_columns(data, disp=not with_disp, force=not with_force, cmd=not with_cmd)
-
-
-def _assemble(rec: dict, system: System, noise: float, seed: int, effects: EffectSet,
-              motion: GroundMotion) -> MeasuredData:
-    rng = np.random.default_rng(seed + 7919)
-
-    def noisy(x: np.ndarray) -> np.ndarray:
-        rms = np.sqrt(np.mean(x**2, axis=0))
-        return x + noise * rms * rng.standard_normal(x.shape)
-
-    N = len(rec["ground"])
-    cols: dict[str, np.ndarray] = {"time_s": np.arange(N) * system.dt_s, "ground_accel_mps2": noisy(rec["ground"])}
-    acc = noisy(rec["acc"])
-    for j in range(acc.shape[1]):
-        cols[f"accel_{j + 1}_mps2"] = acc[:, j]
-    disp = noisy(rec["disp"])
-    for j in range(disp.shape[1]):
-        cols[f"disp_{j + 1}_m"] = disp[:, j]
-    force = noisy(rec["force"]) if system.n_dampers else rec["force"]
-    for j, name in enumerate(system.damper_names):
-        cols[f"damper_{name}_force_N"] = force[:, j]
-        cols[f"damper_{name}_cmd_V"] = rec["cmd"][:, j]
-    comments = [f"generated by sim_plant.effects.generate_measured: system {system.name}, motion {motion.name}",
-                f"effects: {'; '.join(effects.specs()) or 'none'}; noise {noise:g} x RMS; seed {seed}"]
-    return from_columns(cols, [], comments, "generate_measured")
-
-
-def drop_columns(data: MeasuredData, disp: bool = False, force: bool = False, cmd: bool = False) -> MeasuredData:
-    """A copy without some optional channel groups (what a lab without those sensors records)."""
-    return MeasuredData(data.time_s, data.ground_accel_mps2, data.accel_mps2, None if disp else data.disp_m,
-                        {} if force else dict(data.force_N), {} if cmd else dict(data.cmd_V),
-                        list(data.warnings), list(data.comments), data.source)
-
-
 def load_extended_system(path: str | Path) -> tuple[System, EffectSet]:
     """Read an extended-model config (see analysis/diagnose/extend.py): (nominal system, its effects).
 
-    Simulate the extended model with ``generate_measured(system, motion, controller, effects)`` or,
+    Simulate the extended model with ``analysis.synthetic_measured.generate_measured`` or,
     in the plant, ``effects.apply_to_system(system)`` plus the per-tick hooks.
     """
     from sim_plant.plant import load_system

@@ -17,7 +17,8 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
 from analysis.diagnose import diagnose  # noqa: E402
-from sim_plant.effects import drop_columns, generate_measured, parse_effects  # noqa: E402
+from analysis.synthetic_measured import drop_columns, generate_measured  # noqa: E402
+from sim_plant.effects import parse_effects  # noqa: E402
 from sim_plant.ground_motion import GroundMotion, load_record  # noqa: E402
 from sim_plant.plant import load_system  # noqa: E402
 

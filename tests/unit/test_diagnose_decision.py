@@ -8,7 +8,8 @@ import pytest
 from analysis.diagnose import diagnose
 from analysis.diagnose.candidates import Evaluator, _sensor_candidates, fit_sensor
 from analysis.diagnose.model import Context
-from sim_plant.effects import drop_columns, generate_measured, parse_effects
+from analysis.synthetic_measured import drop_columns, generate_measured
+from sim_plant.effects import parse_effects
 from sim_plant.ground_motion import GroundMotion, load_record
 from sim_plant.plant import load_system
 

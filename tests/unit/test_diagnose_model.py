@@ -9,7 +9,7 @@ from scipy.linalg import expm
 from analysis.diagnose.compare import noise_sigma, nrmse, xcorr
 from analysis.diagnose.damper_fit import fit_viscous_coulomb
 from analysis.diagnose.model import Context, predict, small_expm
-from sim_plant.effects import drop_columns, generate_measured
+from analysis.synthetic_measured import drop_columns, generate_measured
 from sim_plant.ground_motion import GroundMotion, load_record
 from sim_plant.plant import load_system
 
