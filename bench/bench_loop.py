@@ -2,8 +2,8 @@
 file and to the recording), and the same controller evaluated the naive way with ``skfuzzy.control``.
 
 Reported: overruns (share of ticks), lateness p50/p99/max, the tick's work (read -> update -> guard ->
-write -> publish) and the controller's evaluate time (on a tick of the compiled path, runtime/fused_tick.py,
-the whole compiled call: decode, FIS, guard, encode and ring row), against skfuzzy's per-tick compute on the same
+write -> publish) and the controller's evaluate time (the tick's compiled call, runtime/fused_tick.py: FIS,
+guard and ring row), against skfuzzy's per-tick compute on the same
 FIS and the same recorded inputs (skfuzzy cannot keep 1 kHz: it runs a few hundred ticks after the
 loop, and its outputs are compared with the compiled FIS's on those inputs).
 
@@ -138,7 +138,8 @@ def tick_work_peer(controller: object, ticks: int = 3000, gap_s: float = 0.0009)
     """The loop's own tick (HILLoop's read -> update -> guard -> write -> publish, the real reader, writer and
     ring on an in-process bus, a node side sending the plant's five frames) timed back to back and after a
     sleep of most of a period, as in the real loop (the difference is what cold caches cost on this machine),
-    each on the reference path (HILLoop._tick) and on the compiled tick (runtime.fused_tick), same run."""
+    with the FIS evaluated inside the tick's compiled call and, as peer, the same FIS as a Python controller
+    (its evaluate called from the tick, as any Python Controller is), same run."""
     from drivers.bus import open_bus
     from drivers.codec import RigCodec
     from drivers.commands import CommandWriter
@@ -147,8 +148,17 @@ def tick_work_peer(controller: object, ticks: int = 3000, gap_s: float = 0.0009)
     from runtime.guard import guard_config
     from runtime.controller_slot import ControllerSlot
     from runtime.guard import SafetyGuard
-    from runtime.hil_loop import FUSED_DONE, HILLoop, record_schema
+    from fis.controller import FISController
+    from runtime.hil_loop import HILLoop, record_schema
     from runtime.ring import TickRing
+
+    class PythonFIS(FISController):
+        """The same FIS through its evaluate (a subclass that overrides it is never run inside the kernel)."""
+
+        def evaluate(self, accel_mps2: np.ndarray) -> np.ndarray:
+            return self.compiled.evaluate(accel_mps2)
+
+    python_fis = PythonFIS(controller.fis, controller.n_dampers)  # type: ignore[attr-defined]
 
     rig = load_rig(ROOT / "configs" / "rig.toml")
     codec = RigCodec(rig)
@@ -165,6 +175,7 @@ def tick_work_peer(controller: object, ticks: int = 3000, gap_s: float = 0.0009)
     try:
         for name, gap, compiled in (("back_to_back", 0.0, False), ("after_sleep", gap_s, False),
                                     ("compiled_back_to_back", 0.0, True), ("compiled_after_sleep", gap_s, True)):
+            loop.slot.active.controller = controller if compiled else python_fis
             work = []
             for _ in range(ticks):
                 t += 1
@@ -175,16 +186,14 @@ def tick_work_peer(controller: object, ticks: int = 3000, gap_s: float = 0.0009)
                 if gap:
                     time.sleep(gap)
                 t0 = time.monotonic_ns()
-                # the loop's tick without its scheduler: the compiled tick (runtime.fused_tick), or the reference
-                snap = loop._fused_tick(t, 0, False, t0) if compiled else loop._poll(t)  # noqa: SLF001
-                if snap is not FUSED_DONE:
-                    loop._tick(t, snap, 0, False, t0)  # noqa: SLF001
+                # the loop's tick without its scheduler: read, then update -> guard -> publish -> write
+                loop._tick(t, loop._read(t), 0, False, t0, 0)  # noqa: SLF001
                 work.append(time.monotonic_ns() - t0)
                 node.drain()
                 if len(ring) > 4096:
                     ring.drain()
             result[name] = round(float(np.median(work[ticks // 10:])) / 1e3, 1)
-        result["compiled_ticks"] = loop.fused_ticks
+        result["compiled_ticks"] = loop.ticks_run
     finally:
         runtime_bus.shutdown()
         node.shutdown()
@@ -308,12 +317,13 @@ def run_once(args: argparse.Namespace, telemetry: str, idle_poll: bool) -> dict:
               f"and after): overruns {bare['overruns']} ({bare_pct:.2f} %), lateness p50/p99/max {b['p50']}/{b['p99']}/"
               f"{b['max']} us; HIL/bare lateness p50 {late['p50'] / max(b['p50'], 1e-9):.2f}x, p99 "
               f"{late['p99'] / max(b['p99'], 1e-9):.2f}x")
-    print(f"bench_loop: peer, the same tick outside the run, reference path vs compiled (runtime/fused_tick.py): "
+    print(f"bench_loop: peer, the same tick outside the run, the FIS as a Python controller vs inside the tick's "
+          f"compiled call (runtime/fused_tick.py): "
           f"work p50 {peer_work['back_to_back']} vs {peer_work['compiled_back_to_back']} us back to back "
           f"({peer_work['back_to_back'] / max(peer_work['compiled_back_to_back'], 1e-9):.2f}x), "
           f"{peer_work['after_sleep']} vs {peer_work['compiled_after_sleep']} us after a 0.9 ms sleep "
           f"({peer_work['after_sleep'] / max(peer_work['compiled_after_sleep'], 1e-9):.2f}x); the run's tick: "
-          f"{work['p50']} us, {s['compiled_ticks']} of {ticks} ticks compiled")
+          f"{work['p50']} us")
     return report
 
 

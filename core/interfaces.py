@@ -47,33 +47,22 @@ class Controller(ABC):
         return None
 
 
-class SensorSnapshot(Protocol):
-    """What the loop reads of one tick's sensors."""
+class SensorState(Protocol):
+    """A reader's per-floor and truth state as arrays (``drivers.frame_kernel.SensorTables``): the loop's compiled
+    tick reads them through ``table`` (addresses and shapes, ``runtime.array_table``)."""
 
-    @property
-    def accel_mps2(self) -> np.ndarray:
-        """(n_floors,) last valid absolute acceleration per floor."""
-
-    @property
-    def oldest_age_ticks(self) -> int:
-        """Ticks since the oldest floor's value arrived (what the guard's staleness check reads)."""
-
-    @property
-    def complete(self) -> bool:
-        """Every floor delivered a new valid frame this tick."""
-
-    @property
-    def truth(self) -> object | None:
-        """The plant's truth (simulation only): ``ground_accel_mps2``, ``drift_m``, ``force_N``; or None."""
-
-    @property
-    def plant_status(self) -> object | None:
-        """The simulated plant's latest status frame (its ``state``: 'done'/'aborted' ends a run), or None."""
+    table: np.ndarray
+    accel: np.ndarray  # (n_floors,) last valid absolute acceleration per floor, m/s^2
 
 
 class SensorSource(Protocol):
-    """The loop's reader: ``poll`` never blocks (real time), ``poll_lockstep`` waits, bounded, for one tick's
-    frames (lockstep); both raise ``core.errors.BusError`` when the bus failed."""
+    """The loop's reader: ``read`` never blocks (real time), ``read_lockstep`` waits, bounded, for one tick's
+    frames (lockstep); both leave what they took in ``tables`` and raise ``core.errors.BusError`` when the bus
+    failed."""
+
+    tables: SensorState
+    #: the simulated plant's latest status (its ``state``: 'done' / 'aborted' ends a run), or None
+    plant_status: object | None
 
     @property
     def frames(self) -> int:
@@ -83,11 +72,11 @@ class SensorSource(Protocol):
     def rejected_total(self) -> int:
         """Frames refused so far, all reasons."""
 
-    def poll(self, tick: int) -> SensorSnapshot:
-        """What arrived since the last tick, and the sensors at tick."""
+    def read(self, tick: int) -> None:
+        """What arrived since the last tick into ``tables``, the sensors as of tick."""
 
-    def poll_lockstep(self, tick: int, counter: int, timeout_s: float) -> SensorSnapshot:
-        """Wait up to timeout_s for every floor's frame with this counter; ``complete`` tells whether it came."""
+    def read_lockstep(self, tick: int, counter: int, timeout_s: float) -> bool:
+        """Wait up to timeout_s for every floor's frame with this counter; True when they all came."""
 
 
 class CommandSink(Protocol):
@@ -106,4 +95,4 @@ class Clock(Protocol):
     def sleep_until_ns(self, deadline_ns: int) -> None: ...
 
 
-__all__ = ["Clock", "CommandSink", "Controller", "SensorSnapshot", "SensorSource"]
+__all__ = ["Clock", "CommandSink", "Controller", "SensorSource", "SensorState"]

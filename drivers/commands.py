@@ -13,8 +13,8 @@ import numpy as np
 
 from core.errors import BusError
 from drivers.bus import data_frame
-from drivers.codec import MODE_NORMAL, RigCodec
-from drivers.frame_kernel import CommandTables
+from drivers.codec import MODE_NORMAL, RigCodec, rejected
+from drivers.frame_kernel import CommandTables, encode_commands
 from drivers.rig_config import RigConfig
 
 
@@ -27,7 +27,10 @@ class CommandWriter:
         self.codec = codec
         self.rig = rig
         self._n = rig.n_dampers
-        self.tables = CommandTables(codec)  # the layout the loop's compiled tick encodes into (send_encoded)
+        self.tables = t = CommandTables(codec)  # the frames' layout, encoded in compiled code (encode_commands)
+        self._encode_args = (t.layout, t.scale, t.crc, t.payload)
+        self._v_max = [w[2] for w in codec.command_wire()]
+        encode_commands(np.zeros(self._n), 0, MODE_NORMAL, *self._encode_args)  # compiled (or loaded) now
         self._frames = tuple(zip(self.tables.can_ids, [8 * d for d in range(self._n)],
                                  [8 * d + n for d, n in enumerate(self.tables.lengths)], strict=True))
         self.sent = 0
@@ -46,13 +49,18 @@ class CommandWriter:
             lambda can_id, data: self.bus.send(data_frame(can_id, data))
 
     def write(self, cmd_V: np.ndarray, counter: int, mode: int = MODE_NORMAL) -> None:
-        """Send one command frame per damper with this counter (the tick whose sensors produced it)."""
-        encode = self.codec.encode_command
-        for i in range(self._n):
-            self._send(i, encode(i, float(cmd_V[i]), counter, mode))
+        """Send one command frame per damper with this counter (the tick whose sensors produced it); a value
+        outside 0..v_max (the guard clamps: a bug) is a FrameError and nothing is sent."""
+        if type(cmd_V) is not np.ndarray or cmd_V.dtype != np.float64 or cmd_V.shape != (self._n,):
+            cmd_V = np.array(cmd_V, dtype=np.float64).reshape(self._n)  # the compiled encoder's one signature
+        if not encode_commands(cmd_V, counter, mode, *self._encode_args):
+            bad = next(i for i in range(self._n) if not 0.0 <= float(cmd_V[i]) <= self._v_max[i])
+            raise rejected("range", f"DAMPER_CMD_{self.rig.dampers[bad].name}: cmd_V={float(cmd_V[bad])} outside "
+                                    f"0..{self._v_max[bad]} V; clamp it in the guard before encoding")
+        self._send_payloads()
 
-    def send_encoded(self) -> None:
-        """Send the payloads the loop's compiled tick encoded into ``tables`` (one frame per damper)."""
+    def _send_payloads(self) -> None:
+        """One frame per damper from the encoded payloads in ``tables``."""
         payload, send_data = self.tables.payload_bytes, self._send_data
         for i, (can_id, a, b) in enumerate(self._frames):
             try:
@@ -60,13 +68,6 @@ class CommandWriter:
             except (can.CanError, OSError) as exc:
                 self._failed(i, exc)
             self.sent += 1
-
-    def _send(self, i: int, msg: can.Message) -> None:
-        try:
-            self.bus.send(msg)
-        except (can.CanError, OSError) as exc:
-            self._failed(i, exc)
-        self.sent += 1
 
     def _failed(self, i: int, exc: BaseException) -> None:
         self.send_errors += 1

@@ -1,6 +1,6 @@
 """The good accelerometer and truth frames of a tick validated, decoded and applied in compiled code.
 
-``SensorReader.poll`` and the loop's compiled tick (runtime.fused_tick) both call ``accept_records``: frames
+``SensorReader.read`` (every tick of the loop) calls ``accept_records``: frames
 as ``struct can_frame``-like records in the reader's ring (``drivers.record_ring.RecordRing``), the reader's
 tables and state as one ``ArrayTable`` (``SensorTables``). It applies frames in order and stops at the first
 one it would not accept as is (an unknown id, a wrong DLC, a bad CRC, a saturated or out-of-range value, a
@@ -10,7 +10,8 @@ by reason) and calls again after it. So what is accepted, rejected and counted i
 either way (tests/unit/test_drivers_sensors.py compares the two on random and corrupted traffic).
 
 The checks are ``RigCodec.decode``'s on numbers precomputed from the DBC (``RigCodec.accel_wire`` /
-``truth_wire``); ``encode_commands`` is ``RigCodec.encode_command`` likewise (tests compare it with cantools).
+``truth_wire``); ``encode_commands`` (``CommandWriter.write``) is ``RigCodec.encode_command`` likewise (tests
+compare it with cantools).
 """
 
 from __future__ import annotations
@@ -47,12 +48,14 @@ class SensorTables:
     The state arrays are the reader's own (``SensorReader`` reads and writes them directly on its reference
     path); nothing here is resized, so the table's addresses stay valid for the reader's lifetime."""
 
-    def __init__(self, codec: RigCodec, n_floors: int, n_dampers: int, max_counter_gap: int) -> None:
+    def __init__(self, codec: RigCodec | None, n_floors: int, n_dampers: int, max_counter_gap: int) -> None:
+        """codec None: the state alone, no frame layouts (a reader that fills the state itself, e.g. a test's
+        in-process plant: every frame would be handed to its reference path)."""
         self.n_floors, self.n_dampers = n_floors, n_dampers
         self.kind_by_id = np.full(2048, KIND_OTHER, dtype=np.int64)
         self.acc_i = np.zeros((n_floors, 8), dtype=np.int64)
         self.acc_scale = np.zeros(n_floors)
-        for can_id, w in codec.accel_wire().items():
+        for can_id, w in (codec.accel_wire() if codec is not None else {}).items():
             self.kind_by_id[can_id] = w.floor_index
             self.acc_i[w.floor_index] = (w.length, w.crc_seed, w.value_start, w.value_mask, w.value_sign_bit,
                                          w.counter_start, w.status_start, w.range_raw)
@@ -60,7 +63,7 @@ class SensorTables:
         self.tr_i = np.zeros((n_floors + n_dampers + 1, 3), dtype=np.int64)
         self.tr_scale = np.zeros(n_floors + n_dampers + 1)
         self.tr_meta = np.zeros(4, dtype=np.int64)
-        for can_id, w in codec.truth_wire().items():
+        for can_id, w in (codec.truth_wire() if codec is not None else {}).items():
             first = 0 if w.is_drift else n_floors
             fields = w.fields if w.is_drift else (*w.fields, w.ground)
             if len(fields) != (n_floors if w.is_drift else n_dampers + 1) or any(f is None for f in fields):
@@ -219,7 +222,7 @@ class CommandTables:
         self.crc = np.array(CRC8_TABLE, dtype=np.uint8)
 
 
-@nb.njit(inline="always")
+@nb.njit(cache=True)
 def encode_commands(cmd_V: np.ndarray, counter: int, mode: int, layout: np.ndarray, scale: np.ndarray,
                     crc_table: np.ndarray, payload: np.ndarray) -> bool:
     """RigCodec.encode_command for every damper into payload rows; False (nothing written) if a value is

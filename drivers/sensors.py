@@ -1,8 +1,9 @@
 """Reading the accelerometer nodes (and the simulated plant's truth) off the bus, once per tick.
 
-``poll(tick)`` drains what arrived since the last tick without blocking, validates every frame
-(id, DLC, crc, range; counter continuity per node) and returns a ``SensorSnapshot``: the last valid
-acceleration per floor, its age in ticks and whether it is new this tick. ``poll_lockstep`` waits
+``read(tick)`` (the loop's, every tick) drains what arrived since the last tick without blocking into the
+reader's state arrays (``tables``); ``poll(tick)`` does the same and returns a snapshot. Every frame is validated
+(id, DLC, crc, range; counter continuity per node); a ``SensorSnapshot`` holds the last valid acceleration
+per floor, its age in ticks and whether it is new this tick. ``poll_lockstep`` waits
 (a blocking recv with timeout, never a spin) for one given counter from every floor, which makes a
 HIL run against the lockstep plant deterministic.
 
@@ -10,7 +11,7 @@ Counter rule (per node, 8-bit rolling): +1 is normal; a gap of up to ``max_count
 frames is accepted and counted in ``lost_frames``; a repeat (same counter: a stuck node re-sending
 its buffer) or a larger jump is rejected with reason "counter" and the node resynchronises on it.
 
-``poll`` takes the good accelerometer and truth frames on a compiled inline path
+``read`` takes the good accelerometer and truth frames on a compiled inline path
 (``drivers.frame_kernel.accept_records``: the checks of ``RigCodec.decode`` from precomputed numbers, the state
 in arrays) and hands every other frame to ``_handle``, the reference path through ``RigCodec.decode``, which
 counts it by reason. A frame the inline path would not accept as is goes there untouched, so what is accepted,
@@ -162,7 +163,7 @@ class SensorReader:
 
     The per-floor and truth state lives in arrays (``tables``, a ``drivers.frame_kernel.SensorTables``), shared
     by the compiled inline path (``accept_records``, also called from the loop's compiled tick) and the
-    reference path here (``_handle``)."""
+    reference path here (``_handle``), which the loop's compiled tick (runtime.fused_tick) reads."""
 
     def __init__(self, bus: can.BusABC, codec: RigCodec, rig: RigConfig, *,
                  on_error_frame: Callable[[can.Message], None] | None = None,
@@ -335,8 +336,7 @@ class SensorReader:
 
     def accept_pending(self, tick: int) -> None:
         """The ring's frames from its tail on, consumed: the good accelerometer and truth frames in compiled code
-        (accept_records), any other through ``_handle``, in arrival order (the loop's compiled tick calls this
-        when it stops at a frame, with the tail at that frame)."""
+        (accept_records), any other through ``_handle``, in arrival order."""
         self._tick = tick
         ring, table, handle = self.ring, self.tables.table, self._handle
         rec, c = ring.array, ring.ctr
@@ -350,7 +350,18 @@ class SensorReader:
             ring.consume_to(stop)
 
     # -- per tick ----------------------------------------------------------------------------------
-    def _snapshot(self, tick: int) -> SensorSnapshot:
+    def read(self, tick: int) -> None:
+        """The loop's read: what arrived since the last tick into the state arrays (``tables``), never blocking;
+        no snapshot is built (the loop's compiled tick reads the arrays)."""
+        self.begin_tick(tick)
+        self.receive()
+        self.accept_pending(tick)
+
+    def read_lockstep(self, tick: int, counter: int, timeout_s: float) -> bool:
+        """``poll_lockstep`` into the state arrays without a snapshot; True when every floor's frame came."""
+        return self._wait_lockstep(tick, counter, timeout_s)
+
+    def snapshot(self, tick: int) -> SensorSnapshot:
         """A new accel array and tuples of the per-floor state (nothing the next tick changes)."""
         return SensorSnapshot(tick, self._accel.copy(),
                               tuple([age if (age := tick - t) < NEVER else NEVER for t in self._last_tick.tolist()]),
@@ -364,14 +375,16 @@ class SensorReader:
 
     def poll(self, tick: int) -> SensorSnapshot:
         """What arrived since the last tick (never blocks) and a snapshot of the sensors at tick."""
-        self.begin_tick(tick)
-        self.receive()
-        self.accept_pending(tick)
-        return self._snapshot(tick)
+        self.read(tick)
+        return self.snapshot(tick)
 
     def poll_lockstep(self, tick: int, counter: int, timeout_s: float) -> SensorSnapshot:
         """Block until every floor's frame with this counter (and, once truth flows, its truth) arrived,
         the plant reported done/aborted, or timeout_s passed; ``snapshot.complete`` tells which."""
+        self._wait_lockstep(tick, counter, timeout_s)
+        return self.snapshot(tick)
+
+    def _wait_lockstep(self, tick: int, counter: int, timeout_s: float) -> bool:
         self.begin_tick(tick)
         want = counter & 0xFF
         got = [False] * self._n
@@ -391,7 +404,7 @@ class SensorReader:
             if frame is not None and frame.counter == want:
                 got[frame.floor_index] = True
         self._fresh[:] = got
-        return self._snapshot(tick)
+        return all(got)
 
     def _lockstep_done(self, got: list[bool], want: int) -> bool:
         status = self.plant_status

@@ -1030,3 +1030,11 @@ def _reference_defuzz(method: str, y: np.ndarray, agg: np.ndarray, mid: float) -
     if method == "som":
         return float(ys[np.argmin(np.abs(ys))])
     return float(ys[::-1][np.argmax(np.abs(ys[::-1]))])
+
+
+#: the one-thread FIS kernel under its public name, for compiled callers that hold a CompiledFIS's arrays (the
+#: HIL loop's tick kernel); its arguments after ``X, per_row`` are these CompiledFIS attributes, in this order
+evaluate_kernel = _kernel
+KERNEL_ARRAYS = ("ops", "in_range", "out_mid", "mf_type", "mf_params", "rules", "rule_w", "rule_mu", "out_mu",
+                 "blocks", "grid", "sugeno", "rule_curve", "rule_bounds", "rule_mom", "_y1", "_firing1", "_mu", "_xs",
+                 "_fire", "_agg", "_cast", "_act", "_order")

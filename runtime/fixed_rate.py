@@ -119,6 +119,8 @@ class TickTiming:
     start_ns: int = 0
     lateness_ns: int = 0
     overrun: bool = False
+    #: deadlines passed without a tick before this one (0 on time; a stopped process: its whole pause)
+    missed_slots: int = 0
 
 
 @dataclass
@@ -172,10 +174,12 @@ class FixedRateScheduler:
             self.overrun_streak += 1
             self.max_overrun_streak = max(self.max_overrun_streak, self.overrun_streak)
             cur.overrun = True
+            cur.missed_slots = missed
             self._maybe_warn(now)
         else:
             self.overrun_streak = 0
             cur.overrun = False
+            cur.missed_slots = 0
         cur.tick = self._slot
         cur.deadline_ns = deadline
         self.lateness.add(late)

@@ -1,20 +1,18 @@
-"""The healthy real-time tick in one compiled call: frames -> state -> FIS -> guard -> command payloads -> row.
+"""The tick's update -> guard -> publish in one compiled call, for every tick and every controller.
 
-On this host a tick done step by step in Python (drain, decode, snapshot, evaluate, guard, encode, write the
-ring row) is ~55 us back to back and 80-95 us with the caches cold after the loop's sleep, most of it the
-interpreter walking objects. ``fused_tick`` does the same steps on arrays: the reader's tables and state
-(``drivers.frame_kernel``), the active FIS's compiled arrays, the guard's last output and limits, the command
-layout, and the ring row, all reached through two address tables (``runtime.array_table``) so the call's
-own cost stays ~1 us.
+``HILLoop._tick`` reads first (the reader's ``read``: its frames into its state arrays, ``drivers.frame_kernel``),
+evaluates a Python controller and the shadow if there are any, then calls ``tick_kernel`` once, and writes the
+guarded command. ``tick_kernel`` does, on arrays only:
 
-It is the fast path of ``HILLoop``, never a second behaviour: every decision that is not the common one is
-left to the loop's reference path (``HILLoop._tick``), with nothing changed that the reference path would
-change differently. That is any frame ``accept_records`` does not take inline (it and the rest of the tick's
-frames are then handled as ``SensorReader.poll`` does, and the tick continues on the reference path), any
-fault (stale floor, bus, overrun streak), the guard in its safe state, a command that is not finite, a swap
-pending at this tick boundary, a shadow controller, and any controller that is not a plain ``FISController``.
-tests/unit/test_fused_tick.py runs the fused and the reference loop on the same random and corrupted traffic
-and compares every ring row, command frame and counter.
+* the staleness of the floors (from the reader's state),
+* the FIS when the active controller is a compiled FIS (``fis.compiled.evaluate_kernel`` on its arrays),
+* the guard (``runtime.guard.guard_step``: faults, the safe state and its output, clamp and slew),
+* the ring row (every field but the tick's and the controller's timings, which the loop adds after).
+
+Python interprets objects at ~0.1 us an attribute, so a tick walked step by step costs tens of microseconds with
+the caches cold after the loop's sleep; here the arrays are reached through address tables
+(``runtime.array_table``: one argument instead of ~40) and the call's own cost stays ~1 us. The pure-Python
+twin the tests compare this with is ``tests/unit/oracle_tick.py`` (a whole tick of its own, never mixed in).
 """
 
 from __future__ import annotations
@@ -22,6 +20,7 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
+from core.errors import UsageError
 from drivers.frame_kernel import (
     NEVER,
     T_ACCEL,
@@ -33,12 +32,9 @@ from drivers.frame_kernel import (
     T_TRUTH_FORCE,
     TRUTH_GROUND,
     TRUTH_VERSION,
-    CommandTables,
-    accept_records,
-    encode_commands,
 )
-from drivers.record_ring import HEAD, TAIL, RecordRing
-from fis.compiled import CompiledFIS, _kernel
+from fis.compiled import KERNEL_ARRAYS, CompiledFIS, evaluate_kernel
+from fis.controller import FISController
 from runtime.array_table import (
     ArrayTable,
     f32_2,
@@ -50,218 +46,219 @@ from runtime.array_table import (
     f64_4,
     f64_5,
     i64_1,
-    i64_2,
     i64_3,
     u8_1,
-    u8_2,
 )
-from runtime.guard import F_STALE, clamp_and_slew
+from runtime.guard import F_BUS, F_STALE, SafetyGuard, guard_step
 
-#: the FIS arrays in CompiledFIS._run's argument order (the control table's first entries)
-FIS_ARRAYS = ("ops", "in_range", "out_mid", "mf_type", "mf_params", "rules", "rule_w", "rule_mu", "out_mu",
-              "blocks", "grid", "sugeno", "rule_curve", "rule_bounds", "rule_mom", "_y1", "_firing1", "_mu", "_xs",
-              "_fire", "_agg", "_cast", "_act", "_order", "_x1")
-# then: the guard's output and limits, the command layout, scale, crc table and payload rows, the row offsets
-C_OUT, C_VMAX, C_LAYOUT, C_SCALE, C_CRC, C_PAYLOAD, C_OFFSETS, C_PARAMS = range(25, 33)
-#: ring columns the kernel fills (the starts of record_schema's fields) in C_OFFSETS
+#: each FIS array the tick passes to evaluate_kernel: (CompiledFIS attribute, dtype, ndim), in its argument order
+FIS_SPEC = (("ops", np.int64, 1), ("in_range", np.float64, 3), ("out_mid", np.float64, 2),
+            ("mf_type", np.int64, 3), ("mf_params", np.float64, 4), ("rules", np.int64, 3),
+            ("rule_w", np.float64, 2), ("rule_mu", np.int64, 3), ("out_mu", np.float32, 4),
+            ("blocks", np.float64, 5), ("grid", np.float64, 4), ("sugeno", np.float64, 4),
+            ("rule_curve", np.float32, 4), ("rule_bounds", np.float32, 5), ("rule_mom", np.float64, 5),
+            ("_y1", np.float64, 2), ("_firing1", np.float64, 2), ("_mu", np.float64, 2), ("_xs", np.float64, 2),
+            ("_fire", np.float64, 2), ("_agg", np.float32, 2), ("_cast", np.float32, 2), ("_act", np.float64, 3),
+            ("_order", np.int64, 3), ("_x1", np.float64, 2))
+_FIS_INDEX = {name: k for k, (name, _, _) in enumerate(FIS_SPEC)}
+(F_OPS, F_IN_RANGE, F_OUT_MID, F_MF_TYPE, F_MF_PARAMS, F_RULES, F_RULE_W, F_RULE_MU, F_OUT_MU, F_BLOCKS, F_GRID,
+ F_SUGENO, F_RULE_CURVE, F_RULE_BOUNDS, F_RULE_MOM, F_Y1, F_FIRING1, F_MU, F_XS, F_FIRE, F_AGG, F_CAST, F_ACT, F_ORDER,
+ F_X1) = (_FIS_INDEX[name] for name, _, _ in FIS_SPEC)
+if tuple(name for name, _, _ in FIS_SPEC[:-1]) != KERNEL_ARRAYS:  # pragma: no cover - fis.compiled changed
+    raise ImportError("runtime.fused_tick.FIS_SPEC no longer matches fis.compiled.KERNEL_ARRAYS: update FIS_SPEC")
+
+#: the loop table's arrays (TickTables): the guard's state, the row's columns, and the Python side's inputs
+(L_OUT, L_HOLD, L_VMAX, L_STATE, L_PARAMS, L_OFFSETS, L_CMD, L_SHADOW, L_FIRING) = range(9)
+#: ring columns the kernel fills (the starts of record_schema's fields), in L_OFFSETS, then the firing width
 ROW_FIELDS = ("tick", "time_s", "lateness_us", "accel_mps2", "age_ticks", "fresh", "cmd_raw_V", "cmd_V",
               "shadow_cmd_V", "faults", "safe", "overrun", "rejected_total", "controller_swaps",
               "truth_ground_accel_mps2", "truth_disp_m", "truth_drift_m", "truth_force_N", "firing")
-#: C_PARAMS: the slew step (V per tick) and the tick period (s)
-P_STEP, P_DT = range(2)
-#: what fused_tick returns: REFER (a frame for the reference path: the ring's tail is at it), SENSORS_ONLY (the
-#: frames are in; the reference path takes the tick from the snapshot on), or DONE + guard flags (1 clamped,
-#: 2 slew-limited)
-REFER, SENSORS_ONLY, DONE = -1, 0, 1
+(O_TICK, O_TIME, O_LATENESS, O_ACCEL, O_AGE, O_FRESH, O_CMD_RAW, O_CMD, O_SHADOW, O_FAULTS, O_SAFE, O_OVERRUN,
+ O_REJECTED, O_SWAPS, O_GROUND, O_DISP, O_DRIFT, O_FORCE, O_FIRING, O_N_RULES) = range(len(ROW_FIELDS) + 1)
 
 
-class ControlTables:
-    """One FIS controller's arrays with the guard's, the command layout and the ring's columns, in one table.
+def record_schema(n_floors: int, n_dampers: int, n_rules: int) -> dict[str, int]:
+    """Fields of one tick record and their widths (fixed at deploy time; the ring is built from it)."""
+    schema = {
+        "tick": 1, "time_s": 1, "lateness_us": 1, "tick_us": 1, "eval_us": 1,
+        "accel_mps2": n_floors, "age_ticks": 1, "fresh": 1,
+        "cmd_raw_V": n_dampers, "cmd_V": n_dampers, "shadow_cmd_V": n_dampers,
+        "faults": 1, "safe": 1, "overrun": 1, "rejected_total": 1, "controller_swaps": 1,
+        "truth_ground_accel_mps2": 1, "truth_disp_m": n_floors, "truth_drift_m": n_floors,
+        "truth_force_N": n_dampers,
+    }
+    if n_rules:
+        schema["firing"] = n_rules
+    return schema
 
-    Built once per controller (``FusedTick.control_for``); the FIS and guard arrays are the objects
-    themselves, so the controller's ``output``/``firing`` and ``guard.out`` see every compiled tick."""
 
-    def __init__(self, compiled: CompiledFIS, guard: object, commands: CommandTables, offsets: np.ndarray,
-                 dt_s: float) -> None:
-        arrays = [getattr(compiled, name) for name in FIS_ARRAYS]
-        params = np.array([guard._step, dt_s], dtype=np.float64)  # noqa: SLF001
-        arrays += [guard.out, guard._vmax_V, commands.layout, commands.scale, commands.crc, commands.payload, offsets,
-                   params]
+class FISTables:
+    """A compiled FIS's arrays in one ArrayTable (the controller's own arrays: its ``output``/``firing`` see
+    every tick). Built once per controller (``TickTables.program``)."""
+
+    def __init__(self, compiled: CompiledFIS) -> None:
+        arrays = []
+        for name, dtype, ndim in FIS_SPEC:
+            a = getattr(compiled, name)
+            if a.dtype != dtype or a.ndim != ndim:
+                raise UsageError(f"compiled FIS array {name}: {a.dtype} with {a.ndim} dimensions, the tick kernel "
+                                 f"reads {np.dtype(dtype)} with {ndim}: update runtime.fused_tick.FIS_SPEC")
+            arrays.append(a)
         self.compiled = compiled
-        # the ArrayTable is what keeps params alive: its address is only an int in the table
-        self.arrays = ArrayTable(arrays, [*FIS_ARRAYS, "guard.out", "vmax", "layout", "scale", "crc", "payload",
-                                          "offsets", "params"])
+        self.arrays = ArrayTable(arrays, [name for name, _, _ in FIS_SPEC])
         self.table = self.arrays.table
 
 
+class TickTables:
+    """What one loop's ticks share: the guard's arrays, the ring's columns, the inputs the Python side fills
+    (a Python controller's command, the shadow's, a firing vector), and each FIS controller's table."""
+
+    def __init__(self, guard: SafetyGuard, offsets: dict[str, tuple[int, int]], n_floors: int) -> None:
+        missing = [name for name in ROW_FIELDS if name != "firing" and name not in offsets]
+        if missing:
+            raise UsageError(f"tick ring: no column for {', '.join(missing)}; build it from record_schema")
+        n_dampers = len(guard.out)
+        self.n_floors, self.n_dampers = n_floors, n_dampers
+        self.n_rules = offsets["firing"][1] - offsets["firing"][0] if "firing" in offsets else 0
+        self.offsets = np.array([*(offsets[name][0] if name in offsets else -1 for name in ROW_FIELDS), self.n_rules],
+                                dtype=np.int64)
+        self.cmd = np.zeros(n_dampers)
+        self.shadow = np.full(n_dampers, np.nan)
+        self.firing = np.full(max(1, self.n_rules), np.nan)
+        self.arrays = ArrayTable([guard.out, guard.hold, guard.vmax_V, guard.state, guard.params, self.offsets,
+                                  self.cmd, self.shadow, self.firing],
+                                 ["guard.out", "guard.hold", "guard.vmax_V", "guard.state", "guard.params", "offsets",
+                                  "cmd", "shadow", "firing"])
+        self.table = self.arrays.table
+        self.no_fis = np.zeros(1, dtype=np.int64)  # fis_on False: never read
+        # id(controller) -> (controller, its FISTables or None); the entry keeps both alive
+        self._programs: dict[int, tuple[object, FISTables | None]] = {}
+
+    def program(self, controller: object) -> np.ndarray | None:
+        """The FIS table of controller when the kernel evaluates it (a one-FIS compiled FIS with the rig's
+        inputs and outputs), else None (the loop calls its ``evaluate``)."""
+        entry = self._programs.get(id(controller))
+        if entry is None or entry[0] is not controller:
+            entry = (controller, self._build(controller))
+            self._programs[id(controller)] = entry
+        return None if entry[1] is None else entry[1].table
+
+    def _build(self, controller: object) -> FISTables | None:
+        compiled = getattr(controller, "compiled", None)
+        if not isinstance(compiled, CompiledFIS) or compiled.n_population != 1 \
+                or compiled.n_inputs != self.n_floors or compiled.n_outputs != self.n_dampers \
+                or type(controller).evaluate is not _FIS_EVALUATE:
+            return None
+        return FISTables(compiled)
+
+
+#: a subclass that overrides evaluate is run through its evaluate, not the compiled FIS it holds
+_FIS_EVALUATE = FISController.evaluate
+
+
 @nb.njit(cache=True)
-def fused_tick(rec: np.ndarray, ring_ctr: np.ndarray, tick: int, sensors: np.ndarray, control: np.ndarray,
-               control_on: bool, stale_ticks: int, faults_in: int, mode: int, row_buf: np.ndarray, row_i: int,
-               lateness_us: float, overrun: bool, rejected_total: int, swaps: int) -> int:
-    """The frames waiting in the reader's ring (rec, ring_ctr: a RecordRing) into its state, then (control_on, no
-    fault) the FIS, the guard's clamp and slew, the command payloads and the ring row. Returns REFER (the ring's
-    tail left at the frame the reference path must see), SENSORS_ONLY, or DONE + guard flags."""
+def tick_kernel(tick: int, sensors: np.ndarray, loop: np.ndarray, fis: np.ndarray, fis_on: bool, has_cmd: bool,
+                has_shadow: bool, have_sensors: bool, faults_in: int, stale_ticks: int, row_buf: np.ndarray,
+                row_i: int, lateness_us: float, overrun: bool, rejected_total: int, swaps: int, dt_s: float) -> int:
+    """Staleness, the FIS (fis_on) or the command the Python side put in the loop table (has_cmd), the guard and
+    the ring row (row_i >= 0); returns the tick's faults. have_sensors False: the read failed this tick."""
     accel, last_tick, fresh = f64_1(sensors, T_ACCEL), i64_1(sensors, T_LAST_TICK), u8_1(sensors, T_FRESH)
     n_floors = accel.shape[0]
-    for i in range(n_floors):  # SensorReader.begin_tick
-        fresh[i] = 0
-    n = ring_ctr[HEAD]
-    k = accept_records(rec, ring_ctr[TAIL], n, tick, sensors)
-    ring_ctr[TAIL] = k  # consumed up to the frame the reference path takes (all of them: k == n)
-    if k < n:
-        return REFER
-    if not control_on:
-        return SENSORS_ONLY
+    faults = faults_in
     age = 0
     complete = True
-    for i in range(n_floors):
-        a = tick - last_tick[i]
-        if a >= NEVER:
-            a = NEVER
-        if a > age:
-            age = a
-        if fresh[i] == 0:
-            complete = False
-    faults = faults_in
-    if age > stale_ticks:
-        faults |= F_STALE
-    if faults:
-        return SENSORS_ONLY
-    c = control
-    x1, y1, firing1 = f64_2(c, 24), f64_2(c, 15), f64_2(c, 16)
-    for i in range(n_floors):
-        x1[0, i] = accel[i]
-    _kernel(x1, False, i64_1(c, 0), f64_3(c, 1), f64_2(c, 2), i64_3(c, 3), f64_4(c, 4), i64_3(c, 5), f64_2(c, 6),
-            i64_3(c, 7), f32_4(c, 8), f64_5(c, 9), f64_4(c, 10), f64_4(c, 11), f32_4(c, 12), f32_5(c, 13),
-            f64_5(c, 14), y1, firing1, f64_2(c, 17), f64_2(c, 18), f64_2(c, 19), f32_2(c, 20), f32_2(c, 21),
-            f64_3(c, 22), i64_3(c, 23))
-    cmd = y1[0]
-    for d in range(cmd.shape[0]):
-        if not np.isfinite(cmd[d]):
-            return SENSORS_ONLY  # the guard's NaN handling: the reference path evaluates again and goes safe
-    out = f64_1(c, C_OUT)
-    params = f64_1(c, C_PARAMS)
-    flags = clamp_and_slew(cmd, out, f64_1(c, C_VMAX), params[P_STEP])
-    encode_commands(out, tick, mode, i64_2(c, C_LAYOUT), f64_2(c, C_SCALE), u8_1(c, C_CRC), u8_2(c, C_PAYLOAD))
+    if have_sensors:
+        for i in range(n_floors):
+            a = tick - last_tick[i]
+            if a >= NEVER:
+                a = NEVER
+            if a > age:
+                age = a
+            if fresh[i] == 0:
+                complete = False
+        if age > stale_ticks:
+            faults |= F_STALE
+    else:
+        faults |= F_STALE | F_BUS
+    cmd, firing = f64_1(loop, L_CMD), f64_1(loop, L_FIRING)
+    fis_firing = firing
+    if fis_on:
+        x1, y1 = f64_2(fis, F_X1), f64_2(fis, F_Y1)
+        fis_firing = f64_2(fis, F_FIRING1)[0]
+        if have_sensors:
+            for i in range(n_floors):
+                x1[0, i] = accel[i]
+            _evaluate_fis(x1, fis)
+            for d in range(cmd.shape[0]):
+                cmd[d] = y1[0, d]
+            has_cmd = True
+    out = f64_1(loop, L_OUT)
+    state = i64_1(loop, L_STATE)
+    faults = guard_step(cmd, has_cmd, faults, out, f64_1(loop, L_HOLD), f64_1(loop, L_VMAX), state,
+                        f64_1(loop, L_PARAMS))
     if row_i >= 0:
-        _write_row(row_buf[row_i], i64_1(c, C_OFFSETS), tick, tick * params[P_DT], lateness_us, accel, age,
-                   complete, cmd, out, overrun, rejected_total, swaps, sensors, firing1[0])
-    return DONE + flags
+        _write_row(row_buf[row_i], i64_1(loop, L_OFFSETS), tick, tick * dt_s, lateness_us, have_sensors, accel, age,
+                   complete, has_cmd, cmd, out, has_shadow, f64_1(loop, L_SHADOW), faults, state[0], overrun,
+                   rejected_total, swaps, sensors, fis_firing)
+    return faults
 
 
 @nb.njit(inline="always")
-def _write_row(row: np.ndarray, o: np.ndarray, tick: int, time_s: float, lateness_us: float, accel: np.ndarray,
-               age: int, complete: bool, cmd: np.ndarray, out: np.ndarray, overrun: bool, rejected_total: int,
+def _evaluate_fis(x1: np.ndarray, f: np.ndarray) -> None:
+    """evaluate_kernel on one row, the FIS's arrays by name from its table."""
+    evaluate_kernel(x1, False, i64_1(f, F_OPS), f64_3(f, F_IN_RANGE), f64_2(f, F_OUT_MID), i64_3(f, F_MF_TYPE),
+                    f64_4(f, F_MF_PARAMS), i64_3(f, F_RULES), f64_2(f, F_RULE_W), i64_3(f, F_RULE_MU),
+                    f32_4(f, F_OUT_MU), f64_5(f, F_BLOCKS), f64_4(f, F_GRID), f64_4(f, F_SUGENO),
+                    f32_4(f, F_RULE_CURVE), f32_5(f, F_RULE_BOUNDS), f64_5(f, F_RULE_MOM), f64_2(f, F_Y1),
+                    f64_2(f, F_FIRING1), f64_2(f, F_MU), f64_2(f, F_XS), f64_2(f, F_FIRE), f32_2(f, F_AGG),
+                    f32_2(f, F_CAST), f64_3(f, F_ACT), i64_3(f, F_ORDER))
+
+
+@nb.njit(inline="always")
+def _write_row(row: np.ndarray, o: np.ndarray, tick: int, time_s: float, lateness_us: float, have_sensors: bool,
+               accel: np.ndarray, age: int, complete: bool, has_cmd: bool, cmd: np.ndarray, out: np.ndarray,
+               has_shadow: bool, shadow: np.ndarray, faults: int, safe: int, overrun: bool, rejected_total: int,
                swaps: int, sensors: np.ndarray, firing: np.ndarray) -> None:
-    """HILLoop._row_values' row of a healthy tick (no faults, not safe, no shadow); tick_us and eval_us are
-    the caller's (measured after this call)."""
+    """record_schema's row (tick_us and eval_us are the caller's, measured after this call)."""
     n_floors, n_dampers = accel.shape[0], out.shape[0]
-    row[o[0]] = tick
-    row[o[1]] = time_s
-    row[o[2]] = lateness_us
+    row[o[O_TICK]] = tick
+    row[o[O_TIME]] = time_s
+    row[o[O_LATENESS]] = lateness_us
     for i in range(n_floors):
-        row[o[3] + i] = accel[i]
-    row[o[4]] = age
-    row[o[5]] = 1.0 if complete else 0.0
+        row[o[O_ACCEL] + i] = accel[i] if have_sensors else np.nan
+    row[o[O_AGE]] = age if have_sensors else np.nan
+    row[o[O_FRESH]] = 1.0 if have_sensors and complete else 0.0
     for d in range(n_dampers):
-        row[o[6] + d] = cmd[d]
-        row[o[7] + d] = out[d]
-        row[o[8] + d] = np.nan
-    row[o[9]] = 0.0
-    row[o[10]] = 0.0
-    row[o[11]] = 1.0 if overrun else 0.0
-    row[o[12]] = rejected_total
-    row[o[13]] = swaps
+        row[o[O_CMD_RAW] + d] = cmd[d] if has_cmd else np.nan
+        row[o[O_CMD] + d] = out[d]
+        row[o[O_SHADOW] + d] = shadow[d] if has_shadow else np.nan
+    row[o[O_FAULTS]] = faults
+    row[o[O_SAFE]] = safe
+    row[o[O_OVERRUN]] = 1.0 if overrun else 0.0
+    row[o[O_REJECTED]] = rejected_total
+    row[o[O_SWAPS]] = swaps
     ints, scalars = i64_1(sensors, T_INTS), f64_1(sensors, T_SCALARS)
-    if ints[TRUTH_VERSION] == 0:
-        row[o[14]] = np.nan
+    if not have_sensors or ints[TRUTH_VERSION] == 0:
+        row[o[O_GROUND]] = np.nan
         for i in range(n_floors):
-            row[o[15] + i] = np.nan
-            row[o[16] + i] = np.nan
+            row[o[O_DISP] + i] = np.nan
+            row[o[O_DRIFT] + i] = np.nan
         for d in range(n_dampers):
-            row[o[17] + d] = np.nan
+            row[o[O_FORCE] + d] = np.nan
     else:
         drift, force = f64_1(sensors, T_TRUTH_DRIFT), f64_1(sensors, T_TRUTH_FORCE)
-        row[o[14]] = scalars[TRUTH_GROUND]
+        row[o[O_GROUND]] = scalars[TRUTH_GROUND]
         disp = 0.0
         for i in range(n_floors):
-            disp += drift[i]
-            row[o[15] + i] = disp
-            row[o[16] + i] = drift[i]
+            disp += drift[i]  # displacement = cumulative drift
+            row[o[O_DISP] + i] = disp
+            row[o[O_DRIFT] + i] = drift[i]
         for d in range(n_dampers):
-            row[o[17] + d] = force[d]
-    if o[18] >= 0:  # the ring's firing columns: this controller's firing if it has as many rules, else NaN
-        same = firing.shape[0] == o[19]
-        for r in range(o[19]):
-            row[o[18] + r] = firing[r] if same else np.nan
-
-
-class FusedPath:
-    """What ``HILLoop`` needs to run its healthy real-time ticks through ``fused_tick``: the reader's table, the
-    row's columns, and the control table of each FIS controller it has run (built on first use, or ahead by
-    ``prepare`` in the thread that requests a swap)."""
-
-    kernel = staticmethod(fused_tick)
-    REFER, DONE = REFER, DONE
-
-    def __init__(self, reader: object, writer: object, guard: object, offsets: dict[str, tuple[int, int]],
-                 dt_s: float) -> None:
-        self.sensors: np.ndarray = reader.tables.table  # type: ignore[attr-defined]
-        self.commands: CommandTables = writer.tables  # type: ignore[attr-defined]
-        self.guard = guard
-        self.dt_s = dt_s
-        self.n_inputs = len(reader.tables.accel)  # type: ignore[attr-defined]
-        self.n_dampers = len(guard.out)  # type: ignore[attr-defined]
-        self.n_rules = offsets["firing"][1] - offsets["firing"][0] if "firing" in offsets else 0
-        # the fields' first columns, then the ring's firing width (a controller with another rule count: NaN there)
-        self.offsets = np.array([*(offsets[name][0] if name in offsets else -1 for name in ROW_FIELDS), self.n_rules],
-                                dtype=np.int64)
-        self.no_control = np.zeros(1, dtype=np.int64)  # control_on is False: never read
-        # id(controller) -> (controller, its ControlTables or None); the entry keeps both alive
-        self._tables: dict[int, tuple[object, ControlTables | None]] = {}
-
-    @classmethod
-    def build(cls, reader: object, writer: object, guard: object, ring: object, dt_s: float) -> FusedPath | None:
-        """A FusedPath where this reader, writer, guard and ring are the ones fused_tick works on, else None
-        (then every tick takes the reference path)."""
-        from drivers.commands import CommandWriter
-        from drivers.sensors import SensorReader
-        from runtime.guard import SafetyGuard
-
-        if type(reader) is not SensorReader or type(writer) is not CommandWriter or type(guard) is not SafetyGuard:
-            return None
-        v_max = [w[2] for w in writer.codec.command_wire()]  # type: ignore[attr-defined]
-        if len(v_max) != len(guard.out) or any(g > c for g, c in zip(guard._vmax, v_max, strict=True)):  # noqa: SLF001
-            return None  # the reference writer refuses what the guard allows: its FrameError path decides
-        if not all(name in ring.offsets for name in ROW_FIELDS if name != "firing"):  # type: ignore[attr-defined]
-            return None
-        path = cls(reader, writer, guard, ring.offsets, dt_s)  # type: ignore[attr-defined]
-        # compiled (or loaded from numba's cache) now, with the argument types of the loop's calls, not on a tick
-        probe = RecordRing(1)
-        fused_tick(probe.array, probe.ctr, 0, path.sensors, path.no_control, False, 1, 0, 0, ring.buffer, -1,
-                   0.0, False, 0, 0)  # type: ignore[attr-defined]
-        return path
-
-    def control_for(self, controller: object) -> np.ndarray | None:
-        """The control table of controller, or None when fused_tick cannot run it (the reference path does)."""
-        entry = self._tables.get(id(controller))
-        if entry is None or entry[0] is not controller:
-            entry = (controller, self._build(controller))
-            self._tables[id(controller)] = entry
-        return None if entry[1] is None else entry[1].table
-
-    prepare = control_for
-
-    def _build(self, controller: object) -> ControlTables | None:
-        from fis.controller import FISController
-
-        if type(controller) is not FISController:
-            return None
-        compiled = controller.compiled
-        if type(compiled) is not CompiledFIS or compiled.n_population != 1 or compiled.n_inputs != self.n_inputs \
-                or compiled.n_outputs != self.n_dampers:
-            return None
-        return ControlTables(compiled, self.guard, self.commands, self.offsets, self.dt_s)
+            row[o[O_FORCE] + d] = force[d]
+    if o[O_FIRING] >= 0:  # the ring's firing columns: the controller's firing if it has as many rules, else NaN
+        same = firing.shape[0] == o[O_N_RULES]
+        for r in range(o[O_N_RULES]):
+            row[o[O_FIRING] + r] = firing[r] if same else np.nan
 
 
 def compile_kernels(rig_path: str | None = None) -> None:
@@ -276,10 +273,8 @@ def compile_kernels(rig_path: str | None = None) -> None:
     from drivers.rig_config import CONFIG_DIR, load_rig
     from drivers.sensors import SensorReader
     from fis.controller import FISController
-    from runtime.guard import guard_config
     from runtime.controller_slot import ControllerSlot
-    from runtime.guard import SafetyGuard
-    from runtime.hil_loop import HILLoop, record_schema
+    from runtime.guard import guard_config
     from runtime.ring import TickRing
 
     rig = load_rig(rig_path or Path(CONFIG_DIR) / "rig.toml")
@@ -287,8 +282,19 @@ def compile_kernels(rig_path: str | None = None) -> None:
     try:
         controller = FISController.from_file(Path(CONFIG_DIR) / "controllers" / "miso_starter.fis.json", 1)
         ring = TickRing(record_schema(rig.n_floors, rig.n_dampers, len(controller.firing)), capacity=4)
-        HILLoop(SensorReader(bus, RigCodec(rig), rig), CommandWriter(bus, RigCodec(rig), rig),
-                ControllerSlot(controller), SafetyGuard(guard_config(rig)), ring, rate_hz=rig.rate_hz,
-                n_floors=rig.n_floors, n_dampers=rig.n_dampers)
+        reader = SensorReader(bus, RigCodec(rig), rig)
+        CommandWriter(bus, RigCodec(rig), rig)
+        warm(reader.tables.table, SafetyGuard(guard_config(rig)), ring, rig.n_floors, ControllerSlot(controller))
     finally:
         bus.shutdown()
+
+
+def warm(sensors: np.ndarray, guard: SafetyGuard, ring: object, n_floors: int, slot: object) -> TickTables:
+    """The loop's TickTables, with the kernel compiled (or loaded) for its argument types on copies of the state:
+    nothing the run sees changes."""
+    scratch = TickTables(SafetyGuard(guard.cfg), ring.offsets, n_floors)  # type: ignore[attr-defined]
+    tick_kernel(0, sensors, scratch.table, scratch.no_fis, False, False, False, True, 0, 1,
+                np.full((1, ring.width), np.nan), -1, 0.0, False, 0, 0, 0.001)  # type: ignore[attr-defined]
+    tables = TickTables(guard, ring.offsets, n_floors)  # type: ignore[attr-defined]
+    tables.program(slot.active.controller)  # type: ignore[attr-defined]
+    return tables

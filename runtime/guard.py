@@ -7,14 +7,16 @@ Every tick the guard turns the controller's request into the command written to 
   able to bang the dampers);
 * safe state, entered on any fault of this tick (a stale sensor: no valid frame for more than
   ``stale_ticks``; a bus fault; ``overrun_streak`` overruns in a row; a NaN/inf command; a controller
-  that raised): ``passive-off`` (0 V, the fail-safe state of an MR damper), ``passive-on`` (V_max), or
-  ``hold-ramp`` (hold the last command written, ramping it linearly to 0 V over ``hold_ramp_s``). The
-  safe output is applied at once, without the slew limit: it is the state we trust;
+  that raised; a lost deadline: more than ``stale_ticks`` periods passed without a tick, e.g. the process
+  was stopped, so whatever arrives next was not watched over): ``passive-off`` (0 V, the fail-safe state
+  of an MR damper), ``passive-on`` (V_max), or ``hold-ramp`` (hold the last command written, ramping it
+  linearly to 0 V over ``hold_ramp_s``). The safe output is applied at once, without the slew limit: it is
+  the state we trust;
 * the guard leaves the safe state only after ``recover_ticks`` consecutive fault-free ticks, and then
   slews from the safe output to the controller's command (bumpless).
 
-The clamp and slew limit is ``clamp_and_slew``, compiled: the guard calls it, and so does the loop's compiled
-tick (runtime.fused_tick), so both paths limit commands with the same code.
+One implementation, compiled: ``guard_step`` (with ``clamp_and_slew``), on the guard's state arrays, called by
+``SafetyGuard.apply`` and from inside the loop's compiled tick (runtime.fused_tick).
 """
 
 from __future__ import annotations
@@ -39,8 +41,9 @@ F_BUS = 2
 F_OVERRUN = 4
 F_NAN = 8
 F_CONTROLLER = 16
+F_DEADLINE = 32
 FAULT_NAMES = {F_STALE: "stale_sensor", F_BUS: "bus_fault", F_OVERRUN: "overrun_streak", F_NAN: "nan_command",
-               F_CONTROLLER: "controller_error"}
+               F_CONTROLLER: "controller_error", F_DEADLINE: "deadline_lost"}
 
 
 @dataclass(frozen=True)
@@ -74,7 +77,11 @@ def guard_config(rig: RigConfig) -> GuardConfig:
 
 
 class SafetyGuard:
-    """Stateful: remembers the last command written, whether it is safe, and fault counters."""
+    """Stateful: remembers the last command written, whether it is safe, and fault counters.
+
+    The state is in arrays (``out``, ``hold``, ``state``, ``params``) stepped by ``guard_step``, compiled: the
+    loop's tick kernel (runtime.fused_tick) calls it inside its one compiled call, and ``apply`` calls the same
+    function from Python (simulations, tests), so the guard has one implementation."""
 
     def __init__(self, cfg: GuardConfig, start_safe: bool = False) -> None:
         """start_safe: begin in the safe state (not counted as an entry) and arm after recover_ticks healthy
@@ -82,29 +89,67 @@ class SafetyGuard:
         self.cfg = cfg
         self.n = len(cfg.v_max_V)
         self._vmax = [float(v) for v in cfg.v_max_V]
-        self._vmax_V = np.array(self._vmax)  # clamp_and_slew's
-        clamp_and_slew(np.zeros(self.n), np.zeros(self.n), self._vmax_V, 0.0)  # compiled now, not on a tick
-        self._step = cfg.slew_V_per_s * cfg.dt_s
-        self._ramp_ticks = max(1, round(cfg.hold_ramp_s / cfg.dt_s)) if cfg.hold_ramp_s > 0 else 0
+        self.vmax_V = np.array(self._vmax)
         self.out = np.zeros(self.n)  # the command written last (reused every tick)
-        self._hold = [0.0] * self.n
-        self.safe = False
-        self.faults = 0           # fault bits of the latest tick
-        self.safe_reason = 0      # bits that caused the current/last safe-state entry
-        self.entries = 0
-        self.entries_by_reason = {name: 0 for name in FAULT_NAMES.values()}
-        self.fault_ticks = 0
-        self.nan_commands = 0
-        self.clamped_ticks = 0
-        self.slew_limited_ticks = 0
-        self.safe_ticks = 0
-        self._healthy = 0
-        self._ramp_k = 0
+        self.hold = np.zeros(self.n)  # the output when the safe state was entered (hold-ramp)
+        self.state = np.zeros(G_N, dtype=np.int64)
+        ramp_ticks = max(1, round(cfg.hold_ramp_s / cfg.dt_s)) if cfg.hold_ramp_s > 0 else 0
+        self.params = np.array([cfg.slew_V_per_s * cfg.dt_s, ramp_ticks, cfg.recover_ticks,
+                                SAFE_STATES.index(cfg.safe_state)], dtype=np.float64)
+        self._no_cmd = np.zeros(self.n)
         if start_safe:
-            self.safe = True
+            self.state[G_SAFE] = 1
+        guard_step(self._no_cmd, True, 0, self.out.copy(), self.hold.copy(), self.vmax_V, self.state.copy(),
+                   self.params)  # compiled (or loaded from numba's cache) now, not on a tick
 
-    def fault_bits(self, age_ticks: int, bus_ok: bool, overrun_streak: int) -> int:
-        """Faults from the tick's inputs (the NaN check happens in apply)."""
+    # the counters, read from the state array
+    @property
+    def safe(self) -> bool:
+        return bool(self.state[G_SAFE])
+
+    @property
+    def faults(self) -> int:
+        """Fault bits of the latest tick."""
+        return int(self.state[G_FAULTS])
+
+    @property
+    def safe_reason(self) -> int:
+        """Bits that caused the current/last safe-state entry."""
+        return int(self.state[G_SAFE_REASON])
+
+    @property
+    def entries(self) -> int:
+        return int(self.state[G_ENTRIES])
+
+    @property
+    def entries_by_reason(self) -> dict[str, int]:
+        return {name: int(self.state[G_BY_REASON + k]) for k, name in enumerate(FAULT_NAMES.values())}
+
+    @property
+    def fault_ticks(self) -> int:
+        return int(self.state[G_FAULT_TICKS])
+
+    @property
+    def nan_commands(self) -> int:
+        return int(self.state[G_NAN])
+
+    @property
+    def clamped_ticks(self) -> int:
+        return int(self.state[G_CLAMPED])
+
+    @property
+    def slew_limited_ticks(self) -> int:
+        return int(self.state[G_SLEWED])
+
+    @property
+    def safe_ticks(self) -> int:
+        return int(self.state[G_SAFE_TICKS])
+
+    def fault_bits(self, age_ticks: int, bus_ok: bool, overrun_streak: int, missed_slots: int = 0) -> int:
+        """Faults from the tick's inputs (staleness by age; the NaN check happens in the step).
+
+        missed_slots: deadlines this tick's start passed without a tick (the process was stopped or starved);
+        more than stale_ticks of them is a lost deadline, a fault however fresh the frames look afterwards."""
         bits = 0
         if age_ticks > self.cfg.stale_ticks:
             bits |= F_STALE
@@ -112,81 +157,92 @@ class SafetyGuard:
             bits |= F_BUS
         if overrun_streak >= self.cfg.overrun_streak:
             bits |= F_OVERRUN
+        if missed_slots > self.cfg.stale_ticks:
+            bits |= F_DEADLINE
         return bits
 
     def apply(self, cmd_V: np.ndarray | None, faults: int) -> np.ndarray:
         """The command to write this tick (``self.out``, reused); cmd_V None means the controller failed."""
         if cmd_V is None:
-            faults |= F_CONTROLLER
-        else:
-            for j in range(self.n):
-                if not math.isfinite(cmd_V[j]):
-                    faults |= F_NAN
-                    self.nan_commands += 1
-                    break
-        self.faults = faults
-        if faults:
-            self.fault_ticks += 1
-            self._healthy = 0
-            if not self.safe:
-                self._enter(faults)
-        elif self.safe:
-            self._healthy += 1
-            if self._healthy >= self.cfg.recover_ticks:
-                self.safe = False
-        if self.safe:
-            self.safe_ticks += 1
-            self._safe_output()
-        else:
-            self._limit(cmd_V)  # type: ignore[arg-type]
-        return self.out
-
-    def _enter(self, faults: int) -> None:
-        self.safe = True
-        self.entries += 1
-        self.safe_reason = faults
-        for bit, name in FAULT_NAMES.items():
-            if faults & bit:
-                self.entries_by_reason[name] += 1
-        for j in range(self.n):
-            self._hold[j] = float(self.out[j])
-        self._ramp_k = 0
-
-    def _safe_output(self) -> None:
-        state = self.cfg.safe_state
-        out = self.out
-        if state == "passive-off":
-            out[:] = 0.0
-        elif state == "passive-on":
-            for j in range(self.n):
-                out[j] = self._vmax[j]
-        else:  # hold-ramp: hold the last command, ramp to 0 V over hold_ramp_s
-            self._ramp_k += 1
-            frac = 0.0 if self._ramp_ticks == 0 else max(0.0, 1.0 - self._ramp_k / self._ramp_ticks)
-            for j in range(self.n):
-                out[j] = self._hold[j] * frac
-
-    def _limit(self, cmd_V: np.ndarray) -> None:
+            guard_step(self._no_cmd, False, faults, self.out, self.hold, self.vmax_V, self.state, self.params)
+            return self.out
         cmd = cmd_V
         if type(cmd) is not np.ndarray or cmd.dtype != np.float64 or cmd.ndim != 1 or not cmd.flags.c_contiguous \
                 or not cmd.flags.writeable:  # any other array would be a new signature: a compile on the tick
             cmd = np.array(cmd_V, dtype=np.float64).reshape(-1)
-        self.count_limits(clamp_and_slew(cmd, self.out, self._vmax_V, self._step))
-
-    def count_limits(self, flags: int) -> None:
-        """clamp_and_slew's flags into the counters (here, and after the loop's compiled tick limited a command)."""
-        self.clamped_ticks += flags & CLAMPED
-        self.slew_limited_ticks += flags >> 1
+        guard_step(cmd, True, faults, self.out, self.hold, self.vmax_V, self.state, self.params)
+        return self.out
 
     def counters(self) -> dict:
         return {"safe": self.safe, "safe_state": self.cfg.safe_state, "safe_state_entries": self.entries,
-                "entries_by_reason": dict(self.entries_by_reason), "fault_ticks": self.fault_ticks,
+                "entries_by_reason": self.entries_by_reason, "fault_ticks": self.fault_ticks,
                 "safe_ticks": self.safe_ticks, "nan_commands": self.nan_commands,
                 "clamped_ticks": self.clamped_ticks, "slew_limited_ticks": self.slew_limited_ticks}
 
 
 #: clamp_and_slew's flags
 CLAMPED, SLEWED = 1, 2
+#: SafetyGuard.state: safe flag, latest faults, entry reason, counters, healthy streak, ramp step, entries by reason
+(G_SAFE, G_FAULTS, G_SAFE_REASON, G_ENTRIES, G_FAULT_TICKS, G_NAN, G_CLAMPED, G_SLEWED, G_SAFE_TICKS, G_HEALTHY,
+ G_RAMP_K, G_BY_REASON) = range(12)
+G_N = G_BY_REASON + len(FAULT_NAMES)
+#: SafetyGuard.params: slew step (V per tick), hold-ramp ticks, recover ticks, safe state (index in SAFE_STATES)
+P_STEP, P_RAMP_TICKS, P_RECOVER, P_SAFE_STATE = range(4)
+SAFE_PASSIVE_OFF, SAFE_PASSIVE_ON, SAFE_HOLD_RAMP = range(3)
+
+
+@nb.njit(cache=True)
+def guard_step(cmd_V: np.ndarray, has_cmd: bool, faults: int, out: np.ndarray, hold: np.ndarray,
+               v_max_V: np.ndarray, state: np.ndarray, params: np.ndarray) -> int:
+    """One tick of the guard: cmd_V (ignored when has_cmd is False: the controller failed) and the tick's input
+    faults into out; returns the tick's faults (with F_NAN / F_CONTROLLER)."""
+    n = out.shape[0]
+    if not has_cmd:
+        faults |= F_CONTROLLER
+    else:
+        for j in range(n):
+            if not np.isfinite(cmd_V[j]):
+                faults |= F_NAN
+                state[G_NAN] += 1
+                break
+    state[G_FAULTS] = faults
+    if faults:
+        state[G_FAULT_TICKS] += 1
+        state[G_HEALTHY] = 0
+        if state[G_SAFE] == 0:  # entering: remember why and what was written
+            state[G_SAFE] = 1
+            state[G_ENTRIES] += 1
+            state[G_SAFE_REASON] = faults
+            for b in range(G_N - G_BY_REASON):
+                if faults & (1 << b):
+                    state[G_BY_REASON + b] += 1
+            for j in range(n):
+                hold[j] = out[j]
+            state[G_RAMP_K] = 0
+    elif state[G_SAFE]:
+        state[G_HEALTHY] += 1
+        if state[G_HEALTHY] >= params[P_RECOVER]:
+            state[G_SAFE] = 0
+    if state[G_SAFE]:
+        state[G_SAFE_TICKS] += 1
+        mode = int(params[P_SAFE_STATE])
+        if mode == SAFE_PASSIVE_OFF:
+            for j in range(n):
+                out[j] = 0.0
+        elif mode == SAFE_PASSIVE_ON:
+            for j in range(n):
+                out[j] = v_max_V[j]
+        else:  # hold-ramp: hold the last command, ramp to 0 V over hold_ramp_s
+            state[G_RAMP_K] += 1
+            ramp = params[P_RAMP_TICKS]
+            frac = 0.0 if ramp == 0 else max(0.0, 1.0 - state[G_RAMP_K] / ramp)
+            for j in range(n):
+                out[j] = hold[j] * frac
+    else:
+        flags = clamp_and_slew(cmd_V, out, v_max_V, params[P_STEP])
+        state[G_CLAMPED] += flags & CLAMPED
+        state[G_SLEWED] += flags >> 1
+    return faults
 
 
 @nb.njit(cache=True)

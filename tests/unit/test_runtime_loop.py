@@ -9,13 +9,13 @@ With no quantization the loop must reproduce ``simulate()`` exactly.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numpy as np
 import pytest
 
 from analysis.simulation import simulate
 from core.errors import BusError
+from drivers.frame_kernel import TRUTH_GROUND, TRUTH_VERSION, SensorTables
 from runtime.controller_slot import ControllerSlot
 from runtime.controllers import Controller, Passive
 from runtime.guard import GuardConfig, SafetyGuard
@@ -25,15 +25,9 @@ from sim_plant.ground_motion import load_record
 from sim_plant.plant import SimulatedPlant, load_system
 
 
-@dataclass
-class Snap:
-    accel_mps2: np.ndarray
-    age_ticks: int
-    fresh: bool
-    truth: dict
-
-
 class DirectPlant:
+    """A reader (its state arrays filled directly, no frames) and a writer over a SimulatedPlant."""
+
     def __init__(self, system, motion) -> None:
         self.plant = SimulatedPlant(system)
         self.ag = motion.resampled(system.dt_s).accel_mps2
@@ -41,25 +35,32 @@ class DirectPlant:
         self.in_effect = np.zeros(system.n_dampers)  # command held over the step that starts at the plant tick
         self.silent: set[int] = set()
         self.bus_down: set[int] = set()
-        self.age = 0
-        self.last_accel = np.zeros(system.n_floors)
         self.written: list[tuple[int, np.ndarray]] = []
+        self.tables = SensorTables(None, system.n_floors, system.n_dampers, 3)
+        self.plant_status = None
+        self.frames = 0
+        self.rejected_total = 0
 
-    def poll_lockstep(self, tick: int, counter: int, timeout_s: float) -> Snap:
+    def read_lockstep(self, tick: int, counter: int, timeout_s: float) -> bool:
         if tick > 0:
             self.plant.advance(self.ag[tick - 1], self.ag[tick], self.in_effect[None, :])
             self.in_effect[:] = self.cmd  # written at tick-1: acts from this tick on
         accel, drift, force = self.plant.outputs(self.in_effect)
-        if tick in self.silent:
-            self.age += 1
-        else:
-            self.age = 0
-            self.last_accel = accel[0].copy()
-        return Snap(self.last_accel, self.age, tick not in self.silent,
-                    {"drift_m": drift[0].copy(), "force_N": force[0].copy(), "ground_accel_mps2": self.ag[tick]})
+        t = self.tables
+        t.fresh[:] = 0
+        if tick not in self.silent:
+            t.accel[:] = accel[0]
+            t.last_tick[:] = tick
+            t.fresh[:] = 1
+        t.truth_drift[:] = drift[0]
+        t.truth_force[:] = force[0]
+        t.scalars[TRUTH_GROUND] = self.ag[tick]
+        t.ints[TRUTH_VERSION] += 1
+        self.frames += 1
+        return tick not in self.silent
 
-    def poll(self, tick: int) -> Snap:
-        return self.poll_lockstep(tick, tick, 0.0)
+    def read(self, tick: int) -> None:
+        self.read_lockstep(tick, tick, 0.0)
 
     def write(self, cmd_V: np.ndarray, counter: int, mode: int = 0) -> None:
         if counter in self.bus_down:
@@ -228,10 +229,10 @@ def test_the_swap_ack_is_resolved_after_the_swap_ticks_write(system, motion) -> 
 
 def test_lockstep_gives_up_when_the_plant_is_silent(system, motion) -> None:
     class Dead(DirectPlant):
-        def poll_lockstep(self, tick, counter, timeout_s):
+        def read_lockstep(self, tick, counter, timeout_s):
             if tick >= 50:
                 raise TimeoutError("no frames")
-            return super().poll_lockstep(tick, counter, timeout_s)
+            return super().read_lockstep(tick, counter, timeout_s)
 
     plant = Dead(system, motion)
     loop = _loop(system, plant, Passive(1, 1.0), 1000)
@@ -260,17 +261,29 @@ class _Clock:
 class AgeReader:
     """Real-time reader semantics: the last value and its age in ticks; silent between given ticks."""
 
-    def __init__(self, silent: range) -> None:
+    def __init__(self, silent: range, n_floors: int = 3, n_dampers: int = 1) -> None:
         self.silent = silent
-        self.last = -1
+        self.tables = SensorTables(None, n_floors, n_dampers, 3)
+        self.plant_status = None
+        self.frames = 0
+        self.rejected_total = 0
+        self.written: list[tuple[int, int, list[float]]] = []
 
-    def poll(self, tick: int) -> Snap:
+    def read(self, tick: int) -> None:
+        t = self.tables
+        t.fresh[:] = 0
         if tick not in self.silent:
-            self.last = tick
-        return Snap(np.array([0.1, 0.2, 0.3]), tick - self.last, tick == self.last, {})
+            t.accel[:] = np.linspace(0.1, 0.3, len(t.accel))
+            t.last_tick[:] = tick
+            t.fresh[:] = 1
+            self.frames += 1
+
+    def read_lockstep(self, tick: int, counter: int, timeout_s: float) -> bool:
+        self.read(tick)
+        return tick not in self.silent
 
     def write(self, cmd_V: np.ndarray, counter: int, mode: int = 0) -> None:
-        pass
+        self.written.append((counter, mode, cmd_V.tolist()))
 
 
 def test_real_time_loop_with_a_fake_clock_stale_by_age_and_overrun_streak() -> None:
@@ -292,7 +305,7 @@ def test_real_time_loop_with_a_fake_clock_stale_by_age_and_overrun_streak() -> N
     assert not safe[309] and safe[310] and safe[399] and safe[418] and not safe[419]
     assert sched.overruns == 5 and sched.max_overrun_streak == 5 and sched.skipped_slots == 10
     assert loop.guard.entries_by_reason == {"stale_sensor": 1, "bus_fault": 0, "overrun_streak": 1,
-                                            "nan_command": 0, "controller_error": 0}
+                                            "nan_command": 0, "controller_error": 0, "deadline_lost": 0}
     assert ticks[-1] == 1499 and len(ticks) == 1500 - 10  # skipped slots are not ticks
     assert loop.stop_reason == "done"
 
@@ -329,7 +342,8 @@ def test_wait_idle_sleeps_to_just_after_the_next_deadline(monkeypatch: pytest.Mo
 
     sched = FixedRateScheduler(1_000_000)
     ring = TickRing(record_schema(3, 1, 0), capacity=16)
-    loop = HILLoop(None, None, ControllerSlot(Passive(1, 1.0)), SafetyGuard(GuardConfig(v_max_V=(1.2,))), ring,
+    idle = AgeReader(range(0))
+    loop = HILLoop(idle, idle, ControllerSlot(Passive(1, 1.0)), SafetyGuard(GuardConfig(v_max_V=(1.2,))), ring,
                    rate_hz=1000.0, n_floors=3, n_dampers=1, scheduler=sched)
     slept: list[float] = []
     monkeypatch.setattr(hl.time, "sleep", slept.append)
@@ -348,69 +362,8 @@ def test_wait_idle_sleeps_to_just_after_the_next_deadline(monkeypatch: pytest.Mo
     assert slept == []
 
 
-class Firing(Passive):
-    """A controller with a rule-firing vector (what the FIS controller exposes)."""
-
-    def __init__(self, n_dampers: int, firing: object) -> None:
-        super().__init__(n_dampers, 0.4)
-        self.firing = firing
-
-
-def _row_cases() -> list[tuple[str, object, object, object, object]]:
-    """(name, snapshot, cmd, shadow, firing) the loop may publish, the packed path's and the fallback's."""
-    from drivers.codec import TruthFrame
-    from drivers.sensors import DecodedTruth, SensorSnapshot
-
-    accel = np.array([0.25, -1.5, 3.125])
-    decoded = DecodedTruth(7, [1e-3, -2.5e-3, 4e-4], [1500.0, -20.5], -0.75, 12.5)
-    snap = SensorSnapshot(9, accel, (0, 3, 1_000_000_000), (True, False, True), (7, 6, -1), decoded)
-    frame = TruthFrame(7, np.array([1e-3, -2.5e-3, 4e-4], dtype=np.float32), np.array([1500.0, -20.5]), None, 1.0)
-    cmd, shadow, firing = np.array([0.3, 1.1]), np.array([0.2, np.nan]), np.linspace(0, 1, 4)
-    return [
-        ("sensors snapshot", snap, cmd, shadow, firing),
-        ("no truth yet", SensorSnapshot(9, accel, (1, 1, 1), (True,) * 3, (1, 1, 1), None), cmd, None, firing),
-        ("TruthFrame, float32 drift, no ground", Snap(accel, 2, True, frame), cmd, shadow, firing),  # type: ignore[arg-type]
-        ("TruthFrame without force", Snap(accel, 2, False, frame._replace(force_N=None)), None, None, firing),  # type: ignore[arg-type]
-        ("dict truth (fallback)", Snap(accel, 0, True, {"drift_m": np.ones(3), "force_N": np.zeros(2),
-                                                         "ground_accel_mps2": 0.5}), cmd, shadow, firing),
-        ("truth with disp only (fallback)", Snap(accel, 0, True, {"disp_m": np.ones(3)}), cmd, shadow, firing),
-        ("controller failed, no snapshot", None, None, None, firing),
-        ("list command (fallback)", snap, [0.3, 1.1], shadow, firing),
-        ("scalar shadow (fallback: broadcast)", snap, cmd, np.float64(0.5), firing),
-        ("firing of another length", snap, cmd, shadow, np.ones(3)),
-        ("no firing", snap, cmd, shadow, None),
-        ("integer firing", snap, cmd, shadow, np.arange(4)),
-        ("list firing (fallback)", snap, cmd, shadow, [0.1, 0.2, 0.3, 0.4]),
-        ("firing with a None (fallback after a struct.error)", snap, cmd, shadow,
-         np.array([0.5, None, 1.0, 2.0], dtype=object)),
-    ]
-
-
-@pytest.mark.parametrize("case", range(len(_row_cases())))
-def test_packed_ring_row_equals_the_numpy_row(case: int) -> None:
-    """The row _publish packs in one struct call is, value for value (NaN where NaN), the row the field-by-field
-    NumPy writer stores, for the loop's own snapshots and for everything that takes the fallback."""
-    name, snap, cmd, shadow, firing = _row_cases()[case]
-    ring = TickRing(record_schema(3, 2, 4), capacity=8)
-    controller = Firing(2, firing)
-    loop = HILLoop(None, None, ControllerSlot(controller), SafetyGuard(GuardConfig(v_max_V=(1.2, 1.2))), ring,
-                   rate_hz=1000.0, n_floors=3, n_dampers=2)
-    out = np.array([0.3, 1.0])
-    args = (4242, snap, 3, 1500, True, 12_345, 67_890, cmd, out, shadow, 0b10010)
-    loop._publish(*args)
-    packed = ring.drain()
-    reference = np.full(ring.width, -7.0)
-    loop._publish_numpy(reference, *args)
-    assert packed is not None
-    row = np.concatenate([packed[k][0] for k in ring.schema])
-    assert np.array_equal(row, reference, equal_nan=True), name
-    assert not np.isin(row, [-7.0]).any()  # every column written
-    fast = loop._row_values(*args) is not None
-    assert fast == ("fallback" not in name) or "struct.error" in name, name
-
-
 def test_a_shared_memory_ring_closes_after_the_loop_published() -> None:
-    """The packed path keeps no view of the ring's block: release() then close() succeeds (BufferError else)."""
+    """The loop keeps no view of the ring's block: release() then close() succeeds (BufferError else)."""
     from multiprocessing.shared_memory import SharedMemory
 
     from runtime.ring import shared_size_bytes
@@ -419,9 +372,11 @@ def test_a_shared_memory_ring_closes_after_the_loop_published() -> None:
     shm = SharedMemory(create=True, size=shared_size_bytes(schema, 16))
     try:
         ring = TickRing(schema, 16, shared=shm, fresh=True)
-        loop = HILLoop(None, None, ControllerSlot(Passive(1, 1.0)), SafetyGuard(GuardConfig(v_max_V=(1.2,))), ring,
+        idle = AgeReader(range(0))
+        loop = HILLoop(idle, idle, ControllerSlot(Passive(1, 1.0)), SafetyGuard(GuardConfig(v_max_V=(1.2,))), ring,
                        rate_hz=1000.0, n_floors=3, n_dampers=1)
-        loop._publish(1, None, -1, 0, False, 0, 0, None, np.zeros(1), None, 0)
+        loop.reader.read(1)
+        loop._tick(1, True, 0, False, 0, 0)
         other = TickRing(schema, 16, shared=shm, fresh=False)  # the consumer's side of the block
         assert other.drain()["tick"][0, 0] == 1.0 and ring.pushed == 1
         other.release()
