@@ -145,10 +145,9 @@ def tick_work_peer(controller: object, ticks: int = 3000, gap_s: float = 0.0009)
     from drivers.commands import CommandWriter
     from drivers.rig_config import load_rig
     from drivers.sensors import SensorReader
-    from runtime.guard import guard_config
-    from runtime.controller_slot import ControllerSlot
-    from runtime.guard import SafetyGuard
     from fis.controller import FISController
+    from runtime.controller_slot import ControllerSlot
+    from runtime.guard import SafetyGuard, guard_config
     from runtime.hil_loop import HILLoop, record_schema
     from runtime.ring import TickRing
 

@@ -717,7 +717,7 @@ def _rule_tables(rules: np.ndarray, n_in: int, out_mu: np.ndarray,
                         np.add.reduceat(with_unit * twy, starts, axis=-1)], axis=-1)  # (P, O, R + 1, B, 2)
     unit = moments[:, :, -1:]
     moments = np.concatenate([moments, np.cumsum(unit, axis=3) - unit], axis=2)
-    return (curves, np.ascontiguousarray(bounds.transpose(0, 1, 3, 2, 4)),
+    return (np.ascontiguousarray(curves), np.ascontiguousarray(bounds.transpose(0, 1, 3, 2, 4)),
             np.ascontiguousarray(moments.transpose(0, 1, 3, 2, 4)))
 
 

@@ -93,13 +93,16 @@ def record_schema(n_floors: int, n_dampers: int, n_rules: int) -> dict[str, int]
 
 
 class FISTables:
-    """A compiled FIS's arrays in one ArrayTable (the controller's own arrays: its ``output``/``firing`` see
-    every tick). Built once per controller (``TickTables.program``)."""
+    """A compiled FIS's arrays in one ArrayTable (its work buffers are the controller's own: its ``output`` and
+    ``firing`` see every tick; a constant table that is not C-contiguous is viewed through a contiguous copy,
+    kept here). Built once per controller (``TickTables.program``)."""
 
     def __init__(self, compiled: CompiledFIS) -> None:
         arrays = []
         for name, dtype, ndim in FIS_SPEC:
             a = getattr(compiled, name)
+            if not name.startswith("_") and not a.flags.c_contiguous:
+                a = np.ascontiguousarray(a)
             if a.dtype != dtype or a.ndim != ndim:
                 raise UsageError(f"compiled FIS array {name}: {a.dtype} with {a.ndim} dimensions, the tick kernel "
                                  f"reads {np.dtype(dtype)} with {ndim}: update runtime.fused_tick.FIS_SPEC")

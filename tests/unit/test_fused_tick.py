@@ -1,34 +1,39 @@
-"""The loop's compiled tick (runtime.fused_tick) against its reference path, tick for tick.
+"""The loop's tick (runtime.hil_loop + runtime.fused_tick) against a pure-Python oracle, tick for tick.
 
-Two real-time HILLoops on their own in-process buses, one with the compiled tick and one without, get the same
-traffic before every deadline (fake clock): mostly clean plant ticks, some with random corruption, repeats,
-foreign ids and error frames, a silent floor (stale: safe state and back), clock stalls (overrun streaks), a
-deploy of a second FIS (one rule fewer than the ring records), a shadow candidate and a swap to a controller
-the compiled tick does not run. Every ring row (but the two work-time columns), every frame the loop sent, and
-every counter must be equal.
+A real-time HILLoop and the oracle (tests/unit/oracle_tick.py: its own decode rules, guard, row and encoding)
+run on their own in-process buses and get the same traffic before every deadline (fake clock): mostly clean
+plant ticks, some with random corruption, repeats, foreign ids and error frames, a silent floor (stale: safe
+state and back), clock stalls (an overrun streak, then a lost deadline), a deploy of a second FIS (one rule
+fewer than the ring records), a shadow candidate, a swap to a Python controller that returns NaN and raises,
+and a rollback; on the MISO and the two-damper (MIMO) rig, several seeds. Every ring row (but the two
+work-time columns), every frame the loop sent, and every counter must be equal.
 """
 
 from __future__ import annotations
 
+import copy
 import itertools
 
 import numpy as np
 import pytest
+from oracle_tick import OracleLoop
 from traffic import mangled_tick
 
+import fis as fis_files
+from core.interfaces import Controller
 from drivers.bus import open_bus
 from drivers.codec import RigCodec
 from drivers.commands import CommandWriter
+from drivers.rig_config import CONFIG_DIR, load_rig
 from drivers.sensors import SensorReader
 from fis.controller import FISController
 from runtime.controller_slot import ControllerSlot
-from runtime.controllers import Passive
 from runtime.fixed_rate import FixedRateScheduler
 from runtime.guard import SafetyGuard, guard_config
 from runtime.hil_loop import HILLoop, record_schema
 from runtime.ring import TickRing
 
-STARTER = "configs/controllers/miso_starter.fis.json"
+STARTER = CONFIG_DIR / "controllers" / "miso_starter.fis.json"
 N_TICKS = 3000
 _names = itertools.count()
 
@@ -41,6 +46,7 @@ class TrafficClock:
         self.calls = 0
         self.send_tick = send_tick
         self.stalls = {k: 2_500_000 for k in range(1500, 1506)}  # six sleeps in a row 2.5 ms late: an overrun streak
+        self.stalls[2600] = 40_000_000  # 40 ms without a tick (a stopped process): a lost deadline
 
     def now_ns(self) -> int:
         return self.t
@@ -51,102 +57,160 @@ class TrafficClock:
         self.t = max(self.t, deadline_ns) + self.stalls.pop(self.calls, 0)
 
 
-def _traffic(codec: RigCodec, seed: int) -> dict[int, list]:
+class Flaky(Controller):
+    """A Python controller: 0.3 |a1| + 0.1 per damper, NaN on some calls, raising on others."""
+
+    name = "flaky"
+
+    def __init__(self, n_dampers: int) -> None:
+        super().__init__(n_dampers)
+        self.calls = 0
+
+    def reset(self) -> None:
+        self.calls = 0
+
+    def evaluate(self, accel_mps2: np.ndarray) -> np.ndarray:
+        self.calls += 1
+        if self.calls % 97 == 0:
+            raise ZeroDivisionError("flaky")
+        self._out[:] = 0.3 * abs(float(accel_mps2[0])) + 0.1 * np.arange(self.n_dampers)
+        if self.calls % 89 == 0:
+            self._out[0] = np.nan
+        return self._out
+
+
+def _traffic(codec: RigCodec, n_dampers: int, seed: int) -> dict[int, list]:
     """Each tick's frames: clean node frames (floor 2 silent over 600..640), corrupted ticks now and then."""
     rng = np.random.default_rng(seed)
     ticks: dict[int, list] = {}
-    for tick in range(N_TICKS + 20):
+    for tick in range(N_TICKS + 60):
         if rng.random() < 0.1:
-            ticks[tick] = mangled_tick(rng, codec, tick)
+            ticks[tick] = mangled_tick(rng, codec, tick, n_dampers)
             continue
         frames = [codec.encode_accel(i, float(rng.normal(0, 2.5)), tick) for i in range(3)
                   if not (i == 1 and 600 <= tick < 640)]
-        frames += codec.encode_truth(tick, rng.normal(0, 0.01, 3), rng.normal(0, 2e4, 1), float(rng.normal(0, 3)))
+        frames += codec.encode_truth(tick, rng.normal(0, 0.01, 3), rng.normal(0, 2e4, n_dampers),
+                                     float(rng.normal(0, 3)))
         ticks[tick] = frames
     return ticks
 
 
-def _run(rig, traffic: dict[int, list], fused: bool, second: FISController, first: FISController) -> dict:
+def _schedule(slot: ControllerSlot, tick: int, second: Controller, first: Controller, flaky: Controller) -> None:
+    if tick == 900:
+        slot.request_swap(second, {"hash": "second"})
+    elif tick == 1200:
+        slot.request_shadow(first, {"hash": "shadow"})
+    elif tick == 1300:
+        slot.request_clear_shadow()
+    elif tick == 2000:
+        slot.request_swap(flaky, {"hash": "flaky"})
+    elif tick == 2300:
+        slot.request_rollback()
+
+
+def _run(rig, traffic: dict[int, list], controllers: tuple, oracle: bool) -> dict:
+    first, second, flaky = controllers
     codec = RigCodec(rig)
-    channel = f"virtual:test-fused-{next(_names)}"
+    channel = f"virtual:test-tick-{next(_names)}"
     runtime_bus, node = open_bus(channel, rig), open_bus(channel)
     sent: dict[int, list] = {}
     state: dict[str, object] = {}
 
     def send_tick(tick: int) -> None:
         sent[tick - 1] = [(m.arbitration_id, bytes(m.data)) for m in node.drain()]  # what the last tick wrote
-        loop_ = state.get("loop")
-        if tick == 900:
-            loop_.slot.request_swap(second, {"hash": "second"})
-        elif tick == 1200:
-            loop_.slot.request_shadow(first, {"hash": "shadow"})
-        elif tick == 1300:
-            loop_.slot.request_clear_shadow()
-        elif tick == 2000:
-            loop_.slot.request_swap(Passive(1, 0.7), {"hash": "passive"})
-        elif tick == 2300:
-            loop_.slot.request_rollback()
+        _schedule(state["slot"], tick, second, first, flaky)
         for m in traffic.get(tick, []):
             node.send(m)
 
-    clock = TrafficClock(send_tick)
-    reader, writer = SensorReader(runtime_bus, codec, rig), CommandWriter(runtime_bus, codec, rig)
-    ring = TickRing(record_schema(rig.n_floors, rig.n_dampers, len(first.firing)), capacity=N_TICKS + 100)
-    first.reset()
-    loop = HILLoop(reader, writer, ControllerSlot(first, {"hash": "first"}), SafetyGuard(guard_config(rig),
-                   start_safe=True), ring, rate_hz=rig.rate_hz, n_floors=rig.n_floors, n_dampers=rig.n_dampers,
-                   scheduler=FixedRateScheduler(1_000_000, clock), fused=fused,
-                   heartbeat=lambda tick, safe, faults: runtime_bus.send(
-                       codec.encode_heartbeat(tick, "safe" if safe else "ok", faults)))
-    state["loop"] = loop
+    def heartbeat(tick: int, safe: bool, faults: int) -> None:
+        runtime_bus.send(codec.encode_heartbeat(tick, "safe" if safe else "ok", faults))
+
+    sched = FixedRateScheduler(1_000_000, TrafficClock(send_tick))
+    schema = record_schema(rig.n_floors, rig.n_dampers, len(first.firing))
+    for c in controllers:
+        c.reset()
+    slot = ControllerSlot(first, {"hash": "first"})
+    state["slot"] = slot
     try:
-        loop.run(N_TICKS)
+        if oracle:
+            loop = OracleLoop(runtime_bus, codec, rig, slot, guard_config(rig), sched, schema, heartbeat)
+            loop.run(N_TICKS)
+        else:
+            reader, writer = SensorReader(runtime_bus, codec, rig), CommandWriter(runtime_bus, codec, rig)
+            ring = TickRing(schema, capacity=N_TICKS + 100)
+            loop = HILLoop(reader, writer, slot, SafetyGuard(guard_config(rig), start_safe=True), ring,
+                           rate_hz=rig.rate_hz, n_floors=rig.n_floors, n_dampers=rig.n_dampers, scheduler=sched,
+                           heartbeat=heartbeat, heartbeat_every_ticks=rig.heartbeat_every_ticks)
+            loop.run(N_TICKS)
         send_tick(N_TICKS + 1)
     finally:
         runtime_bus.shutdown()
         node.shutdown()
-    rows = ring.drain()
-    return {"rows": rows, "sent": sent, "guard": loop.guard.counters(), "reader": reader.stats(),
-            "events": list(loop.events), "counters": loop.counters, "swaps": loop.slot.swaps,
-            "writer": (writer.sent, writer.send_errors), "compiled": loop.fused_ticks, "ticks": loop.ticks_run,
-            "truth": reader.truth}
+    if oracle:
+        rows = np.array(loop.rows)
+        columns = {name: rows[:, a:b] for name, (a, b) in TickRing(schema, 2).offsets.items()}
+        stats = loop.reader.stats()
+        return {"rows": columns, "sent": sent, "guard": loop.guard.counters(), "reader": stats,
+                "events": loop.events, "swaps": slot.swaps, "writes": loop.sent, "ticks": len(loop.rows)}
+    stats = reader.stats()
+    stats.pop("rx_dropped")
+    return {"rows": ring.drain(), "sent": sent, "guard": loop.guard.counters(), "reader": stats,
+            "events": list(loop.events), "swaps": slot.swaps, "writes": writer.sent, "ticks": loop.ticks_run,
+            "counters": loop.counters}
 
 
-@pytest.fixture(scope="module")
-def controllers():
-    import fis as fis_files
+def _mimo_fis(fis: object) -> object:
+    """The starter FIS with a second output: the first one's MFs, each rule's consequent mirrored."""
+    mimo = copy.deepcopy(fis)
+    out = copy.deepcopy(fis.outputs[0])
+    out.name = "v_B"
+    mimo.outputs = [fis.outputs[0], out]
+    n_mf = len(out.mfs)
+    for r in mimo.rules:
+        k = r.consequent[0]
+        r.consequent = (k, 0 if k == 0 else (n_mf + 1 - abs(k)) * (1 if k > 0 else -1))
+    return mimo
 
+
+def _controllers(n_dampers: int) -> tuple:
     fis = fis_files.load(STARTER)
-    other = fis_files.load(STARTER)
+    if n_dampers == 2:
+        fis = _mimo_fis(fis)
+    other = copy.deepcopy(fis)
     other.rules = other.rules[::-1][:-1]  # other rules: another output, and one rule fewer than the ring's firing
-    return FISController(fis, 1), FISController(other, 1)
+    return FISController(fis, n_dampers), FISController(other, n_dampers), Flaky(n_dampers)
 
 
-def test_the_compiled_tick_matches_the_reference_tick_for_tick(rig, controllers) -> None:
-    first, second = controllers
-    traffic = _traffic(RigCodec(rig), seed=20261217)
-    fast = _run(rig, traffic, True, second, first)
-    ref = _run(rig, traffic, False, second, first)
-    assert ref["compiled"] == 0
-    # both paths ran: most ticks compiled, the faults, swaps, shadow and corrupted ticks on the reference path
-    assert 0.6 * fast["ticks"] < fast["compiled"] < fast["ticks"] - 300, (fast["compiled"], fast["ticks"])
-    assert fast["ticks"] == ref["ticks"]
-    for name in ref["rows"]:
+@pytest.mark.parametrize(("rig_file", "seed"), [("rig.toml", 20261217), ("rig.toml", 7), ("rig.toml", 123),
+                                                ("rig_mimo.toml", 20261217), ("rig_mimo.toml", 99)])
+def test_the_tick_matches_the_oracle_tick_for_tick(rig_file: str, seed: int) -> None:
+    rig = load_rig(CONFIG_DIR / rig_file)
+    controllers = _controllers(rig.n_dampers)
+    traffic = _traffic(RigCodec(rig), rig.n_dampers, seed)
+    got = _run(rig, traffic, controllers, oracle=False)
+    want = _run(rig, traffic, controllers, oracle=True)
+    assert got["ticks"] == want["ticks"]
+    for name in want["rows"]:
         if name in ("tick_us", "eval_us"):
             continue
-        a, b = fast["rows"][name], ref["rows"][name]
+        a, b = got["rows"][name], want["rows"][name]
         same = (a == b) | (np.isnan(a) & np.isnan(b))
-        assert same.all(), (name, np.argwhere(~same)[:5].tolist())
-    assert fast["sent"] == ref["sent"] and sum(len(v) for v in ref["sent"].values()) > N_TICKS
-    for key in ("guard", "reader", "events", "swaps", "writer"):
-        assert fast[key] == ref[key], key
-    assert fast["counters"] == ref["counters"]
-    assert fast["truth"].counter == ref["truth"].counter and np.array_equal(fast["truth"].drift_m,
-                                                                            ref["truth"].drift_m)
-    # the run went through what it was built to: safe state and back (stale floor, overruns), all three swaps
-    reasons = fast["guard"]["entries_by_reason"]
-    assert reasons["stale_sensor"] >= 1 and reasons["overrun_streak"] >= 1 and fast["guard"]["slew_limited_ticks"] > 0
-    assert fast["swaps"] == 3 and fast["reader"]["rejected_total"] > 0
+        assert same.all(), (name, np.argwhere(~same)[:5].tolist(), a[~same][:5], b[~same][:5])
+    assert got["sent"] == want["sent"] and sum(len(v) for v in want["sent"].values()) > N_TICKS
+    for key in ("guard", "reader", "swaps", "writes"):
+        assert got[key] == want[key], key
+    assert [(t, k) for t, k, _ in got["events"]] == [(t, k) for t, k, _ in want["events"]]
+    safe_events = [e for e in want["events"] if e[1] in ("safe_enter", "safe_leave", "armed")]
+    assert [e for e in got["events"] if e[1] in ("safe_enter", "safe_leave", "armed")] == safe_events
+    # the run went through what it was built to: every fault kind, safe state and back, swaps and rollback
+    reasons = got["guard"]["entries_by_reason"]
+    for reason in ("stale_sensor", "overrun_streak", "deadline_lost", "nan_command"):
+        assert reasons[reason] >= 1, (reason, reasons)
+    assert got["guard"]["slew_limited_ticks"] > 0 and got["swaps"] == 3 and got["reader"]["rejected_total"] > 0
+    assert got["counters"].deadlines_lost == 1 and got["counters"].controller_errors > 0
+    ticks, shadow = got["rows"]["tick"][:, 0], got["rows"]["shadow_cmd_V"]
+    on = (ticks >= 1199) & (ticks < 1299)  # requested while the loop slept to tick 1199's and 1299's deadlines
+    assert on.sum() > 50 and np.isfinite(shadow[on]).all() and np.isnan(shadow[~on]).all()
 
 
 def test_an_array_table_refuses_what_compiled_code_could_not_view() -> None:

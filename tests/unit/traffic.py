@@ -8,7 +8,7 @@ import numpy as np
 from drivers.codec import RigCodec, frame_crc
 
 
-def mangled_tick(rng: np.random.Generator, codec: RigCodec, tick: int) -> list[can.Message]:
+def mangled_tick(rng: np.random.Generator, codec: RigCodec, tick: int, n_dampers: int = 1) -> list[can.Message]:
     """One tick's traffic: the node frames with random corruption, repeats, gaps, foreign and error frames."""
     frames: list[can.Message] = []
     for i in range(3):
@@ -28,7 +28,7 @@ def mangled_tick(rng: np.random.Generator, codec: RigCodec, tick: int) -> list[c
         frames.append(codec.encode_accel(i, accel, counter, status=status))
     if rng.random() < 0.9:
         drift, force = codec.encode_truth(tick + int(rng.choice([0, 0, 0, 1])), rng.normal(0, 0.05, 3),
-                                          rng.normal(0, 2e4, 1), float(rng.normal(0, 5)))
+                                          rng.normal(0, 2e4, n_dampers), float(rng.normal(0, 5)))
         frames += [drift, force] if rng.random() < 0.8 else [force, drift]
     if rng.random() < 0.2:
         frames.append(codec.encode_status(tick, int(rng.integers(0, 2))))
