@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from traffic import mangled_tick
 
-from core.errors import BusError, ConfigError
+from core.errors import BusError, ConfigError, FrameError
 from drivers.bus import InProcessBus, open_bus, receiver, rig_filters, socketcan_available
 from drivers.codec import RigCodec
 from drivers.commands import CommandWriter
@@ -128,27 +128,40 @@ def test_command_writer_failure_is_bus_error(rig) -> None:
     with pytest.raises(BusError, match="DAMPER_CMD_A"):
         writer.write(np.array([0.1]), 0)
     with pytest.raises(BusError, match="DAMPER_CMD_A"):
-        writer.send_encoded()  # the compiled tick's payloads: the same failure path
+        writer.write(np.array([1.0]), 1, 1)
     assert writer.send_errors == 2 and len(failures) == 2 and writer.sent == 0
 
 
+def test_command_writer_refuses_what_the_codec_refuses(pair, rig) -> None:
+    """The compiled encoder refuses a value outside 0..v_max (or NaN) as the codec does: FrameError, nothing sent."""
+    node, runtime, codec, _ = pair
+    writer = CommandWriter(runtime, codec, rig)
+    for bad in (1.3, -0.01, float("nan")):
+        with pytest.raises(FrameError, match="DAMPER_CMD_A") as err:
+            writer.write(np.array([bad]), 5)
+        assert err.value.reason == "range"
+        with pytest.raises(FrameError):
+            codec.encode_command(0, bad, 5)
+    assert writer.sent == 0 and node.recv(0.05) is None
+
+
 @pytest.mark.parametrize("sender", ["in-process", "python-can"])
-def test_command_writer_sends_encoded_payloads_as_write_does(rig, sender) -> None:
-    """send_encoded (InProcessBus.send_data, or a python-can bus's send of a data frame) puts on the bus what
-    write() sends for the same command."""
+@pytest.mark.parametrize(("cmd_V", "counter", "mode"), [(0.6, 7, 0), (0.0, 255, 1), (1.2, 256 + 3, 0), (0.3337, 9, 1)])
+def test_command_writer_sends_what_the_codec_encodes(rig, sender, cmd_V, counter, mode) -> None:
+    """write() (the compiled encoder, then InProcessBus.send_data or a python-can bus's send of a data frame)
+    puts on the bus the frame RigCodec.encode_command builds for the same command."""
     channel = f"test-encoded-{next(_names)}"
     bus = open_bus(f"virtual:{channel}") if sender == "in-process" else can.Bus(interface="virtual", channel=channel)
     peer = can.Bus(interface="virtual", channel=channel)
     codec = RigCodec(rig)
     writer = CommandWriter(bus, codec, rig)
     assert (getattr(bus, "send_data", None) is not None) == (sender == "in-process")
-    want = codec.encode_command(0, 0.6, 7)
-    writer.tables.payload_bytes[:len(want.data)] = want.data
-    writer.send_encoded()
+    want = codec.encode_command(0, cmd_V, counter, mode)
+    writer.write(np.array([cmd_V]), counter, mode)
     got = peer.recv(1.0)
     assert got is not None and (got.arbitration_id, bytes(got.data), got.is_extended_id) == \
         (want.arbitration_id, bytes(want.data), False)
-    assert codec.decode(got).cmd_V == pytest.approx(0.6) and writer.sent == 1
+    assert codec.decode(got).cmd_V == pytest.approx(cmd_V, abs=1e-3) and writer.sent == 1
     bus.shutdown()
     peer.shutdown()
 
