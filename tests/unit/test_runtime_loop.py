@@ -384,3 +384,37 @@ def test_a_shared_memory_ring_closes_after_the_loop_published() -> None:
         shm.close()
     finally:
         shm.unlink()
+
+
+def test_a_lost_deadline_goes_safe_and_says_so() -> None:
+    """A process stopped for 2 s (SIGSTOP; here a fake clock jump) resumes with fresh frames at once: without its
+    own check the loop would carry on as if nothing happened. More than stale_ticks periods without a tick is a
+    fault: safe state (reason deadline_lost), counted, an event, and back only after recover_ticks healthy ticks."""
+    from runtime.fixed_rate import FixedRateScheduler
+
+    clock = _Clock()
+    clock.stalls = {500: 2_000_000_000}  # the sleep to tick ~499 ends 2 s late
+    sched = FixedRateScheduler(1_000_000, clock)
+    reader = AgeReader(silent=range(0))
+    cfg = GuardConfig(v_max_V=(1.2,), stale_ticks=10, overrun_streak=5, recover_ticks=20)
+    ring = TickRing(record_schema(3, 1, 0), capacity=5000)
+    loop = HILLoop(reader, reader, ControllerSlot(Passive(1, 1.0)), SafetyGuard(cfg), ring, rate_hz=1000.0,
+                   n_floors=3, n_dampers=1, scheduler=sched)
+    loop.run(3000)
+    rec = ring.drain()
+    ticks = rec["tick"][:, 0].astype(int)
+    jump = int(np.argmax(np.diff(ticks) > 1)) + 1  # the first tick after the pause
+    assert ticks[jump] - ticks[jump - 1] == 2001 and sched.skipped_slots == 2000
+    safe, faults = rec["safe"][:, 0].astype(bool), rec["faults"][:, 0].astype(int)
+    assert not safe[:jump].any() and safe[jump:jump + 20].all() and not safe[jump + 20:].any()
+    assert faults[jump] == 32 and not faults[jump + 1:].any()  # F_DEADLINE on the resumed tick only
+    assert loop.counters.deadlines_lost == 1 and loop.guard.entries_by_reason["deadline_lost"] == 1
+    events = [(t, k) for t, k, _ in loop.events]
+    assert events == [(ticks[jump], "deadline_lost"), (ticks[jump], "safe_enter"), (ticks[jump + 20], "safe_leave")]
+    assert loop.status()["faults"]["deadlines_lost"] == 1
+    # what reached the dampers: passive-off (0 V, mode safe) from the resumed tick for 20 ticks
+    written = {counter: (mode, cmd) for counter, mode, cmd in reader.written}
+    assert written[ticks[jump]] == (1, [0.0]) and written[ticks[jump + 20]] == (0, [1.0])
+    # a late tick inside the limit is an overrun, not a lost deadline
+    assert cfg.stale_ticks == 10 and loop.guard.fault_bits(0, True, 0, missed_slots=10) == 0
+    assert loop.guard.fault_bits(0, True, 0, missed_slots=11) == 32
