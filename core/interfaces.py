@@ -49,7 +49,7 @@ class Controller(ABC):
 
 class SensorState(Protocol):
     """A reader's per-floor and truth state as arrays (``drivers.frame_kernel.SensorTables``): the loop's compiled
-    tick reads them through ``table`` (addresses and shapes, ``runtime.array_table``)."""
+    tick reads them through ``table`` (addresses and shapes, ``core.array_table``)."""
 
     table: np.ndarray
     accel: np.ndarray  # (n_floors,) last valid absolute acceleration per floor, m/s^2

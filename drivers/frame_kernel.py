@@ -16,12 +16,17 @@ compare it with cantools).
 
 from __future__ import annotations
 
+import sys
+
 import numba as nb
 import numpy as np
 
+from core import array_table
+from core.array_table import ArrayTable, f64_1, i64_1, i64_2, u8_1
+from core.numba_cache import tie_cache_to_sources
+from drivers import codec as codec_module
 from drivers.codec import CRC8_TABLE, CRC_RESIDUE, STATUS_SATURATED, RigCodec
 from drivers.record_ring import RECORD_SIZE
-from runtime.array_table import ArrayTable, f64_1, i64_1, i64_2, u8_1
 
 # one record (drivers.record_ring.RECORD, 24 bytes): the id word (id | EXT << 31 | RTR << 30 | ERR << 29, as in
 # struct can_frame), dlc, the data's length, a flags byte, a pad byte, the receive timestamp (float64), then 8
@@ -241,5 +246,8 @@ def encode_commands(cmd_V: np.ndarray, counter: int, mode: int, layout: np.ndarr
         payload[d, length - 1] = crc ^ 0xFF
     return True
 
+
+# the kernels freeze the codec's constants and inline the array viewers: edits there recompile them too
+tie_cache_to_sources((accept_records, encode_commands), (sys.modules[__name__], codec_module, array_table))
 
 __all__ = ["NEVER", "CommandTables", "SensorTables", "accept_records", "encode_commands"]

@@ -11,31 +11,19 @@ guarded command. ``tick_kernel`` does, on arrays only:
 
 Python interprets objects at ~0.1 us an attribute, so a tick walked step by step costs tens of microseconds with
 the caches cold after the loop's sleep; here the arrays are reached through address tables
-(``runtime.array_table``: one argument instead of ~40) and the call's own cost stays ~1 us. The pure-Python
+(``core.array_table``: one argument instead of ~40) and the call's own cost stays ~1 us. The pure-Python
 twin the tests compare this with is ``tests/unit/oracle_tick.py`` (a whole tick of its own, never mixed in).
 """
 
 from __future__ import annotations
 
+import sys
+
 import numba as nb
 import numpy as np
 
-from core.errors import UsageError
-from drivers.frame_kernel import (
-    NEVER,
-    T_ACCEL,
-    T_FRESH,
-    T_INTS,
-    T_LAST_TICK,
-    T_SCALARS,
-    T_TRUTH_DRIFT,
-    T_TRUTH_FORCE,
-    TRUTH_GROUND,
-    TRUTH_VERSION,
-)
-from fis.compiled import KERNEL_ARRAYS, CompiledFIS, evaluate_kernel
-from fis.controller import FISController
-from runtime.array_table import (
+from core import array_table
+from core.array_table import (
     ArrayTable,
     f32_2,
     f32_4,
@@ -49,6 +37,25 @@ from runtime.array_table import (
     i64_3,
     u8_1,
 )
+from core.errors import UsageError
+from core.numba_cache import tie_cache_to_sources
+from drivers import frame_kernel
+from drivers.frame_kernel import (
+    NEVER,
+    T_ACCEL,
+    T_FRESH,
+    T_INTS,
+    T_LAST_TICK,
+    T_SCALARS,
+    T_TRUTH_DRIFT,
+    T_TRUTH_FORCE,
+    TRUTH_GROUND,
+    TRUTH_VERSION,
+)
+from fis import compiled as fis_compiled
+from fis.compiled import KERNEL_ARRAYS, CompiledFIS, evaluate_kernel
+from fis.controller import FISController
+from runtime import guard as guard_module
 from runtime.guard import F_BUS, F_STALE, SafetyGuard, guard_step
 
 #: each FIS array the tick passes to evaluate_kernel: (CompiledFIS attribute, dtype, ndim), in its argument order
@@ -262,6 +269,11 @@ def _write_row(row: np.ndarray, o: np.ndarray, tick: int, time_s: float, latenes
         same = firing.shape[0] == o[O_N_RULES]
         for r in range(o[O_N_RULES]):
             row[o[O_FIRING] + r] = firing[r] if same else np.nan
+
+
+#: tick_kernel inlines the guard's step, the array viewers, the reader's table layout and the FIS kernel
+KERNEL_SOURCES = (sys.modules[__name__], guard_module, array_table, frame_kernel, fis_compiled)
+tie_cache_to_sources((tick_kernel,), KERNEL_SOURCES)
 
 
 def compile_kernels(rig_path: str | None = None) -> None:

@@ -18,7 +18,6 @@ same arithmetic as ``plant_outputs`` + ``plant_advance``, so every path agrees b
 
 from __future__ import annotations
 
-import hashlib
 import sys
 import tomllib
 from dataclasses import dataclass, field
@@ -29,6 +28,7 @@ import numpy as np
 from numba import njit, prange
 
 from core.errors import ConfigError
+from core.numba_cache import tie_cache_to_sources
 from sim_plant import mr_damper
 from sim_plant.mr_damper import N_STATE, BoucWenParams, bw_advance, bw_force, load_bouc_wen
 from sim_plant.structure import DiscreteModel, ShearBuilding, load_structure
@@ -338,26 +338,10 @@ def run_constant_command(x, dst, dpar, story, Ad, Bg0, Bg1, Bf, Ca, Da, ag, cmd,
                               peak_drift, sumsq_drift, peak_acc, sumsq_acc, peak_force, 0, ag.shape[0])
 
 
-def tie_cache_to_sources(kernels: tuple, modules: tuple) -> bytes:
-    """Key the numba disk cache of kernels on the source of every module they compile in.
-
-    numba stamps a cache with the content hash of the kernel's own file only, so after an edit to
-    mr_damper.py the plant's cached kernels would keep running the old, inlined damper step (it
-    happened while the kernels were tuned). Setting the stamp to a hash over all the sources makes any edit recompile.
-    Uses numba's cache internals (pinned numba 0.68); a kernel without them is left as it is.
-    """
-    digest = hashlib.sha256(b"".join(Path(m.__file__).read_bytes() for m in modules)).digest()
-    for kernel in kernels:
-        cache_file = getattr(getattr(kernel, "_cache", None), "_cache_file", None)
-        if cache_file is not None and hasattr(cache_file, "_source_stamp"):
-            cache_file._source_stamp = digest
-    return digest
-
-
 KERNELS = (plant_outputs, plant_advance, _run_one_constant, run_constant_command_span, run_constant_command,
            run_constant_history)
 KERNEL_SOURCES = (sys.modules[__name__], mr_damper)
-tie_cache_to_sources(KERNELS, KERNEL_SOURCES)
+tie_cache_to_sources(KERNELS, KERNEL_SOURCES)  # the damper step is inlined: its edits recompile too
 
 
 class SimulatedPlant:

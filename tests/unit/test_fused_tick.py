@@ -214,8 +214,8 @@ def test_the_tick_matches_the_oracle_tick_for_tick(rig_file: str, seed: int) -> 
 
 
 def test_an_array_table_refuses_what_compiled_code_could_not_view() -> None:
+    from core.array_table import ROW, ArrayTable
     from core.errors import UsageError
-    from runtime.array_table import ROW, ArrayTable
 
     a, b = np.arange(6.0).reshape(2, 3), np.zeros(4, dtype=np.uint8)
     table = ArrayTable([a, b], ["a", "b"]).table

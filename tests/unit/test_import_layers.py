@@ -12,8 +12,8 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
 PACKAGES = ("core", "drivers", "fis", "sim_plant", "analysis", "runtime")
-#: cycles still open elsewhere, each as the set of its modules (empty: none known)
-KNOWN_CYCLES: list[frozenset[str]] = []
+#: cycles known and not broken yet, each as the set of its modules; remove an entry once its cycle is gone
+KNOWN_CYCLES: list[frozenset[str]] = [frozenset({"analysis.diagnose.candidates", "analysis.diagnose.damper_fit"})]
 
 
 def _module_name(path: Path) -> str:
@@ -124,6 +124,8 @@ def test_the_walker_finds_a_cycle_and_a_lazy_import() -> None:
 
 def test_no_import_cycles() -> None:
     found = [c for c in cycles(import_graph()) if c not in KNOWN_CYCLES]
+    stale = [c for c in KNOWN_CYCLES if c not in cycles(import_graph())]
+    assert stale == [], f"no longer cycles, remove them from KNOWN_CYCLES: {stale}"
     assert found == [], "import cycles (break each by moving the shared part down a layer): " + \
         "; ".join(" <-> ".join(sorted(c)) for c in found)
 

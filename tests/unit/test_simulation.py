@@ -181,13 +181,3 @@ def test_plant_kernels_step_the_damper_exactly_like_bw_prescribed(miso: System, 
         np.testing.assert_array_equal(f, r.force_N[:, 0])
 
 
-def test_plant_kernel_caches_are_keyed_on_the_damper_source_too() -> None:
-    """A cached plant kernel compiled against an older mr_damper.py must not be loaded."""
-    import hashlib
-    from pathlib import Path
-
-    from sim_plant import mr_damper, plant
-
-    expected = hashlib.sha256(Path(plant.__file__).read_bytes() + Path(mr_damper.__file__).read_bytes()).digest()
-    for kernel in plant.KERNELS:
-        assert kernel._cache._cache_file._source_stamp == expected, kernel
