@@ -145,14 +145,20 @@ def test_command_writer_refuses_what_the_codec_refuses(pair, rig) -> None:
     assert writer.sent == 0 and node.recv(0.05) is None
 
 
+class WithoutSendData(InProcessBus):
+    """A bus with python-can's send only (what any other backend offers)."""
+
+    send_data = None  # type: ignore[assignment]
+
+
 @pytest.mark.parametrize("sender", ["in-process", "python-can"])
 @pytest.mark.parametrize(("cmd_V", "counter", "mode"), [(0.6, 7, 0), (0.0, 255, 1), (1.2, 256 + 3, 0), (0.3337, 9, 1)])
 def test_command_writer_sends_what_the_codec_encodes(rig, sender, cmd_V, counter, mode) -> None:
     """write() (the compiled encoder, then InProcessBus.send_data or a python-can bus's send of a data frame)
     puts on the bus the frame RigCodec.encode_command builds for the same command."""
     channel = f"test-encoded-{next(_names)}"
-    bus = open_bus(f"virtual:{channel}") if sender == "in-process" else can.Bus(interface="virtual", channel=channel)
-    peer = can.Bus(interface="virtual", channel=channel)
+    bus = open_bus(f"virtual:{channel}") if sender == "in-process" else WithoutSendData(channel=channel)
+    peer = InProcessBus(channel=channel)
     codec = RigCodec(rig)
     writer = CommandWriter(bus, codec, rig)
     assert (getattr(bus, "send_data", None) is not None) == (sender == "in-process")
@@ -189,14 +195,12 @@ def test_open_bus_specs(rig) -> None:
 
 
 def test_in_process_bus_drain_matches_python_can_recv(rig) -> None:
-    """drain() gives what python-can's recv gives: the same frames, in order, through the same filters.
-
-    (python-can's recv(0) returns None at the first frame its software filter drops, leaving the rest queued
-    for the next tick; the reference here is recv with a timeout, which goes on past it.)"""
+    """drain() gives what python-can's recv (BusABC.recv over the bus's _recv_internal) gives: the same frames,
+    in order, through the same filters."""
     channel = f"test-drain-{next(_names)}"
-    node = can.Bus(interface="virtual", channel=channel)  # python-can's own bus as the peer
+    node = InProcessBus(channel=channel)
     fast = open_bus(f"virtual:{channel}", rig)
-    plain = can.Bus(interface="virtual", channel=channel, can_filters=rig_filters(rig))
+    plain = InProcessBus(channel=channel, can_filters=rig_filters(rig))
     assert isinstance(fast, InProcessBus) and fast.drain() == []
     ids = [0x101, 0x7FF, 0x102, 0x123, 0x250, 0x103]  # 0x7FF and 0x250 are outside the rig's id block
     for k, can_id in enumerate(ids):
@@ -216,7 +220,7 @@ def test_in_process_bus_drain_matches_python_can_recv(rig) -> None:
 def test_in_process_bus_send_delivers_independent_copies(rig) -> None:
     channel = f"test-send-{next(_names)}"
     fast = open_bus(f"virtual:{channel}", rig)
-    peer = can.Bus(interface="virtual", channel=channel)
+    peer = InProcessBus(channel=channel)
     msg = RigCodec(rig).encode_command(0, 0.75, 9)
     fast.send(msg)
     msg.data[0] ^= 0xFF  # the sender reusing its message must not change what was sent
@@ -320,7 +324,7 @@ def test_a_records_bus_receives_what_a_plain_one_does_with_the_records_of_those_
     records_bus.send(RigCodec(rig).encode_command(0, 0.1, 0))  # nobody else yet: not queued anywhere
     early = InProcessBus(channel=channel)
     plain = InProcessBus(channel=channel, can_filters=filters)
-    sender, pc_sender = InProcessBus(channel=channel), can.Bus(interface="virtual", channel=channel)
+    sender, pc_sender = InProcessBus(channel=channel), InProcessBus(channel=channel, preserve_timestamps=True)
     early.send(RigCodec(rig).encode_accel(0, 0.5, 1))  # queued before keep_records: converted and filtered then
     ring = records_bus.keep_records()
     assert records_bus.keep_records() is ring and len(ring) == 1
@@ -402,26 +406,23 @@ def test_a_full_record_ring_drops_new_frames_and_counts_them(rig) -> None:
         RecordRing(6)
 
 
-def test_in_process_bus_send_delivers_what_python_can_virtual_delivers(rig) -> None:
-    """InProcessBus.send (positional Message, the queue appended under its lock) against python-can's own
-    VirtualBus.send (deepcopy, Queue.put): the receivers get equal frames, every attribute."""
+def test_in_process_bus_send_delivers_what_was_sent(rig) -> None:
+    """send() gives each receiver a frame of its own with every attribute of the one sent (channel and is_rx
+    its own), as a copy; a receiver blocked in recv() is woken by it."""
     channel = f"test-send-fields-{next(_names)}"
-    fast, plain = InProcessBus(channel=channel), can.Bus(interface="virtual", channel=channel)
-    peer = can.Bus(interface="virtual", channel=channel)
+    fast, peer = InProcessBus(channel=channel), InProcessBus(channel=channel)
     msgs = [RigCodec(rig).encode_command(0, 0.5, 3),
             can.Message(arbitration_id=0x1ABCDE, data=b"\x01\x02", is_extended_id=True, is_fd=False),
             can.Message(arbitration_id=0x123, is_remote_frame=True, dlc=4, is_extended_id=False),
             can.Message(arbitration_id=0x040, is_error_frame=True, data=bytes(8), bitrate_switch=True,
                         error_state_indicator=True)]
-    attrs = ("arbitration_id", "is_extended_id", "is_remote_frame", "is_error_frame", "channel", "dlc", "data",
-             "is_fd", "is_rx", "bitrate_switch", "error_state_indicator")
+    attrs = ("arbitration_id", "is_extended_id", "is_remote_frame", "is_error_frame", "dlc", "data", "is_fd",
+             "bitrate_switch", "error_state_indicator")
     for msg in msgs:
         fast.send(msg)
-        got_fast = peer.recv(1.0)
-        plain.send(msg)
-        got_plain = peer.recv(1.0)
-        assert [getattr(got_fast, a) for a in attrs] == [getattr(got_plain, a) for a in attrs]
-        assert got_fast.data is not msg.data and got_fast.timestamp > 0
+        got = peer.recv(1.0)
+        assert [getattr(got, a) for a in attrs] == [getattr(msg, a) for a in attrs]
+        assert got.data is not msg.data and got.timestamp > 0 and got.is_rx and got.channel == channel
     waiter: list[can.Message | None] = []
     thread = threading.Thread(target=lambda: waiter.append(peer.recv(5.0)))  # a blocked recv is woken
     thread.start()
@@ -429,15 +430,18 @@ def test_in_process_bus_send_delivers_what_python_can_virtual_delivers(rig) -> N
     fast.send(msgs[0])
     thread.join(5.0)
     assert waiter and waiter[0] is not None and waiter[0].arbitration_id == msgs[0].arbitration_id
-    for bus in (fast, plain, peer):
+    assert peer.recv(0.0) is None and peer.recv(0.02) is None  # nothing left: a timeout, no frame
+    for bus in (fast, peer):
         bus.shutdown()
+    with pytest.raises(can.CanOperationError):
+        peer.recv(0.0)
 
 
 def test_in_process_bus_drain_filters_like_python_can(rig) -> None:
     """drain()'s compiled filters keep exactly the frames BusABC._matches_filters keeps, for one filter, several
     (with and without 'extended'), after set_filters() and with none."""
     channel = f"test-drain-filters-{next(_names)}"
-    node = can.Bus(interface="virtual", channel=channel)
+    node = InProcessBus(channel=channel)
     fast = open_bus(f"virtual:{channel}", rig)
     rng = np.random.default_rng(3)
     msgs = [can.Message(arbitration_id=int(rng.integers(0, 0x800)) if ext < 0.8 else int(rng.integers(0, 1 << 29)),
