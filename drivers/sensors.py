@@ -21,6 +21,9 @@ two on random and corrupted frames).
 
 from __future__ import annotations
 
+import os
+import socket
+import struct
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -54,8 +57,33 @@ from drivers.frame_kernel import (
     SensorTables,
     accept_records,
 )
-from drivers.record_ring import HEAD, TAIL, RecordRing
+from drivers.record_ring import FLAG_FD, HEAD, TAIL, RecordRing
 from drivers.rig_config import RigConfig
+
+#: struct can_frame (linux/can.h): can_id with the EFF/RTR/ERR flag bits, the DLC, 3 pad bytes, 8 data bytes
+CAN_FRAME = struct.Struct("=IB3x8s")
+CAN_MTU, CANFD_MTU = 16, 72
+
+
+def _raw_socket(bus: can.BusABC) -> socket.socket | None:
+    """A duplicate of a SocketCAN bus's raw socket (``BusABC.fileno``: its kernel filters and error-frame mask
+    apply), or None for any other bus."""
+    if not hasattr(socket, "AF_CAN") or hasattr(bus, "keep_records"):
+        return None
+    try:
+        fd = bus.fileno()
+    except (NotImplementedError, OSError, ValueError, AttributeError):
+        return None
+    if not isinstance(fd, int) or fd < 0:
+        return None
+    try:
+        sock = socket.socket(fileno=os.dup(fd))
+    except OSError:
+        return None
+    if sock.family != socket.AF_CAN or sock.type != socket.SOCK_RAW:
+        sock.close()
+        return None
+    return sock
 
 
 def _receive_ring(bus: can.BusABC) -> RecordRing | None:
@@ -196,9 +224,15 @@ class SensorReader:
         self._bind(bus)
 
     def _bind(self, bus: can.BusABC) -> None:
-        """Receive from bus: into its ring (an InProcessBus keeping records), else into ours, from recv.
-        Frames left unread in our ring from the bus before are dropped (a reopened bus is a new socket)."""
+        """Receive from bus: into its ring (an InProcessBus keeping records), else into ours, from its raw socket
+        (SocketCAN) or recv. Frames left unread in our ring from the bus before are dropped (a reopened bus is a
+        new socket)."""
         self._pending = receiver(bus)
+        old = getattr(self, "_sock", None)
+        if old is not None:
+            old.close()
+        self._sock = _raw_socket(bus)
+        self._frame_buf = bytearray(CANFD_MTU)
         ring = _receive_ring(bus)
         self._fill = ring is None
         if ring is None:
@@ -260,7 +294,9 @@ class SensorReader:
         """Everything received since the last call into ``ring`` (never blocks): a bus that keeps records put it
         there already (its shutdown is checked); any other is drained (drivers.bus.receiver) into our ring."""
         try:
-            if self._fill:
+            if self._sock is not None:
+                self._receive_socket()
+            elif self._fill:
                 push = self.ring.push  # a full ring drops and counts (RecordRing.dropped)
                 for msg in self._pending():
                     push(msg)
@@ -271,6 +307,28 @@ class SensorReader:
                 self._on_failure(exc)
             raise BusError(f"CAN receive on {self.rig.can_channel} failed: {exc}; the runtime goes safe until "
                            "the bus is back (BusHealth.try_reopen)") from exc
+
+    def _receive_socket(self) -> None:
+        """Every struct can_frame waiting on the socket into our ring as records (no can.Message), one
+        non-blocking recv_into each, until the socket is empty."""
+        sock, buf, ring = self._sock, self._frame_buf, self.ring
+        unpack, push_fields, recv_into = CAN_FRAME.unpack_from, ring.push_fields, sock.recv_into  # type: ignore[union-attr]
+        while True:
+            try:
+                n = recv_into(buf, CANFD_MTU, socket.MSG_DONTWAIT)
+            except BlockingIOError:
+                return
+            can_id, dlc, data = unpack(buf)
+            if n == CAN_MTU:  # a classic frame (remote: no data)
+                push_fields(can_id, dlc, b"" if can_id & 0x40000000 else data[:min(dlc, 8)], 0, time.time())
+            elif n == CANFD_MTU:  # an FD frame: the length byte, its flags; more than 8 bytes: a Message
+                length = buf[4]
+                if length <= 8:
+                    push_fields(can_id, length, bytes(buf[8:8 + length]), FLAG_FD, time.time())
+                else:
+                    ring.push(can.Message(arbitration_id=can_id & 0x1FFFFFFF, is_extended_id=bool(can_id >> 31),
+                                          data=bytes(buf[8:8 + length]), is_fd=True, timestamp=time.time(),
+                                          channel=self.rig.can_channel))
 
     def _reject(self, reason: str) -> None:
         self.rejected[reason] = self.rejected.get(reason, 0) + 1

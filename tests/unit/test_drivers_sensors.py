@@ -16,7 +16,7 @@ from drivers.bus import InProcessBus, open_bus, receiver, rig_filters, socketcan
 from drivers.codec import RigCodec
 from drivers.commands import CommandWriter
 from drivers.health import CAN_ERR_BUSOFF, CAN_ERR_RESTARTED, BusHealth
-from drivers.record_ring import HEAD, RECORD_SIZE, TAIL, RecordRing, frame_record
+from drivers.record_ring import HEAD, RECORD_SIZE, TAIL, RecordRing, frame_record, id_word
 from drivers.sensors import NEVER, SensorReader
 
 _names = itertools.count()
@@ -460,3 +460,52 @@ def test_in_process_bus_drain_filters_like_python_can(rig) -> None:
         assert 0 < len(got) <= len(msgs) and (filters is not None or len(got) == len(msgs))
     node.shutdown()
     fast.shutdown()
+
+
+def test_socket_frames_are_read_as_records_like_the_in_process_ones(rig) -> None:
+    """The SocketCAN receive (struct can_frame read off the raw socket into the reader's own ring, no
+    can.Message) leaves the reader in the state the in-process bus's records leave it in, on corrupted traffic.
+    A SEQPACKET socket pair stands in for the raw CAN socket (one frame a datagram; the host has no CAN)."""
+    import socket as socket_module
+    import struct
+
+    from drivers.sensors import CAN_FRAME
+
+    codec = RigCodec(rig)
+    channel = f"test-socket-{next(_names)}"
+    node, runtime = InProcessBus(channel=channel), open_bus(f"virtual:{channel}", rig)
+    via_bus = SensorReader(runtime, codec, rig)
+    via_socket = SensorReader(WithoutSendData(channel=f"{channel}-unused"), codec, rig)
+    tx, rx = socket_module.socketpair(socket_module.AF_UNIX, socket_module.SOCK_SEQPACKET)
+    via_socket._sock = rx
+    rng = np.random.default_rng(11)
+    try:
+        for tick in range(300):
+            frames = mangled_tick(rng, codec, tick)
+            for msg in frames:
+                node.send(msg)
+                if msg.is_extended_id or not id_in_block(rig, msg.arbitration_id):
+                    continue  # what the bus's kernel filter keeps out
+                can_id = id_word(msg.arbitration_id, msg.is_extended_id, msg.is_remote_frame, msg.is_error_frame)
+                tx.send(CAN_FRAME.pack(can_id, msg.dlc, bytes(msg.data).ljust(8, b"\0")))
+            via_bus.read(tick)
+            via_socket.read(tick)
+            a, b = via_bus.snapshot(tick), via_socket.snapshot(tick)
+            assert via_bus.stats() == via_socket.stats() and np.array_equal(a.accel_mps2, b.accel_mps2)
+            assert (a.age_ticks_by_floor, a.fresh_by_floor, a.counter_by_floor) == \
+                (b.age_ticks_by_floor, b.fresh_by_floor, b.counter_by_floor)
+            ta, tb = a.decoded_truth, b.decoded_truth  # (the receive timestamps differ: when each was read)
+            assert (ta is None) == (tb is None)
+            if ta is not None:
+                assert (ta.counter, ta.drift_m, ta.force_N, ta.ground_accel_mps2) == \
+                    (tb.counter, tb.drift_m, tb.force_N, tb.ground_accel_mps2)
+        assert via_bus.rejected_total > 0 and via_bus.frames > 900
+        assert struct.calcsize("=IB3x8s") == 16
+    finally:
+        tx.close()
+        runtime.shutdown()
+        node.shutdown()
+
+
+def id_in_block(rig, can_id: int) -> bool:
+    return can_id & rig.id_mask == rig.id_base & rig.id_mask
