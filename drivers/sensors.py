@@ -312,7 +312,9 @@ class SensorReader:
         """Every struct can_frame waiting on the socket into our ring as records (no can.Message), one
         non-blocking recv_into each, until the socket is empty."""
         sock, buf, ring = self._sock, self._frame_buf, self.ring
-        unpack, push_fields, recv_into = CAN_FRAME.unpack_from, ring.push_fields, sock.recv_into  # type: ignore[union-attr]
+        if sock is None:
+            return
+        unpack, push_fields, recv_into = CAN_FRAME.unpack_from, ring.push_fields, sock.recv_into
         while True:
             try:
                 n = recv_into(buf, CANFD_MTU, socket.MSG_DONTWAIT)

@@ -38,6 +38,7 @@ from core.array_table import (
     u8_1,
 )
 from core.errors import UsageError
+from core.interfaces import Controller
 from core.numba_cache import tie_cache_to_sources
 from drivers import frame_kernel
 from drivers.frame_kernel import (
@@ -56,7 +57,9 @@ from fis import compiled as fis_compiled
 from fis.compiled import KERNEL_ARRAYS, CompiledFIS, evaluate_kernel
 from fis.controller import FISController
 from runtime import guard as guard_module
+from runtime.controller_slot import ControllerSlot
 from runtime.guard import F_BUS, F_STALE, SafetyGuard, guard_step
+from runtime.ring import TickRing
 
 #: each FIS array the tick passes to evaluate_kernel: (CompiledFIS attribute, dtype, ndim), in its argument order
 FIS_SPEC = (("ops", np.int64, 1), ("in_range", np.float64, 3), ("out_mid", np.float64, 2),
@@ -144,7 +147,7 @@ class TickTables:
         # id(controller) -> (controller, its FISTables or None); the entry keeps both alive
         self._programs: dict[int, tuple[object, FISTables | None]] = {}
 
-    def program(self, controller: object) -> np.ndarray | None:
+    def program(self, controller: Controller) -> np.ndarray | None:
         """The FIS table of controller when the kernel evaluates it (a one-FIS compiled FIS with the rig's
         inputs and outputs), else None (the loop calls its ``evaluate``)."""
         entry = self._programs.get(id(controller))
@@ -153,7 +156,7 @@ class TickTables:
             self._programs[id(controller)] = entry
         return None if entry[1] is None else entry[1].table
 
-    def _build(self, controller: object) -> FISTables | None:
+    def _build(self, controller: Controller) -> FISTables | None:
         compiled = getattr(controller, "compiled", None)
         if not isinstance(compiled, CompiledFIS) or compiled.n_population != 1 \
                 or compiled.n_inputs != self.n_floors or compiled.n_outputs != self.n_dampers \
@@ -304,12 +307,12 @@ def compile_kernels(rig_path: str | None = None) -> None:
         bus.shutdown()
 
 
-def warm(sensors: np.ndarray, guard: SafetyGuard, ring: object, n_floors: int, slot: object) -> TickTables:
+def warm(sensors: np.ndarray, guard: SafetyGuard, ring: TickRing, n_floors: int, slot: ControllerSlot) -> TickTables:
     """The loop's TickTables, with the kernel compiled (or loaded) for its argument types on copies of the state:
     nothing the run sees changes."""
-    scratch = TickTables(SafetyGuard(guard.cfg), ring.offsets, n_floors)  # type: ignore[attr-defined]
+    scratch = TickTables(SafetyGuard(guard.cfg), ring.offsets, n_floors)
     tick_kernel(0, sensors, scratch.table, scratch.no_fis, False, False, False, True, 0, 1,
-                np.full((1, ring.width), np.nan), -1, 0.0, False, 0, 0, 0.001)  # type: ignore[attr-defined]
-    tables = TickTables(guard, ring.offsets, n_floors)  # type: ignore[attr-defined]
-    tables.program(slot.active.controller)  # type: ignore[attr-defined]
+                np.full((1, ring.width), np.nan), -1, 0.0, False, 0, 0, 0.001)
+    tables = TickTables(guard, ring.offsets, n_floors)
+    tables.program(slot.active.controller)
     return tables

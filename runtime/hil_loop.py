@@ -38,7 +38,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from core.errors import QuakeloopError
-from core.interfaces import CommandSink, SensorSource
+from core.interfaces import CommandSink, Controller, SensorSource
 from drivers.health import BusHealth
 from runtime.controller_slot import ControllerSlot
 from runtime.fixed_rate import FixedRateScheduler, MonotonicClock, configure_realtime
@@ -319,10 +319,10 @@ class HILLoop:
         self._event(tick, "deadline_lost", detail)
         log.warning("tick %d: %s", tick, detail)
 
-    def _evaluate(self, tick: int, controller: object) -> bool:
+    def _evaluate(self, tick: int, controller: Controller) -> bool:
         """A Python controller's command into the tick table; False when it raised (a guard fault)."""
         try:
-            self._tables.cmd[:] = controller.evaluate(self.reader.tables.accel.copy())  # type: ignore[attr-defined]
+            self._tables.cmd[:] = controller.evaluate(self.reader.tables.accel.copy())
             self._ctrl_failing = False
             return True
         except Exception as exc:  # noqa: BLE001 - any controller failure: count, record, go safe, keep running
@@ -339,8 +339,10 @@ class HILLoop:
     def _evaluate_shadow(self) -> bool:
         """The shadow's command into the tick table (recorded, never applied); False when it raised."""
         try:
-            self._tables.shadow[:] = self.slot.shadow.controller.evaluate(  # type: ignore[union-attr]
-                self.reader.tables.accel.copy())
+            shadow = self.slot.shadow
+            if shadow is None:
+                return False
+            self._tables.shadow[:] = shadow.controller.evaluate(self.reader.tables.accel.copy())
             return True
         except Exception as exc:  # noqa: BLE001 - a failing shadow never touches the dampers; counted
             self.counters.shadow_errors += 1
@@ -371,7 +373,7 @@ class HILLoop:
             if not health.ok:  # down, bus-off or failed: until reopened
                 ok = False
                 why = why or f"bus {health.state}"
-                if health.try_reopen():  # type: ignore[attr-defined]  # rate-limited; rebinds reader/writer
+                if health.try_reopen():  # rate-limited; rebinds reader/writer
                     self._event(tick, "bus_reopened", str(getattr(health, "spec", "")))
         if ok != self.bus_ok:  # one event per transition, whatever saw it first (read, write, health)
             self._event(tick, "bus_ok" if ok else "bus_fault", "reads and writes succeed again" if ok else why)
