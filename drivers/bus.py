@@ -30,6 +30,11 @@ _FIX_NO_CAN = ("SocketCAN needs a kernel with CONFIG_CAN (a lab machine); here r
                "scripts/run_vcan_tests.sh (it boots a VM), or pass --bus virtual for an in-process bus")
 
 
+#: can.Message's leading parameters in the order its documentation gives them (and _deliver passes them)
+MESSAGE_PARAMETERS = ("timestamp", "arbitration_id", "is_extended_id", "is_remote_frame", "is_error_frame", "channel",
+                      "dlc", "data", "is_fd", "is_rx", "bitrate_switch", "error_state_indicator")
+
+
 def data_frame(can_id: int, data: bytearray) -> can.Message:
     """A classic 11-bit data frame owning data (no copy)."""
     return can.Message(arbitration_id=can_id, data=data, is_extended_id=False)
@@ -192,10 +197,10 @@ class InProcessBus(can.BusABC):
                     rx.rx_dropped += 1
                     continue
                 else:
-                    msg = can.Message(timestamp=timestamp, arbitration_id=can_id, is_extended_id=ext,
-                                      is_remote_frame=rtr, is_error_frame=err, channel=self.channel_id, dlc=dlc,
-                                      data=bytearray(data), is_fd=fd, is_rx=not own, bitrate_switch=brs,
-                                      error_state_indicator=esi)
+                    # by position, in can.Message's documented parameter order (~0.7 us a frame less than
+                    # keywords; tests/unit/test_drivers_sensors.py checks the order against the pinned python-can)
+                    msg = can.Message(timestamp, can_id, ext, rtr, err, self.channel_id, dlc, bytearray(data), fd,
+                                      not own, brs, esi)
                     if ring is not None:
                         ring.push(msg)  # more than a record holds (FD data): the Message kept in the ring
                     else:

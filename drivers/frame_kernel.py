@@ -26,7 +26,7 @@ from core.array_table import ArrayTable, f64_1, i64_1, i64_2, u8_1
 from core.numba_cache import tie_cache_to_sources
 from drivers import codec as codec_module
 from drivers.codec import CRC8_TABLE, CRC_RESIDUE, STATUS_SATURATED, RigCodec
-from drivers.record_ring import RECORD_SIZE
+from drivers.record_ring import HEAD, RECORD_SIZE, TAIL
 
 # one record (drivers.record_ring.RECORD, 24 bytes): the id word (id | EXT << 31 | RTR << 30 | ERR << 29, as in
 # struct can_frame), dlc, the data's length, a flags byte, a pad byte, the receive timestamp (float64), then 8
@@ -180,6 +180,19 @@ def accept_records(rec: np.ndarray, start: int, n: int, tick: int, t: np.ndarray
     return n
 
 
+@nb.njit(cache=True)
+def read_records(rec: np.ndarray, ctr: np.ndarray, tick: int, t: np.ndarray) -> int:
+    """A tick's read in one call: no floor fresh yet, then the frames waiting in the ring (rec, ctr: a
+    RecordRing) applied (accept_records) and consumed up to the first one the reference path must see; returns
+    its index, or the head when every frame was taken."""
+    fresh = u8_1(t, T_FRESH)
+    for i in range(fresh.shape[0]):
+        fresh[i] = 0
+    k = accept_records(rec, ctr[TAIL], ctr[HEAD], tick, t)
+    ctr[TAIL] = k
+    return k
+
+
 @nb.njit(inline="always")
 def _truth_part(t: np.ndarray, drift: bool, value: int, counter: int, ts: float, tr_i: np.ndarray,
                 tr_scale: np.ndarray, n_floors: int, ints: np.ndarray) -> None:
@@ -248,6 +261,7 @@ def encode_commands(cmd_V: np.ndarray, counter: int, mode: int, layout: np.ndarr
 
 
 # the kernels freeze the codec's constants and inline the array viewers: edits there recompile them too
-tie_cache_to_sources((accept_records, encode_commands), (sys.modules[__name__], codec_module, array_table))
+tie_cache_to_sources((accept_records, read_records, encode_commands),
+                     (sys.modules[__name__], codec_module, array_table))
 
 __all__ = ["NEVER", "CommandTables", "SensorTables", "accept_records", "encode_commands"]

@@ -56,6 +56,7 @@ from drivers.frame_kernel import (
     TRUTH_VERSION,
     SensorTables,
     accept_records,
+    read_records,
 )
 from drivers.record_ring import FLAG_FD, HEAD, TAIL, RecordRing
 from drivers.rig_config import RigConfig
@@ -204,6 +205,7 @@ class SensorReader:
         n = rig.n_floors
         self._n = n
         self.tables = tables = SensorTables(codec, n, rig.n_dampers, rig.max_counter_gap)
+        self._table = tables.table
         self._accel, self._last_tick, self._counter = tables.accel, tables.last_tick, tables.counter
         self._fresh, self._lost, self._ints, self._scalars = tables.fresh, tables.lost, tables.ints, tables.scalars
         self.rejected: dict[str, int] = {r: 0 for r in ("unknown_id", "dlc", "checksum", "range", "error_frame",
@@ -217,6 +219,8 @@ class SensorReader:
         self._on_failure = on_failure
         self._tick = 0
         accept_records(self.ring.array, 0, 0, 0, tables.table)  # compiled (or loaded) now, not at a first poll
+        probe = RecordRing(1)
+        read_records(probe.array, probe.ctr, 0, SensorTables(codec, n, rig.n_dampers, 1).table)
 
     def rebind(self, bus: can.BusABC) -> None:
         """Use a reopened bus (BusHealth.reopen); counters and last values are kept."""
@@ -412,10 +416,13 @@ class SensorReader:
     # -- per tick ----------------------------------------------------------------------------------
     def read(self, tick: int) -> None:
         """The loop's read: what arrived since the last tick into the state arrays (``tables``), never blocking;
-        no snapshot is built (the loop's compiled tick reads the arrays)."""
-        self.begin_tick(tick)
+        no snapshot is built (the loop's compiled tick reads the arrays). The good frames in one compiled call
+        (read_records); from the first frame it leaves, the rest as accept_pending takes them."""
+        self._tick = tick
         self.receive()
-        self.accept_pending(tick)
+        ring = self.ring
+        if read_records(ring.array, ring.ctr, tick, self._table) < ring.ctr_view[HEAD]:
+            self.accept_pending(tick)
 
     def read_lockstep(self, tick: int, counter: int, timeout_s: float) -> bool:
         """``poll_lockstep`` into the state arrays without a snapshot; True when every floor's frame came."""

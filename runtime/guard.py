@@ -93,6 +93,7 @@ class SafetyGuard:
         self.out = np.zeros(self.n)  # the command written last (reused every tick)
         self.hold = np.zeros(self.n)  # the output when the safe state was entered (hold-ramp)
         self.state = np.zeros(G_N, dtype=np.int64)
+        self._s = memoryview(self.state)  # Python ints from the same memory (a NumPy scalar read costs ~10x)
         ramp_ticks = max(1, round(cfg.hold_ramp_s / cfg.dt_s)) if cfg.hold_ramp_s > 0 else 0
         self.params = np.array([cfg.slew_V_per_s * cfg.dt_s, ramp_ticks, cfg.recover_ticks,
                                 SAFE_STATES.index(cfg.safe_state)], dtype=np.float64)
@@ -105,45 +106,45 @@ class SafetyGuard:
     # the counters, read from the state array
     @property
     def safe(self) -> bool:
-        return bool(self.state[G_SAFE])
+        return self._s[G_SAFE] != 0
 
     @property
     def faults(self) -> int:
         """Fault bits of the latest tick."""
-        return int(self.state[G_FAULTS])
+        return self._s[G_FAULTS]
 
     @property
     def safe_reason(self) -> int:
         """Bits that caused the current/last safe-state entry."""
-        return int(self.state[G_SAFE_REASON])
+        return self._s[G_SAFE_REASON]
 
     @property
     def entries(self) -> int:
-        return int(self.state[G_ENTRIES])
+        return self._s[G_ENTRIES]
 
     @property
     def entries_by_reason(self) -> dict[str, int]:
-        return {name: int(self.state[G_BY_REASON + k]) for k, name in enumerate(FAULT_NAMES.values())}
+        return {name: self._s[G_BY_REASON + k] for k, name in enumerate(FAULT_NAMES.values())}
 
     @property
     def fault_ticks(self) -> int:
-        return int(self.state[G_FAULT_TICKS])
+        return self._s[G_FAULT_TICKS]
 
     @property
     def nan_commands(self) -> int:
-        return int(self.state[G_NAN])
+        return self._s[G_NAN]
 
     @property
     def clamped_ticks(self) -> int:
-        return int(self.state[G_CLAMPED])
+        return self._s[G_CLAMPED]
 
     @property
     def slew_limited_ticks(self) -> int:
-        return int(self.state[G_SLEWED])
+        return self._s[G_SLEWED]
 
     @property
     def safe_ticks(self) -> int:
-        return int(self.state[G_SAFE_TICKS])
+        return self._s[G_SAFE_TICKS]
 
     def fault_bits(self, age_ticks: int, bus_ok: bool, overrun_streak: int, missed_slots: int = 0) -> int:
         """Faults from the tick's inputs (staleness by age; the NaN check happens in the step).

@@ -509,3 +509,12 @@ def test_socket_frames_are_read_as_records_like_the_in_process_ones(rig) -> None
 
 def id_in_block(rig, can_id: int) -> bool:
     return can_id & rig.id_mask == rig.id_base & rig.id_mask
+
+
+def test_can_message_takes_its_documented_parameters_in_order() -> None:
+    """InProcessBus builds each receiver's Message by position; fails loudly if python-can reorders them."""
+    import inspect
+
+    from drivers.bus import MESSAGE_PARAMETERS
+
+    assert tuple(inspect.signature(can.Message).parameters)[:len(MESSAGE_PARAMETERS)] == MESSAGE_PARAMETERS
