@@ -23,6 +23,15 @@ from analysis.design.sysid_problem import SysidData
 from analysis.identify.run import Identification, identify_frame, rayleigh_pair
 from analysis.identify.system_toml import system_toml
 from analysis.measured_data import load_measured_csv
+from core.cli_common import (
+    Parser,
+    add_output_options,
+    check_output_dir,
+    check_output_file,
+    int_in,
+    seed_int,
+    show_progress,
+)
 from core.errors import UsageError
 from sim_plant.plant import System, load_system
 from sim_plant.structure import ShearBuilding
@@ -32,21 +41,25 @@ MAX_GEN = 1000
 
 
 def parse_args(argv: list[str]) -> argparse.Namespace:
-    p = argparse.ArgumentParser(prog="quakeloop identify", description=__doc__,
+    p = Parser(prog="quakeloop identify", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("data", type=Path, help="measured-data CSV of a test (ground + floor accelerations at least)")
     p.add_argument("--config", default="miso",
                    help="system config: its structure gives the masses, its dampers are kept if the data have them")
     p.add_argument("--masses", metavar="M1,M2,..", help="floor masses in kg, ground up (overrides the config's)")
-    p.add_argument("--pop", type=int, default=40, help="GA population size (even, 4..1000)")
-    p.add_argument("--gen", type=int, default=30, help="GA generations (1..1000)")
-    p.add_argument("--seed", type=int, default=0, help="GA seed")
+    p.add_argument("--pop", type=int_in(4, MAX_POP), default=40, help=f"GA population size (even, 4..{MAX_POP})")
+    p.add_argument("--gen", type=int_in(1, MAX_GEN), default=30, help=f"GA generations (1..{MAX_GEN})")
+    p.add_argument("--seed", type=seed_int, default=0, help="GA seed")
     p.add_argument("--resample", action="store_true",
                    help="interpolate a jittery time_s (a logger's timestamps) onto its median step instead of refusing")
     p.add_argument("--out", type=Path, help="write the identified system config here (.toml)")
     p.add_argument("--plots", type=Path, metavar="DIR", help="write the GA's Pareto-front PNG into DIR")
     p.add_argument("--json", action="store_true", help="print the result as one JSON object")
-    return p.parse_args(argv)
+    add_output_options(p)
+    args = p.parse_args(argv)
+    check_output_file(args.out, "--out")
+    check_output_dir(args.plots, "--plots")
+    return args
 
 
 def parse_masses(text: str) -> np.ndarray:
@@ -82,7 +95,7 @@ def main(argv: list[str]) -> int:
     sysid = SysidData.from_measured(data, stories)
     configured = system.structure.rayleigh_modes if system.n_floors == n else None
     bar = None
-    if not args.json:
+    if show_progress(args):
         from tqdm import tqdm
 
         bar = tqdm(total=args.gen + 1, desc="identify", unit="gen", file=sys.stderr)
@@ -116,10 +129,14 @@ def _finite(value: object) -> object:
 
 
 def identified_structure(ident: Identification, base: ShearBuilding, name: str) -> ShearBuilding:
+    """The fit the identification chose (ident.damping_form) as a structure: Rayleigh or one ratio per mode."""
     n = len(ident.masses_kg)
-    return ShearBuilding(tuple(float(m) for m in ident.masses_kg),
-                         tuple(float(k) for k in ident.rayleigh.k_N_per_m), float(ident.rayleigh.zeta),
-                         ident.rayleigh_modes, base.story_height_m if base.n_floors == n else 3.0, name)
+    fit = ident.written
+    modal = ident.damping_form == "modal"
+    return ShearBuilding(tuple(float(m) for m in ident.masses_kg), tuple(float(k) for k in fit.k_N_per_m),
+                         0.0 if modal else float(ident.rayleigh.zeta), ident.rayleigh_modes,
+                         base.story_height_m if base.n_floors == n else 3.0, name,
+                         tuple(float(z) for z in fit.zeta_modes) if modal else None)
 
 
 def write_system(args: argparse.Namespace, ident: Identification, system: System, damper_columns) -> Path:
@@ -129,7 +146,9 @@ def write_system(args: argparse.Namespace, ident: Identification, system: System
                + (f" --masses {args.masses}" if args.masses else "")
                + f"\nmasses from {ident.masses_from}: the stiffnesses scale with them"
                + f"\nmodes (Hz): {', '.join(f'{f:.4g}' for f in ident.model_modes_hz())}; acceleration NRMSE "
-               + ", ".join(f"{v:.3g}" for v in ident.rayleigh.nrmse))
+               + ", ".join(f"{v:.3g}" for v in ident.written.nrmse)
+               + f"\ndamping: {'one ratio per mode' if ident.damping_form == 'modal' else 'Rayleigh'} (the better "
+               + "fit of the two)")
     text = system_toml(name, identified_structure(ident, system.structure, name), system, dampers,
                        args.out.parent, comment)
     try:
@@ -156,11 +175,12 @@ def _print_text(result: dict, ident: Identification) -> None:
     print("modes (Hz):          " + " / ".join(f"{f:.4g}" for f in result["modes_hz"])
           + "   damping ratios: " + " / ".join(f"{z:.4f}" for z in result["damping_ratios"]))
     print("story stiffness:     " + " / ".join(f"{k / 1e3:.4g}" for k in result["story_stiffness_N_per_m"])
-          + f" kN/m; Rayleigh zeta {result['damping_ratio']:.4f} (modes {ident.rayleigh_modes[0]} and "
+          + f" kN/m; Rayleigh fit zeta {result['damping_ratio']:.4f} (modes {ident.rayleigh_modes[0]} and "
           f"{ident.rayleigh_modes[1]})")
-    print("acceleration NRMSE:  " + ", ".join(f"{v:.4f}" for v in result["model"]["accel_nrmse"]) + " per floor")
+    print("acceleration NRMSE:  " + ", ".join(f"{v:.4f}" for v in result["model"]["accel_nrmse"]) + " per floor"
+          + f" with {'per-mode' if ident.damping_form == 'modal' else 'Rayleigh'} damping (what the config holds)")
     for w in result["warnings"]:
         print(f"warning: {w}", file=sys.stderr)
     for path in [result.get("out"), *result.get("plots", [])]:
         if path:
-            print(f"wrote {path}")
+            print(f"wrote {path}", file=sys.stderr)  # a notice: stdout holds the result

@@ -9,35 +9,40 @@ heartbeat and then for every command, so the run is deterministic (see sim_plant
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import importlib.util
+import json
 import logging
+import sys
 from typing import TYPE_CHECKING
 
 import can
 
+from core.cli_common import Parser, add_output_options, seed_int
 from core.errors import UsageError
 from drivers.bus import open_bus
 from drivers.rig_config import DEFAULT_RIG, RigConfig, load_rig
+from sim_plant.record_args import add_record_arguments
 
 if TYPE_CHECKING:
     from sim_plant.can_node import PlantRunResult
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="quakeloop plant", description=__doc__.split("\n\n")[0])
+    p = Parser(prog="quakeloop plant", description=__doc__.split("\n\n")[0])
     p.add_argument("--rig", default=str(DEFAULT_RIG), help="rig config (default configs/rig.toml)")
     p.add_argument("--bus", default=None, help="CAN interface (vcan0, can0) or virtual[:NAME]; default: the rig's")
     p.add_argument("--lockstep", action="store_true", help="wait for the runtime's command every tick")
     p.add_argument("--wait-start", action="store_true", help="real time: start on the runtime's first heartbeat")
-    p.add_argument("--record", default="el_centro", help="ground motion: artificial, el_centro, kobe, tcu076, tcu082")
-    p.add_argument("--pga-gal", type=float, default=100.0, help="scale the record to this peak (gal), default 100")
-    p.add_argument("--seed", type=int, default=2006, help="seed of the artificial earthquake")
+    add_record_arguments(p, default="el_centro")
+    p.add_argument("--seed", type=seed_int, default=2006, help="seed of the artificial earthquake")
     p.add_argument("--duration", type=float, default=None, metavar="S", help="play only the first S seconds")
     p.add_argument("--effect", action="append", default=[], metavar="SPEC",
                    help="hidden effect kind:key=value,... (sim_plant.effects); repeatable")
     p.add_argument("--lockstep-timeout-s", type=float, default=2.0, help="wait per command in lockstep (s)")
     p.add_argument("--start-timeout-s", type=float, default=60.0, help="wait for the first heartbeat (s)")
     p.add_argument("--quiet", action="store_true", help="only errors")
+    add_output_options(p, json_help="print the plant's run result as one JSON object")
     return p
 
 
@@ -53,7 +58,8 @@ def _effects(specs: list[str]) -> object | None:
 
 def main(argv: list[str]) -> int:
     args = _parser().parse_args(argv)
-    logging.basicConfig(level=logging.ERROR if args.quiet else logging.INFO, format="%(name)s: %(message)s")
+    level = logging.ERROR if args.quiet else logging.DEBUG if args.verbose else logging.INFO
+    logging.basicConfig(level=level, format="%(name)s: %(message)s")
     if args.duration is not None and args.duration <= 0:
         raise UsageError(f"--duration {args.duration}: must be > 0 s")
     rig = load_rig(args.rig)
@@ -63,7 +69,10 @@ def main(argv: list[str]) -> int:
         result = _run(args, rig, effects, bus)
     finally:
         bus.shutdown()
-    print(result.summary(), flush=True)
+    if args.json:
+        print(json.dumps(dataclasses.asdict(result), default=str), flush=True)
+    else:
+        print(result.summary(), flush=True)
     return 0 if result.state in ("done", "stopped") else 1
 
 
@@ -71,17 +80,17 @@ def _run(args: argparse.Namespace, rig: RigConfig, effects: object | None, bus: 
     # numba kernels are imported only once the arguments and the bus are known to be good
     from runtime.gc_pauses import frozen_heap
     from sim_plant.can_node import PlantNode
-    from sim_plant.ground_motion import load_record
     from sim_plant.plant import load_system
+    from sim_plant.record_args import motion_from_args
 
     system = load_system(rig.system_path)
-    motion = load_record(args.record, system.dt_s, args.pga_gal, seed=args.seed)
+    motion = motion_from_args(args, system.dt_s, seed=args.seed)
     node = PlantNode(rig, bus, system, motion, lockstep=args.lockstep, effects=effects,
                      lockstep_timeout_s=args.lockstep_timeout_s, start_timeout_s=args.start_timeout_s,
                      wait_start=args.lockstep or args.wait_start, duration_s=args.duration)
     if not args.quiet:
         mode = "lockstep" if args.lockstep else "real time"
         print(f"plant: {system.name} on {args.bus or rig.can_channel}, {motion.name} {args.pga_gal:g} gal, "
-              f"{node.n_samples} samples, {mode}", flush=True)
+              f"{node.n_samples} samples, {mode}", file=sys.stderr, flush=True)
     with frozen_heap():  # as the runtime does: collections during the run scan only what the run allocates
         return node.run()

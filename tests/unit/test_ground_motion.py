@@ -60,8 +60,10 @@ def test_resampling_is_linear_interpolation() -> None:
     assert m.resampled(0.02) is m
 
 
-def test_zero_pga_gives_an_all_zero_motion() -> None:
-    assert np.all(load_record("el_centro", 0.001, 0.0).accel_mps2 == 0.0)
+def test_zero_pga_scales_to_an_all_zero_motion_but_is_refused_as_a_load() -> None:
+    assert np.all(load_record("el_centro", 0.001, 100.0).scaled_to(0.0).accel_mps2 == 0.0)
+    with pytest.raises(UsageError, match="> 0 gal"):  # every J would be 0/0
+        load_record("el_centro", 0.001, 0.0)
 
 
 @pytest.mark.parametrize("pga", [-1.0, float("nan"), float("inf")])

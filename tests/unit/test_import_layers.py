@@ -11,7 +11,7 @@ import ast
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
-PACKAGES = ("core", "drivers", "fis", "sim_plant", "analysis", "runtime")
+PACKAGES = ("core", "drivers", "fis", "sim_plant", "analysis", "runtime", "control")
 #: cycles known and not broken yet, each as the set of its modules; remove an entry once its cycle is gone
 KNOWN_CYCLES: list[frozenset[str]] = [
     frozenset({"analysis.diagnose.candidates", "analysis.diagnose.damper_fit"}),
@@ -114,7 +114,9 @@ def cycles(graph: dict[str, set[str]]) -> list[frozenset[str]]:
 
 
 def _is_cli(module: str) -> bool:
-    return module.rsplit(".", 1)[-1].startswith("cli")
+    """A command-line module: ``cli`` or ``cli_<command>`` (not ``clipped_optimal``)."""
+    name = module.rsplit(".", 1)[-1]
+    return name == "cli" or name.startswith("cli_")
 
 
 def test_the_walker_finds_a_cycle_and_a_lazy_import() -> None:
