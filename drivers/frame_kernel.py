@@ -1,6 +1,6 @@
 """The good accelerometer and truth frames of a tick validated, decoded and applied in compiled code.
 
-``SensorReader.poll`` and the loop's compiled tick (runtime.fused_tick) both call ``accept_records``: frames
+``SensorReader.read`` (every tick of the loop) calls ``accept_records``: frames
 as ``struct can_frame``-like records in the reader's ring (``drivers.record_ring.RecordRing``), the reader's
 tables and state as one ``ArrayTable`` (``SensorTables``). It applies frames in order and stops at the first
 one it would not accept as is (an unknown id, a wrong DLC, a bad CRC, a saturated or out-of-range value, a
@@ -10,17 +10,23 @@ by reason) and calls again after it. So what is accepted, rejected and counted i
 either way (tests/unit/test_drivers_sensors.py compares the two on random and corrupted traffic).
 
 The checks are ``RigCodec.decode``'s on numbers precomputed from the DBC (``RigCodec.accel_wire`` /
-``truth_wire``); ``encode_commands`` is ``RigCodec.encode_command`` likewise (tests compare it with cantools).
+``truth_wire``); ``encode_commands`` (``CommandWriter.write``) is ``RigCodec.encode_command`` likewise (tests
+compare it with cantools).
 """
 
 from __future__ import annotations
 
+import sys
+
 import numba as nb
 import numpy as np
 
+from core import array_table
+from core.array_table import ArrayTable, f64_1, i64_1, i64_2, u8_1
+from core.numba_cache import tie_cache_to_sources
+from drivers import codec as codec_module
 from drivers.codec import CRC8_TABLE, CRC_RESIDUE, STATUS_SATURATED, RigCodec
-from drivers.record_ring import RECORD_SIZE
-from runtime.array_table import ArrayTable, f64_1, i64_1, i64_2, u8_1
+from drivers.record_ring import HEAD, RECORD_SIZE, TAIL
 
 # one record (drivers.record_ring.RECORD, 24 bytes): the id word (id | EXT << 31 | RTR << 30 | ERR << 29, as in
 # struct can_frame), dlc, the data's length, a flags byte, a pad byte, the receive timestamp (float64), then 8
@@ -47,12 +53,14 @@ class SensorTables:
     The state arrays are the reader's own (``SensorReader`` reads and writes them directly on its reference
     path); nothing here is resized, so the table's addresses stay valid for the reader's lifetime."""
 
-    def __init__(self, codec: RigCodec, n_floors: int, n_dampers: int, max_counter_gap: int) -> None:
+    def __init__(self, codec: RigCodec | None, n_floors: int, n_dampers: int, max_counter_gap: int) -> None:
+        """codec None: the state alone, no frame layouts (a reader that fills the state itself, e.g. a test's
+        in-process plant: every frame would be handed to its reference path)."""
         self.n_floors, self.n_dampers = n_floors, n_dampers
         self.kind_by_id = np.full(2048, KIND_OTHER, dtype=np.int64)
         self.acc_i = np.zeros((n_floors, 8), dtype=np.int64)
         self.acc_scale = np.zeros(n_floors)
-        for can_id, w in codec.accel_wire().items():
+        for can_id, w in (codec.accel_wire() if codec is not None else {}).items():
             self.kind_by_id[can_id] = w.floor_index
             self.acc_i[w.floor_index] = (w.length, w.crc_seed, w.value_start, w.value_mask, w.value_sign_bit,
                                          w.counter_start, w.status_start, w.range_raw)
@@ -60,7 +68,7 @@ class SensorTables:
         self.tr_i = np.zeros((n_floors + n_dampers + 1, 3), dtype=np.int64)
         self.tr_scale = np.zeros(n_floors + n_dampers + 1)
         self.tr_meta = np.zeros(4, dtype=np.int64)
-        for can_id, w in codec.truth_wire().items():
+        for can_id, w in (codec.truth_wire() if codec is not None else {}).items():
             first = 0 if w.is_drift else n_floors
             fields = w.fields if w.is_drift else (*w.fields, w.ground)
             if len(fields) != (n_floors if w.is_drift else n_dampers + 1) or any(f is None for f in fields):
@@ -172,6 +180,19 @@ def accept_records(rec: np.ndarray, start: int, n: int, tick: int, t: np.ndarray
     return n
 
 
+@nb.njit(cache=True)
+def read_records(rec: np.ndarray, ctr: np.ndarray, tick: int, t: np.ndarray) -> int:
+    """A tick's read in one call: no floor fresh yet, then the frames waiting in the ring (rec, ctr: a
+    RecordRing) applied (accept_records) and consumed up to the first one the reference path must see; returns
+    its index, or the head when every frame was taken."""
+    fresh = u8_1(t, T_FRESH)
+    for i in range(fresh.shape[0]):
+        fresh[i] = 0
+    k = accept_records(rec, ctr[TAIL], ctr[HEAD], tick, t)
+    ctr[TAIL] = k
+    return k
+
+
 @nb.njit(inline="always")
 def _truth_part(t: np.ndarray, drift: bool, value: int, counter: int, ts: float, tr_i: np.ndarray,
                 tr_scale: np.ndarray, n_floors: int, ints: np.ndarray) -> None:
@@ -219,7 +240,7 @@ class CommandTables:
         self.crc = np.array(CRC8_TABLE, dtype=np.uint8)
 
 
-@nb.njit(inline="always")
+@nb.njit(cache=True)
 def encode_commands(cmd_V: np.ndarray, counter: int, mode: int, layout: np.ndarray, scale: np.ndarray,
                     crc_table: np.ndarray, payload: np.ndarray) -> bool:
     """RigCodec.encode_command for every damper into payload rows; False (nothing written) if a value is
@@ -238,5 +259,9 @@ def encode_commands(cmd_V: np.ndarray, counter: int, mode: int, layout: np.ndarr
         payload[d, length - 1] = crc ^ 0xFF
     return True
 
+
+# the kernels freeze the codec's constants and inline the array viewers: edits there recompile them too
+tie_cache_to_sources((accept_records, read_records, encode_commands),
+                     (sys.modules[__name__], codec_module, array_table))
 
 __all__ = ["NEVER", "CommandTables", "SensorTables", "accept_records", "encode_commands"]

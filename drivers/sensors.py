@@ -1,8 +1,9 @@
 """Reading the accelerometer nodes (and the simulated plant's truth) off the bus, once per tick.
 
-``poll(tick)`` drains what arrived since the last tick without blocking, validates every frame
-(id, DLC, crc, range; counter continuity per node) and returns a ``SensorSnapshot``: the last valid
-acceleration per floor, its age in ticks and whether it is new this tick. ``poll_lockstep`` waits
+``read(tick)`` (the loop's, every tick) drains what arrived since the last tick without blocking into the
+reader's state arrays (``tables``); ``poll(tick)`` does the same and returns a snapshot. Every frame is validated
+(id, DLC, crc, range; counter continuity per node); a ``SensorSnapshot`` holds the last valid acceleration
+per floor, its age in ticks and whether it is new this tick. ``poll_lockstep`` waits
 (a blocking recv with timeout, never a spin) for one given counter from every floor, which makes a
 HIL run against the lockstep plant deterministic.
 
@@ -10,7 +11,7 @@ Counter rule (per node, 8-bit rolling): +1 is normal; a gap of up to ``max_count
 frames is accepted and counted in ``lost_frames``; a repeat (same counter: a stuck node re-sending
 its buffer) or a larger jump is rejected with reason "counter" and the node resynchronises on it.
 
-``poll`` takes the good accelerometer and truth frames on a compiled inline path
+``read`` takes the good accelerometer and truth frames on a compiled inline path
 (``drivers.frame_kernel.accept_records``: the checks of ``RigCodec.decode`` from precomputed numbers, the state
 in arrays) and hands every other frame to ``_handle``, the reference path through ``RigCodec.decode``, which
 counts it by reason. A frame the inline path would not accept as is goes there untouched, so what is accepted,
@@ -20,6 +21,9 @@ two on random and corrupted frames).
 
 from __future__ import annotations
 
+import os
+import socket
+import struct
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -52,9 +56,35 @@ from drivers.frame_kernel import (
     TRUTH_VERSION,
     SensorTables,
     accept_records,
+    read_records,
 )
-from drivers.record_ring import HEAD, TAIL, RecordRing
+from drivers.record_ring import FLAG_FD, HEAD, TAIL, RecordRing
 from drivers.rig_config import RigConfig
+
+#: struct can_frame (linux/can.h): can_id with the EFF/RTR/ERR flag bits, the DLC, 3 pad bytes, 8 data bytes
+CAN_FRAME = struct.Struct("=IB3x8s")
+CAN_MTU, CANFD_MTU = 16, 72
+
+
+def _raw_socket(bus: can.BusABC) -> socket.socket | None:
+    """A duplicate of a SocketCAN bus's raw socket (``BusABC.fileno``: its kernel filters and error-frame mask
+    apply), or None for any other bus."""
+    if not hasattr(socket, "AF_CAN") or hasattr(bus, "keep_records"):
+        return None
+    try:
+        fd = bus.fileno()
+    except (NotImplementedError, OSError, ValueError, AttributeError):
+        return None
+    if not isinstance(fd, int) or fd < 0:
+        return None
+    try:
+        sock = socket.socket(fileno=os.dup(fd))
+    except OSError:
+        return None
+    if sock.family != socket.AF_CAN or sock.type != socket.SOCK_RAW:
+        sock.close()
+        return None
+    return sock
 
 
 def _receive_ring(bus: can.BusABC) -> RecordRing | None:
@@ -162,7 +192,7 @@ class SensorReader:
 
     The per-floor and truth state lives in arrays (``tables``, a ``drivers.frame_kernel.SensorTables``), shared
     by the compiled inline path (``accept_records``, also called from the loop's compiled tick) and the
-    reference path here (``_handle``)."""
+    reference path here (``_handle``), which the loop's compiled tick (runtime.fused_tick) reads."""
 
     def __init__(self, bus: can.BusABC, codec: RigCodec, rig: RigConfig, *,
                  on_error_frame: Callable[[can.Message], None] | None = None,
@@ -175,6 +205,7 @@ class SensorReader:
         n = rig.n_floors
         self._n = n
         self.tables = tables = SensorTables(codec, n, rig.n_dampers, rig.max_counter_gap)
+        self._table = tables.table
         self._accel, self._last_tick, self._counter = tables.accel, tables.last_tick, tables.counter
         self._fresh, self._lost, self._ints, self._scalars = tables.fresh, tables.lost, tables.ints, tables.scalars
         self.rejected: dict[str, int] = {r: 0 for r in ("unknown_id", "dlc", "checksum", "range", "error_frame",
@@ -188,6 +219,8 @@ class SensorReader:
         self._on_failure = on_failure
         self._tick = 0
         accept_records(self.ring.array, 0, 0, 0, tables.table)  # compiled (or loaded) now, not at a first poll
+        probe = RecordRing(1)
+        read_records(probe.array, probe.ctr, 0, SensorTables(codec, n, rig.n_dampers, 1).table)
 
     def rebind(self, bus: can.BusABC) -> None:
         """Use a reopened bus (BusHealth.reopen); counters and last values are kept."""
@@ -195,9 +228,15 @@ class SensorReader:
         self._bind(bus)
 
     def _bind(self, bus: can.BusABC) -> None:
-        """Receive from bus: into its ring (an InProcessBus keeping records), else into ours, from recv.
-        Frames left unread in our ring from the bus before are dropped (a reopened bus is a new socket)."""
+        """Receive from bus: into its ring (an InProcessBus keeping records), else into ours, from its raw socket
+        (SocketCAN) or recv. Frames left unread in our ring from the bus before are dropped (a reopened bus is a
+        new socket)."""
         self._pending = receiver(bus)
+        old = getattr(self, "_sock", None)
+        if old is not None:
+            old.close()
+        self._sock = _raw_socket(bus)
+        self._frame_buf = bytearray(CANFD_MTU)
         ring = _receive_ring(bus)
         self._fill = ring is None
         if ring is None:
@@ -259,7 +298,9 @@ class SensorReader:
         """Everything received since the last call into ``ring`` (never blocks): a bus that keeps records put it
         there already (its shutdown is checked); any other is drained (drivers.bus.receiver) into our ring."""
         try:
-            if self._fill:
+            if self._sock is not None:
+                self._receive_socket()
+            elif self._fill:
                 push = self.ring.push  # a full ring drops and counts (RecordRing.dropped)
                 for msg in self._pending():
                     push(msg)
@@ -270,6 +311,30 @@ class SensorReader:
                 self._on_failure(exc)
             raise BusError(f"CAN receive on {self.rig.can_channel} failed: {exc}; the runtime goes safe until "
                            "the bus is back (BusHealth.try_reopen)") from exc
+
+    def _receive_socket(self) -> None:
+        """Every struct can_frame waiting on the socket into our ring as records (no can.Message), one
+        non-blocking recv_into each, until the socket is empty."""
+        sock, buf, ring = self._sock, self._frame_buf, self.ring
+        if sock is None:
+            return
+        unpack, push_fields, recv_into = CAN_FRAME.unpack_from, ring.push_fields, sock.recv_into
+        while True:
+            try:
+                n = recv_into(buf, CANFD_MTU, socket.MSG_DONTWAIT)
+            except BlockingIOError:
+                return
+            can_id, dlc, data = unpack(buf)
+            if n == CAN_MTU:  # a classic frame (remote: no data)
+                push_fields(can_id, dlc, b"" if can_id & 0x40000000 else data[:min(dlc, 8)], 0, time.time())
+            elif n == CANFD_MTU:  # an FD frame: the length byte, its flags; more than 8 bytes: a Message
+                length = buf[4]
+                if length <= 8:
+                    push_fields(can_id, length, bytes(buf[8:8 + length]), FLAG_FD, time.time())
+                else:
+                    ring.push(can.Message(arbitration_id=can_id & 0x1FFFFFFF, is_extended_id=bool(can_id >> 31),
+                                          data=bytes(buf[8:8 + length]), is_fd=True, timestamp=time.time(),
+                                          channel=self.rig.can_channel))
 
     def _reject(self, reason: str) -> None:
         self.rejected[reason] = self.rejected.get(reason, 0) + 1
@@ -335,8 +400,7 @@ class SensorReader:
 
     def accept_pending(self, tick: int) -> None:
         """The ring's frames from its tail on, consumed: the good accelerometer and truth frames in compiled code
-        (accept_records), any other through ``_handle``, in arrival order (the loop's compiled tick calls this
-        when it stops at a frame, with the tail at that frame)."""
+        (accept_records), any other through ``_handle``, in arrival order."""
         self._tick = tick
         ring, table, handle = self.ring, self.tables.table, self._handle
         rec, c = ring.array, ring.ctr
@@ -350,7 +414,21 @@ class SensorReader:
             ring.consume_to(stop)
 
     # -- per tick ----------------------------------------------------------------------------------
-    def _snapshot(self, tick: int) -> SensorSnapshot:
+    def read(self, tick: int) -> None:
+        """The loop's read: what arrived since the last tick into the state arrays (``tables``), never blocking;
+        no snapshot is built (the loop's compiled tick reads the arrays). The good frames in one compiled call
+        (read_records); from the first frame it leaves, the rest as accept_pending takes them."""
+        self._tick = tick
+        self.receive()
+        ring = self.ring
+        if read_records(ring.array, ring.ctr, tick, self._table) < ring.ctr_view[HEAD]:
+            self.accept_pending(tick)
+
+    def read_lockstep(self, tick: int, counter: int, timeout_s: float) -> bool:
+        """``poll_lockstep`` into the state arrays without a snapshot; True when every floor's frame came."""
+        return self._wait_lockstep(tick, counter, timeout_s)
+
+    def snapshot(self, tick: int) -> SensorSnapshot:
         """A new accel array and tuples of the per-floor state (nothing the next tick changes)."""
         return SensorSnapshot(tick, self._accel.copy(),
                               tuple([age if (age := tick - t) < NEVER else NEVER for t in self._last_tick.tolist()]),
@@ -364,14 +442,16 @@ class SensorReader:
 
     def poll(self, tick: int) -> SensorSnapshot:
         """What arrived since the last tick (never blocks) and a snapshot of the sensors at tick."""
-        self.begin_tick(tick)
-        self.receive()
-        self.accept_pending(tick)
-        return self._snapshot(tick)
+        self.read(tick)
+        return self.snapshot(tick)
 
     def poll_lockstep(self, tick: int, counter: int, timeout_s: float) -> SensorSnapshot:
         """Block until every floor's frame with this counter (and, once truth flows, its truth) arrived,
         the plant reported done/aborted, or timeout_s passed; ``snapshot.complete`` tells which."""
+        self._wait_lockstep(tick, counter, timeout_s)
+        return self.snapshot(tick)
+
+    def _wait_lockstep(self, tick: int, counter: int, timeout_s: float) -> bool:
         self.begin_tick(tick)
         want = counter & 0xFF
         got = [False] * self._n
@@ -391,7 +471,7 @@ class SensorReader:
             if frame is not None and frame.counter == want:
                 got[frame.floor_index] = True
         self._fresh[:] = got
-        return self._snapshot(tick)
+        return all(got)
 
     def _lockstep_done(self, got: list[bool], want: int) -> bool:
         status = self.plant_status

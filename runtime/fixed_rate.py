@@ -22,9 +22,10 @@ import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
-from typing import Protocol
 
 import numpy as np
+
+from core.interfaces import Clock
 
 log = logging.getLogger("quakeloop.runtime")
 
@@ -32,12 +33,6 @@ CLOCK_MONOTONIC = 1
 TIMER_ABSTIME = 1
 PR_SET_TIMERSLACK = 29
 MCL_CURRENT, MCL_FUTURE = 1, 2
-
-
-class Clock(Protocol):
-    def now_ns(self) -> int: ...
-
-    def sleep_until_ns(self, deadline_ns: int) -> None: ...
 
 
 class _Timespec(ctypes.Structure):
@@ -124,6 +119,8 @@ class TickTiming:
     start_ns: int = 0
     lateness_ns: int = 0
     overrun: bool = False
+    #: deadlines passed without a tick before this one (0 on time; a stopped process: its whole pause)
+    missed_slots: int = 0
 
 
 @dataclass
@@ -177,10 +174,12 @@ class FixedRateScheduler:
             self.overrun_streak += 1
             self.max_overrun_streak = max(self.max_overrun_streak, self.overrun_streak)
             cur.overrun = True
+            cur.missed_slots = missed
             self._maybe_warn(now)
         else:
             self.overrun_streak = 0
             cur.overrun = False
+            cur.missed_slots = 0
         cur.tick = self._slot
         cur.deadline_ns = deadline
         self.lateness.add(late)

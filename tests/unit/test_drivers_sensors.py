@@ -11,12 +11,12 @@ import numpy as np
 import pytest
 from traffic import mangled_tick
 
-from core.errors import BusError, ConfigError
+from core.errors import BusError, ConfigError, FrameError
 from drivers.bus import InProcessBus, open_bus, receiver, rig_filters, socketcan_available
 from drivers.codec import RigCodec
 from drivers.commands import CommandWriter
 from drivers.health import CAN_ERR_BUSOFF, CAN_ERR_RESTARTED, BusHealth
-from drivers.record_ring import HEAD, RECORD_SIZE, TAIL, RecordRing, frame_record
+from drivers.record_ring import HEAD, RECORD_SIZE, TAIL, RecordRing, frame_record, id_word
 from drivers.sensors import NEVER, SensorReader
 
 _names = itertools.count()
@@ -128,27 +128,46 @@ def test_command_writer_failure_is_bus_error(rig) -> None:
     with pytest.raises(BusError, match="DAMPER_CMD_A"):
         writer.write(np.array([0.1]), 0)
     with pytest.raises(BusError, match="DAMPER_CMD_A"):
-        writer.send_encoded()  # the compiled tick's payloads: the same failure path
+        writer.write(np.array([1.0]), 1, 1)
     assert writer.send_errors == 2 and len(failures) == 2 and writer.sent == 0
 
 
+def test_command_writer_refuses_what_the_codec_refuses(pair, rig) -> None:
+    """The compiled encoder refuses a value outside 0..v_max (or NaN) as the codec does: FrameError, nothing sent."""
+    node, runtime, codec, _ = pair
+    writer = CommandWriter(runtime, codec, rig)
+    for bad in (1.3, -0.01, float("nan")):
+        with pytest.raises(FrameError, match="DAMPER_CMD_A") as err:
+            writer.write(np.array([bad]), 5)
+        assert err.value.reason == "range"
+        with pytest.raises(FrameError):
+            codec.encode_command(0, bad, 5)
+    assert writer.sent == 0 and node.recv(0.05) is None
+
+
+class WithoutSendData(InProcessBus):
+    """A bus with python-can's send only (what any other backend offers)."""
+
+    send_data = None  # type: ignore[assignment]
+
+
 @pytest.mark.parametrize("sender", ["in-process", "python-can"])
-def test_command_writer_sends_encoded_payloads_as_write_does(rig, sender) -> None:
-    """send_encoded (InProcessBus.send_data, or a python-can bus's send of a data frame) puts on the bus what
-    write() sends for the same command."""
+@pytest.mark.parametrize(("cmd_V", "counter", "mode"), [(0.6, 7, 0), (0.0, 255, 1), (1.2, 256 + 3, 0), (0.3337, 9, 1)])
+def test_command_writer_sends_what_the_codec_encodes(rig, sender, cmd_V, counter, mode) -> None:
+    """write() (the compiled encoder, then InProcessBus.send_data or a python-can bus's send of a data frame)
+    puts on the bus the frame RigCodec.encode_command builds for the same command."""
     channel = f"test-encoded-{next(_names)}"
-    bus = open_bus(f"virtual:{channel}") if sender == "in-process" else can.Bus(interface="virtual", channel=channel)
-    peer = can.Bus(interface="virtual", channel=channel)
+    bus = open_bus(f"virtual:{channel}") if sender == "in-process" else WithoutSendData(channel=channel)
+    peer = InProcessBus(channel=channel)
     codec = RigCodec(rig)
     writer = CommandWriter(bus, codec, rig)
     assert (getattr(bus, "send_data", None) is not None) == (sender == "in-process")
-    want = codec.encode_command(0, 0.6, 7)
-    writer.tables.payload_bytes[:len(want.data)] = want.data
-    writer.send_encoded()
+    want = codec.encode_command(0, cmd_V, counter, mode)
+    writer.write(np.array([cmd_V]), counter, mode)
     got = peer.recv(1.0)
     assert got is not None and (got.arbitration_id, bytes(got.data), got.is_extended_id) == \
         (want.arbitration_id, bytes(want.data), False)
-    assert codec.decode(got).cmd_V == pytest.approx(0.6) and writer.sent == 1
+    assert codec.decode(got).cmd_V == pytest.approx(cmd_V, abs=1e-3) and writer.sent == 1
     bus.shutdown()
     peer.shutdown()
 
@@ -176,14 +195,12 @@ def test_open_bus_specs(rig) -> None:
 
 
 def test_in_process_bus_drain_matches_python_can_recv(rig) -> None:
-    """drain() gives what python-can's recv gives: the same frames, in order, through the same filters.
-
-    (python-can's recv(0) returns None at the first frame its software filter drops, leaving the rest queued
-    for the next tick; the reference here is recv with a timeout, which goes on past it.)"""
+    """drain() gives what python-can's recv (BusABC.recv over the bus's _recv_internal) gives: the same frames,
+    in order, through the same filters."""
     channel = f"test-drain-{next(_names)}"
-    node = can.Bus(interface="virtual", channel=channel)  # python-can's own bus as the peer
+    node = InProcessBus(channel=channel)
     fast = open_bus(f"virtual:{channel}", rig)
-    plain = can.Bus(interface="virtual", channel=channel, can_filters=rig_filters(rig))
+    plain = InProcessBus(channel=channel, can_filters=rig_filters(rig))
     assert isinstance(fast, InProcessBus) and fast.drain() == []
     ids = [0x101, 0x7FF, 0x102, 0x123, 0x250, 0x103]  # 0x7FF and 0x250 are outside the rig's id block
     for k, can_id in enumerate(ids):
@@ -203,7 +220,7 @@ def test_in_process_bus_drain_matches_python_can_recv(rig) -> None:
 def test_in_process_bus_send_delivers_independent_copies(rig) -> None:
     channel = f"test-send-{next(_names)}"
     fast = open_bus(f"virtual:{channel}", rig)
-    peer = can.Bus(interface="virtual", channel=channel)
+    peer = InProcessBus(channel=channel)
     msg = RigCodec(rig).encode_command(0, 0.75, 9)
     fast.send(msg)
     msg.data[0] ^= 0xFF  # the sender reusing its message must not change what was sent
@@ -307,7 +324,7 @@ def test_a_records_bus_receives_what_a_plain_one_does_with_the_records_of_those_
     records_bus.send(RigCodec(rig).encode_command(0, 0.1, 0))  # nobody else yet: not queued anywhere
     early = InProcessBus(channel=channel)
     plain = InProcessBus(channel=channel, can_filters=filters)
-    sender, pc_sender = InProcessBus(channel=channel), can.Bus(interface="virtual", channel=channel)
+    sender, pc_sender = InProcessBus(channel=channel), InProcessBus(channel=channel, preserve_timestamps=True)
     early.send(RigCodec(rig).encode_accel(0, 0.5, 1))  # queued before keep_records: converted and filtered then
     ring = records_bus.keep_records()
     assert records_bus.keep_records() is ring and len(ring) == 1
@@ -389,26 +406,23 @@ def test_a_full_record_ring_drops_new_frames_and_counts_them(rig) -> None:
         RecordRing(6)
 
 
-def test_in_process_bus_send_delivers_what_python_can_virtual_delivers(rig) -> None:
-    """InProcessBus.send (positional Message, the queue appended under its lock) against python-can's own
-    VirtualBus.send (deepcopy, Queue.put): the receivers get equal frames, every attribute."""
+def test_in_process_bus_send_delivers_what_was_sent(rig) -> None:
+    """send() gives each receiver a frame of its own with every attribute of the one sent (channel and is_rx
+    its own), as a copy; a receiver blocked in recv() is woken by it."""
     channel = f"test-send-fields-{next(_names)}"
-    fast, plain = InProcessBus(channel=channel), can.Bus(interface="virtual", channel=channel)
-    peer = can.Bus(interface="virtual", channel=channel)
+    fast, peer = InProcessBus(channel=channel), InProcessBus(channel=channel)
     msgs = [RigCodec(rig).encode_command(0, 0.5, 3),
             can.Message(arbitration_id=0x1ABCDE, data=b"\x01\x02", is_extended_id=True, is_fd=False),
             can.Message(arbitration_id=0x123, is_remote_frame=True, dlc=4, is_extended_id=False),
             can.Message(arbitration_id=0x040, is_error_frame=True, data=bytes(8), bitrate_switch=True,
                         error_state_indicator=True)]
-    attrs = ("arbitration_id", "is_extended_id", "is_remote_frame", "is_error_frame", "channel", "dlc", "data",
-             "is_fd", "is_rx", "bitrate_switch", "error_state_indicator")
+    attrs = ("arbitration_id", "is_extended_id", "is_remote_frame", "is_error_frame", "dlc", "data", "is_fd",
+             "bitrate_switch", "error_state_indicator")
     for msg in msgs:
         fast.send(msg)
-        got_fast = peer.recv(1.0)
-        plain.send(msg)
-        got_plain = peer.recv(1.0)
-        assert [getattr(got_fast, a) for a in attrs] == [getattr(got_plain, a) for a in attrs]
-        assert got_fast.data is not msg.data and got_fast.timestamp > 0
+        got = peer.recv(1.0)
+        assert [getattr(got, a) for a in attrs] == [getattr(msg, a) for a in attrs]
+        assert got.data is not msg.data and got.timestamp > 0 and got.is_rx and got.channel == channel
     waiter: list[can.Message | None] = []
     thread = threading.Thread(target=lambda: waiter.append(peer.recv(5.0)))  # a blocked recv is woken
     thread.start()
@@ -416,15 +430,18 @@ def test_in_process_bus_send_delivers_what_python_can_virtual_delivers(rig) -> N
     fast.send(msgs[0])
     thread.join(5.0)
     assert waiter and waiter[0] is not None and waiter[0].arbitration_id == msgs[0].arbitration_id
-    for bus in (fast, plain, peer):
+    assert peer.recv(0.0) is None and peer.recv(0.02) is None  # nothing left: a timeout, no frame
+    for bus in (fast, peer):
         bus.shutdown()
+    with pytest.raises(can.CanOperationError):
+        peer.recv(0.0)
 
 
 def test_in_process_bus_drain_filters_like_python_can(rig) -> None:
     """drain()'s compiled filters keep exactly the frames BusABC._matches_filters keeps, for one filter, several
     (with and without 'extended'), after set_filters() and with none."""
     channel = f"test-drain-filters-{next(_names)}"
-    node = can.Bus(interface="virtual", channel=channel)
+    node = InProcessBus(channel=channel)
     fast = open_bus(f"virtual:{channel}", rig)
     rng = np.random.default_rng(3)
     msgs = [can.Message(arbitration_id=int(rng.integers(0, 0x800)) if ext < 0.8 else int(rng.integers(0, 1 << 29)),
@@ -443,3 +460,61 @@ def test_in_process_bus_drain_filters_like_python_can(rig) -> None:
         assert 0 < len(got) <= len(msgs) and (filters is not None or len(got) == len(msgs))
     node.shutdown()
     fast.shutdown()
+
+
+def test_socket_frames_are_read_as_records_like_the_in_process_ones(rig) -> None:
+    """The SocketCAN receive (struct can_frame read off the raw socket into the reader's own ring, no
+    can.Message) leaves the reader in the state the in-process bus's records leave it in, on corrupted traffic.
+    A SEQPACKET socket pair stands in for the raw CAN socket (one frame a datagram; the host has no CAN)."""
+    import socket as socket_module
+    import struct
+
+    from drivers.sensors import CAN_FRAME
+
+    codec = RigCodec(rig)
+    channel = f"test-socket-{next(_names)}"
+    node, runtime = InProcessBus(channel=channel), open_bus(f"virtual:{channel}", rig)
+    via_bus = SensorReader(runtime, codec, rig)
+    via_socket = SensorReader(WithoutSendData(channel=f"{channel}-unused"), codec, rig)
+    tx, rx = socket_module.socketpair(socket_module.AF_UNIX, socket_module.SOCK_SEQPACKET)
+    via_socket._sock = rx
+    rng = np.random.default_rng(11)
+    try:
+        for tick in range(300):
+            frames = mangled_tick(rng, codec, tick)
+            for msg in frames:
+                node.send(msg)
+                if msg.is_extended_id or not id_in_block(rig, msg.arbitration_id):
+                    continue  # what the bus's kernel filter keeps out
+                can_id = id_word(msg.arbitration_id, msg.is_extended_id, msg.is_remote_frame, msg.is_error_frame)
+                tx.send(CAN_FRAME.pack(can_id, msg.dlc, bytes(msg.data).ljust(8, b"\0")))
+            via_bus.read(tick)
+            via_socket.read(tick)
+            a, b = via_bus.snapshot(tick), via_socket.snapshot(tick)
+            assert via_bus.stats() == via_socket.stats() and np.array_equal(a.accel_mps2, b.accel_mps2)
+            assert (a.age_ticks_by_floor, a.fresh_by_floor, a.counter_by_floor) == \
+                (b.age_ticks_by_floor, b.fresh_by_floor, b.counter_by_floor)
+            ta, tb = a.decoded_truth, b.decoded_truth  # (the receive timestamps differ: when each was read)
+            assert (ta is None) == (tb is None)
+            if ta is not None:
+                assert (ta.counter, ta.drift_m, ta.force_N, ta.ground_accel_mps2) == \
+                    (tb.counter, tb.drift_m, tb.force_N, tb.ground_accel_mps2)
+        assert via_bus.rejected_total > 0 and via_bus.frames > 900
+        assert struct.calcsize("=IB3x8s") == 16
+    finally:
+        tx.close()
+        runtime.shutdown()
+        node.shutdown()
+
+
+def id_in_block(rig, can_id: int) -> bool:
+    return can_id & rig.id_mask == rig.id_base & rig.id_mask
+
+
+def test_can_message_takes_its_documented_parameters_in_order() -> None:
+    """InProcessBus builds each receiver's Message by position; fails loudly if python-can reorders them."""
+    import inspect
+
+    from drivers.bus import MESSAGE_PARAMETERS
+
+    assert tuple(inspect.signature(can.Message).parameters)[:len(MESSAGE_PARAMETERS)] == MESSAGE_PARAMETERS

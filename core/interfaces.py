@@ -1,0 +1,98 @@
+"""The small interfaces the layers meet at: a controller, the loop's sensor reader and command writer, a clock.
+
+They live at the bottom so that the controller packages (``fis``, ``runtime.controllers``), the drivers and
+the simulations depend on these names and not on each other; ``runtime.hil_loop`` is typed against them, so
+any reader or writer with these methods runs in the loop (the CAN drivers' ``SensorReader`` and
+``CommandWriter``, or a test's in-process plant).
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from typing import Protocol
+
+import numpy as np
+
+
+class Controller(ABC):
+    """One voltage per damper from the floor accelerations of one tick.
+
+    ``evaluate(accel_mps2) -> cmd_V``: absolute floor accelerations (m/s^2, floors 1..n) in, one voltage per
+    damper out; ``reset()`` clears internal state before a run. The same object runs offline, in the GA and in
+    the HIL loop, whose tick calls ``evaluate`` once (a compiled FIS is run inside the tick's compiled call)."""
+
+    #: name shown in tables and telemetry
+    name: str = "controller"
+    #: True when the controller needs no dampers at all (the bare frame)
+    bare_frame: bool = False
+
+    def __init__(self, n_dampers: int) -> None:
+        self.n_dampers = n_dampers
+        self._out = np.zeros(n_dampers)
+
+    def reset(self) -> None:  # noqa: B027 - optional hook, most controllers are stateless
+        """Clear internal state before a run."""
+
+    @abstractmethod
+    def evaluate(self, accel_mps2: np.ndarray) -> np.ndarray:
+        """Voltages (V), one per damper; the returned array may be reused by the next call."""
+
+    def evaluate_batch(self, accel_mps2: np.ndarray) -> np.ndarray:
+        """(P, n_floors) -> (P, n_dampers); default loops, fast controllers override."""
+        return np.stack([self.evaluate(row).copy() for row in np.atleast_2d(accel_mps2)])
+
+    @property
+    def constant_command(self) -> np.ndarray | None:
+        """The command when it never changes (lets simulations take the compiled passive path)."""
+        return None
+
+
+class SensorState(Protocol):
+    """A reader's per-floor and truth state as arrays (``drivers.frame_kernel.SensorTables``): the loop's compiled
+    tick reads them through ``table`` (addresses and shapes, ``core.array_table``)."""
+
+    table: np.ndarray
+    accel: np.ndarray  # (n_floors,) last valid absolute acceleration per floor, m/s^2
+
+
+class SensorSource(Protocol):
+    """The loop's reader: ``read`` never blocks (real time), ``read_lockstep`` waits, bounded, for one tick's
+    frames (lockstep); both leave what they took in ``tables`` and raise ``core.errors.BusError`` when the bus
+    failed."""
+
+    tables: SensorState
+    #: the simulated plant's latest status (its ``state``: 'done' / 'aborted' ends a run), or None
+    plant_status: object | None
+
+    @property
+    def frames(self) -> int:
+        """Frames seen so far (accepted or rejected): a lockstep run that sees none gives up."""
+
+    @property
+    def rejected_total(self) -> int:
+        """Frames refused so far, all reasons."""
+
+    def read(self, tick: int) -> None:
+        """What arrived since the last tick into ``tables``, the sensors as of tick."""
+
+    def read_lockstep(self, tick: int, counter: int, timeout_s: float) -> bool:
+        """Wait up to timeout_s for every floor's frame with this counter; True when they all came."""
+
+
+class CommandSink(Protocol):
+    """The loop's writer: one command per damper a tick, never retried; ``core.errors.BusError`` on a failed
+    send, ``core.errors.FrameError`` on a value its encoder refuses."""
+
+    def write(self, cmd_V: np.ndarray, counter: int, mode: int = 0) -> None:
+        """Send cmd_V (one value per damper, already guarded) with the tick's counter and mode (0 normal, 1 safe)."""
+
+
+class Clock(Protocol):
+    """A monotonic clock with an absolute sleep (injected into the scheduler: a test passes a fake)."""
+
+    def now_ns(self) -> int: ...
+
+    def sleep_until_ns(self, deadline_ns: int) -> None: ...
+
+
+__all__ = ["Clock", "CommandSink", "Controller", "SensorSource", "SensorState"]
