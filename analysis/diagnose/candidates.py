@@ -2,10 +2,11 @@
 
 A candidate is a cause id (``stiffness_change``, ``sensor_delay``, ...), a location, a few parameters
 with bounds, and a function from those parameters to a model ``Variant``. Fitting minimizes the
-whitened residual (each channel divided by the noise level of the nominal model's residual, so the
-statistic is ~1 per channel when the model is right) with scipy's bounded least_squares, on a fast
-simulation (linear state-space or the compiled coupled loop). Sensor candidates change only what a
-sensor reads, so they reuse the nominal simulation and cost microseconds.
+whitened residual (each channel divided by its noise floor, ``noise.py``, so the statistic is ~1 per
+channel when the model is right) with scipy's bounded least_squares, on a fast simulation (linear
+state-space or a compiled coupled loop) over the whole record, counting only the fitting blocks.
+Sensor candidates change only what a sensor reads, so they reuse the base simulation and cost
+microseconds: they are screened on every channel first.
 """
 
 from __future__ import annotations
@@ -18,11 +19,16 @@ import numpy as np
 from scipy import signal
 from scipy.optimize import least_squares, minimize_scalar
 
-from analysis.diagnose.compare import noise_sigma
+from analysis.diagnose.damper_fit import spencer_start
 from analysis.diagnose.model import Context, SensorMap, Variant, predict
+from analysis.diagnose.noise import ABOVE_TOP_MODE, propagated_sigma, spectral_sigma, top_mode_hz
+from analysis.diagnose.split import Split, leading
+from analysis.diagnose.static_damper import ViscousCoulombDamper
 from sim_plant.effects import change_structure, n_main_floors
 from sim_plant.mr_damper import BoucWenParams
 
+#: points of the grid a one-parameter candidate starts from
+GRID_POINTS = 9
 #: Bouc-Wen parameters a damper_model extension rescales (hysteresis, viscous, voltage dependence)
 DAMPER_PARAMS = ("alpha_a", "alpha_b", "c0a", "c0b", "c1a")
 
@@ -59,43 +65,65 @@ class Candidate:
 
 
 class Evaluator:
-    """Whitened residuals of a variant against the measurements, with the nominal run cached."""
+    """Whitened residuals of a variant against the measurements, with the base run cached.
 
-    def __init__(self, ctx: Context, n_fit: int) -> None:
+    split: a Split, or an int n_fit for a leading split; channels: the channels judged (default all);
+    nominal: the base variant (default the nominal model; a found effect when looking for a second);
+    sigma: a noise floor to reuse (default: measured on this base).
+    """
+
+    def __init__(self, ctx: Context, split: Split | int, channels: list[str] | None = None,
+                 nominal: Variant | None = None, sigma: dict[str, float] | None = None) -> None:
         self.ctx = ctx
-        self.n_fit = n_fit
-        self.nominal = ctx.nominal()
-        self.meas = ctx.measured()
-        self.base_full = predict(ctx, self.nominal)
-        self.base_fit = {c: v[:n_fit] for c, v in self.base_full.items()}
+        self.split = split if isinstance(split, Split) else leading(len(ctx.ground), split / len(ctx.ground))
+        self.fit, self.held = self.split.fit, self.split.held
+        self.n_fit = self.split.n_fit
+        self.channels = list(channels) if channels is not None else list(ctx.channels)
+        self.nominal = nominal if nominal is not None else ctx.nominal()
+        measured = ctx.measured()
+        self.meas = {c: measured[c] for c in self.channels}
+        full = predict(ctx, self.nominal)
+        self.base_full = {c: full[c] for c in self.channels}
+        self.sigma = sigma if sigma is not None else self._noise_floor(full)
+
+    def _noise_floor(self, full: dict[str, np.ndarray]) -> dict[str, float]:
+        fs = 1.0 / self.ctx.dt_s
+        f_lo = ABOVE_TOP_MODE * top_mode_hz(self.nominal.structure)
+        prop = propagated_sigma(self.ctx, self.nominal, full, predict)
         sig = {}
-        for c in ctx.channels:
-            r = self.meas[c][:n_fit] - self.base_fit[c]
+        for c in self.channels:
+            s_sensor = spectral_sigma(self.meas[c] - self.base_full[c], fs, f_lo)
             sd = float(np.std(self.meas[c]))
-            sig[c] = max(noise_sigma(r), 1e-3 * sd, 1e-12)
-        self.sigma = sig
+            sig[c] = max(float(np.hypot(s_sensor, prop.get(c, 0.0))), 1e-3 * sd, 1e-12)
+        return sig
 
-    def run(self, v: Variant, sensor_only: bool, n: int | None) -> dict[str, np.ndarray]:
-        full = n is None or n == len(self.ctx.ground)
+    def run(self, v: Variant, sensor_only: bool, n: int | None = None) -> dict[str, np.ndarray]:
+        """A variant's prediction of the judged channels over the whole record."""
         if sensor_only:
-            base = self.base_full if full else self.base_fit
             out = {}
-            for c, x in base.items():
+            for c, x in self.base_full.items():
                 sm = v.sensors.get(c)
-                out[c] = x if sm is None else _sense(x, sm, self.ctx.dt_s)
+                out[c] = x if sm is None or sm == self.nominal.sensors.get(c) else _sense(x, sm, self.ctx.dt_s)
             return out
-        return predict(self.ctx, v, None if full else n)
+        full = predict(self.ctx, v)
+        return {c: full[c] for c in self.channels}
 
-    def residuals(self, pred: dict[str, np.ndarray], sl: slice) -> np.ndarray:
-        w = 1.0 / np.sqrt(len(pred))
-        parts = [(self.meas[c][sl] - pred[c][sl]) / self.sigma[c] * w / np.sqrt(len(self.meas[c][sl]))
-                 for c in self.ctx.channels]
+    def residuals(self, pred: dict[str, np.ndarray], mask: np.ndarray | slice) -> np.ndarray:
+        w = 1.0 / np.sqrt(len(self.channels))
+        parts = []
+        for c in self.channels:
+            r = self.meas[c][mask] - pred[c][mask]
+            parts.append(r / self.sigma[c] * w / np.sqrt(max(len(r), 1)))
         return np.concatenate(parts)
 
-    def cost(self, pred: dict[str, np.ndarray], sl: slice) -> float:
+    def cost(self, pred: dict[str, np.ndarray], mask: np.ndarray | slice) -> float:
         """Mean over channels of the whitened mean square residual (1 per channel = noise only)."""
-        r = self.residuals(pred, sl)
+        r = self.residuals(pred, mask)
         return float(np.dot(r, r))
+
+    def channel_costs(self, pred: dict[str, np.ndarray], mask: np.ndarray | slice) -> dict[str, float]:
+        return {c: float(np.mean(((self.meas[c][mask] - pred[c][mask]) / self.sigma[c]) ** 2))
+                for c in self.channels}
 
 
 def _sense(x: np.ndarray, sm: SensorMap, dt_s: float) -> np.ndarray:
@@ -106,12 +134,20 @@ def _sense(x: np.ndarray, sm: SensorMap, dt_s: float) -> np.ndarray:
 
 
 def _fun(ev: Evaluator, cand: Candidate):
-    sl = slice(0, ev.n_fit)
-
     def fun(x: np.ndarray) -> np.ndarray:
-        return ev.residuals(ev.run(cand.build(x), cand.sensor_only, ev.n_fit), sl)
+        return ev.residuals(ev.run(cand.build(x), cand.sensor_only), ev.fit)
 
     return fun
+
+
+def _grid_start(fun, cand: Candidate) -> np.ndarray:
+    """A one-parameter candidate starts from the best of a grid over its range (the cost is not convex
+    there: a frame five times softer is out of reach of a local step from 1)."""
+    lo, hi = float(cand.lo[0]), float(cand.hi[0])
+    grid = np.geomspace(lo, hi, GRID_POINTS) if lo > 0 else np.linspace(lo, hi, GRID_POINTS)
+    grid = np.append(grid, cand.x0[0])
+    costs = [float(np.dot(r, r)) for r in (fun(np.array([g])) for g in grid)]
+    return np.array([grid[int(np.argmin(costs))]])
 
 
 def screen(ev: Evaluator, cand: Candidate) -> Candidate:
@@ -122,6 +158,8 @@ def screen(ev: Evaluator, cand: Candidate) -> Candidate:
     if cand.sensor_only:
         return fit_sensor(ev, cand)
     fun = _fun(ev, cand)
+    if cand.n_params == 1 and cand.extra.get("grid", True):
+        cand.x0 = _grid_start(fun, cand)
     r0 = fun(cand.x0)
     span = cand.hi - cand.lo
     J = np.empty((len(r0), len(cand.x0)))
@@ -165,25 +203,27 @@ def refine(ev: Evaluator, cand: Candidate, max_nfev: int = 40) -> Candidate:
 def fit_sensor(ev: Evaluator, cand: Candidate) -> Candidate:
     """Gain and bias in closed form, delay by a 1 ms grid then a bounded scalar search (one channel)."""
     c = str(cand.location)
-    sl = slice(0, ev.n_fit)
-    m, p = ev.meas[c][sl], ev.base_fit[c]
+    sl = ev.fit
+    m, p = ev.meas[c][sl], ev.base_full[c][sl]
     if cand.cause == "sensor_gain":
         x = np.array([float(np.clip(np.dot(m, p) / max(np.dot(p, p), 1e-30), cand.lo[0], cand.hi[0]))])
     elif cand.cause == "sensor_bias":
         x = np.array([float(np.clip(np.mean(m - p), cand.lo[0], cand.hi[0]))])
     else:
-        t = np.arange(len(p)) * ev.ctx.dt_s
+        full = ev.base_full[c]
+        t = np.arange(len(full)) * ev.ctx.dt_s
 
         def err(ms: float) -> float:
-            return float(np.mean((m - np.interp(t - ms * 1e-3, t, p, left=p[0])) ** 2))
+            return float(np.mean((m - np.interp(t - ms * 1e-3, t, full, left=full[0])[sl]) ** 2))
 
         grid = np.arange(cand.lo[0], cand.hi[0] + 1e-9, max(1.0, ev.ctx.dt_s * 1e3))
         g0 = float(grid[int(np.argmin([err(g) for g in grid]))])
-        res = minimize_scalar(err, bounds=(max(cand.lo[0], g0 - 1.0), min(cand.hi[0], g0 + 1.0)), method="bounded",
+        half = max(1.0, ev.ctx.dt_s * 1e3)
+        res = minimize_scalar(err, bounds=(max(cand.lo[0], g0 - half), min(cand.hi[0], g0 + half)), method="bounded",
                               options={"xatol": 1e-3})
         x = np.array([float(res.x) if res.fun < err(g0) else g0])
     cand.x = x
-    cand.fit_cost = ev.cost(ev.run(cand.build(x), True, ev.n_fit), sl)
+    cand.fit_cost = ev.cost(ev.run(cand.build(x), True), sl)
     cand.extra["refined"] = True
     return cand
 
@@ -201,6 +241,10 @@ def _structure_candidates(ctx: Context, nom: Variant) -> list[Candidate]:
                                lambda f, st=story: nom.with_(structure=change_structure(
                                    s0, "stiffness_change", {"story": st, "factor": f})),
                                lambda f, st=story: [f"stiffness_change:story={st},factor={f:.5g}"]))
+    out.append(_one_factor(nom, "stiffness_change", "all stories", "factor", 0.1, 3.0,
+                           lambda f: nom.with_(structure=s0.with_changes(story_stiffness_N_per_m=tuple(
+                               k * f if i < n else k for i, k in enumerate(s0.story_stiffness_N_per_m)))),
+                           lambda f: [f"stiffness_change:story={st},factor={f:.5g}" for st in range(1, n + 1)]))
     for floor in range(1, n + 1):
         out.append(_one_factor(nom, "mass_change", f"floor {floor}", "factor", 0.6, 1.6,
                                lambda f, fl=floor: nom.with_(structure=change_structure(
@@ -243,22 +287,25 @@ def frame_identification(nom: Variant) -> Candidate:
                      lambda x: nom.with_(structure=structure(x)), report, lambda x: [])
 
 
-def seed_mode_frequencies(ev: Evaluator, n_seeds: int = 2) -> list[float]:
-    """The screening step: the most prominent peaks of the residual spectrum above the model's modes.
+def seed_mode_frequencies(ev: Evaluator, n_seeds: int = 3) -> list[float]:
+    """The screening step: the most prominent peaks of the whitened residual spectrum of the floors.
 
-    Sum of the floors' whitened residual PSDs; a band-edge maximum (leakage from the frame's modes) is
-    not a peak, so local maxima are taken first and the band maximum only when there is none.
+    The whole band from 0.5 Hz is searched, the model's own modes included: an appendage tuned near a
+    frame mode (7.5 Hz on a 5 Hz frame) is as common as one far above it.
     """
     ctx = ev.ctx
     fs = 1.0 / ctx.dt_s
-    w, _ = ctx.system.structure.undamped_modes()
-    f_lo, f_hi = 1.3 * float(w.max()) / (2 * np.pi), min(80.0, 0.2 * fs)
+    f_lo, f_hi = 0.5, min(80.0, 0.35 * fs)
     total = None
-    for j in range(1, ctx.data.n_floors + 1):
-        c = f"accel_{j}_mps2"
-        r = (ev.meas[c][: ev.n_fit] - ev.base_fit[c]) / ev.sigma[c]
+    for c in ev.channels:
+        if not c.startswith("accel_"):
+            continue
+        r = (ev.meas[c] - ev.base_full[c]) / ev.sigma[c]
+        r = np.where(ev.fit, r, 0.0)
         f, p = signal.welch(r, fs=fs, nperseg=int(min(len(r), 4 * fs)))
         total = p if total is None else total + p
+    if total is None:
+        return []
     band = np.flatnonzero((f >= f_lo) & (f <= f_hi))
     if len(band) < 3:
         return [0.5 * (f_lo + f_hi)]
@@ -290,20 +337,21 @@ def _mode_candidate(nom: Variant, floor: int, hz: float) -> Candidate:
                      np.array([1.15 * hz, np.log(0.3), np.log(0.3)]), build, report, effects)
 
 
-def _sensor_candidates(ctx: Context, nom: Variant) -> list[Candidate]:
+def _sensor_candidates(ctx: Context, nom: Variant, channels: list[str] | None = None) -> list[Candidate]:
     out = []
-    for c in ctx.channels:
+    for c in channels if channels is not None else ctx.channels:
         out.append(Candidate("sensor_gain", c, ("factor",), np.array([1.0]), np.array([0.3]), np.array([3.0]),
-                             lambda x, c=c: nom.with_(sensors={c: SensorMap(gain=float(x[0]))}),
+                             lambda x, c=c: nom.with_(sensors={**nom.sensors, c: SensorMap(gain=float(x[0]))}),
                              lambda x: {"factor": float(x[0])},
                              lambda x, c=c: [f"sensor_gain:column={c},factor={float(x[0]):.5g}"], sensor_only=True))
         sd = float(np.std(ctx.data.column(c)))
         out.append(Candidate("sensor_bias", c, ("value",), np.array([0.0]), np.array([-2 * sd]), np.array([2 * sd]),
-                             lambda x, c=c: nom.with_(sensors={c: SensorMap(bias=float(x[0]))}),
+                             lambda x, c=c: nom.with_(sensors={**nom.sensors, c: SensorMap(bias=float(x[0]))}),
                              lambda x: {"value": float(x[0])},
                              lambda x, c=c: [f"sensor_bias:column={c},value={float(x[0]):.5g}"], sensor_only=True))
         out.append(Candidate("sensor_delay", c, ("ms",), np.array([2.0]), np.array([0.0]), np.array([60.0]),
-                             lambda x, c=c: nom.with_(sensors={c: SensorMap(delay_s=float(x[0]) * 1e-3)}),
+                             lambda x, c=c: nom.with_(sensors={**nom.sensors,
+                                                               c: SensorMap(delay_s=float(x[0]) * 1e-3)}),
                              lambda x: {"ms": float(x[0])},
                              lambda x, c=c: [f"sensor_delay:column={c},ms={float(x[0]):.4g}"], sensor_only=True))
     return out
@@ -338,10 +386,64 @@ def _damper_candidates(ctx: Context, nom: Variant) -> list[Candidate]:
         if isinstance(model, BoucWenParams):
             out.append(_bouc_wen_rescale(nom, j, slot.name, model))
         else:
-            from analysis.diagnose.damper_fit import bouc_wen_replacement_candidate
-
+            if isinstance(model, ViscousCoulombDamper):
+                out.append(_viscous_coulomb_refit(nom, j, slot.name, model))
             out.append(bouc_wen_replacement_candidate(ctx, nom, j, slot.name))
     return out
+
+
+#: the static law's coefficients a damper_model refit rescales (log factors)
+STATIC_PARAMS = ("c0_Ns_per_m", "c1_Ns_per_mV", "f0_N", "f1_N_per_V", "v0_mps")
+
+
+def _viscous_coulomb_refit(nom: Variant, j: int, name: str, model: ViscousCoulombDamper) -> Candidate:
+    """damper_model for a static viscous+Coulomb damper: its own law with every coefficient refitted."""
+
+    def params(x: np.ndarray) -> ViscousCoulombDamper:
+        return dataclasses.replace(model, name="fitted viscous+Coulomb", **{
+            p: getattr(model, p) * float(np.exp(v)) for p, v in zip(STATIC_PARAMS, x, strict=True)})
+
+    def build(x: np.ndarray) -> Variant:
+        d = list(nom.dampers)
+        d[j] = params(x)
+        return nom.with_(dampers=tuple(d))
+
+    def report(x: np.ndarray) -> dict:
+        return {"model": "viscous_coulomb", **{f"{p}_factor": float(np.exp(v)) for p, v in zip(STATIC_PARAMS, x,
+                                                                                            strict=True)}}
+
+    k = len(STATIC_PARAMS)
+    return Candidate("damper_model", f"damper {name}", tuple(f"log_{p}_factor" for p in STATIC_PARAMS),
+                     np.zeros(k), np.full(k, np.log(0.2)), np.full(k, np.log(5.0)), build, report, lambda x: [])
+
+
+#: Bouc-Wen parameters the replacement of a static damper fits (log scale around Spencer's values)
+REPLACEMENT_PARAMS = ("force_scale", "alpha_a", "alpha_b", "c0a", "c0b", "c1a", "k0", "eta")
+
+
+def bouc_wen_replacement_candidate(ctx: Context, nom: Variant, j: int, name: str) -> Candidate:
+    """damper_model for a static damper: a fitted Bouc-Wen model (hysteresis + voltage dynamics)."""
+    start = spencer_start(ctx, j) if ctx.forced else BoucWenParams(cmd_max_V=1.2, force_scale=10.0, name="fitted")
+
+    def params(x: np.ndarray) -> BoucWenParams:
+        return dataclasses.replace(start, **{p: getattr(start, p) * float(np.exp(v))
+                                             for p, v in zip(REPLACEMENT_PARAMS, x, strict=True)})
+
+    def build(x: np.ndarray) -> Variant:
+        d = list(nom.dampers)
+        d[j] = params(x)
+        return nom.with_(dampers=tuple(d))
+
+    def report(x: np.ndarray) -> dict:
+        p = params(x)
+        return {"model": "bouc_wen", **{k: float(getattr(p, k)) for k in REPLACEMENT_PARAMS}}
+
+    k = len(REPLACEMENT_PARAMS)
+    cand = Candidate("damper_model", f"damper {name}", tuple(f"log_{p}" for p in REPLACEMENT_PARAMS),
+                     np.zeros(k), np.full(k, np.log(0.1)), np.full(k, np.log(10.0)), build, report,
+                     lambda x: [])
+    cand.extra["replacement"] = params
+    return cand
 
 
 def _bouc_wen_rescale(nom: Variant, j: int, name: str, model: BoucWenParams) -> Candidate:
@@ -366,16 +468,25 @@ def _bouc_wen_rescale(nom: Variant, j: int, name: str, model: BoucWenParams) -> 
                      np.zeros(k), np.full(k, np.log(0.25)), np.full(k, np.log(4.0)), build, report, effects)
 
 
-def library(ev: Evaluator) -> list[Candidate]:
-    """Every candidate the data allow (no commands: no actuator or damper candidates)."""
+#: which candidates each judgment uses: the structure alone (forces measured), the damper alone, or both
+STAGES = ("structure", "damper", "joint")
+
+
+def library(ev: Evaluator, stage: str = "joint") -> list[Candidate]:
+    """Every candidate the data allow for this stage (no commands: no actuator or damper candidates).
+
+    Sensor candidates come first: a gain, bias or delay on one column is a one-column fit that costs
+    no simulation, and a model extension must beat them to be named.
+    """
     ctx, nom = ev.ctx, ev.nominal
-    cands = _structure_candidates(ctx, nom)
-    for hz in seed_mode_frequencies(ev):
-        cands += [_mode_candidate(nom, fl, hz) for fl in range(1, n_main_floors(nom.structure) + 1)]
-    cands += _sensor_candidates(ctx, nom)
-    if ctx.has_cmd and ctx.system.n_dampers and np.ptp(ctx.cmd_sent) > 0:
-        cands += _actuator_candidates(ctx, nom)
-        cands += _damper_candidates(ctx, nom)
-    elif ctx.has_cmd and ctx.system.n_dampers:
+    cands: list[Candidate] = []
+    if stage in ("structure", "joint"):
+        cands += _sensor_candidates(ctx, nom, [c for c in ev.channels if not c.startswith("damper_")])
+        cands += _structure_candidates(ctx, nom)
+        for hz in seed_mode_frequencies(ev):
+            cands += [_mode_candidate(nom, fl, hz) for fl in range(1, n_main_floors(nom.structure) + 1)]
+    if stage in ("damper", "joint") and ctx.has_cmd and ctx.system.n_dampers:
+        if np.ptp(ctx.cmd_sent) > 0:
+            cands += _actuator_candidates(ctx, nom)
         cands += _damper_candidates(ctx, nom)
     return cands

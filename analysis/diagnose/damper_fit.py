@@ -5,37 +5,20 @@ no current-driver dynamics, hysteresis only through the velocity input) trained 
 real, hysteretic damper. Until the project's FIS model lands, ``ViscousCoulombDamper`` stands in for
 it: a static model of the same kind, fitted by linear least squares to characterization data from
 the Bouc-Wen truth damper. The ``damper_model`` extension of a static model replaces it by a
-Spencer-form Bouc-Wen model (hysteresis + first-order voltage dynamics) fitted to the measured force.
+Spencer-form Bouc-Wen model (hysteresis + first-order voltage dynamics) fitted to the measured force
+(the candidate itself is built in ``candidates``; this module only knows damper models).
 """
 
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass
 
 import numpy as np
 
-from analysis.diagnose.model import Context, Variant, damper_force, simulated_motion
+from analysis.diagnose.model import Context, damper_force, simulated_motion
+from analysis.diagnose.static_damper import ViscousCoulombDamper
 from sim_plant.mr_damper import BoucWenParams, bw_prescribed
 from sim_plant.plant import DamperSlot, System
-
-
-@dataclass(frozen=True)
-class ViscousCoulombDamper:
-    """F = -[(c0 + c1 u) v + (f0 + f1 u) tanh(v / v0) + k x]  (on the floor above, N; u the command, V)."""
-
-    c0_Ns_per_m: float
-    c1_Ns_per_mV: float
-    f0_N: float
-    f1_N_per_V: float
-    k_N_per_m: float
-    v0_mps: float
-    name: str = "viscous+Coulomb (static)"
-
-    def force_N(self, drift_m: np.ndarray, vel_mps: np.ndarray, cmd_V: np.ndarray) -> np.ndarray:
-        u = np.clip(cmd_V, 0.0, None)
-        return -((self.c0_Ns_per_m + self.c1_Ns_per_mV * u) * vel_mps
-                 + (self.f0_N + self.f1_N_per_V * u) * np.tanh(vel_mps / self.v0_mps) + self.k_N_per_m * drift_m)
 
 
 def characterization_data(model: BoucWenParams, dt_s: float = 0.001, seconds: float = 20.0, seed: int = 3):
@@ -93,33 +76,3 @@ def spencer_start(ctx: Context, j: int) -> BoucWenParams:
     f_meas = ctx.data.force_N[ctx.system.damper_names[j]]
     scale = float(np.dot(f_unit, f_meas) / max(np.dot(f_unit, f_unit), 1e-12))
     return dataclasses.replace(base, force_scale=max(scale, 1e-3))
-
-
-def bouc_wen_replacement_candidate(ctx: Context, nom: Variant, j: int, name: str):
-    """damper_model for a static damper: a fitted Bouc-Wen model (hysteresis + voltage dynamics)."""
-    from analysis.diagnose.candidates import Candidate
-
-    if not ctx.forced:
-        start = BoucWenParams(cmd_max_V=1.2, force_scale=10.0, name="fitted")
-    else:
-        start = spencer_start(ctx, j)
-
-    def params(x: np.ndarray) -> BoucWenParams:
-        return dataclasses.replace(start, **{p: getattr(start, p) * float(np.exp(v))
-                                             for p, v in zip(REPLACEMENT_PARAMS, x, strict=True)})
-
-    def build(x: np.ndarray) -> Variant:
-        d = list(nom.dampers)
-        d[j] = params(x)
-        return nom.with_(dampers=tuple(d))
-
-    def report(x: np.ndarray) -> dict:
-        p = params(x)
-        return {"model": "bouc_wen", **{k: float(getattr(p, k)) for k in REPLACEMENT_PARAMS}}
-
-    k = len(REPLACEMENT_PARAMS)
-    cand = Candidate("damper_model", f"damper {name}", tuple(f"log_{p}" for p in REPLACEMENT_PARAMS),
-                     np.zeros(k), np.full(k, np.log(0.1)), np.full(k, np.log(10.0)), build, report,
-                     lambda x: [])
-    cand.extra["replacement"] = params
-    return cand

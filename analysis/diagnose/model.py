@@ -22,6 +22,7 @@ from numba import njit
 
 import sim_plant.mr_damper as _damper_module
 import sim_plant.plant as _plant_module
+from analysis.diagnose.static_damper import ViscousCoulombDamper
 from analysis.measured_data import MeasuredData
 from core.errors import DataError
 from sim_plant.effects import n_main_floors
@@ -252,6 +253,8 @@ def predict(ctx: Context, v: Variant, n: int | None = None) -> dict[str, np.ndar
         force = np.zeros((n, len(stories)))
         _coupled_run(Ad, Bg0, Bg1, Bf0, Ca, Da, dpar, np.array(stories, dtype=np.int64),
                      nsub, ag, np.ascontiguousarray(cmd), ctx.dt_s, acc, xs, force)
+    elif all(isinstance(m, ViscousCoulombDamper) for m in v.dampers):
+        _viscous_coulomb_loop(ctx, v, ag, cmd, acc, xs)
     else:
         _stateless_loop(ctx, v, ag, cmd, acc, xs)
     nf = n_main_floors(v.structure)
@@ -276,6 +279,71 @@ def _story_motion(xs: np.ndarray, story: int, n_all: int) -> tuple[np.ndarray, n
     lo = xs[:, story - 2] if story >= 2 else 0.0
     lov = xs[:, n_all + story - 2] if story >= 2 else 0.0
     return xs[:, story - 1] - lo, xs[:, n_all + story - 1] - lov
+
+
+#: substep of the static-damper loop: the damper force is held over a substep, so it must be short
+STATIC_SUBSTEP_S = 2.5e-4
+
+
+def _viscous_coulomb_loop(ctx: Context, v: Variant, ag: np.ndarray, cmd: np.ndarray, acc: np.ndarray,
+                          xs: np.ndarray) -> None:
+    """Static viscous+Coulomb dampers stepped with the structure in one compiled loop (substeps, force held)."""
+    nsub = max(1, int(np.ceil(ctx.dt_s / STATIC_SUBSTEP_S - 1e-9)))
+    Ad, Bg0, Bg1, Bf0, _, Ca, Da = discretize(v.structure, ctx.system.stories, ctx.dt_s / nsub, "zoh")
+    par = np.array([[m.c0_Ns_per_m, m.c1_Ns_per_mV, m.f0_N, m.f1_N_per_V, m.k_N_per_m, m.v0_mps]
+                    for m in v.dampers])
+    _static_run(Ad, Bg0, Bg1, Bf0, Ca, Da, par, np.array(ctx.system.stories, dtype=np.int64), nsub, ag,
+                np.ascontiguousarray(cmd), acc, xs)
+
+
+@njit(cache=True)
+def _static_forces(x, par, story, cmd_row, n_all, f):
+    for j in range(story.shape[0]):
+        s = story[j]
+        d = x[s - 1] - (x[s - 2] if s >= 2 else 0.0)
+        vv = x[n_all + s - 1] - (x[n_all + s - 2] if s >= 2 else 0.0)
+        u = max(cmd_row[j], 0.0)
+        f[j] = -((par[j, 0] + par[j, 1] * u) * vv + (par[j, 2] + par[j, 3] * u) * np.tanh(vv / par[j, 5])
+                 + par[j, 4] * d)
+
+
+@njit(cache=True)
+def _static_run(Ad, Bg0, Bg1, Bf, Ca, Da, par, story, nsub, ag, cmd, acc, xs):
+    N = ag.shape[0]
+    ns = Ad.shape[0]
+    n_all = ns // 2
+    nd = story.shape[0]
+    na = Ca.shape[0]
+    x = np.zeros(ns)
+    nx = np.zeros(ns)
+    f = np.zeros(nd)
+    for k in range(N):
+        _static_forces(x, par, story, cmd[k], n_all, f)
+        for i in range(na):
+            s = 0.0
+            for c in range(ns):
+                s += Ca[i, c] * x[c]
+            for j in range(nd):
+                s += Da[i, j] * f[j]
+            acc[k, i] = s
+        for c in range(ns):
+            xs[k, c] = x[c]
+        if k + 1 == N:
+            break
+        for q in range(nsub):
+            g0 = ag[k] + (ag[k + 1] - ag[k]) * q / nsub
+            g1 = ag[k] + (ag[k + 1] - ag[k]) * (q + 1) / nsub
+            if q > 0:
+                _static_forces(x, par, story, cmd[k], n_all, f)
+            for r in range(ns):
+                s = Bg0[r] * g0 + Bg1[r] * g1
+                for c in range(ns):
+                    s += Ad[r, c] * x[c]
+                for j in range(nd):
+                    s += Bf[r, j] * f[j]
+                nx[r] = s
+            for r in range(ns):
+                x[r] = nx[r]
 
 
 def _stateless_loop(ctx: Context, v: Variant, ag: np.ndarray, cmd: np.ndarray, acc: np.ndarray,

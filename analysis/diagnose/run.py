@@ -1,35 +1,89 @@
 """The whole diagnosis: compare, fit every candidate extension, name the cause, measure the gain.
 
-Data are split in time: the first ``fit_fraction`` fits each candidate's parameters, the rest judges
-them. The judging statistic is the whitened held-out residual J (mean over channels of the mean
-square residual over that channel's noise level; J = 1 when the model explains everything but the
-noise). A candidate wins when it has the lowest J + ``PENALTY_PER_PARAM`` x (number of parameters)
-and lowers J by at least ``MIN_IMPROVEMENT`` (a tenth of the noise variance per channel) or
-``EXCESS_FRACTION`` of J - 1, whichever is larger, and also
-lowers the held-out NRMSE; otherwise the diagnosis is ``none``. So an extension that only fits
-noise (its held-out gain is ~ k/N) loses to ``none``.
+Data are split into interleaved blocks (``split.py``): even blocks fit each candidate's parameters,
+odd blocks judge them, so both parts hold their share of the strong motion wherever it is in the
+record. The judging statistic is the whitened held-out residual J (mean over channels of the mean
+square residual over that channel's noise floor, ``noise.py``; J = 1 when the model explains
+everything but the noise). A candidate wins when it has the lowest J + ``PENALTY_PER_PARAM`` x
+(number of parameters), lowers J by at least ``MIN_IMPROVEMENT`` or ``EXCESS_FRACTION`` of J - 1,
+whichever is larger, and also lowers the held-out NRMSE. When a winner leaves a misfit above the
+noise, the library is fitted again on top of it and a second effect may be named (both ranked).
+
+Verdicts: ``none`` only when the nominal model explains the judged channels down to the noise floor
+(J <= 1 + ``TOL_EXPLAINED``); when no extension helps and the misfit is above the noise the verdict is
+``unexplained``, with the channels, the band and the residual's whiteness as evidence.
+
+With every damper's force (and command) measured the structure and the damper are judged apart: the
+structure is driven by the measured forces and judged on the floors' channels (``cause``); the damper
+law gets its own verdict from the force it predicts from the command and the simulated motion
+(``damper``). Without forces, one verdict covers both.
 """
 
 from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from types import SimpleNamespace
 
 import numpy as np
 
 from analysis.diagnose import compare
 from analysis.diagnose.candidates import Candidate, Evaluator, frame_identification, library, refine, screen
-from analysis.diagnose.model import Context, predict
+from analysis.diagnose.model import Context, Variant, predict
+from analysis.diagnose.split import Split, make_split
 from analysis.measured_data import MeasuredData
+from core.errors import DataError
 from sim_plant.plant import System
 
 FIT_FRACTION = 0.6
 MIN_IMPROVEMENT = 0.1
 PENALTY_PER_PARAM = 0.005
-#: ... or this fraction of the nominal model's excess over the noise (J_none - 1), whichever is larger
+#: ... or this fraction of the base model's excess over the noise (J_base - 1), whichever is larger
 EXCESS_FRACTION = 0.1
+#: a second effect must remove at least this fraction of what the first one left above the noise
+SECOND_EXCESS_FRACTION = 0.3
 #: model (non-sensor) candidates that get the full least-squares fit after screening
 N_REFINE = 4
+#: J <= 1 + this on the judged blocks: the model explains the data down to the noise floor
+TOL_EXPLAINED = 0.3
+#: a record shorter than this many fundamental periods (or samples) cannot be judged
+MIN_PERIODS = 3
+MIN_SAMPLES = 200
+
+
+@dataclass
+class Judgment:
+    """One verdict on one set of channels (the structure's, the damper's, or all of them)."""
+
+    cause: str
+    winners: list[Candidate]
+    ev: Evaluator
+    ranked: list[dict]
+    none_cost: float
+    none_nrmse: float
+    final_cost: float
+    final_nrmse: float
+    final_pred: dict[str, np.ndarray]
+    final_variant: Variant
+    unexplained: dict | None = None
+    warnings: list[str] = field(default_factory=list)
+
+    @property
+    def top(self) -> Candidate | None:
+        return self.winners[0] if self.winners else None
+
+    def gain(self) -> dict:
+        b, a = self.none_nrmse, self.final_nrmse
+        return {"metric": "nrmse", "before": round(b, 5), "after": round(a, 5),
+                "improvement": round(1.0 - a / b, 4) if b > 0 else 0.0,
+                "whitened_before": round(self.none_cost, 4), "whitened_after": round(self.final_cost, 4)}
+
+    def findings(self) -> list[dict]:
+        return [{"cause": w.cause, "location": w.location, "parameters": w.report(w.x),
+                 "whitened_after": round(w.holdout_cost, 4)} for w in self.winners]
+
+    def effects(self) -> list[str]:
+        return [e for w in self.winners for e in w.effects(w.x)]
 
 
 @dataclass
@@ -44,32 +98,130 @@ class Diagnosis:
     effects: list[str]
     comparison: dict
     ctx: Context
-    evaluator: Evaluator
+    evaluator: Evaluator | SimpleNamespace
     winner: Candidate | None
     extended_pred: dict[str, np.ndarray]
     n_fit: int
     seconds: float
     warnings: list[str] = field(default_factory=list)
+    findings: list[dict] = field(default_factory=list)
+    damper: dict | None = None
+    judging: str = ""
+    unexplained: dict | None = None
 
     def to_json(self) -> dict:
         return {"cause": self.cause, "location": self.location, "frequency_hz": self.frequency_hz,
                 "parameters": self.parameters, "evidence": self.evidence, "ranked": self.ranked, "gain": self.gain,
-                "extension_effects": self.effects, "comparison": self.comparison, "warnings": self.warnings,
-                "seconds": round(self.seconds, 2)}
+                "findings": self.findings, "damper": self.damper, "judging": self.judging,
+                "unexplained": self.unexplained, "extension_effects": self.effects, "comparison": self.comparison,
+                "warnings": self.warnings, "seconds": round(self.seconds, 2)}
 
 
-def diagnose(system: System, data: MeasuredData, force_hold: str = "zoh",
-             fit_fraction: float = FIT_FRACTION, identify: bool = True) -> Diagnosis:
-    """Diagnose data against system; identify=False skips the frame identification (report only)."""
+def diagnose(system: System, data: MeasuredData, force_hold: str = "zoh", fit_fraction: float = FIT_FRACTION,
+             identify: bool = True, split: str = "interleaved") -> Diagnosis:
+    """Diagnose data against system; identify=False skips the frame identification (report only).
+
+    split: "interleaved" (default) or "leading" (the first fit_fraction fits, the rest is judged).
+    """
     t0 = time.perf_counter()
     ctx = Context(system, data, force_hold)
-    n = data.n_samples
-    n_fit = int(fit_fraction * n)
-    ev = Evaluator(ctx, n_fit)
-    held = slice(n_fit, n)
+    _check_judgeable(ctx)
+    sp = make_split(data.n_samples, ctx.dt_s, split, fit_fraction)
+    apart = ctx.forced and ctx.has_cmd
+    if ctx.forced:
+        struct_ch = [c for c in ctx.channels if not c.startswith("damper_")]
+        S = judge(ctx, sp, struct_ch, "structure")
+    else:
+        S = judge(ctx, sp, list(ctx.channels), "joint")
+    D = None
+    if apart:
+        base = ctx.nominal().with_(structure=S.final_variant.structure, ground_scale=S.final_variant.ground_scale)
+        D = judge(ctx, sp, [c for c in ctx.channels if c.startswith("damper_")], "damper", nominal=base)
+    judging = ("structure and damper judged apart: the measured damper forces drive the structure (cause, on "
+               "the floors' channels); the damper law predicts the measured force (damper)" if apart else
+               "structure driven by the measured damper forces; no commands, so the damper law is not judged"
+               if ctx.forced else "structure and damper judged together (no measured damper forces)"
+               if ctx.system.n_dampers else "structure without dampers")
+    ev_all = _merged(ctx, S, D)
+    comparison = summarize(ev_all, ev_all.final, sp)
+    comparison["mode"] = judging
+    top = S.top
+    ext_structure = S.final_variant.structure
+    comparison["modes_nominal_model"] = _modes(compare.structure_modes(ctx.system.structure))
+    comparison["modes_extended_model"] = _modes(compare.structure_modes(ext_structure))
+    if identify:
+        ident = refine(S.ev, screen(S.ev, frame_identification(S.ev.nominal)))
+        comparison["modes_identified"] = _modes(compare.structure_modes(ident.build(ident.x).structure))
+        comparison["frame_identification"] = {k: round(v, 4) for k, v in ident.report(ident.x).items()}
+    warnings = list(data.warnings) + noisy_channels(data) + S.warnings + (D.warnings if D else [])
+    return Diagnosis(
+        cause=S.cause, location=top.location if top else None, frequency_hz=top.frequency_hz if top else None,
+        parameters=top.report(top.x) if top else {}, evidence=_evidence(S, comparison), ranked=S.ranked,
+        gain=S.gain(), effects=S.effects() + (D.effects() if D else []), comparison=comparison, ctx=ctx,
+        evaluator=ev_all, winner=top if top else (D.top if D else None), extended_pred=ev_all.final,
+        n_fit=sp.last_held_start(), seconds=time.perf_counter() - t0, warnings=warnings, findings=S.findings(),
+        damper=_damper_json(D, comparison) if D else None, judging=judging, unexplained=S.unexplained)
+
+
+def _check_judgeable(ctx: Context) -> None:
+    """Records the project cannot judge: too short for the frame's first mode, or no ground excitation."""
+    n = len(ctx.ground)
+    f1 = min(m.frequency_hz for m in compare.structure_modes(ctx.system.structure))
+    need = max(MIN_SAMPLES, int(MIN_PERIODS / f1 / ctx.dt_s))
+    if n < need:
+        raise DataError(f"{ctx.data.source or 'data'}: {n} samples ({n * ctx.dt_s:.3g} s) are too short to judge "
+                        f"a frame whose first mode is {f1:.3g} Hz; give at least {need * ctx.dt_s:.3g} s")
+    floor_sd = max(float(np.std(ctx.data.accel_mps2[:, j])) for j in range(ctx.data.n_floors))
+    if float(np.std(ctx.ground)) <= 0 or floor_sd <= 0:
+        raise DataError(f"{ctx.data.source or 'data'}: ground_accel_mps2 or every floor acceleration is constant: "
+                        "the record has no excitation to judge a model on; give a run with ground motion")
+
+
+def judge(ctx: Context, sp: Split, channels: list[str], stage: str, nominal: Variant | None = None) -> Judgment:
+    """Fit the stage's library on the fitting blocks, judge on the others; up to two effects, ranked."""
+    ev = Evaluator(ctx, sp, channels, nominal)
+    held = sp.held
     none_cost = ev.cost(ev.base_full, held)
     none_nrmse = compare.mean_nrmse(ev.meas, ev.base_full, held)
-    cands = library(ev)
+    winners: list[Candidate] = []
+    cur_ev, cur_cost, cur_nrmse, ranked = ev, none_cost, none_nrmse, []
+    for step in range(2):
+        taken = {(w.cause, w.location) for w in winners}
+        cands = [c for c in library(cur_ev, stage) if (c.cause, c.location) not in taken]
+        _fit_all(cur_ev, cands)
+        best = _best_per_cause(cands)
+        if step == 0:
+            ranked = [{"cause": "none", "location": None, "score": round(none_cost, 4)}]
+            ranked += [{"cause": c.cause, "location": c.location, "score": round(_score(c), 4)} for c in best]
+            ranked.sort(key=lambda r: r["score"])
+        w = _decide(best, cur_cost, cur_nrmse, second=step > 0)
+        if w is None:
+            break
+        winners.append(w)
+        cur_cost, cur_nrmse = w.holdout_cost, w.holdout_nrmse
+        if cur_cost <= 1.0 + TOL_EXPLAINED or step == 1:
+            break
+        cur_ev = Evaluator(ctx, sp, channels, nominal=w.build(w.x), sigma=ev.sigma)
+    if winners:
+        last = winners[-1]
+        variant = last.build(last.x)
+        pred = cur_ev.run(variant, last.sensor_only)  # cur_ev's base holds the first effect, if any
+    else:
+        variant, pred = ev.nominal, ev.base_full
+    j = Judgment("none", winners, ev, ranked, none_cost, none_nrmse, cur_cost, cur_nrmse, pred, variant)
+    j.cause = winners[0].cause if winners else "none"
+    if cur_cost > 1.0 + TOL_EXPLAINED:
+        j.unexplained = unexplained_evidence(ev, pred, sp)
+        if not winners:
+            j.cause = "unexplained"
+        else:
+            j.warnings.append(f"{stage}: a misfit above the noise remains after {', '.join(w.cause for w in winners)}"
+                              f" (J={cur_cost:.3g}, noise only = 1): {j.unexplained['summary']}")
+    j.warnings += _bound_warnings(winners) + _zero_baseline_warnings(ev, held)
+    return j
+
+
+def _fit_all(ev: Evaluator, cands: list[Candidate]) -> None:
     for cand in cands:
         t = time.perf_counter()
         screen(ev, cand)
@@ -80,36 +232,18 @@ def diagnose(system: System, data: MeasuredData, force_hold: str = "zoh",
         refine(ev, cand)
         cand.seconds += time.perf_counter() - t
     for cand in cands:
-        pred = ev.run(cand.build(cand.x), cand.sensor_only, None)
-        cand.holdout_cost = ev.cost(pred, held)
-        cand.holdout_nrmse = compare.mean_nrmse(ev.meas, pred, held)
-    best = _best_per_cause(cands)
-    ranked = [{"cause": "none", "location": None, "score": round(none_cost, 4)}]
-    ranked += [{"cause": c.cause, "location": c.location, "score": round(_score(c), 4)} for c in best]
-    ranked.sort(key=lambda r: r["score"])
-    winner = _decide(best, none_cost, none_nrmse)
-    ext_pred = ev.run(winner.build(winner.x), winner.sensor_only, None) if winner else ev.base_full
-    after = winner.holdout_nrmse if winner else none_nrmse
-    gain = {"metric": "nrmse", "before": round(none_nrmse, 5), "after": round(after, 5),
-            "improvement": round(1.0 - after / none_nrmse, 4) if none_nrmse > 0 else 0.0,
-            "whitened_before": round(none_cost, 4), "whitened_after": round(winner.holdout_cost if winner
-                                                                            else none_cost, 4)}
-    comparison = summarize(ev, ext_pred, n_fit)
-    ext_structure = winner.build(winner.x).structure if winner else ctx.system.structure
-    comparison["modes_nominal_model"] = _modes(compare.structure_modes(ctx.system.structure))
-    comparison["modes_extended_model"] = _modes(compare.structure_modes(ext_structure))
-    if identify:
-        ident = refine(ev, screen(ev, frame_identification(ev.nominal)))
-        comparison["modes_identified"] = _modes(compare.structure_modes(ident.build(ident.x).structure))
-        comparison["frame_identification"] = {k: round(v, 4) for k, v in ident.report(ident.x).items()}
-    return Diagnosis(
-        cause=winner.cause if winner else "none", location=winner.location if winner else None,
-        frequency_hz=winner.frequency_hz if winner else None,
-        parameters=winner.report(winner.x) if winner else {},
-        evidence=_evidence(winner, best, none_cost, ev, comparison), ranked=ranked, gain=gain,
-        effects=winner.effects(winner.x) if winner else [], comparison=comparison, ctx=ctx, evaluator=ev,
-        winner=winner, extended_pred=ext_pred, n_fit=n_fit, seconds=time.perf_counter() - t0,
-        warnings=list(data.warnings) + noisy_channels(data))
+        pred = ev.run(cand.build(cand.x), cand.sensor_only)
+        cand.holdout_cost = ev.cost(pred, ev.held)
+        cand.holdout_nrmse = compare.mean_nrmse(ev.meas, pred, ev.held)
+
+
+def _merged(ctx: Context, S: Judgment, D: Judgment | None) -> SimpleNamespace:
+    """Every channel's measurement, nominal prediction, noise floor and final prediction in one view."""
+    evs = [S] + ([D] if D else [])
+    return SimpleNamespace(ctx=ctx, meas={k: v for j in evs for k, v in j.ev.meas.items()},
+                           base_full={k: v for j in evs for k, v in j.ev.base_full.items()},
+                           sigma={k: v for j in evs for k, v in j.ev.sigma.items()},
+                           final={k: v for j in evs for k, v in j.final_pred.items()})
 
 
 #: a channel whose white-noise floor exceeds the median of its kind by this factor gets a warning
@@ -142,32 +276,80 @@ def _best_per_cause(cands: list[Candidate]) -> list[Candidate]:
     return sorted(best.values(), key=_score)
 
 
-def _decide(best: list[Candidate], none_cost: float, none_nrmse: float) -> Candidate | None:
+def _decide(best: list[Candidate], none_cost: float, none_nrmse: float, second: bool = False) -> Candidate | None:
     if not best:
         return None
     top = best[0]
-    # Noise in the measured inputs (ground, forces) drives the model too and leaves a colored residual
-    # (J_none > 1 on clean data) that extensions can partly fit; the bar rises with that excess.
-    bar = max(MIN_IMPROVEMENT, EXCESS_FRACTION * (none_cost - 1.0))
+    # Noise in the measured inputs drives the model too and leaves a colored residual that extensions can
+    # partly fit; the bar rises with the excess over the noise (and more for a second effect).
+    frac = SECOND_EXCESS_FRACTION if second else EXCESS_FRACTION
+    bar = max(MIN_IMPROVEMENT, frac * (none_cost - 1.0))
     if none_cost - _score(top) < bar or top.holdout_nrmse >= none_nrmse:
         return None
     return top
 
 
-def summarize(ev: Evaluator, ext: dict[str, np.ndarray], n_fit: int) -> dict:
+def unexplained_evidence(ev: Evaluator, pred: dict[str, np.ndarray], sp: Split) -> dict:
+    """Which channels miss beyond the noise, in which band, and how far the residual is from white."""
+    fs = 1.0 / ev.ctx.dt_s
+    costs = ev.channel_costs(pred, sp.held)
+    bad = [c for c, v in sorted(costs.items(), key=lambda kv: -kv[1]) if v > 1.0 + TOL_EXPLAINED]
+    worst = bad[0] if bad else max(costs, key=costs.get)
+    r = (ev.meas[worst] - pred[worst]) / ev.sigma[worst]
+    f, p = compare.welch(r, fs, nperseg_s=min(4.0, 0.25 * len(r) / fs))
+    excess = np.clip(p * fs / 2.0 - 1.0, 0.0, None)   # whitened PSD over the white-noise level
+    band = _band_of(f, excess)
+    rt = compare.residual_test(worst, r, {}, fs)
+    summary = (f"channels {', '.join(f'{c} (J={costs[c]:.3g})' for c in bad[:4]) or worst}; residual power above "
+               f"the noise in {band[0]:.3g}-{band[1]:.3g} Hz (peak {band[2]:.3g} Hz); residual autocorrelation "
+               f"outside its 99 % bounds at {100 * rt.fraction_outside_auto:.0f} % of lags (white: ~1 %)")
+    return {"channels": {c: round(costs[c], 4) for c in bad}, "band_hz": [round(band[0], 3), round(band[1], 3)],
+            "peak_hz": round(band[2], 3), "autocorr_fraction_outside_99": round(rt.fraction_outside_auto, 3),
+            "summary": summary}
+
+
+def _band_of(f: np.ndarray, excess: np.ndarray) -> tuple[float, float, float]:
+    """The frequency range holding the central 80 % of the excess power, and its peak."""
+    if excess.sum() <= 0:
+        return 0.0, float(f[-1]), 0.0
+    c = np.cumsum(excess) / excess.sum()
+    lo = float(f[int(np.searchsorted(c, 0.1))])
+    hi = float(f[min(int(np.searchsorted(c, 0.9)), len(f) - 1)])
+    return lo, hi, float(f[int(np.argmax(excess))])
+
+
+def _bound_warnings(winners: list[Candidate]) -> list[str]:
+    out = []
+    for w in winners:
+        span = w.hi - w.lo
+        for name, x, lo, hi, sp in zip(w.names, w.x, w.lo, w.hi, span, strict=True):
+            if x <= lo + 1e-3 * sp or x >= hi - 1e-3 * sp:
+                side = "lower" if x <= lo + 1e-3 * sp else "upper"
+                out.append(f"{w.cause} at {w.location}: parameter {name}={x:.4g} is at its {side} search bound "
+                           f"[{lo:.4g}, {hi:.4g}]; the true value may lie beyond it")
+    return out
+
+
+def _zero_baseline_warnings(ev: Evaluator, held: np.ndarray) -> list[str]:
+    bad = [c for c in ev.channels if compare.nrmse(ev.meas[c][held], ev.base_full[c][held]) >= 1.0]
+    if not bad:
+        return []
+    return [f"the nominal model predicts {', '.join(bad)} no better than predicting zero (held-out NRMSE >= 1): "
+            "check the system config (units, masses, stiffness) before reading the verdict"]
+
+
+def summarize(ev: Evaluator | SimpleNamespace, ext: dict[str, np.ndarray], sp: Split) -> dict:
     """Per-channel NRMSE, identified modes vs the model's, residual-test summary (for JSON and report)."""
     ctx = ev.ctx
     fs = 1.0 / ctx.dt_s
-    held = slice(n_fit, len(ctx.ground))
-    channels = {c: {"nrmse_fit_nominal": round(compare.nrmse(ev.meas[c][:n_fit], ev.base_full[c][:n_fit]), 5),
+    fit, held = sp.fit, sp.held
+    channels = {c: {"nrmse_fit_nominal": round(compare.nrmse(ev.meas[c][fit], ev.base_full[c][fit]), 5),
                     "nrmse_heldout_nominal": round(compare.nrmse(ev.meas[c][held], ev.base_full[c][held]), 5),
                     "nrmse_heldout_extended": round(compare.nrmse(ev.meas[c][held], ext[c][held]), 5),
                     "noise_sigma": float(f"{ev.sigma[c]:.4g}")} for c in ctx.channels}
     top = f"accel_{ctx.data.n_floors}_mps2"
     f, Hm, coh = compare.transfer(ctx.ground, ev.meas[top], fs)
     _, Hn, _ = compare.transfer(ctx.ground, ev.base_full[top], fs)
-    modes_meas = compare.pick_modes(f, Hm)
-    modes_nom = compare.pick_modes(f, Hn)
     inputs = {"ground_accel_mps2": ctx.ground[held]}
     for j, d in enumerate(ctx.system.damper_names):
         if ctx.forced:
@@ -178,18 +360,15 @@ def summarize(ev: Evaluator, ext: dict[str, np.ndarray], n_fit: int) -> dict:
              for c in ctx.channels}
     return {
         "channels": channels,
-        "modes_measured": _modes(modes_meas),
-        "modes_nominal_sim": _modes(modes_nom),
+        "modes_measured": _modes(compare.pick_modes(f, Hm)),
+        "modes_nominal_sim": _modes(compare.pick_modes(f, Hn)),
         "modes_note": "measured / nominal_sim: peaks of the ground -> top-floor H1 (frequency reliable, half-power "
                       "damping limited by the record length); *_model: eigenvalues of the frame without dampers",
         "coherence_mean_0_10hz": round(float(np.mean(coh[(f > 0.3) & (f < 10)])), 3),
         "residual_tests": {c: {"autocorr_fraction_outside_99": round(t.fraction_outside_auto, 3),
                                "max_crosscorr": {k: [round(v[0], 3), round(v[1], 3)] for k, v in t.max_cross.items()},
                                "bound_99": round(t.bound, 4)} for c, t in tests.items()},
-        "split": {"fit_s": round(n_fit * ctx.dt_s, 3), "heldout_s": round((len(ctx.ground) - n_fit) * ctx.dt_s, 3)},
-        "mode": "structure driven by measured damper forces" if ctx.forced else
-                ("structure and damper model driven by measured commands" if ctx.system.n_dampers
-                 else "structure without dampers"),
+        "split": sp.describe(ctx.dt_s, ctx.ground),
     }
 
 
@@ -197,21 +376,30 @@ def _modes(modes: list[compare.Mode]) -> list[list[float]]:
     return [[round(m.frequency_hz, 3), round(m.damping_ratio, 4)] for m in modes]
 
 
-def _evidence(winner: Candidate | None, best: list[Candidate], none_cost: float, ev: Evaluator,
-              comparison: dict) -> str:
-    worst = max(comparison["channels"].items(), key=lambda kv: kv[1]["nrmse_heldout_nominal"])
-    head = (f"held-out whitened residual of the nominal model J={none_cost:.3g} (noise only = 1); worst channel "
-            f"{worst[0]} NRMSE {worst[1]['nrmse_heldout_nominal']:.3g}; {comparison['mode']}")
-    runner = [c for c in best if c is not winner][:1]
-    nxt = (f"; next: {runner[0].cause} at {runner[0].location} J={runner[0].holdout_cost:.3g}" if runner else "")
-    if winner is None:
-        top = f"best extension {best[0].cause} ({best[0].location}) J={best[0].holdout_cost:.3g}" if best else ""
-        return (f"{head}; no extension lowers J enough ({top}): the model explains the data as well as any "
-                "extension in the library")
-    params = ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}"
-                       for k, v in winner.report(winner.x).items())
-    return (f"{head}; {winner.cause} at {winner.location} ({params}) lowers J to {winner.holdout_cost:.3g} on "
-            f"the held-out part{nxt}")
+def _evidence(J: Judgment, comparison: dict) -> str:
+    chans = {c: v for c, v in comparison["channels"].items() if c in J.ev.channels}
+    worst = max(chans.items(), key=lambda kv: kv[1]["nrmse_heldout_nominal"])
+    sp = comparison["split"]
+    head = (f"held-out whitened residual of the nominal model J={J.none_cost:.3g} (noise only = 1) on "
+            f"{sp['scheme']} ({sp['n_blocks']} blocks of {sp['block_s']:.3g} s, held-out share of the ground "
+            f"motion energy {sp['heldout_ground_energy_share']:.2f}); worst channel {worst[0]} NRMSE "
+            f"{worst[1]['nrmse_heldout_nominal']:.3g}; {comparison['mode']}")
+    if not J.winners:
+        if J.cause == "unexplained":
+            return f"{head}; no extension in the library explains the misfit: {J.unexplained['summary']}"
+        return f"{head}; the nominal model explains the judged blocks down to the noise floor"
+    parts = []
+    for w in J.winners:
+        params = ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in w.report(w.x).items())
+        parts.append(f"{w.cause} at {w.location} ({params}) lowers J to {w.holdout_cost:.3g}")
+    return f"{head}; " + "; then ".join(parts) + " on the held-out blocks"
+
+
+def _damper_json(D: Judgment, comparison: dict) -> dict:
+    top = D.top
+    return {"cause": D.cause, "location": top.location if top else None,
+            "parameters": top.report(top.x) if top else {}, "gain": D.gain(), "findings": D.findings(),
+            "ranked": D.ranked, "unexplained": D.unexplained, "evidence": _evidence(D, comparison)}
 
 
 def nominal_prediction(ctx: Context) -> dict[str, np.ndarray]:
