@@ -20,7 +20,7 @@ from scipy import signal
 from scipy.optimize import least_squares, minimize_scalar
 
 from analysis.diagnose.damper_fit import spencer_start
-from analysis.diagnose.model import Context, SensorMap, Variant, predict
+from analysis.diagnose.model import Context, SensorMap, Variant, peak_drifts_m, predict
 from analysis.diagnose.noise import ABOVE_TOP_MODE, propagated_sigma, spectral_sigma, top_mode_hz
 from analysis.diagnose.split import Split, leading
 from analysis.diagnose.static_damper import ViscousCoulombDamper
@@ -114,7 +114,8 @@ class Evaluator:
         for c in self.channels:
             r = self.meas[c][mask] - pred[c][mask]
             parts.append(r / self.sigma[c] * w / np.sqrt(max(len(r), 1)))
-        return np.concatenate(parts)
+        # a variant that diverges (a softened story past its peak) scores badly instead of breaking the fit
+        return np.clip(np.nan_to_num(np.concatenate(parts), nan=1e3, posinf=1e3, neginf=-1e3), -1e3, 1e3)
 
     def cost(self, pred: dict[str, np.ndarray], mask: np.ndarray | slice) -> float:
         """Mean over channels of the whitened mean square residual (1 per channel = noise only)."""
@@ -245,6 +246,8 @@ def _structure_candidates(ctx: Context, nom: Variant) -> list[Candidate]:
                            lambda f: nom.with_(structure=s0.with_changes(story_stiffness_N_per_m=tuple(
                                k * f if i < n else k for i, k in enumerate(s0.story_stiffness_N_per_m)))),
                            lambda f: [f"stiffness_change:story={st},factor={f:.5g}" for st in range(1, n + 1)]))
+    if ctx.forced or not ctx.system.n_dampers:
+        out += _softening_candidates(ctx, nom)
     for floor in range(1, n + 1):
         out.append(_one_factor(nom, "mass_change", f"floor {floor}", "factor", 0.6, 1.6,
                                lambda f, fl=floor: nom.with_(structure=change_structure(
@@ -255,6 +258,35 @@ def _structure_candidates(ctx: Context, nom: Variant) -> list[Candidate]:
                            lambda f: [f"damping_change:factor={f:.5g}"]))
     out.append(_one_factor(nom, "input_scale", "ground_accel_mps2", "factor", 0.5, 2.0,
                            lambda f: nom.with_(ground_scale=f), lambda f: [f"input_scale:factor={f:.5g}"]))
+    return out
+
+
+#: largest secant-stiffness loss at the peak drift a softening candidate may fit
+MAX_SOFTENING_LOSS = 0.4
+
+
+def _softening_candidates(ctx: Context, nom: Variant) -> list[Candidate]:
+    """Amplitude-dependent stiffness: story force k d (1 - a d^2), fitted as the secant loss at the peak drift.
+
+    Only where the structure runs alone (forces measured, or no dampers): the nonlinear stories need
+    their own loop. Not expressible as a plant effect, so it extends the model in the report only.
+    """
+    n = n_main_floors(nom.structure)
+    peaks = np.maximum(peak_drifts_m(ctx, nom), 1e-9)
+    out = []
+    for label, idx in [*((f"story {s}", [s - 1]) for s in range(1, n + 1)), ("all stories", list(range(n)))]:
+        def coef(loss: float, idx=idx) -> tuple[float, ...]:
+            return tuple(loss / peaks[i] ** 2 if i in idx else 0.0 for i in range(n))
+
+        def report(x: np.ndarray, idx=idx, coef=coef) -> dict:
+            c = coef(float(x[0]))
+            return {"loss_at_peak_drift": float(x[0]), "peak_drift_m": [float(peaks[i]) for i in idx],
+                    "coefficient_per_m2": [float(c[i]) for i in idx]}
+
+        cand = Candidate("softening_stiffness", label, ("loss_at_peak_drift",), np.array([0.0]), np.array([0.0]),
+                         np.array([MAX_SOFTENING_LOSS]), lambda x, coef=coef: nom.with_(softening_per_m2=coef(
+                             float(x[0]))), report, lambda x: [])
+        out.append(cand)
     return out
 
 
@@ -483,7 +515,7 @@ def library(ev: Evaluator, stage: str = "joint") -> list[Candidate]:
     if stage in ("structure", "joint"):
         cands += _sensor_candidates(ctx, nom, [c for c in ev.channels if not c.startswith("damper_")])
         cands += _structure_candidates(ctx, nom)
-        for hz in seed_mode_frequencies(ev):
+        for hz in seed_mode_frequencies(ev) if n_main_floors(nom.structure) == nom.structure.n_floors else ():
             cands += [_mode_candidate(nom, fl, hz) for fl in range(1, n_main_floors(nom.structure) + 1)]
     if stage in ("damper", "joint") and ctx.has_cmd and ctx.system.n_dampers:
         if np.ptp(ctx.cmd_sent) > 0:

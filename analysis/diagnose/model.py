@@ -51,6 +51,8 @@ class Variant:
     actuator_delay_s: tuple[float, ...] = ()
     actuator_lag_s: tuple[float, ...] = ()
     sensors: dict[str, SensorMap] = field(default_factory=dict)
+    #: cubic softening per main story, story force k d (1 - a d^2), a in 1/m^2 (empty: linear stories)
+    softening_per_m2: tuple[float, ...] = ()
 
     def with_(self, **changes: object) -> Variant:
         return replace(self, **changes)  # type: ignore[arg-type]
@@ -241,8 +243,11 @@ def predict(ctx: Context, v: Variant, n: int | None = None) -> dict[str, np.ndar
     out: dict[str, np.ndarray] = {}
     if ctx.forced or not stories:
         f = ctx.force[:n] if ctx.forced else np.zeros((n, 0))
-        mats = discretize(v.structure, stories, ctx.dt_s, ctx.force_hold)
-        _linear_run(*mats, ag, np.ascontiguousarray(f), acc, xs)
+        if any(a > 0 for a in v.softening_per_m2):
+            _softening_loop(ctx, v, ag, np.ascontiguousarray(f), acc, xs)
+        else:
+            mats = discretize(v.structure, stories, ctx.dt_s, ctx.force_hold)
+            _linear_run(*mats, ag, np.ascontiguousarray(f), acc, xs)
         for j, name in enumerate(ctx.system.damper_names):
             drift, vel = _story_motion(xs, stories[j], n_all)
             out[f"damper_{name}_force_N"] = damper_force(v.dampers[j], drift, vel, cmd[:, j], ctx.dt_s)
@@ -344,6 +349,77 @@ def _static_run(Ad, Bg0, Bg1, Bf, Ca, Da, par, story, nsub, ag, cmd, acc, xs):
                 nx[r] = s
             for r in range(ns):
                 x[r] = nx[r]
+
+
+def _softening_loop(ctx: Context, v: Variant, ag: np.ndarray, f: np.ndarray, acc: np.ndarray,
+                    xs: np.ndarray) -> None:
+    """Structure with cubic story softening, driven by the ground and the measured forces (substeps)."""
+    nsub = max(1, int(np.ceil(ctx.dt_s / STATIC_SUBSTEP_S - 1e-9)))
+    n = n_main_floors(v.structure)
+    stories = tuple(ctx.system.stories) + tuple(range(1, n + 1))
+    Ad, Bg0, Bg1, Bf0, _, Ca, Da = discretize(v.structure, stories, ctx.dt_s / nsub, "zoh")
+    k = np.asarray(v.structure.story_stiffness_N_per_m[:n], dtype=float)
+    a = np.zeros(n)
+    a[: len(v.softening_per_m2)] = v.softening_per_m2[:n]
+    _softening_run(Ad, Bg0, Bg1, Bf0, Ca, Da, k * a, nsub, ag, f, acc, xs)
+
+
+@njit(cache=True)
+def _softening_run(Ad, Bg0, Bg1, Bf, Ca, Da, ka, nsub, ag, f, acc, xs):
+    N = ag.shape[0]
+    ns = Ad.shape[0]
+    nd = f.shape[1]
+    n = ka.shape[0]
+    na = Ca.shape[0]
+    x = np.zeros(ns)
+    nx = np.zeros(ns)
+    u = np.zeros(nd + n)
+    for k in range(N):
+        for q in range(nsub):
+            for j in range(nd):
+                f1 = f[k + 1, j] if k + 1 < N else f[k, j]
+                u[j] = f[k, j] + (f1 - f[k, j]) * q / nsub
+            for s in range(n):
+                d = x[s] - (x[s - 1] if s >= 1 else 0.0)
+                u[nd + s] = ka[s] * d * d * d   # the story resists less than k d: a push along the drift
+            if q == 0:
+                for i in range(na):
+                    acc_i = 0.0
+                    for c in range(ns):
+                        acc_i += Ca[i, c] * x[c]
+                    for j in range(nd + n):
+                        acc_i += Da[i, j] * u[j]
+                    acc[k, i] = acc_i
+                for c in range(ns):
+                    xs[k, c] = x[c]
+            if k + 1 == N:
+                break
+            g0 = ag[k] + (ag[k + 1] - ag[k]) * q / nsub
+            g1 = ag[k] + (ag[k + 1] - ag[k]) * (q + 1) / nsub
+            for r in range(ns):
+                acc_r = Bg0[r] * g0 + Bg1[r] * g1
+                for c in range(ns):
+                    acc_r += Ad[r, c] * x[c]
+                for j in range(nd + n):
+                    acc_r += Bf[r, j] * u[j]
+                nx[r] = acc_r
+            for r in range(ns):
+                x[r] = nx[r]
+
+
+def peak_drifts_m(ctx: Context, v: Variant) -> np.ndarray:
+    """Peak story drift of each main story under variant v (linear structure on the measured inputs)."""
+    n = len(ctx.ground)
+    n_all = v.structure.n_floors
+    acc, xs = np.zeros((n, n_all)), np.zeros((n, 2 * n_all))
+    f = ctx.force if ctx.forced else np.zeros((n, 0))
+    stories = ctx.system.stories if ctx.forced else ()
+    _linear_run(*discretize(v.structure, stories, ctx.dt_s, ctx.force_hold),
+                np.ascontiguousarray(ctx.ground * v.ground_scale), np.ascontiguousarray(f), acc, xs)
+    nm = n_main_floors(v.structure)
+    u = xs[:, :nm]
+    d = u - np.hstack([np.zeros((n, 1)), u[:, :-1]])
+    return np.max(np.abs(d), axis=0)
 
 
 def _stateless_loop(ctx: Context, v: Variant, ag: np.ndarray, cmd: np.ndarray, acc: np.ndarray,

@@ -47,7 +47,7 @@ N_REFINE = 4
 #: J <= 1 + this on the judged blocks: the model explains the data down to the noise floor
 TOL_EXPLAINED = 0.3
 #: a record shorter than this many fundamental periods (or samples) cannot be judged
-MIN_PERIODS = 3
+MIN_PERIODS = 2.5
 MIN_SAMPLES = 200
 
 

@@ -11,6 +11,7 @@ the measured-data CSV contract (``time_s``, ``ground_accel_mps2``, ``accel_j_mps
 
 from __future__ import annotations
 
+import bisect
 import tomllib
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -24,6 +25,8 @@ STRUCTURE_TOML = Path(__file__).resolve().parents[2] / "configs" / "structures" 
 NOMINAL_DAMPER = {"c0": 20.0e3, "c1": 30.0e3, "f0": 1.5e3, "f1": 8.0e3, "v0": 0.02}
 CMD_MAX_V = 1.2
 FINE_RATE_HZ = 4000.0
+#: longest integrator step: the ground motion is band-limited to ~25 Hz, so 2 ms resolves it
+MAX_STEP_S = 0.002
 
 
 @dataclass(frozen=True)
@@ -138,7 +141,7 @@ class _Command:
         self.values: list[float] = [0.0]
 
     def sent_at(self, t: float) -> float:
-        i = int(np.searchsorted(self.times, t, side="right")) - 1
+        i = bisect.bisect_right(self.times, t) - 1
         return self.values[max(i, 0)]
 
     def applied_at(self, t: float) -> float:
@@ -202,10 +205,12 @@ def simulate(case: Case) -> dict[str, np.ndarray]:
         out[: n - 1] -= fs_[1:]
         return out
 
-    def parts(t: float, y: np.ndarray) -> tuple[np.ndarray, float, float, float]:
+    def parts(t: float, y: np.ndarray, u_cmd: float) -> tuple[np.ndarray, float, float, float]:
+        """Relative floor accelerations, damper force, ground acceleration, applied command."""
         u, v, z, ue = y[:nd], y[nd:2 * nd], y[2 * nd], y[2 * nd + 1]
-        g = float(np.interp(t, t_f, ag))
-        u_cmd = cmd.applied_at(t)
+        x = min(max(t * fine_hz, 0.0), len(ag) - 1.000001)
+        i = int(x)
+        g = float(ag[i] + (ag[i + 1] - ag[i]) * (x - i))
         u_eff = ue if case.actuator_lag_s > 0 else u_cmd
         f = 0.0
         if case.damper is not None:
@@ -220,7 +225,8 @@ def simulate(case: Case) -> dict[str, np.ndarray]:
         return acc_rel, f, g, u_cmd
 
     def rhs(t: float, y: np.ndarray) -> np.ndarray:
-        acc_rel, _, _, u_cmd = parts(t, y)
+        u_cmd = cmd.applied_at(t) if case.actuator_delay_s > 0 else cmd.values[-1]  # constant over a chunk
+        acc_rel, _, _, _ = parts(t, y, u_cmd)
         v = y[nd:2 * nd]
         dv = v[s - 1] - (v[s - 2] if s >= 2 else 0.0)
         z = y[2 * nd]
@@ -235,7 +241,7 @@ def simulate(case: Case) -> dict[str, np.ndarray]:
         _set_command(case, cmd, float(t_f[i0]), y, nd, s, rng)
         t_eval = t_f[i0:i1 + 1] if i1 < len(t_f) else np.append(t_f[i0:], t_f[-1] + 1.0 / fine_hz)
         sol = solve_ivp(rhs, (t_eval[0], t_eval[-1]), y, t_eval=t_eval, method="RK45", rtol=1e-7, atol=1e-10,
-                        max_step=2.0 / fine_hz)
+                        max_step=MAX_STEP_S)
         Y[i0:i1] = sol.y.T[:-1]
         y = sol.y[:, -1]
     return _sensors(case, t_f, Y, parts, cmd, m, n, nd)
@@ -262,7 +268,7 @@ def _sensors(case: Case, t_f: np.ndarray, Y: np.ndarray, parts, cmd: _Command, m
     ground = np.zeros(len(t_f))
     sent = np.zeros(len(t_f))
     for i, t in enumerate(t_f):
-        a_rel, f, g, _ = parts(float(t), Y[i])
+        a_rel, f, g, _ = parts(float(t), Y[i], cmd.applied_at(float(t)))
         acc[i] = a_rel[:n] + g
         force[i], ground[i] = f, g
         sent[i] = cmd.sent_at(float(t))

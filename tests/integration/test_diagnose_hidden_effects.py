@@ -101,10 +101,13 @@ def _run(case: dict, systems: dict) -> dict:
     if case["columns"] != "all":
         data = drop_columns(data, disp=True, force=True)
     d = diagnose(system, data, identify=False)  # the frame identification only feeds the report
-    best = next(r for r in d.ranked if r["cause"] != "none")
-    return {**case, "found": d.cause, "location": d.location, "gain": d.gain["improvement"],
-            "margin": d.gain["whitened_before"] - best["score"],
-            "before": d.gain["before"], "after": d.gain["after"], "params": d.parameters, "seconds": d.seconds}
+    # With the forces measured the damper is judged apart: its verdict names actuator and damper causes.
+    verdict = d.damper if d.cause == "none" and d.damper and d.damper["cause"] != "none" else d.to_json()
+    best = next(r for r in verdict["ranked"] if r["cause"] != "none")
+    return {**case, "found": verdict["cause"], "location": verdict["location"],
+            "gain": verdict["gain"]["improvement"], "margin": verdict["gain"]["whitened_before"] - best["score"],
+            "before": verdict["gain"]["before"], "after": verdict["gain"]["after"], "params": verdict["parameters"],
+            "seconds": d.seconds, "structure": d.cause, "damper": d.damper["cause"] if d.damper else "-"}
 
 
 @pytest.fixture(scope="module")
@@ -139,7 +142,8 @@ def test_names_the_right_cause_in_at_least_90_percent(results):
 
 def test_never_claims_a_cause_on_clean_data(results):
     clean = [r for r in results if r["cause"] == "none"]
-    assert clean and all(r["found"] == "none" for r in clean), [(r["config"], r["found"]) for r in clean]
+    assert clean and all(r["structure"] == "none" and r["damper"] in ("none", "-") for r in clean), [
+        (r["config"], r["structure"], r["damper"]) for r in clean]
 
 
 def test_a_named_cause_always_shows_a_positive_gain(results):
