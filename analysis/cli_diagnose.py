@@ -1,6 +1,6 @@
 """``quakeloop diagnose``: what the simulation gets wrong on measured data, the cause, the gain.
 
-    quakeloop diagnose DATA.csv --config miso|mimo|miso_fis|PATH.toml [--json] [--report DIR]
+    quakeloop diagnose DATA.csv --config miso|mimo|miso_fis|PATH.toml [--json] [--report DIR] [--split leading]
     quakeloop diagnose --damper-test [CSV] [--json]
 
 The first form reads a measured-data CSV (analysis/measured_data.py), diagnoses it against the system
@@ -34,7 +34,11 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--force-hold", choices=("zoh", "foh"), default="zoh",
                    help="hold of the measured damper forces between samples (zoh: as the plant/HIL tick; "
                         "foh: a continuous load cell sampled coarsely)")
-    p.add_argument("--fit-fraction", type=float, default=0.6, help="leading part of the record used for fitting")
+    p.add_argument("--split", choices=("interleaved", "leading"), default="interleaved",
+                   help="how the record is split into fitting and judged parts (interleaved: alternate blocks, each "
+                        "with its share of the strong motion; leading: the first --fit-fraction fits)")
+    p.add_argument("--fit-fraction", type=float, default=0.6,
+                   help="with --split leading: leading part of the record used for fitting")
     p.add_argument("--damper-test", nargs="?", const="", metavar="CSV",
                    help="diagnose a damper test alone (default: the Dyke/NEES test in analysis/data/)")
     return p
@@ -70,7 +74,7 @@ def main(argv: list[str]) -> int:
 
     system, notes = load_diagnosis_system(args.config)
     data = load_measured_csv(args.data, n_floors=system.n_floors)
-    diag = diagnose(system, data, force_hold=args.force_hold, fit_fraction=args.fit_fraction)
+    diag = diagnose(system, data, force_hold=args.force_hold, fit_fraction=args.fit_fraction, split=args.split)
     diag.warnings = notes + diag.warnings
     if args.report:
         from analysis.diagnose.extend import write_extended_config
@@ -92,8 +96,15 @@ def _print_text(diag, report: str | None) -> None:
         print("parameters: " + ", ".join(f"{k}={v:.5g}" for k, v in diag.parameters.items()
                                          if isinstance(v, int | float)))
     print(f"gain:       held-out NRMSE {g['before']:.4g} -> {g['after']:.4g} ({100 * g['improvement']:.1f} %)")
+    for f in diag.findings[1:]:
+        print(f"also:       {f['cause']}" + (f" ({f['location']})" if f["location"] else ""))
     print(f"evidence:   {diag.evidence}")
     print("ranked:     " + ", ".join(f"{r['cause']}={r['score']:.3g}" for r in diag.ranked[:6]))
+    print(f"judging:    {diag.judging}")
+    if diag.damper:
+        d, dg = diag.damper, diag.damper["gain"]
+        print(f"damper:     {d['cause']}" + (f" ({d['location']})" if d["location"] else "")
+              + f"; force NRMSE {dg['before']:.4g} -> {dg['after']:.4g} ({100 * dg['improvement']:.1f} %)")
     for w in diag.warnings:
         print(f"warning:    {w}", file=sys.stderr)
     if report:

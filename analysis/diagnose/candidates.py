@@ -262,11 +262,11 @@ def _structure_candidates(ctx: Context, nom: Variant) -> list[Candidate]:
 
 
 #: largest secant-stiffness loss at the peak drift a softening candidate may fit
-MAX_SOFTENING_LOSS = 0.4
+MAX_SOFTENING_LOSS = 0.6
 
 
 def _softening_candidates(ctx: Context, nom: Variant) -> list[Candidate]:
-    """Amplitude-dependent stiffness: story force k d (1 - a d^2), fitted as the secant loss at the peak drift.
+    """Amplitude-dependent stiffness: story force k d / sqrt(1 + b d^2), fitted as the secant loss at the peak drift.
 
     Only where the structure runs alone (forces measured, or no dampers): the nonlinear stories need
     their own loop. Not expressible as a plant effect, so it extends the model in the report only.
@@ -276,7 +276,8 @@ def _softening_candidates(ctx: Context, nom: Variant) -> list[Candidate]:
     out = []
     for label, idx in [*((f"story {s}", [s - 1]) for s in range(1, n + 1)), ("all stories", list(range(n)))]:
         def coef(loss: float, idx=idx) -> tuple[float, ...]:
-            return tuple(loss / peaks[i] ** 2 if i in idx else 0.0 for i in range(n))
+            b = 1.0 / (1.0 - loss) ** 2 - 1.0   # secant k / sqrt(1 + b d^2) = (1 - loss) k at the peak drift
+            return tuple(b / peaks[i] ** 2 if i in idx else 0.0 for i in range(n))
 
         def report(x: np.ndarray, idx=idx, coef=coef) -> dict:
             c = coef(float(x[0]))
@@ -319,6 +320,10 @@ def frame_identification(nom: Variant) -> Candidate:
                      lambda x: nom.with_(structure=structure(x)), report, lambda x: [])
 
 
+#: a residual peak this far (relative) from every frame mode is seeded as a mode of its own
+MODE_CLEARANCE = 0.2
+
+
 def seed_mode_frequencies(ev: Evaluator, n_seeds: int = 3) -> list[float]:
     """The screening step: the most prominent peaks of the whitened residual spectrum of the floors.
 
@@ -344,8 +349,15 @@ def seed_mode_frequencies(ev: Evaluator, n_seeds: int = 3) -> list[float]:
     peaks, props = signal.find_peaks(total[band], prominence=0.0)
     if len(peaks) == 0:
         return [float(f[band][int(np.argmax(total[band]))])]
-    order = np.argsort(props["prominences"])[::-1][:n_seeds]
-    return [float(f[band][peaks[k]]) for k in order]
+    order = np.argsort(props["prominences"])[::-1]
+    hz = [float(f[band][peaks[k]]) for k in order]
+    # a mass or stiffness error leaves its largest residual peaks at the frame's own modes: the strongest
+    # peaks away from them are seeded too (an appendage far above the frame hides behind those)
+    w, _ = ev.nominal.structure.undamped_modes()
+    frame_hz = w / (2 * np.pi)
+    away = [h for h in hz if np.all(np.abs(h / frame_hz - 1.0) > MODE_CLEARANCE)]
+    seeds = hz[: n_seeds - 1] + [h for h in away if h not in hz[: n_seeds - 1]][:2]
+    return seeds or hz[:n_seeds]
 
 
 def _mode_candidate(nom: Variant, floor: int, hz: float) -> Candidate:

@@ -51,7 +51,7 @@ class Variant:
     actuator_delay_s: tuple[float, ...] = ()
     actuator_lag_s: tuple[float, ...] = ()
     sensors: dict[str, SensorMap] = field(default_factory=dict)
-    #: cubic softening per main story, story force k d (1 - a d^2), a in 1/m^2 (empty: linear stories)
+    #: softening per main story, story force k d / sqrt(1 + b d^2), b in 1/m^2 (empty: linear stories)
     softening_per_m2: tuple[float, ...] = ()
 
     def with_(self, **changes: object) -> Variant:
@@ -353,7 +353,7 @@ def _static_run(Ad, Bg0, Bg1, Bf, Ca, Da, par, story, nsub, ag, cmd, acc, xs):
 
 def _softening_loop(ctx: Context, v: Variant, ag: np.ndarray, f: np.ndarray, acc: np.ndarray,
                     xs: np.ndarray) -> None:
-    """Structure with cubic story softening, driven by the ground and the measured forces (substeps)."""
+    """Structure with softening stories, driven by the ground and the measured forces (substeps)."""
     nsub = max(1, int(np.ceil(ctx.dt_s / STATIC_SUBSTEP_S - 1e-9)))
     n = n_main_floors(v.structure)
     stories = tuple(ctx.system.stories) + tuple(range(1, n + 1))
@@ -361,15 +361,15 @@ def _softening_loop(ctx: Context, v: Variant, ag: np.ndarray, f: np.ndarray, acc
     k = np.asarray(v.structure.story_stiffness_N_per_m[:n], dtype=float)
     a = np.zeros(n)
     a[: len(v.softening_per_m2)] = v.softening_per_m2[:n]
-    _softening_run(Ad, Bg0, Bg1, Bf0, Ca, Da, k * a, nsub, ag, f, acc, xs)
+    _softening_run(Ad, Bg0, Bg1, Bf0, Ca, Da, np.column_stack([k, a]), nsub, ag, f, acc, xs)
 
 
 @njit(cache=True)
-def _softening_run(Ad, Bg0, Bg1, Bf, Ca, Da, ka, nsub, ag, f, acc, xs):
+def _softening_run(Ad, Bg0, Bg1, Bf, Ca, Da, kb, nsub, ag, f, acc, xs):
     N = ag.shape[0]
     ns = Ad.shape[0]
     nd = f.shape[1]
-    n = ka.shape[0]
+    n = kb.shape[0]
     na = Ca.shape[0]
     x = np.zeros(ns)
     nx = np.zeros(ns)
@@ -381,7 +381,8 @@ def _softening_run(Ad, Bg0, Bg1, Bf, Ca, Da, ka, nsub, ag, f, acc, xs):
                 u[j] = f[k, j] + (f1 - f[k, j]) * q / nsub
             for s in range(n):
                 d = x[s] - (x[s - 1] if s >= 1 else 0.0)
-                u[nd + s] = ka[s] * d * d * d   # the story resists less than k d: a push along the drift
+                # the story resists k d / sqrt(1 + b d^2), less than k d: the difference pushes along the drift
+                u[nd + s] = kb[s, 0] * d * (1.0 - 1.0 / np.sqrt(1.0 + kb[s, 1] * d * d))
             if q == 0:
                 for i in range(na):
                     acc_i = 0.0

@@ -51,5 +51,13 @@ def propagated_sigma(ctx, variant, base: dict[str, np.ndarray], predict, seed: i
     if ctx.forced:
         sf = np.array([spectral_sigma(ctx.force[:, j], fs, f_in) for j in range(ctx.force.shape[1])])
         noisy.force = ctx.force + sf * rng.standard_normal(ctx.force.shape)
+    if ctx.has_cmd and ctx.cmd_sent.size and np.ptp(ctx.cmd_sent) > 0:  # a command read back through a DAQ
+        sc = np.array([spectral_sigma(ctx.cmd_sent[:, j], fs, f_in) for j in range(ctx.cmd_sent.shape[1])])
+        extra = sc * rng.standard_normal(ctx.cmd_sent.shape)
+        noisy.cmd_sent = ctx.cmd_sent + extra
+        d = ctx.system.command_delay_ticks
+        n = extra.shape[0]
+        noisy.cmd_arriving = ctx.cmd_arriving + (np.vstack([np.zeros((d, extra.shape[1])), extra[: n - d]]) if d
+                                                 else extra)
     pred = predict(noisy, variant)
     return {c: float(np.std(pred[c] - base[c])) for c in base}

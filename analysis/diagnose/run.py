@@ -41,7 +41,7 @@ PENALTY_PER_PARAM = 0.005
 #: ... or this fraction of the base model's excess over the noise (J_base - 1), whichever is larger
 EXCESS_FRACTION = 0.1
 #: a second effect must remove at least this fraction of what the first one left above the noise
-SECOND_EXCESS_FRACTION = 0.3
+SECOND_EXCESS_FRACTION = 0.5
 #: model (non-sensor) candidates that get the full least-squares fit after screening
 N_REFINE = 4
 #: J <= 1 + this on the judged blocks: the model explains the data down to the noise floor
@@ -49,6 +49,9 @@ TOL_EXPLAINED = 0.3
 #: a record shorter than this many fundamental periods (or samples) cannot be judged
 MIN_PERIODS = 2.5
 MIN_SAMPLES = 200
+#: acceleration records peaking below this (m/s^2) are taken for g; a floor below 1/G_RATIO of the others too
+G_PEAK_MPS2 = 0.2
+G_RATIO = 5.0
 
 
 @dataclass
@@ -171,10 +174,28 @@ def _check_judgeable(ctx: Context) -> None:
     if n < need:
         raise DataError(f"{ctx.data.source or 'data'}: {n} samples ({n * ctx.dt_s:.3g} s) are too short to judge "
                         f"a frame whose first mode is {f1:.3g} Hz; give at least {need * ctx.dt_s:.3g} s")
+    _check_not_in_g(ctx.data)
     floor_sd = max(float(np.std(ctx.data.accel_mps2[:, j])) for j in range(ctx.data.n_floors))
     if float(np.std(ctx.ground)) <= 0 or floor_sd <= 0:
         raise DataError(f"{ctx.data.source or 'data'}: ground_accel_mps2 or every floor acceleration is constant: "
                         "the record has no excitation to judge a model on; give a run with ground motion")
+
+
+def _check_not_in_g(data: MeasuredData) -> None:
+    """An acceleration column in g (or a floor's alone) would be judged as a huge sensor gain: refuse it."""
+    src = data.source or "data"
+    cols = {"ground_accel_mps2": data.ground_accel_mps2,
+            **{f"accel_{j + 1}_mps2": data.accel_mps2[:, j] for j in range(data.n_floors)}}
+    peaks = {c: float(np.max(np.abs(x))) for c, x in cols.items()}
+    if 0 < max(peaks.values()) < G_PEAK_MPS2:
+        raise DataError(f"{src}: every acceleration column peaks below {G_PEAK_MPS2} m/s^2 (max "
+                        f"{max(peaks.values()):.3g}): the columns look like g; multiply them by 9.80665")
+    floors = [c for c in cols if c != "ground_accel_mps2"]
+    for c in floors:
+        ref = float(np.median([peaks[o] for o in floors if o != c])) if len(floors) > 1 else 0.0
+        if ref > 0 and 0 < peaks[c] < ref / G_RATIO:
+            raise DataError(f"{src}: column {c} peaks at {peaks[c]:.3g} m/s^2, 1/{ref / peaks[c]:.1f} of the other "
+                            "floors: it looks like g; multiply it by 9.80665 (or fix the channel's scale)")
 
 
 def judge(ctx: Context, sp: Split, channels: list[str], stage: str, nominal: Variant | None = None) -> Judgment:
@@ -227,7 +248,9 @@ def _fit_all(ev: Evaluator, cands: list[Candidate]) -> None:
         screen(ev, cand)
         cand.seconds = time.perf_counter() - t
     model_cands = sorted((c for c in cands if not c.sensor_only), key=lambda c: c.fit_cost)
-    for cand in model_cands[:N_REFINE]:
+    # a damper law's many parameters rarely screen well in one step: it always gets the full fit
+    model_cands = model_cands[:N_REFINE] + [c for c in model_cands[N_REFINE:] if c.cause == "damper_model"]
+    for cand in model_cands:
         t = time.perf_counter()
         refine(ev, cand)
         cand.seconds += time.perf_counter() - t

@@ -79,3 +79,42 @@ def test_damper_test_on_a_slice_of_the_real_test(tmp_path, capsys):
     assert out["cause"] in ("actuator_lag", "actuator_delay", "none")
     assert {r["cause"] for r in out["ranked"]} == {"none", "actuator_lag", "actuator_delay"}
     assert np.isfinite(out["gain"]["before"])
+
+
+def test_json_has_the_damper_verdict_and_the_split(csv_with_effect, capsys):
+    assert dispatch(["diagnose", str(csv_with_effect), "--config", "miso", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["judging"].startswith("structure and damper judged apart")
+    assert out["damper"]["cause"] == "none" and {"cause", "parameters", "gain"} <= set(out["damper"])
+    assert out["comparison"]["split"]["scheme"] == "interleaved blocks"
+    assert 0.3 < out["comparison"]["split"]["heldout_ground_energy_share"] < 0.7
+    assert [f["cause"] for f in out["findings"]] == ["stiffness_change"]
+
+
+def _write(tmp_path: Path, cols: dict[str, np.ndarray]) -> Path:
+    from analysis.measured_data import from_columns
+
+    return write_measured_csv(tmp_path / "data.csv", from_columns(cols))
+
+
+def _columns(csv: Path) -> dict[str, np.ndarray]:
+    from analysis.measured_data import load_measured_csv
+
+    return load_measured_csv(csv).columns()
+
+
+@pytest.mark.parametrize("problem, words", [("short", "too short"), ("still", "no excitation"),
+                                            ("floor_in_g", "looks like g")])
+def test_data_that_cannot_be_judged_is_a_one_line_error(csv_with_effect, tmp_path, capsys, problem, words):
+    cols = {k: v.copy() for k, v in _columns(csv_with_effect).items()}
+    if problem == "short":
+        cols = {k: v[:1500] for k, v in cols.items()}
+    elif problem == "still":
+        cols["ground_accel_mps2"][:] = 0.0
+    else:
+        cols["accel_2_mps2"] /= 9.80665
+    path = _write(tmp_path, cols)
+    capsys.readouterr()
+    assert dispatch(["diagnose", str(path), "--config", "miso"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and words in err, err

@@ -98,8 +98,8 @@ def _cases() -> list[tuple[Case, list[tuple[str, str | None]]]]:
                                                 (1000.0, "throughout", "all", "bang_bang"),
                                                 (2000.0, "early", "no_force", "piecewise"),
                                                 (500.0, "throughout", "accel", "piecewise"))):
-        add(f"clean {i}", [], rate_hz=rate, envelope=env, columns=cols, command=cmd, seconds=(3.0, 5.0, 4.0, 3.0,
-                                                                                               6.0)[i])
+        add(f"clean {i}", [], rate_hz=rate, envelope=env, columns=cols, command=cmd,
+            seconds=(3.0, 5.0, 4.0, 3.0, 6.0)[i], damper=None if cols == "accel" else "viscous_tanh")
     return out
 
 
