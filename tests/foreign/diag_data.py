@@ -49,7 +49,7 @@ def ncree_frame() -> Frame:
 def small_frame(softer: bool = False) -> Frame:
     """A light lab frame (a few kg per floor): modes near 8/25/40 Hz, or 3.7/11/17 Hz when softer."""
     m = (3.0, 3.0, 2.5)
-    k = np.array([2.9e4, 2.7e4, 2.2e4]) * 3.2
+    k = np.array([30.32e3, 39.98e3, 73.10e3])   # modes 8.0 / 25.0 / 40.0 Hz on these masses
     if softer:
         k = k * 0.214
     return Frame(m, tuple(float(x) for x in k), 0.02)
@@ -108,6 +108,7 @@ class Case:
     actuator_lag_s: float = 0.0
     actuator_delay_s: float = 0.0
     columns: str = "all"                # all | no_force | accel (+ ground only)
+    band_hz: float = 25.0               # upper edge of the ground motion's band
 
 
 def ground_motion(case: Case, t: np.ndarray) -> np.ndarray:
@@ -118,7 +119,7 @@ def ground_motion(case: Case, t: np.ndarray) -> np.ndarray:
     wg, zg = 2 * np.pi * rng.uniform(1.5, 4.0), 0.6
     b, a = signal.bilinear([2 * zg * wg, wg ** 2], [1.0, 2 * zg * wg, wg ** 2], fs)
     x = signal.lfilter(b, a, w)
-    x = signal.sosfilt(signal.butter(2, [0.3, 25.0], btype="band", fs=fs, output="sos"), x)
+    x = signal.sosfilt(signal.butter(2, [0.3, case.band_hz], btype="band", fs=fs, output="sos"), x)
     T = t[-1]
     if case.envelope == "early":
         env = np.clip(t / (0.05 * T), 0, 1) * np.exp(-np.clip(t - 0.3 * T, 0, None) / (0.08 * T))

@@ -25,6 +25,9 @@ from analysis.diagnose.static_damper import ViscousCoulombDamper  # noqa: E402
 from analysis.measured_data import validate_columns  # noqa: E402
 from sim_plant.plant import DamperSlot, System, load_system  # noqa: E402
 
+#: 46 diagnoses of 3-6 s records: minutes on a loaded machine, beyond the default per-test timeout
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(2400)]
+
 RATES = (200.0, 500.0, 1000.0, 2000.0)
 ENVELOPES = ("early", "late", "throughout")
 STRUCTURE_CAUSES = ("stiffness_change", "damping_change", "mass_change", "unmodeled_mode", "softening_stiffness",
@@ -56,7 +59,7 @@ def _cases() -> list[tuple[Case, list[tuple[str, str | None]]]]:
         kw.setdefault("envelope", ENVELOPES[i % 3])
         kw.setdefault("columns", "all" if i % 3 != 2 else "no_force")
         kw.setdefault("command", "bang_bang" if i % 5 == 4 else "piecewise")
-        kw.setdefault("seconds", (3.0, 4.0, 6.0, 3.5, 8.0)[i % 5])
+        kw.setdefault("seconds", (3.0, 4.0, 6.0, 3.5, 5.0)[i % 5])
         out.append((Case(name, seed=1000 + i, **kw), expect))
 
     for s, f in ((1, 0.85), (2, 0.88), (3, 1.15), (2, 0.8)):

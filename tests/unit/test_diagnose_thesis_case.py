@@ -42,9 +42,11 @@ def test_fis_model_in_the_loop_misses_a_higher_frequency_floor_1_acceleration(ru
 def test_diagnosis_names_the_damper_model_and_the_extension_gains(run):
     model, data = run
     d = diagnose(model, data)
-    assert d.cause == "damper_model" and d.location == "damper A"
-    assert d.parameters["model"] == "bouc_wen" and d.parameters["eta"] > 0
-    assert d.gain["improvement"] > 0.3
+    # forces measured: the structure (driven by them) is right, the damper law gets its own verdict
+    assert d.cause == "none"
+    assert d.damper["cause"] == "damper_model" and d.damper["location"] == "damper A"
+    assert d.damper["parameters"]["model"] == "bouc_wen" and d.damper["parameters"]["eta"] > 0
+    assert d.damper["gain"]["improvement"] > 0.3
     force = d.comparison["channels"]["damper_A_force_N"]
     assert force["nrmse_heldout_extended"] < 0.5 * force["nrmse_heldout_nominal"]
     assert np.isfinite(d.gain["after"])
