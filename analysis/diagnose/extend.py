@@ -36,15 +36,19 @@ def write_extended_config(diag: Diagnosis, out_dir: str | Path) -> Path:
              f"name = {_toml_value(diag.ctx.system.name + '+' + diag.cause)}",
              f"base = {_toml_value(str(Path(base).resolve()) if Path(base).exists() else base)}",
              "", "[effects]", "specs = [" + ", ".join(_toml_value(s) for s in specs) + "]"]
-    w = diag.winner
-    if w is not None and "replacement" in w.extra:
+    replaced = []
+    for w in diag.all_winners or ([diag.winner] if diag.winner is not None else []):
+        if "replacement" not in w.extra:
+            continue
         params = w.extra["replacement"](w.x)
         name = str(w.location).split()[-1]
         dpath = out / f"damper_{name}_fitted.toml"
         body = ["# Bouc-Wen damper fitted by quakeloop diagnose (damper_model extension)", 'model = "bouc_wen"']
         body += [f"{k} = {_toml_value(v)}" for k, v in dataclasses.asdict(params).items()]
         dpath.write_text("\n".join(body) + "\n")
-        lines += ["", "[dampers]", f"{name} = {_toml_value(dpath.name)}"]
+        replaced.append(f"{name} = {_toml_value(dpath.name)}")
+    if replaced:
+        lines += ["", "[dampers]", *replaced]
     path = out / "extended_system.toml"
     path.write_text("\n".join(lines) + "\n")
     return path

@@ -12,7 +12,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from analysis.diagnose import compare  # noqa: E402
+import analysis.diagnose.compare as compare  # noqa: E402
 from analysis.diagnose.run import Diagnosis  # noqa: E402
 
 

@@ -27,7 +27,7 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from analysis.diagnose import compare
+import analysis.diagnose.compare as compare
 from analysis.diagnose.candidates import Candidate, Evaluator, frame_identification, library, refine, screen
 from analysis.diagnose.model import Context, Variant, predict
 from analysis.diagnose.split import Split, make_split
@@ -111,6 +111,8 @@ class Diagnosis:
     damper: dict | None = None
     judging: str = ""
     unexplained: dict | None = None
+    #: every named extension, the structure's then the damper's (the extended config is built from them)
+    all_winners: list[Candidate] = field(default_factory=list)
 
     def to_json(self) -> dict:
         return {"cause": self.cause, "location": self.location, "frequency_hz": self.frequency_hz,
@@ -163,7 +165,8 @@ def diagnose(system: System, data: MeasuredData, force_hold: str = "zoh", fit_fr
         gain=S.gain(), effects=S.effects() + (D.effects() if D else []), comparison=comparison, ctx=ctx,
         evaluator=ev_all, winner=top if top else (D.top if D else None), extended_pred=ev_all.final,
         n_fit=sp.last_held_start(), seconds=time.perf_counter() - t0, warnings=warnings, findings=S.findings(),
-        damper=_damper_json(D, comparison) if D else None, judging=judging, unexplained=S.unexplained)
+        damper=_damper_json(D, comparison) if D else None, judging=judging, unexplained=S.unexplained,
+        all_winners=S.winners + (D.winners if D else []))
 
 
 def _check_judgeable(ctx: Context) -> None:
