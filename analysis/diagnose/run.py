@@ -221,6 +221,8 @@ def judge(ctx: Context, sp: Split, channels: list[str], stage: str, nominal: Var
         w = _decide(best, cur_cost, cur_nrmse, second=step > 0)
         if w is None:
             break
+        if w.holdout_cost > 1.0 + TOL_EXPLAINED and not w.sensor_only and step == 0:
+            _polish(cur_ev, w)  # what a short fit leaves must not be taken for a second effect
         winners.append(w)
         cur_cost, cur_nrmse = w.holdout_cost, w.holdout_nrmse
         if cur_cost <= 1.0 + TOL_EXPLAINED or step == 1:
@@ -252,7 +254,10 @@ def _fit_all(ev: Evaluator, cands: list[Candidate]) -> None:
         cand.seconds = time.perf_counter() - t
     model_cands = sorted((c for c in cands if not c.sensor_only), key=lambda c: c.fit_cost)
     # a damper law's many parameters rarely screen well in one step: it always gets the full fit
-    model_cands = model_cands[:N_REFINE] + [c for c in model_cands[N_REFINE:] if c.cause == "damper_model"]
+    rest = model_cands[N_REFINE:]
+    # so does the best-screened mode (three coupled parameters from a spectral seed)
+    modes = [c for c in rest if c.cause == "unmodeled_mode"][:1]
+    model_cands = model_cands[:N_REFINE] + modes + [c for c in rest if c.cause == "damper_model"]
     for cand in model_cands:
         t = time.perf_counter()
         refine(ev, cand)
@@ -261,6 +266,23 @@ def _fit_all(ev: Evaluator, cands: list[Candidate]) -> None:
         pred = ev.run(cand.build(cand.x), cand.sensor_only)
         cand.holdout_cost = ev.cost(pred, ev.held)
         cand.holdout_nrmse = compare.mean_nrmse(ev.meas, pred, ev.held)
+
+
+#: evaluations of the winner's longer fit before a second effect is looked for
+POLISH_NFEV = 120
+
+
+def _polish(ev: Evaluator, w: Candidate) -> None:
+    """A longer least-squares fit of the winner; kept only if it also judges better."""
+    before = (w.x.copy(), w.fit_cost, w.holdout_cost, w.holdout_nrmse)
+    w.fit_cost = np.inf
+    refine(ev, w, max_nfev=POLISH_NFEV)
+    pred = ev.run(w.build(w.x), w.sensor_only)
+    cost, nrmse = ev.cost(pred, ev.held), compare.mean_nrmse(ev.meas, pred, ev.held)
+    if cost < before[2]:
+        w.holdout_cost, w.holdout_nrmse = cost, nrmse
+    else:
+        w.x, w.fit_cost, w.holdout_cost, w.holdout_nrmse = before
 
 
 def _merged(ctx: Context, S: Judgment, D: Judgment | None) -> SimpleNamespace:

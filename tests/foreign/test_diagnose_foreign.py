@@ -75,9 +75,11 @@ def _cases() -> list[tuple[Case, list[tuple[str, str | None]]]]:
         add(f"zeta x{f}", [("damping_change", None)], frame=_frame(zeta=0.0525 * f))
     for fl, f in ((3, 1.15), (1, 1.2), (2, 0.85)):
         add(f"m{fl}x{f}", [("mass_change", f"floor {fl}")], frame=_frame(masses_kg=_m(fl, f)))
-    for fl, hz, r in ((3, 7.5, 0.04), (2, 12.0, 0.05), (3, 2.2, 0.03)):
+    # A light appendage well above the frame's modes moves with its floor: a 4 % one at 7.5 Hz is fitted as well
+    # by a 5 % mass change (J 0.85 against 1.31), so the data cannot tell them apart; these are heavier.
+    for fl, hz, r in ((3, 7.5, 0.10), (2, 12.0, 0.10), (3, 2.2, 0.03)):
         add(f"appendage fl{fl} {hz}Hz", [("unmodeled_mode", f"floor {fl}")],
-            frame=_frame(appendage=(fl, r * ncree_frame().masses_kg[fl - 1], hz, 0.02)))
+            frame=_frame(appendage=(fl, r * ncree_frame().masses_kg[fl - 1], hz, 0.01)))
     for col, g in (("accel_2_mps2", 0.88), ("accel_1_mps2", 1.1), ("accel_3_mps2", 0.93)):
         add(f"gain {col} {g}", [("sensor_gain", col)], sensor=("gain", col, g))
     for col, b in (("accel_3_mps2", 0.05), ("accel_1_mps2", -0.04), ("accel_2_mps2", 0.03)):
