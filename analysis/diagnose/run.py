@@ -40,8 +40,9 @@ MIN_IMPROVEMENT = 0.1
 PENALTY_PER_PARAM = 0.005
 #: ... or this fraction of the base model's excess over the noise (J_base - 1), whichever is larger
 EXCESS_FRACTION = 0.1
-#: a second effect must remove at least this fraction of what the first one left above the noise
-SECOND_EXCESS_FRACTION = 0.5
+#: a second effect must remove most of what the first one left above the noise (a model family that fits
+#: the first effect only roughly leaves a colored misfit that other extensions can take half of)
+SECOND_EXCESS_FRACTION = 0.75
 #: model (non-sensor) candidates that get the full least-squares fit after screening
 N_REFINE = 4
 #: J <= 1 + this on the judged blocks: the model explains the data down to the noise floor
