@@ -75,8 +75,8 @@ def _cases() -> list[tuple[Case, list[tuple[str, str | None]]]]:
         add(f"zeta x{f}", [("damping_change", None)], frame=_frame(zeta=0.0525 * f))
     for fl, f in ((3, 1.15), (1, 1.2), (2, 0.85)):
         add(f"m{fl}x{f}", [("mass_change", f"floor {fl}")], frame=_frame(masses_kg=_m(fl, f)))
-    # A light appendage well above the frame's modes moves with its floor: a 4 % one at 7.5 Hz is fitted as well
-    # by a 5 % mass change (J 0.85 against 1.31), so the data cannot tell them apart; these are heavier.
+    # A light appendage well above the frame's modes moves with its floor: a mass change of about its own mass
+    # fits such data as well as the mode does, so the data cannot tell them apart; these are heavier.
     for fl, hz, r in ((3, 7.5, 0.10), (2, 12.0, 0.10), (3, 2.2, 0.03)):
         add(f"appendage fl{fl} {hz}Hz", [("unmodeled_mode", f"floor {fl}")],
             frame=_frame(appendage=(fl, r * ncree_frame().masses_kg[fl - 1], hz, 0.01)))
