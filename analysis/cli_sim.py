@@ -10,17 +10,17 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import sys
 from pathlib import Path
 
 from analysis.evaluation import Scores, score
 from analysis.simulation import Response, simulate
 from control.registry import LAWS
 from control.registry import build_controller as build_named_controller
+from core.cli_common import Parser, add_output_options, check_output_dir, notice, seed_int, show_progress
 from core.errors import UsageError
 from runtime.controllers import Controller, Passive
-from sim_plant.ground_motion import RECORD_NAMES, load_record
 from sim_plant.plant import System, load_system
+from sim_plant.record_args import add_record_arguments, motion_from_args
 
 
 def _finite_or_none(value: object) -> object:
@@ -65,26 +65,28 @@ def write_plots(directory: Path, response: Response, reference: Response, system
 
 
 def parse_args(argv: list[str]) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(prog="quakeloop sim", description=__doc__,
+    parser = Parser(prog="quakeloop sim", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--config", default="miso", help="system config: miso, mimo or a .toml path")
     parser.add_argument("--controller", default="passive-on",
                         help="uncontrolled, passive-off, passive-on, a voltage (e.g. 0.8), a FIS file, "
                         f"{', '.join(LAWS)} or a law's .toml")
-    parser.add_argument("--record", default="artificial", help=f"ground motion: {', '.join(RECORD_NAMES)}")
-    parser.add_argument("--pga-gal", type=float, default=100.0, help="peak ground acceleration (gal)")
-    parser.add_argument("--seed", type=int, default=2006, help="seed of the artificial earthquake")
+    add_record_arguments(parser, default="artificial")
+    parser.add_argument("--seed", type=seed_int, default=2006, help="seed of the artificial earthquake")
     parser.add_argument("--json", action="store_true", help="print the scores as one JSON object")
     parser.add_argument("--plot", type=Path, metavar="DIR", help="write time histories and hysteresis PNGs")
-    return parser.parse_args(argv)
+    add_output_options(parser)
+    args = parser.parse_args(argv)
+    check_output_dir(args.plot, "--plot")
+    return args
 
 
 def main(argv: list[str]) -> int:
     args = parse_args(argv)
     system = load_system(args.config)
-    motion = load_record(args.record, system.dt_s, args.pga_gal, seed=args.seed)
+    motion = motion_from_args(args, system.dt_s, seed=args.seed)
     controller = build_controller(args.controller, system)
-    progress = not args.json
+    progress = show_progress(args)
     response = simulate(system, controller, motion, progress=progress)
     is_off = isinstance(controller, Passive) and controller.volts == 0.0
     off = response if is_off else simulate(system, Passive(system.n_dampers, 0.0), motion, progress=progress)
@@ -97,5 +99,5 @@ def main(argv: list[str]) -> int:
         print(format_table(rows, title + " (J relative to passive-off)"))
     if args.plot is not None:
         for path in write_plots(args.plot, response, off, system, f"{controller.name}, {title}"):
-            print(f"wrote {path}", file=sys.stderr)
+            notice(args, f"wrote {path}")
     return 0

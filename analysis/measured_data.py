@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from core.errors import DataError
+from core.textfile import MAX_CSV_BYTES, read_text
 
 G_MPS2 = 9.80665
 N_FLOORS_DEFAULT = 3
@@ -92,14 +93,6 @@ class MeasuredData:
             raise DataError(f"column {name!r} is not in the data; present: {', '.join(cols)}")
         return cols[name]
 
-    def with_column(self, name: str, values: np.ndarray) -> MeasuredData:
-        """A copy with one channel replaced (used by effects and by tests that corrupt data)."""
-        cols = {k: v.copy() for k, v in self.columns().items()}
-        if name not in cols:
-            raise DataError(f"column {name!r} is not in the data; present: {', '.join(cols)}")
-        cols[name] = np.asarray(values, dtype=float)
-        return from_columns(cols, list(self.warnings), list(self.comments), self.source)
-
     def segment(self, i0: int, i1: int) -> MeasuredData:
         """Samples i0..i1-1 (time kept as recorded)."""
         return MeasuredData(self.time_s[i0:i1], self.ground_accel_mps2[i0:i1], self.accel_mps2[i0:i1],
@@ -144,7 +137,8 @@ def load_measured_csv(path: str | Path, n_floors: int = N_FLOORS_DEFAULT, resamp
     """
     path = Path(path)
     try:
-        text = path.read_text(encoding="utf-8-sig")  # -sig: spreadsheets put a BOM before time_s
+        # size and UTF-8 checked before anything is parsed; the BOM spreadsheets put before time_s dropped
+        text = read_text(path, "measured data", DataError, MAX_CSV_BYTES).removeprefix("\ufeff")
     except FileNotFoundError:
         raise DataError(f"measured data {path} not found") from None
     except IsADirectoryError:

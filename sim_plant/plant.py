@@ -29,12 +29,14 @@ import numpy as np
 from numba import njit, prange
 
 from core.errors import ConfigError
+from core.paths import config_path, find_config
+from core.textfile import read_text
 from sim_plant import mr_damper
 from sim_plant.mr_damper import N_STATE, BoucWenParams, bw_advance, bw_force, load_bouc_wen
 from sim_plant.structure import DiscreteModel, ShearBuilding, load_structure, structure_from_dict
 
-CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
-SYSTEMS_DIR = CONFIG_DIR / "systems"
+#: the shipped configs as core.paths finds them (the one resolver; kept here for the modules that import it)
+CONFIG_DIR = config_path()
 
 
 class StatelessDamper(Protocol):
@@ -119,13 +121,14 @@ def load_damper_model(path: Path) -> BoucWenParams | StatelessDamper:
 
 
 def resolve_system_path(name_or_path: str | Path) -> Path:
-    p = Path(name_or_path)
+    p = find_config(name_or_path)
     if p.suffix == ".toml" and p.exists():
         return p
-    candidate = SYSTEMS_DIR / f"{name_or_path}.toml"
+    systems_dir = config_path("systems")
+    candidate = systems_dir / f"{name_or_path}.toml"
     if candidate.exists():
         return candidate
-    choices = sorted(f.stem for f in SYSTEMS_DIR.glob("*.toml"))
+    choices = sorted(f.stem for f in systems_dir.glob("*.toml"))
     raise ConfigError(f"unknown config {str(name_or_path)!r}; choose one of {choices} or give a .toml path")
 
 
@@ -133,7 +136,7 @@ def load_system(name_or_path: str | Path, damper_models: dict[str, str] | None =
     """Read a system config (``miso``, ``mimo`` or a path); damper_models overrides model files by name."""
     path = resolve_system_path(name_or_path)
     try:
-        data = tomllib.loads(path.read_text())
+        data = tomllib.loads(read_text(path, "system config"))
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML ({exc})") from None
     known = {"name", "structure", "dt_s", "ground_hold", "command_delay_ticks", "dampers", "description"}
@@ -391,16 +394,10 @@ class SimulatedPlant:
         self._fext = np.zeros((population, nd))
         self._work = np.zeros(2 * n)
         self._cmd = np.zeros((population, nd))
-        self._external_forces: np.ndarray | None = None
 
     def reset(self) -> None:
         self.x[:] = 0.0
         self.dst[:] = 0.0
-        self._external_forces = None
-
-    def set_external_forces(self, force_N: np.ndarray | None) -> None:
-        """Override every damper's force for the next outputs() (measured-force replay)."""
-        self._external_forces = None if force_N is None else np.asarray(force_N, dtype=float)
 
     def outputs(self, cmd_V: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(accel_mps2, drift_m, force_N) at the current tick, each (population, ...); views, copy to keep.
@@ -409,10 +406,7 @@ class SimulatedPlant:
         voltage input; Bouc-Wen dampers ignore it here (their voltage is internal state).
         """
         mask = self._bw_mask
-        if self._external_forces is not None:
-            self._fext[:] = self._external_forces
-            mask = np.zeros_like(self._bw_mask)
-        elif not mask.all():
+        if not mask.all():
             cmd = self._cmd if cmd_V is None else np.broadcast_to(cmd_V, self._cmd.shape)
             n = self.system.n_floors
             for j, slot in enumerate(self.system.dampers):

@@ -29,7 +29,7 @@ import numpy as np
 
 import analysis.diagnose.compare as compare
 from analysis.diagnose.candidates import Candidate, Evaluator, frame_identification, library, refine, screen
-from analysis.diagnose.model import Context, Variant, predict
+from analysis.diagnose.model import Context, Variant
 from analysis.diagnose.split import Split, make_split
 from analysis.measured_data import MeasuredData
 from core.errors import DataError
@@ -449,7 +449,3 @@ def _damper_json(D: Judgment, comparison: dict) -> dict:
     return {"cause": D.cause, "location": top.location if top else None,
             "parameters": top.report(top.x) if top else {}, "gain": D.gain(), "findings": D.findings(),
             "ranked": D.ranked, "unexplained": D.unexplained, "evidence": _evidence(D, comparison)}
-
-
-def nominal_prediction(ctx: Context) -> dict[str, np.ndarray]:
-    return predict(ctx, ctx.nominal())

@@ -103,7 +103,7 @@ def _columns(csv: Path) -> dict[str, np.ndarray]:
     return load_measured_csv(csv).columns()
 
 
-@pytest.mark.parametrize("problem, words", [("short", "too short"), ("still", "no excitation"),
+@pytest.mark.parametrize("problem, words", [("short", "at least"), ("still", "no excitation"),
                                             ("floor_in_g", "looks like g")])
 def test_data_that_cannot_be_judged_is_a_one_line_error(csv_with_effect, tmp_path, capsys, problem, words):
     cols = {k: v.copy() for k, v in _columns(csv_with_effect).items()}
