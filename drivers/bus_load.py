@@ -25,13 +25,12 @@ them fits its real traffic too). Periods come from the DBC's ``GenMsgCycleTime``
 cycle time must equal the rig's control period (and the heartbeat's ``heartbeat_every_ticks`` of it),
 so the DBC and the rig config cannot disagree about the rate silently.
 
-``python -m drivers.bus_load configs/rig.toml`` prints the table.
+``python -m drivers.cli_bus_load configs/rig.toml`` prints the table.
 """
 
 from __future__ import annotations
 
 import math
-import sys
 from dataclasses import dataclass
 
 from core.errors import ConfigError
@@ -193,17 +192,3 @@ def check_rig_bus_load(rig: object, where: str = "rig config") -> BusLoad:
                           + "); use CAN FD with bit-rate switch (fd = true, data_bitrate), a higher bitrate, "
                           "or lower frame rates (see docs/CAN_BUS.md)")
     return load
-
-
-def main(argv: list[str]) -> int:
-    from drivers.rig_config import load_rig
-
-    for path in argv or ["configs/rig.toml"]:
-        rig = load_rig(path)
-        print(f"{path}: limit {rig.max_load_percent:g} %")
-        print(rig_bus_load(rig, path).table())
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main(sys.argv[1:]))

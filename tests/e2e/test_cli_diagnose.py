@@ -10,8 +10,9 @@ import pytest
 
 from analysis.diagnose.damper_test import default_damper_test_path
 from analysis.measured_data import write_measured_csv
+from analysis.synthetic_measured import generate_measured
 from runtime.cli import dispatch
-from sim_plant.effects import generate_measured, parse_effects
+from sim_plant.effects import parse_effects
 from sim_plant.ground_motion import GroundMotion, load_record
 from sim_plant.plant import load_system
 

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from core.array_table import ArrayTable
 from fis.controller import FISController
-from runtime.array_table import ArrayTable
 from sim_plant.plant import CONFIG_DIR, load_system
 
 

@@ -10,7 +10,7 @@ from analysis.cli_diagnose import load_diagnosis_system
 from analysis.diagnose import diagnose
 from analysis.diagnose.compare import welch
 from analysis.diagnose.model import Context, predict
-from sim_plant.effects import drop_columns, generate_measured
+from analysis.synthetic_measured import drop_columns, generate_measured
 from sim_plant.ground_motion import GroundMotion, load_record
 from sim_plant.plant import load_system
 

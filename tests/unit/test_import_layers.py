@@ -13,10 +13,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[2]
 PACKAGES = ("core", "drivers", "fis", "sim_plant", "analysis", "runtime", "control")
 #: cycles known and not broken yet, each as the set of its modules; remove an entry once its cycle is gone
-KNOWN_CYCLES: list[frozenset[str]] = [
-    frozenset({"analysis.diagnose.candidates", "analysis.diagnose.damper_fit"}),
-    frozenset({"drivers.bus_load", "drivers.rig_config"}),  # bus_load.main (a command line) loads a rig
-]
+KNOWN_CYCLES: list[frozenset[str]] = []
 
 
 def _module_name(path: Path) -> str:
