@@ -14,7 +14,7 @@ from __future__ import annotations
 import os
 
 # One BLAS thread: the fits call small matrix routines thousands of times, and on a shared machine
-# multithreaded OpenBLAS spends ~30 ms per 10 x 10 call spinning up threads (numpy is not imported yet).
+# multithreaded OpenBLAS spends longer waking its threads than a 10 x 10 call takes (numpy is not imported yet).
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import argparse  # noqa: E402

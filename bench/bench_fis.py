@@ -29,7 +29,7 @@ SINGLE_TARGET_US = 5.0
 BATCH_ROWS = 10_000
 BATCH_TARGET_MS = 5.0
 ACCURACY_TARGET_V = 1e-4
-#: scikit-fuzzy's time per call where the targets were set (the issue: 4-8 ms "measured here"); the targets
+#: scikit-fuzzy's time per call on the machine the targets were set for (4-8 ms a call); the targets
 #: are also checked scaled by this run's skfuzzy time over it, so a slower day on a shared host reads as such
 SKFUZZY_REFERENCE_MS = 6.0
 SKFUZZY_CALLS = 200

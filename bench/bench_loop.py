@@ -218,7 +218,7 @@ def main() -> int:
     ap.add_argument("--idle-poll", choices=("off", "on", "both"), default="both",
                     help="idle CPUs halting (off), polling (on), or both in the same run (default)")
     ap.add_argument("--compare-thread", action="store_true",
-                    help="also run the same bench with the sinks on a thread (the session-1 layout), same run")
+                    help="also run the same bench with the sinks on a thread (the older layout), same run")
     args = ap.parse_args()
     polls = {"off": [False], "on": [True], "both": [False, True]}[args.idle_poll]
     by_poll = [run_once(args, args.telemetry, poll) for poll in polls]

@@ -197,8 +197,8 @@ class InProcessBus(can.BusABC):
                     rx.rx_dropped += 1
                     continue
                 else:
-                    # by position, in can.Message's documented parameter order (~0.7 us a frame less than
-                    # keywords; tests/unit/test_drivers_sensors.py checks the order against the pinned python-can)
+                    # by position, in can.Message's documented parameter order (cheaper than keywords on the
+                    # frame path; tests/unit/test_drivers_sensors.py checks the order against the pinned python-can)
                     msg = can.Message(timestamp, can_id, ext, rtr, err, self.channel_id, dlc, bytearray(data), fd,
                                       not own, brs, esi)
                     if ring is not None:

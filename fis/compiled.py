@@ -49,8 +49,9 @@ DEFAULT_GRID_POINTS = 1001
 PARALLEL_MIN_ROWS = 256
 #: grid points per block in the min/max aggregation on the grid (bisector, mom, som, lom)
 _BLOCK = 32
-#: grid points per block of the centroid path (max aggregation): measured on bench/bench_fis.py, 96-256 are
-#: within noise of each other, 64 is 15% and 32 40% slower; a multiple of 32 keeps the vector loops whole
+#: grid points per block of the centroid path (max aggregation): long enough that a block's fixed cost is
+#: small, short enough that most blocks are flat or follow one curve (bench/bench_fis.py compares sizes);
+#: a multiple of 32 keeps the vector loops whole
 _CENTROID_BLOCK = 128
 #: reassociation lets LLVM vectorize the grid sums; no nnan/ninf, so NaN checks keep working
 _FAST = {"reassoc", "contract", "nsz", "arcp"}
@@ -262,7 +263,7 @@ def _aggregate_min_max(p: int, o: int, out_mu: np.ndarray, blocks: np.ndarray, a
         cast[0] = w
         wf = cast[0]
         # slices, so the loop index is provably >= 0: numba's negative-index wraparound check would stop
-        # LLVM from vectorizing a loop over range(start, stop) (measured 10x slower)
+        # LLVM from vectorizing a loop over range(start, stop)
         start, stop = first * _BLOCK, min(n_grid, (last + 1) * _BLOCK)
         seg = agg[start:stop]
         seg_curve = out_mu[p, o, kk, start:stop]
@@ -641,7 +642,7 @@ def _chunk(X: np.ndarray, per_row: bool, t: int, n0: int, n1: int, ops: np.ndarr
 
 # _nrt=False (here and on the row routines): the kernels allocate nothing, and without numba's runtime an
 # array view (a row, a block's slice of a curve) is a plain struct, while with it every view costs two atomic
-# reference-count updates (measured: a fifth of the kernel's time). Every call in the kernels has at most 30
+# reference-count updates on the hot path. Every call in the kernels has at most 30
 # arguments: above that, Python 3.11 compiles a call through *args, which numba rejects.
 @nb.njit(cache=True, nogil=True, fastmath=_FAST, _nrt=False)
 def _kernel(X: np.ndarray, per_row: bool, ops: np.ndarray, in_range: np.ndarray, out_mid: np.ndarray,

@@ -63,7 +63,7 @@ CONTROLLERS_DIR = config_path("controllers")
 LOOP_FIFO_PRIORITY, PLANT_FIFO_PRIORITY = 50, 40
 #: --rt: the policy the runtime's other threads inherit (telemetry relay, Zenoh's, the deploy worker): a thread
 #: that holds the GIL must never be preempted by unrelated work while the loop waits for it (priority
-#: inversion through the GIL: measured 1-3 ms stalls of swap ticks at load 3.7 without it). Child processes
+#: inversion through the GIL: without it a swap tick can stall for whole periods on a loaded machine). Child processes
 #: (telemetry sinks, deploy verifier) reset themselves to normal scheduling.
 RUNTIME_FIFO_PRIORITY = 30
 #: GIL switch interval while the loop runs: a thread that wants the GIL (the tick thread waking from its

@@ -67,7 +67,7 @@ class ControllerSlot:
         self._deferred: list[tuple[Future, object, bool]] = []  # (future, result or exception, is_error)
         self._defer = False
         #: called with each requested controller in the requesting thread, after warm_up (HILLoop: the compiled
-        #: tick's tables for it, ~0.3 ms of Python that would otherwise fall on the tick after the swap)
+        #: tick's tables for it, Python work that would otherwise fall on the tick after the swap)
         self.prepare: Callable[[Controller], object] | None = None
 
     # -- requests (any thread) ------------------------------------------------------------------

@@ -50,8 +50,8 @@ log = logging.getLogger("quakeloop.runtime")
 
 #: ticks between two throttled warnings of the same kind
 WARN_EVERY_TICKS = 5000
-#: other threads' GIL work (a deploy) starts this long after a tick's deadline: the tick's work (p50 ~0.1 ms,
-#: p99 ~0.3 ms here) is done, and the loop sleeps for the rest of the period
+#: other threads' GIL work (a deploy) starts this long after a tick's deadline: by then the tick's work is
+#: done (a fraction of the period), and the loop sleeps for the rest of it
 IDLE_AFTER_NS = 300_000
 #: command frame modes (drivers.codec MODE_NORMAL / MODE_SAFE; repeated to keep the loop free of CAN imports)
 MODE_NORMAL, MODE_SAFE = 0, 1
