@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 
 from analysis.simulation import simulate
+from analysis.synthetic_measured import generate_measured
 from core.errors import UsageError
 from runtime.controllers import Replay
 from sim_plant.effects import (
     AugmentedBuilding,
-    generate_measured,
     load_extended_system,
     parse_effects,
     random_command_trace,
