@@ -41,11 +41,12 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     p.add_argument("--config", default="miso", help="system config: miso, mimo or a .toml path")
     p.add_argument("--controller", required=True,
                    help=f"a FIS file, {', '.join(LAWS)}, a law's .toml, passive-on/off or a voltage")
-    p.add_argument("--records", default=",".join(EVALUATION_RECORDS),
-                   help="comma-separated records (default: the thesis's evaluation set); artificial-SEED is "
+    p.add_argument("--records", nargs="+", default=list(EVALUATION_RECORDS), metavar="NAME|FILE",
+                   help="records, space- or comma-separated (default: the thesis's evaluation set): built-in names, "
+                        "record files (.AT2, time/accel text or CSV, a measured-data CSV), or artificial-SEED, "
                         "the artificial quake with that seed (the design's training set)")
-    p.add_argument("--pga-gal", default=",".join(f"{g:g}" for g in EVALUATION_PGAS_GAL),
-                   help="comma-separated peak ground accelerations (gal)")
+    p.add_argument("--pga-gal", nargs="+", default=[f"{g:g}" for g in EVALUATION_PGAS_GAL], metavar="GAL",
+                   help="peak ground accelerations (gal), space- or comma-separated")
     p.add_argument("--json", action="store_true", help="print the table as one JSON object")
     p.add_argument("--plot", type=Path, metavar="DIR", help="write a heat map and J bar charts as PNG")
     add_output_options(p)
@@ -54,20 +55,22 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     return args
 
 
-def _list(text: str, what: str) -> list[str]:
+def _list(values: list[str] | str, what: str) -> list[str]:
+    text = ",".join([values] if isinstance(values, str) else values)
     items = [t.strip() for t in text.split(",") if t.strip()]
     if not items:
-        raise UsageError(f"--{what} is empty; give a comma-separated list")
+        raise UsageError(f"--{what} is empty; give one or more values")
     return items
 
 
-def _pgas(text: str) -> tuple[float, ...]:
+def _pgas(text: list[str] | str) -> tuple[float, ...]:
     try:
         values = tuple(float(t) for t in _list(text, "pga-gal"))
     except ValueError:
-        raise UsageError(f"--pga-gal {text!r}: give numbers in gal, e.g. 100,200") from None
+        raise UsageError(f"--pga-gal {' '.join(text) if isinstance(text, list) else text!r}: give numbers in gal, "
+                         "e.g. 100 200") from None
     if any(not 0 < v < 2000 for v in values):
-        raise UsageError(f"--pga-gal {text!r}: each PGA must be in (0, 2000) gal")
+        raise UsageError(f"--pga-gal {values}: each PGA must be in (0, 2000) gal")
     return values
 
 

@@ -44,3 +44,18 @@ def test_evaluate_on_a_seeded_training_quake() -> None:
     table = json.loads(p.stdout)
     assert {c["record"] for c in table["cases"]} == {"artificial-7"}
     assert all(c["controller"] == 1.0 for c in table["cases"])
+
+
+def test_evaluate_takes_record_files_and_space_separated_lists() -> None:
+    """The shipped .AT2 copy of El Centro scores as the built-in record does (same samples, same J)."""
+    at2 = ROOT / "sim_plant" / "records" / "example_elcentro_ns.AT2"
+    p = run("--config", "miso", "--controller", "passive-on", "--records", str(at2), "el_centro",
+            "--pga-gal", "100", "--json", "--no-progress")
+    assert p.returncode == 0, p.stderr
+    cases = json.loads(p.stdout)["cases"]
+    by_file = {c["J"]: c for c in cases if c["record"] != "el_centro"}
+    by_name = {c["J"]: c for c in cases if c["record"] == "el_centro"}
+    assert set(by_file) == set(by_name) == {"J1", "J2", "J3", "J4"}
+    for j, case in by_name.items():
+        for key in ("controller", "passive_on", "passive_off"):
+            assert abs(by_file[j][key] - case[key]) <= 1e-9, (j, key, by_file[j][key], case[key])
