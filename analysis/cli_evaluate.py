@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 from pathlib import Path
 
@@ -20,20 +19,9 @@ from analysis.cli_sim import build_controller
 from analysis.design.training_set import load_training_motion
 from analysis.evaluation import EVALUATION_PGAS_GAL, EVALUATION_RECORDS, EvaluationTable, evaluate_controller
 from control.registry import LAWS
-from core.cli_common import Parser, add_output_options, check_output_dir, notice, show_progress
+from core.cli_common import Parser, add_output_options, check_output_dir, json_finite, notice, show_progress
 from core.errors import UsageError
 from sim_plant.plant import load_system
-
-
-def _finite_or_none(value: object) -> object:
-    """JSON has no NaN: an undefined J (zero passive-off response) becomes null, in nested lists too."""
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    if isinstance(value, dict):
-        return {k: _finite_or_none(v) for k, v in value.items()}
-    if isinstance(value, list):
-        return [_finite_or_none(v) for v in value]
-    return value
 
 
 def parse_args(argv: list[str]) -> argparse.Namespace:
@@ -98,7 +86,7 @@ def main(argv: list[str]) -> int:
     progress = (lambda what: print(f"evaluate: {what}", file=sys.stderr)) if show_progress(args) else None
     table = evaluate_controller(system, controller, records, pgas, motions=load_training_motion, progress=progress)
     if args.json:
-        print(json.dumps(_finite_or_none(table.as_dict())))
+        print(json.dumps(json_finite(table.as_dict())))
     else:
         print(format_table(table))
     if args.plot is not None:

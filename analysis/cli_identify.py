@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 from pathlib import Path
 
@@ -29,6 +28,7 @@ from core.cli_common import (
     check_output_dir,
     check_output_file,
     int_in,
+    json_finite,
     seed_int,
     show_progress,
 )
@@ -111,21 +111,11 @@ def main(argv: list[str]) -> int:
     if args.plots is not None:
         result["plots"] = [str(_plot(ident, args.plots))]
     if args.json:
-        print(json.dumps(_finite(result), indent=2, allow_nan=False))
+        print(json.dumps(json_finite(result), indent=2, allow_nan=False))
         return 0
     _print_text(result, ident)
     return 0
 
-
-def _finite(value: object) -> object:
-    """JSON has no NaN: a value that could not be computed is null."""
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    if isinstance(value, dict):
-        return {k: _finite(v) for k, v in value.items()}
-    if isinstance(value, list):
-        return [_finite(v) for v in value]
-    return value
 
 
 def identified_structure(ident: Identification, base: ShearBuilding, name: str) -> ShearBuilding:

@@ -9,27 +9,17 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 from pathlib import Path
 
 from analysis.evaluation import Scores, score
 from analysis.simulation import Response, simulate
 from control.registry import LAWS
 from control.registry import build_controller as build_named_controller
-from core.cli_common import Parser, add_output_options, check_output_dir, notice, seed_int, show_progress
+from core.cli_common import Parser, add_output_options, check_output_dir, json_finite, notice, seed_int, show_progress
 from core.errors import UsageError
 from runtime.controllers import Controller, Passive
 from sim_plant.plant import System, load_system
 from sim_plant.record_args import add_record_arguments, motion_from_args
-
-
-def _finite_or_none(value: object) -> object:
-    """JSON has no NaN: J is undefined (None) when the passive-off response is zero (PGA 0)."""
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    if isinstance(value, dict):
-        return {k: _finite_or_none(v) for k, v in value.items()}
-    return value
 
 
 def build_controller(spec: str, system: System) -> Controller:
@@ -93,7 +83,7 @@ def main(argv: list[str]) -> int:
     scores = score(response, off)
     title = f"{system.name}, {motion.name} at {args.pga_gal:g} gal"
     if args.json:
-        print(json.dumps(_finite_or_none(scores.as_dict())))
+        print(json.dumps(json_finite(scores.as_dict())))
     else:
         rows = [(controller.name, scores)] + ([] if is_off else [(off.controller, score(off, off))])
         print(format_table(rows, title + " (J relative to passive-off)"))

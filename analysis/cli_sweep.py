@@ -8,11 +8,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 from pathlib import Path
 
 from analysis.sweep import J_NAMES, SweepResult, passive_sweep
-from core.cli_common import Parser, add_output_options, check_output_dir, notice, seed_int, show_progress
+from core.cli_common import Parser, add_output_options, check_output_dir, json_finite, notice, seed_int, show_progress
 from sim_plant.plant import load_system
 from sim_plant.record_args import add_record_arguments, motion_from_args
 
@@ -28,15 +27,6 @@ def format_table(result: SweepResult, title: str) -> str:
                  f"for acceleration (J2): {result.best_accel_V:.1f} V")
     return "\n".join(lines)
 
-
-def _json_safe(obj: object) -> object:
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    if isinstance(obj, dict):
-        return {k: _json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, list):
-        return [_json_safe(v) for v in obj]
-    return obj
 
 
 def main(argv: list[str]) -> int:
@@ -55,7 +45,7 @@ def main(argv: list[str]) -> int:
     result = passive_sweep(system, motion, progress=show_progress(args))
     title = f"passive sweep, {system.name}, {motion.name} at {args.pga_gal:g} gal (J relative to 0 V)"
     if args.json:
-        print(json.dumps(_json_safe({"config": system.name, **result.as_dict()})))
+        print(json.dumps(json_finite({"config": system.name, **result.as_dict()})))
     else:
         print(format_table(result, title))
     if args.plot is not None:

@@ -35,6 +35,17 @@ def finite_float(text: str) -> float:
     return value
 
 
+def json_finite(value: object) -> object:
+    """JSON has no NaN: a value that could not be computed (e.g. J with a zero passive-off response) is null."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: json_finite(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [json_finite(v) for v in value]
+    return value
+
+
 def int_in(lo: int, hi: int) -> Any:
     """argparse type: an integer in lo..hi (the bound is what keeps e.g. ``--pop`` from exhausting memory)."""
 
