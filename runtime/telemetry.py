@@ -118,7 +118,8 @@ class Telemetry:
         if self.recorder is not None and events:
             self._guarded("recording", self.recorder.append_events, events)
         if self.rerun is not None and events:
-            self._guarded("rerun", self.rerun.log_events, events)  # type: ignore[attr-defined]
+            # the method looked up inside the guard: a sink without it is a broken sink, counted, not a dead thread
+            self._guarded("rerun", lambda ev: self.rerun.log_events(ev), events)  # type: ignore[union-attr]
         if batch is not None:
             self.rows += len(batch["tick"])
             self.batches += 1

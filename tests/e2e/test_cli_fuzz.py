@@ -116,9 +116,9 @@ def _mutate_cell(rng: random.Random, data: bytes) -> tuple[bytes, str]:
 
 
 def _measured_csv() -> bytes:
-    """2.5 s at 1 kHz of a plausible measured run (smooth, in SI units), MISO columns."""
+    """3.5 s at 1 kHz of a plausible measured run (smooth, in SI units), MISO columns: long enough to judge."""
     rows = ["time_s,ground_accel_mps2,accel_1_mps2,accel_2_mps2,accel_3_mps2,damper_A_force_N,damper_A_cmd_V"]
-    for k in range(2500):
+    for k in range(3500):
         t = k * 1e-3
         g = 0.8 * math.sin(2 * math.pi * 1.5 * t) * math.exp(-0.3 * t)
         rows.append(f"{t:.3f},{g:.6f},{1.2 * g:.6f},{1.5 * g:.6f},{1.8 * g:.6f},{400 * g:.3f},{0.6:.3f}")

@@ -66,7 +66,7 @@ def test_resume_refuses_a_checkpoint_of_another_run(tmp_path: Path) -> None:
                             "--out", str(tmp_path / "a.fis.json")], cwd=ROOT, capture_output=True, text=True)
     assert first.returncode == 0, first.stderr
     other = subprocess.run([str(QUAKELOOP), *DESIGN[:8], "2", "--seed", "6", "--duration-s", "1", "--ga-dt-s",
-                            "0.005", "--no-validate", "--json", "--resume", str(ck),
+                            "0.005", "--no-validate", "--json", "--no-progress", "--resume", str(ck),
                             "--out", str(tmp_path / "b.fis.json")], cwd=ROOT, capture_output=True, text=True)
     assert other.returncode == 2
     assert "seed" in other.stderr and len(other.stderr.strip().splitlines()) == 1

@@ -407,7 +407,8 @@ def test_shipped_controllers_and_dampers_in_octave(octave: str, tmp_path: Path) 
     assert dumps_fis(fis_files.load(shipped)) == text == (tmp_path / shipped.name).read_text(encoding="utf-8")
     items = [item for item in items if item[0] != "miso_starter.fis.json"]
     items.append((shipped.name, fis_files.load(shipped), shipped, DEFAULT_GRID_POINTS))
-    assert {fis.type for _, fis, _, _ in items} == {"mamdani", "sugeno"} and len(items) == 4
+    n_shipped = len(list(CONTROLLERS.glob("*.fis.json"))) + len(list(DAMPERS.glob("*_fis.json")))
+    assert {fis.type for _, fis, _, _ in items} == {"mamdani", "sugeno"} and len(items) == n_shipped >= 4
     diffs = _check_cases(octave, tmp_path, items, {"probor": PROBOR_M, "gbellmf": GBELLMF_M},
                          np.random.default_rng(2024), n_random=20)
     assert all(d.no_fire_rows == 0 and d.tie_rows == 0 for d in diffs.values())  # Gaussian / gbell: all fire
