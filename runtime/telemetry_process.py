@@ -27,12 +27,13 @@ import socket
 import subprocess
 import sys
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from multiprocessing import resource_tracker
 from multiprocessing.connection import Connection
 from multiprocessing.shared_memory import SharedMemory
 from pathlib import Path
+from typing import Any
 
 from core.errors import QuakeloopError, UsageError
 from core.isolated_child import module_argv
@@ -243,9 +244,9 @@ class _Drainer:
                 kind, payload = msg
                 if kind == "events":
                     if self.recorder is not None:
-                        self._guarded("recording", self.recorder.append_events, payload)
+                        self._guarded("recording", lambda p: self.recorder.append_events(p), payload)  # type: ignore[union-attr]
                     if self.sink is not None:
-                        self._guarded("rerun", self.sink.log_events, payload)
+                        self._guarded("rerun", lambda p: self.sink.log_events(p), payload)  # type: ignore[union-attr]
                 elif kind == "stop":
                     return "stop"
             self.drain()
@@ -262,18 +263,19 @@ class _Drainer:
             self.rows += len(batch["tick"])
             self.batches += 1
             if self.recorder is not None:
-                self._guarded("recording", self.recorder.append, batch)
+                self._guarded("recording", lambda b: self.recorder.append(b), batch)  # type: ignore[union-attr]
             if self.sink is not None:
-                self._guarded("rerun", self.sink.send, batch)
+                self._guarded("rerun", lambda b: self.sink.send(b), batch)  # type: ignore[union-attr]
         self.busy_s += time.perf_counter() - t0
 
     def _flush(self) -> None:
         if self.recorder is not None:
             self._guarded("recording", lambda _: self.recorder.flush(), None)  # type: ignore[union-attr]
 
-    def _guarded(self, name: str, fn: object, arg: object) -> None:
+    def _guarded(self, name: str, fn: Callable[[Any], object], arg: object) -> None:
+        """Run one sink call; the lookup of the sink's method is inside fn, so a sink without it is counted too."""
         try:
-            fn(arg)  # type: ignore[operator]
+            fn(arg)
         except Exception as exc:  # noqa: BLE001 - a broken sink is counted; draining goes on
             self.sink_errors[name] += 1
             self.last_error = f"{name}: {type(exc).__name__}: {exc}"

@@ -468,15 +468,7 @@ REPLACEMENT_PARAMS = ("force_scale", "alpha_a", "alpha_b", "c0a", "c0b", "c1a", 
 def bouc_wen_replacement_candidate(ctx: Context, nom: Variant, j: int, name: str) -> Candidate:
     """damper_model for a static damper: a fitted Bouc-Wen model (hysteresis + voltage dynamics)."""
     start = spencer_start(ctx, j) if ctx.forced else BoucWenParams(cmd_max_V=1.2, force_scale=10.0, name="fitted")
-
-    def params(x: np.ndarray) -> BoucWenParams:
-        return dataclasses.replace(start, **{p: getattr(start, p) * float(np.exp(v))
-                                             for p, v in zip(REPLACEMENT_PARAMS, x, strict=True)})
-
-    def build(x: np.ndarray) -> Variant:
-        d = list(nom.dampers)
-        d[j] = params(x)
-        return nom.with_(dampers=tuple(d))
+    params, build = _scaled_damper(nom, j, start, REPLACEMENT_PARAMS)
 
     def report(x: np.ndarray) -> dict:
         p = params(x)
@@ -490,15 +482,24 @@ def bouc_wen_replacement_candidate(ctx: Context, nom: Variant, j: int, name: str
     return cand
 
 
-def _bouc_wen_rescale(nom: Variant, j: int, name: str, model: BoucWenParams) -> Candidate:
+def _scaled_damper(nom: Variant, j: int, model: BoucWenParams, names: tuple[str, ...]
+                   ) -> tuple[Callable[[np.ndarray], BoucWenParams], Callable[[np.ndarray], Variant]]:
+    """Damper j's parameters `names` scaled by exp(x), and the variant that uses them (x = 0: the model)."""
+
     def params(x: np.ndarray) -> BoucWenParams:
         return dataclasses.replace(model, **{p: getattr(model, p) * float(np.exp(v))
-                                             for p, v in zip(DAMPER_PARAMS, x, strict=True)})
+                                             for p, v in zip(names, x, strict=True)})
 
     def build(x: np.ndarray) -> Variant:
         d = list(nom.dampers)
         d[j] = params(x)
         return nom.with_(dampers=tuple(d))
+
+    return params, build
+
+
+def _bouc_wen_rescale(nom: Variant, j: int, name: str, model: BoucWenParams) -> Candidate:
+    _, build = _scaled_damper(nom, j, model, DAMPER_PARAMS)
 
     def report(x: np.ndarray) -> dict:
         return {f"{p}_factor": float(np.exp(v)) for p, v in zip(DAMPER_PARAMS, x, strict=True)}

@@ -14,6 +14,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import signal
 
+from analysis.half_power import half_power_band
+
 Z99 = 2.576
 
 
@@ -66,15 +68,7 @@ def pick_modes(f: np.ndarray, H: np.ndarray, f_lo: float = 0.3, f_hi: float = 40
     modes = []
     for p in sorted(peaks, key=lambda i: -mag[idx][i])[:n_max]:
         k = idx[p]
-        half = mag[k] / np.sqrt(2)
-        lo = k
-        while lo > 0 and mag[lo] > half:
-            lo -= 1
-        hi = k
-        while hi < len(mag) - 1 and mag[hi] > half:
-            hi += 1
-        f_lo_hp = np.interp(half, [mag[lo], mag[lo + 1]], [f[lo], f[lo + 1]])
-        f_hi_hp = np.interp(half, [mag[hi], mag[hi - 1]], [f[hi], f[hi - 1]])
+        f_lo_hp, f_hi_hp, _ = half_power_band(f, mag, k)
         modes.append(Mode(float(f[k]), float((f_hi_hp - f_lo_hp) / (2 * f[k]))))
     return sorted(modes, key=lambda m: m.frequency_hz)
 

@@ -16,6 +16,7 @@ import numpy as np
 from scipy import signal
 from scipy.optimize import least_squares
 
+from analysis.half_power import half_power_zeta
 from analysis.identify.frame_model import modes
 
 #: only frequencies where the ground-to-floor coherence (mean over floors) exceeds this are searched
@@ -125,17 +126,8 @@ def _refine_peak(f: np.ndarray, logp: np.ndarray, i: int) -> float:
 
 
 def _half_power_zeta(f: np.ndarray, power: np.ndarray, i: int) -> float:
-    half = power[i] / 2.0
-    lo = i
-    while lo > 0 and power[lo] > half:
-        lo -= 1
-    hi = i
-    while hi < len(f) - 1 and power[hi] > half:
-        hi += 1
-    width = f[hi] - f[lo]
-    if lo == 0 or hi == len(f) - 1 or f[i] <= 0:
-        return ZETA_FALLBACK
-    return float(np.clip(width / (2 * f[i]), *ZETA_CLIP))
+    zeta = half_power_zeta(f, np.sqrt(power), i)
+    return ZETA_FALLBACK if zeta is None else float(np.clip(zeta, *ZETA_CLIP))
 
 
 def stiffness_from_modes(masses_kg: np.ndarray, est: ModalEstimate, seed: int = 0) -> np.ndarray:
