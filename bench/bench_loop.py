@@ -46,6 +46,77 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 STARTER = ROOT / "configs" / "controllers" / "miso_starter.fis.json"
+#: what ``make run`` runs on the MISO rig (runtime.cli_run.default_controller_spec); the starter where it is missing
+DESIGNED = ROOT / "configs" / "controllers" / "miso_designed.fis.json"
+#: the stages of one tick as ``--profile-stages`` splits it (bookkeeping: the rest of the tick's work)
+STAGES = ("read", "update", "guard_publish", "write", "bookkeeping")
+
+
+class StageProfile:
+    """Per-tick time of each stage of the run's loop, in-run: the loop's stage methods (``_read``, ``_evaluate``,
+    ``_write``) and the compiled call (``runtime.hil_loop.tick_kernel``) are wrapped on the instance for the run,
+    and each tick's share is taken when the loop adds its tick time to its histogram. The wrappers cost a few
+    clock reads a tick: the profiled run's tick is a little slower than a plain one (both are printed)."""
+
+    def __init__(self) -> None:
+        self._cur = [0, 0, 0, 0]  # read, update, guard_publish, write of the tick under way (ns)
+        self.samples: dict[str, list[int]] = {name: [] for name in (*STAGES, "tick")}
+        self._undo: list[tuple[object, str, object]] = []
+
+    def attach(self, loop: object) -> None:
+        """Wrap loop's stages (run_hil's on_start hook, before the first tick)."""
+        from runtime import hil_loop
+
+        for k, (owner, name) in enumerate(((loop, "_read"), (loop, "_evaluate"), (hil_loop, "tick_kernel"),
+                                           (loop, "_write"))):
+            if hasattr(owner, name):
+                self._wrap(owner, name, k)
+        hist = loop.tick_hist_ns  # type: ignore[attr-defined]
+        self._wrap_hist(hist)
+
+    def _wrap(self, owner: object, name: str, k: int) -> None:
+        inner, cur, clock = getattr(owner, name), self._cur, time.perf_counter_ns
+
+        def timed(*args: object) -> object:
+            t0 = clock()
+            try:
+                return inner(*args)
+            finally:
+                cur[k] += clock() - t0
+
+        self._undo.append((owner, name, inner))
+        setattr(owner, name, timed)
+
+    def _wrap_hist(self, hist: object) -> None:
+        add, cur, samples = hist.add, self._cur, self.samples  # type: ignore[attr-defined]
+        lists = [samples[name] for name in STAGES[:4]]
+        book, total = samples["bookkeeping"], samples["tick"]
+
+        def add_tick(value_ns: int) -> None:
+            add(value_ns)
+            for k in range(4):
+                lists[k].append(cur[k])
+            book.append(value_ns - sum(cur))
+            total.append(value_ns)
+            cur[0] = cur[1] = cur[2] = cur[3] = 0
+
+        hist.add = add_tick  # type: ignore[attr-defined]
+
+    def detach(self) -> None:
+        """Put the module-level kernel (and the loop's methods) back."""
+        for owner, name, original in reversed(self._undo):
+            setattr(owner, name, original)
+        self._undo.clear()
+
+    def summary_us(self) -> dict[str, dict[str, float]]:
+        """p50 / p99 / mean of each stage over the run's ticks (the first second left out: start-up)."""
+        out = {}
+        for name, values in self.samples.items():
+            v = np.asarray(values[1000:] or values, dtype=np.float64) / 1e3
+            if len(v):
+                out[name] = {"p50": round(float(np.median(v)), 1), "p99": round(float(np.percentile(v, 99)), 1),
+                             "mean": round(float(v.mean()), 1)}
+        return out
 
 
 def skfuzzy_system(fis: object) -> object:
@@ -210,7 +281,11 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seconds", type=float, default=60.0)
     ap.add_argument("--naive-ticks", type=int, default=300)
-    ap.add_argument("--controller", default=str(STARTER) if STARTER.exists() else None)
+    ap.add_argument("--controller", default=str(DESIGNED if DESIGNED.exists() else STARTER)
+                    if DESIGNED.exists() or STARTER.exists() else None,
+                    help="FIS file (default: the designed MISO FIS, what make run runs)")
+    ap.add_argument("--profile-stages", action="store_true",
+                    help="also a run with each tick split into read / update / guard+publish / write / bookkeeping")
     ap.add_argument("--no-rt", action="store_true", help="no SCHED_FIFO (the loop and the plant at normal priority)")
     ap.add_argument("--telemetry", choices=("process", "thread"), default="process")
     ap.add_argument("--bare-seconds", type=float, default=5.0,
@@ -229,6 +304,13 @@ def main() -> int:
               f"{a['lateness_us']['p99']} vs {b['lateness_us']['p50']}/{b['lateness_us']['p99']} us, tick work p50 "
               f"{a['tick_work_us']['p50']} vs {b['tick_work_us']['p50']} us; bare loop p99 "
               f"{_bare_p99(a)} vs {_bare_p99(b)} us")
+    if args.profile_stages:
+        plain = by_poll[-1]
+        prof = run_once(args, args.telemetry, polls[-1], profile=True)
+        st = prof["stages_us"]
+        print(f"bench_loop: stages in-run (profiled run, idle CPUs {'polling' if polls[-1] else 'halting'}), p50 / p99 "
+              "us: " + ", ".join(f"{name} {st[name]['p50']} / {st[name]['p99']}" for name in (*STAGES, "tick"))
+              + f"; tick work p50 {plain['tick_work_us']['p50']} us in the plain run")
     rows = [by_poll[-1]]
     if args.compare_thread and args.telemetry != "thread":
         rows.append(run_once(args, "thread", polls[-1]))
@@ -244,7 +326,7 @@ def _bare_p99(report: dict) -> object:
     return report["bare_loop"]["lateness_us"]["p99"] if report["bare_loop"] else "-"
 
 
-def run_once(args: argparse.Namespace, telemetry: str, idle_poll: bool) -> dict:
+def run_once(args: argparse.Namespace, telemetry: str, idle_poll: bool, profile: bool = False) -> dict:
 
     import fis as fis_files
     from fis.controller import FISController
@@ -268,7 +350,13 @@ def run_once(args: argparse.Namespace, telemetry: str, idle_poll: bool) -> dict:
                           rerun=["save", str(Path(tmp) / "bench.rrd")], record_dir=str(Path(tmp) / "rec"),
                           quiet=True, motion_object=motion, rt=not args.no_rt, telemetry=telemetry,
                           idle_poll=idle_poll)
-        result = run_hil(opts, out=lambda _line: None)
+        stages = StageProfile() if profile else None
+        try:
+            result = run_hil(opts, out=lambda _line: None,
+                             on_start=None if stages is None else lambda loop, _plant: stages.attach(loop))
+        finally:
+            if stages is not None:
+                stages.detach()
         rec = read_recording(Path(tmp) / "rec")
         rrd_mb = (Path(tmp) / "bench.rrd").stat().st_size / 1e6
     with idle_polling(idle_poll):
@@ -297,6 +385,8 @@ def run_once(args: argparse.Namespace, telemetry: str, idle_poll: bool) -> dict:
         "telemetry_stats": s["telemetry"], "bare_loop": bare, "tick_work_peer_us_p50": peer_work,
         "idle_poll": s["idle_poll"],
     }
+    if stages is not None:
+        report["stages_us"] = stages.summary_us()
     print(json.dumps(report, indent=1))
     verdict = " ".join(f"{name}={'PASS' if ok else 'MISS'}" for name, ok in (
         ("overruns", overrun_pct <= 0.1), ("lateness_p99", late["p99"] < 100), ("tick_work_p50", work["p50"] < 50),

@@ -58,6 +58,8 @@ RECEIVE_RING_FRAMES = 4096
 #: the same bound for a receiver that takes Messages (a plant node, a test's peer)
 RECEIVE_QUEUE_FRAMES = 1 << 16
 
+#: ids whose filter decision a receiver remembers before it starts over (random traffic cannot grow it unbounded)
+MAX_REMEMBERED_IDS = 4096
 #: the open in-process buses of each channel name (a tuple, replaced on open/close: a send reads it unlocked)
 _channels: dict[str, tuple[InProcessBus, ...]] = {}
 _channels_lock = threading.Lock()
@@ -82,11 +84,15 @@ class InProcessBus(can.BusABC):
         self.channel_info = f"in-process channel {channel!r}"
         self.receive_own_messages = receive_own_messages
         self.preserve_timestamps = preserve_timestamps
-        self._cond = threading.Condition()
+        # a plain Lock under the condition (nothing here takes it twice): a sender enters it directly, as C code,
+        # instead of through Condition.__enter__
+        self._lock = threading.Lock()
+        self._cond = threading.Condition(self._lock)
         self._messages: deque[can.Message] = deque()
         self._ring: RecordRing | None = None
         self._waiting = 0  # receivers blocked in recv (a send notifies only then)
         self._compiled: tuple[tuple[bool | None, int, int], ...] | None = None
+        self._takes_id: dict[int, bool] = {}  # (ext << 29 | id) -> whether the filters take it, filled as frames come
         self.rx_dropped = 0  # Messages dropped on a full receive queue
         self._open = True
         super().__init__(channel=channel, can_filters=can_filters, **kwargs)
@@ -97,6 +103,7 @@ class InProcessBus(can.BusABC):
     def _apply_filters(self, filters: Sequence[dict] | None) -> None:
         """set_filters(): applied to frames sent from now on (the sender matches them)."""
         self._compiled = _compile_filters(filters)
+        self._takes_id = {}
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         """The oldest frame (filtered when sent), waiting up to timeout (None: forever) on the condition."""
@@ -183,10 +190,9 @@ class InProcessBus(can.BusABC):
             own = rx is self
             if own and not self.receive_own_messages:
                 continue
-            filters = rx._compiled  # noqa: SLF001 - the same class
-            if filters is not None and not _id_matches(filters, can_id, ext):
+            if rx._compiled is not None and not rx._takes(can_id, ext):  # noqa: SLF001 - the same class
                 continue  # the receiver's filters, as a kernel filter: never queued
-            with rx._cond:  # noqa: SLF001
+            with rx._lock:  # noqa: SLF001
                 ring = rx._ring  # noqa: SLF001
                 if ring is not None and len(data) <= 8:
                     if word < 0:
@@ -207,6 +213,19 @@ class InProcessBus(can.BusABC):
                         rx._messages.append(msg)  # noqa: SLF001
                 if rx._waiting:  # noqa: SLF001
                     rx._cond.notify()  # noqa: SLF001
+
+
+    def _takes(self, can_id: int, ext: bool) -> bool:
+        """Whether this bus's filters take the id: matched once per id, then remembered (until set_filters)."""
+        key = can_id | ext << 29
+        takes = self._takes_id.get(key)
+        if takes is None:
+            compiled = self._compiled
+            takes = compiled is None or _id_matches(compiled, can_id, ext)
+            if len(self._takes_id) >= MAX_REMEMBERED_IDS:
+                self._takes_id = {}
+            self._takes_id[key] = takes
+        return takes
 
 
 def receiver(bus: can.BusABC) -> Callable[[], list[can.Message]]:

@@ -33,6 +33,7 @@ class CommandWriter:
         encode_commands(np.zeros(self._n), 0, MODE_NORMAL, *self._encode_args)  # compiled (or loaded) now
         self._frames = tuple(zip(self.tables.can_ids, [8 * d for d in range(self._n)],
                                  [8 * d + n for d, n in enumerate(self.tables.lengths)], strict=True))
+        self._checked: np.ndarray | None = None  # the last array found to be the encoder's float64 (n,) vector
         self.sent = 0
         self.send_errors = 0
         self.last_error = ""
@@ -51,13 +52,27 @@ class CommandWriter:
     def write(self, cmd_V: np.ndarray, counter: int, mode: int = MODE_NORMAL) -> None:
         """Send one command frame per damper with this counter (the tick whose sensors produced it); a value
         outside 0..v_max (the guard clamps: a bug) is a FrameError and nothing is sent."""
-        if type(cmd_V) is not np.ndarray or cmd_V.dtype != np.float64 or cmd_V.shape != (self._n,):
-            cmd_V = np.array(cmd_V, dtype=np.float64).reshape(self._n)  # the compiled encoder's one signature
+        if cmd_V is not self._checked:  # the loop passes the guard's own array every tick: checked once
+            if type(cmd_V) is not np.ndarray or cmd_V.dtype != np.float64 or cmd_V.shape != (self._n,):
+                cmd_V = np.array(cmd_V, dtype=np.float64).reshape(self._n)  # the compiled encoder's one signature
+            else:
+                self._checked = cmd_V
         if not encode_commands(cmd_V, counter, mode, *self._encode_args):
-            bad = next(i for i in range(self._n) if not 0.0 <= float(cmd_V[i]) <= self._v_max[i])
-            raise rejected("range", f"DAMPER_CMD_{self.rig.dampers[bad].name}: cmd_V={float(cmd_V[bad])} outside "
-                                    f"0..{self._v_max[bad]} V; clamp it in the guard before encoding")
+            self._refuse(cmd_V)
         self._send_payloads()
+
+    def send_encoded(self, cmd_V: np.ndarray, encoded: bool) -> None:
+        """Send the frames already encoded into ``tables.payload`` (the loop's compiled tick calls the same
+        ``encode_commands`` on these tables); encoded False: it refused cmd_V, raised here as ``write`` does."""
+        if not encoded:
+            self._refuse(cmd_V)
+        self._send_payloads()
+
+    def _refuse(self, cmd_V: np.ndarray) -> None:
+        """The FrameError of a command the encoder refused (the first value outside 0..v_max, or NaN)."""
+        bad = next(i for i in range(self._n) if not 0.0 <= float(cmd_V[i]) <= self._v_max[i])
+        raise rejected("range", f"DAMPER_CMD_{self.rig.dampers[bad].name}: cmd_V={float(cmd_V[bad])} outside "
+                                f"0..{self._v_max[bad]} V; clamp it in the guard before encoding")
 
     def _send_payloads(self) -> None:
         """One frame per damper from the encoded payloads in ``tables``."""

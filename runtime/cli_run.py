@@ -176,6 +176,11 @@ class PlantHandle:
         from sim_plant.can_node import PlantNode
 
         bus = open_bus(bus_spec, rig)
+        keep_records = getattr(bus, "keep_records", None)
+        if keep_records is not None:
+            # an in-process bus: the loop's command frames reach the plant as records packed by the sender,
+            # and the plant's recv builds their Messages on its own thread, off the tick's write
+            keep_records()
         node = PlantNode(rig, bus, system, motion, lockstep=lockstep, wait_start=True, fifo_priority=fifo_priority)
         node.start_thread()
         return cls(node=node, bus=bus)

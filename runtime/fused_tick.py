@@ -34,13 +34,16 @@ from core.array_table import (
     f64_4,
     f64_5,
     i64_1,
+    i64_2,
     i64_3,
     u8_1,
+    u8_2,
 )
 from core.errors import UsageError
 from core.interfaces import Controller
 from core.numba_cache import tie_cache_to_sources
 from drivers import frame_kernel
+from drivers.codec import MODE_NORMAL, MODE_SAFE
 from drivers.frame_kernel import (
     NEVER,
     T_ACCEL,
@@ -52,13 +55,15 @@ from drivers.frame_kernel import (
     T_TRUTH_FORCE,
     TRUTH_GROUND,
     TRUTH_VERSION,
+    CommandTables,
+    encode_commands,
 )
 from fis import compiled as fis_compiled
 from fis.compiled import KERNEL_ARRAYS, CompiledFIS, evaluate_kernel
 from fis.controller import FISController
 from runtime import guard as guard_module
 from runtime.controller_slot import ControllerSlot
-from runtime.guard import F_BUS, F_STALE, SafetyGuard, guard_step
+from runtime.guard import F_BUS, F_STALE, G_SAFE, SafetyGuard, guard_step
 from runtime.ring import TickRing
 
 #: each FIS array the tick passes to evaluate_kernel: (CompiledFIS attribute, dtype, ndim), in its argument order
@@ -77,8 +82,13 @@ _FIS_INDEX = {name: k for k, (name, _, _) in enumerate(FIS_SPEC)}
 if tuple(name for name, _, _ in FIS_SPEC[:-1]) != KERNEL_ARRAYS:  # pragma: no cover - fis.compiled changed
     raise ImportError("runtime.fused_tick.FIS_SPEC no longer matches fis.compiled.KERNEL_ARRAYS: update FIS_SPEC")
 
-#: the loop table's arrays (TickTables): the guard's state, the row's columns, and the Python side's inputs
-(L_OUT, L_HOLD, L_VMAX, L_STATE, L_PARAMS, L_OFFSETS, L_CMD, L_SHADOW, L_FIRING) = range(9)
+#: the loop table's arrays (TickTables): the guard's state, the row's columns, the Python side's inputs, and the
+#: command frames' layout and payloads (the writer's ``CommandTables``: the kernel encodes what the writer sends)
+(L_OUT, L_HOLD, L_VMAX, L_STATE, L_PARAMS, L_OFFSETS, L_CMD, L_SHADOW, L_FIRING, L_CMD_LAYOUT, L_CMD_SCALE, L_CMD_CRC,
+ L_PAYLOAD) = range(13)
+#: tick_kernel's result: the command frames encoded into the writer's payloads, refused (a value outside
+#: 0..v_max: nothing encoded), or not asked for (a writer without CommandTables encodes in its own write)
+ENCODED, ENCODE_REFUSED, NOT_ENCODED = 1, -1, 0
 #: ring columns the kernel fills (the starts of record_schema's fields), in L_OFFSETS, then the firing width
 ROW_FIELDS = ("tick", "time_s", "lateness_us", "accel_mps2", "age_ticks", "fresh", "cmd_raw_V", "cmd_V",
               "shadow_cmd_V", "faults", "safe", "overrun", "rejected_total", "controller_swaps",
@@ -126,7 +136,8 @@ class TickTables:
     """What one loop's ticks share: the guard's arrays, the ring's columns, the inputs the Python side fills
     (a Python controller's command, the shadow's, a firing vector), and each FIS controller's table."""
 
-    def __init__(self, guard: SafetyGuard, offsets: dict[str, tuple[int, int]], n_floors: int) -> None:
+    def __init__(self, guard: SafetyGuard, offsets: dict[str, tuple[int, int]], n_floors: int,
+                 commands: CommandTables | None = None) -> None:
         missing = [name for name in ROW_FIELDS if name != "firing" and name not in offsets]
         if missing:
             raise UsageError(f"tick ring: no column for {', '.join(missing)}; build it from record_schema")
@@ -138,10 +149,18 @@ class TickTables:
         self.cmd = np.zeros(n_dampers)
         self.shadow = np.full(n_dampers, np.nan)
         self.firing = np.full(max(1, self.n_rules), np.nan)
+        #: the kernel encodes the command frames (into commands.payload) when the writer gave its tables
+        self.encodes = commands is not None and commands.layout.shape[0] == n_dampers
+        if self.encodes:
+            frames = (commands.layout, commands.scale, commands.crc, commands.payload)
+        else:  # never read: the writer encodes in its write
+            frames = (np.zeros((n_dampers, 4), dtype=np.int64), np.zeros((n_dampers, 2)), np.zeros(256, dtype=np.uint8),
+                      np.zeros((n_dampers, 8), dtype=np.uint8))
         self.arrays = ArrayTable([guard.out, guard.hold, guard.vmax_V, guard.state, guard.params, self.offsets,
-                                  self.cmd, self.shadow, self.firing],
+                                  self.cmd, self.shadow, self.firing, *frames],
                                  ["guard.out", "guard.hold", "guard.vmax_V", "guard.state", "guard.params", "offsets",
-                                  "cmd", "shadow", "firing"])
+                                  "cmd", "shadow", "firing", "commands.layout", "commands.scale", "commands.crc",
+                                  "commands.payload"])
         self.table = self.arrays.table
         self.no_fis = np.zeros(1, dtype=np.int64)  # fis_on False: never read
         # id(controller) -> (controller, its FISTables or None); the entry keeps both alive
@@ -172,9 +191,11 @@ _FIS_EVALUATE = FISController.evaluate
 @nb.njit(cache=True)
 def tick_kernel(tick: int, sensors: np.ndarray, loop: np.ndarray, fis: np.ndarray, fis_on: bool, has_cmd: bool,
                 has_shadow: bool, have_sensors: bool, faults_in: int, stale_ticks: int, row_buf: np.ndarray,
-                row_i: int, lateness_us: float, overrun: bool, rejected_total: int, swaps: int, dt_s: float) -> int:
-    """Staleness, the FIS (fis_on) or the command the Python side put in the loop table (has_cmd), the guard and
-    the ring row (row_i >= 0); returns the tick's faults. have_sensors False: the read failed this tick."""
+                row_i: int, lateness_us: float, overrun: bool, rejected_total: int, swaps: int, dt_s: float,
+                encode: bool) -> int:
+    """Staleness, the FIS (fis_on) or the command the Python side put in the loop table (has_cmd), the guard,
+    the command frames (encode: the writer's payloads, mode safe while the guard is safe) and the ring row
+    (row_i >= 0); returns ENCODED, ENCODE_REFUSED or NOT_ENCODED. have_sensors False: the read failed."""
     accel, last_tick, fresh = f64_1(sensors, T_ACCEL), i64_1(sensors, T_LAST_TICK), u8_1(sensors, T_FRESH)
     n_floors = accel.shape[0]
     faults = faults_in
@@ -209,11 +230,16 @@ def tick_kernel(tick: int, sensors: np.ndarray, loop: np.ndarray, fis: np.ndarra
     state = i64_1(loop, L_STATE)
     faults = guard_step(cmd, has_cmd, faults, out, f64_1(loop, L_HOLD), f64_1(loop, L_VMAX), state,
                         f64_1(loop, L_PARAMS))
+    encoded = NOT_ENCODED
+    if encode:
+        encoded = ENCODED if encode_commands(out, tick, MODE_SAFE if state[G_SAFE] else MODE_NORMAL,
+                                             i64_2(loop, L_CMD_LAYOUT), f64_2(loop, L_CMD_SCALE),
+                                             u8_1(loop, L_CMD_CRC), u8_2(loop, L_PAYLOAD)) else ENCODE_REFUSED
     if row_i >= 0:
         _write_row(row_buf[row_i], i64_1(loop, L_OFFSETS), tick, tick * dt_s, lateness_us, have_sensors, accel, age,
                    complete, has_cmd, cmd, out, has_shadow, f64_1(loop, L_SHADOW), faults, state[0], overrun,
                    rejected_total, swaps, sensors, fis_firing)
-    return faults
+    return encoded
 
 
 @nb.njit(inline="always")
@@ -307,12 +333,13 @@ def compile_kernels(rig_path: str | None = None) -> None:
         bus.shutdown()
 
 
-def warm(sensors: np.ndarray, guard: SafetyGuard, ring: TickRing, n_floors: int, slot: ControllerSlot) -> TickTables:
+def warm(sensors: np.ndarray, guard: SafetyGuard, ring: TickRing, n_floors: int, slot: ControllerSlot,
+         commands: CommandTables | None = None) -> TickTables:
     """The loop's TickTables, with the kernel compiled (or loaded) for its argument types on copies of the state:
-    nothing the run sees changes."""
+    nothing the run sees changes (the scratch tables encode into payloads of their own)."""
     scratch = TickTables(SafetyGuard(guard.cfg), ring.offsets, n_floors)
     tick_kernel(0, sensors, scratch.table, scratch.no_fis, False, False, False, True, 0, 1,
-                np.full((1, ring.width), np.nan), -1, 0.0, False, 0, 0, 0.001)
-    tables = TickTables(guard, ring.offsets, n_floors)
+                np.full((1, ring.width), np.nan), -1, 0.0, False, 0, 0, 0.001, scratch.encodes)
+    tables = TickTables(guard, ring.offsets, n_floors, commands)
     tables.program(slot.active.controller)
     return tables

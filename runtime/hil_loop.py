@@ -39,10 +39,11 @@ import numpy as np
 
 from core.errors import QuakeloopError
 from core.interfaces import CommandSink, Controller, SensorSource
+from drivers.frame_kernel import CommandTables
 from drivers.health import BusHealth
 from runtime.controller_slot import ControllerSlot
 from runtime.fixed_rate import FixedRateScheduler, MonotonicClock, configure_realtime
-from runtime.fused_tick import TickTables, record_schema, tick_kernel, warm
+from runtime.fused_tick import ENCODED, NOT_ENCODED, TickTables, record_schema, tick_kernel, warm
 from runtime.guard import F_STALE, FAULT_NAMES, SafetyGuard
 from runtime.ring import TickRing
 
@@ -126,8 +127,19 @@ class HILLoop:
         self._tick_us_col, self._eval_us_col = ring.offsets["tick_us"][0], ring.offsets["eval_us"][0]
         # the compiled tick's tables (kernel compiled before the run), and each requested controller's FIS table
         # built in the requesting thread (ControllerSlot.prepare), not on the swap tick
-        self._tables: TickTables = warm(reader.tables.table, guard, ring, n_floors, slot)
+        # a writer that hands over its frame tables (CommandWriter) has its frames encoded inside the kernel and
+        # sends them with send_encoded; any other CommandSink encodes in its write
+        commands = getattr(writer, "tables", None)
+        send_encoded = getattr(writer, "send_encoded", None)
+        if not isinstance(commands, CommandTables) or send_encoded is None:
+            commands = send_encoded = None
+        self._send_encoded: Callable[[np.ndarray, bool], None] | None = send_encoded
+        self._tables: TickTables = warm(reader.tables.table, guard, ring, n_floors, slot, commands)
+        if not self._tables.encodes:
+            self._send_encoded = None
         slot.prepare = self._tables.program
+        self._program_of: Controller | None = None  # the controller whose FIS table _program is (None: not a FIS)
+        self._program: np.ndarray | None = None
         self._nan_firing = np.full(self._tables.firing.shape, np.nan)
 
     # -- control ----------------------------------------------------------------------------------
@@ -267,14 +279,20 @@ class HILLoop:
         kind = slot.at_tick_boundary(tick, defer=True)
         if kind is not None:
             self._event(tick, kind, slot.active.hash or slot.active.controller.name)
-        faults = guard.fault_bits(0, self.bus_ok, self.sched.overrun_streak, missed_slots)  # age: in the kernel
-        if stale:
-            faults |= F_STALE
-        if missed_slots > guard.cfg.stale_ticks:
-            self._deadline_lost(tick, missed_slots, lateness_ns)
+        streak = self.sched.overrun_streak
+        if missed_slots or streak or stale or not self.bus_ok:
+            faults = guard.fault_bits(0, self.bus_ok, streak, missed_slots)  # age: in the kernel
+            if stale:
+                faults |= F_STALE
+            if missed_slots > guard.cfg.stale_ticks:
+                self._deadline_lost(tick, missed_slots, lateness_ns)
+        else:  # a healthy tick: fault_bits(0, True, 0, 0) is 0 (the streak threshold is >= 1)
+            faults = 0
         # update: a compiled FIS runs inside the kernel; any other controller here
         controller = slot.active.controller
-        fis = t.program(controller)
+        if controller is not self._program_of:  # a swap, rollback or a controller set directly: its table
+            self._program, self._program_of = t.program(controller), controller
+        fis = self._program
         t_eval = time.monotonic_ns()
         has_cmd = fis is None and read_ok and self._evaluate(tick, controller)
         if fis is None:
@@ -285,12 +303,13 @@ class HILLoop:
         ring = self.ring
         buffer = ring.buffer
         row_i = ring.claim()
-        tick_kernel(tick, self.reader.tables.table, t.table, t.no_fis if fis is None else fis, fis is not None,
-                    has_cmd, has_shadow, read_ok, faults, guard.cfg.stale_ticks, buffer, row_i, lateness_ns * 1e-3,
-                    overrun, self._rejected(), slot.swaps, self.dt_s)
+        encoded = tick_kernel(tick, self.reader.tables.table, t.table, t.no_fis if fis is None else fis,
+                              fis is not None, has_cmd, has_shadow, read_ok, faults, guard.cfg.stale_ticks, buffer,
+                              row_i, lateness_ns * 1e-3, overrun, self._rejected(), slot.swaps, self.dt_s,
+                              t.encodes)
         eval_ns = time.monotonic_ns() - t_eval
         # write
-        self._write(tick, guard.out)
+        self._write(tick, guard.out, encoded)
         if guard.safe != self._was_safe:
             self._was_safe = guard.safe
             reasons = ",".join(n for b, n in FAULT_NAMES.items() if guard.safe_reason & b)
@@ -349,12 +368,16 @@ class HILLoop:
             self.counters.count("shadow", exc)
             return False
 
-    def _write(self, tick: int, out: np.ndarray) -> None:
-        """Commands (mode safe while the guard is safe), the heartbeat, and the bus health check."""
+    def _write(self, tick: int, out: np.ndarray, encoded: int = NOT_ENCODED) -> None:
+        """Commands (mode safe while the guard is safe; encoded by the kernel, or by the writer's write), the
+        heartbeat, and the bus health check."""
         ok = not self._read_failing  # a receive that failed this tick is a bus fault too
         why = "receive failed" if not ok else ""
         try:
-            self.writer.write(out, tick, MODE_SAFE if self.guard.safe else MODE_NORMAL)
+            if encoded != NOT_ENCODED and self._send_encoded is not None:
+                self._send_encoded(out, encoded == ENCODED)
+            else:
+                self.writer.write(out, tick, MODE_SAFE if self.guard.safe else MODE_NORMAL)
         except (QuakeloopError, OSError) as exc:  # BusError (send failed), FrameError (encode refused)
             ok = False
             why = str(exc)
