@@ -53,10 +53,11 @@ STAGES = ("read", "update", "guard_publish", "write", "bookkeeping")
 
 
 class StageProfile:
-    """Per-tick time of each stage of the run's loop, in-run: the loop's stage methods (``_read``, ``_evaluate``,
-    ``_write``) and the compiled call (``runtime.hil_loop.tick_kernel``) are wrapped on the instance for the run,
-    and each tick's share is taken when the loop adds its tick time to its histogram. The wrappers cost a few
-    clock reads a tick: the profiled run's tick is a little slower than a plain one (both are printed)."""
+    """Per-tick time of each stage of the run's loop, in-run: the loop's stage methods (``_read`` or, when the
+    compiled call decodes the frames, ``_receive``; ``_evaluate``, ``_write``) and the compiled call
+    (``runtime.hil_loop.tick_kernel``: then the decode is in guard_publish) are wrapped on the instance for the
+    run, and each tick's share is taken when the loop adds its tick time to its histogram. The wrappers cost a
+    few clock reads a tick: the profiled run's tick is a little slower than a plain one (both are printed)."""
 
     def __init__(self) -> None:
         self._cur = [0, 0, 0, 0]  # read, update, guard_publish, write of the tick under way (ns)
@@ -67,8 +68,8 @@ class StageProfile:
         """Wrap loop's stages (run_hil's on_start hook, before the first tick)."""
         from runtime import hil_loop
 
-        for k, (owner, name) in enumerate(((loop, "_read"), (loop, "_evaluate"), (hil_loop, "tick_kernel"),
-                                           (loop, "_write"))):
+        for k, owner, name in ((0, loop, "_read"), (0, loop, "_receive"), (1, loop, "_evaluate"),
+                               (2, hil_loop, "tick_kernel"), (3, loop, "_write")):
             if hasattr(owner, name):
                 self._wrap(owner, name, k)
         hist = loop.tick_hist_ns  # type: ignore[attr-defined]

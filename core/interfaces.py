@@ -9,7 +9,7 @@ any reader or writer with these methods runs in the loop (the CAN drivers' ``Sen
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from typing import Protocol
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 
@@ -96,3 +96,20 @@ class Clock(Protocol):
 
 
 __all__ = ["Clock", "CommandSink", "Controller", "SensorSource", "SensorState"]
+
+
+@runtime_checkable
+class RecordReader(SensorSource, Protocol):
+    """A reader whose frames wait in a ring of ``struct can_frame``-like records (``ring``: its ``array`` and
+    ``ctr``, a ``drivers.record_ring.RecordRing``) that compiled code decodes (``drivers.sensors.SensorReader``).
+    The loop then splits ``read`` on a tick whose controller runs compiled: ``receive`` (into the ring), the
+    good frames decoded inside the tick's compiled call, and ``accept_pending`` for the rest when a frame needs
+    the reader's reference path."""
+
+    ring: object
+
+    def receive(self) -> None:
+        """What arrived since the last call into ``ring``, never blocking; BusError when the bus failed."""
+
+    def accept_pending(self, tick: int) -> None:
+        """The ring's frames from its tail on, consumed: the good ones compiled, any other through the codec."""

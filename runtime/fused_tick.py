@@ -42,7 +42,7 @@ from core.array_table import (
 from core.errors import UsageError
 from core.interfaces import Controller
 from core.numba_cache import tie_cache_to_sources
-from drivers import frame_kernel
+from drivers import frame_kernel, record_ring
 from drivers.codec import MODE_NORMAL, MODE_SAFE
 from drivers.frame_kernel import (
     NEVER,
@@ -57,7 +57,9 @@ from drivers.frame_kernel import (
     TRUTH_VERSION,
     CommandTables,
     encode_commands,
+    read_records,
 )
+from drivers.record_ring import HEAD, RECORD_SIZE
 from fis import compiled as fis_compiled
 from fis.compiled import KERNEL_ARRAYS, CompiledFIS, evaluate_kernel
 from fis.controller import FISController
@@ -85,10 +87,13 @@ if tuple(name for name, _, _ in FIS_SPEC[:-1]) != KERNEL_ARRAYS:  # pragma: no c
 #: the loop table's arrays (TickTables): the guard's state, the row's columns, the Python side's inputs, and the
 #: command frames' layout and payloads (the writer's ``CommandTables``: the kernel encodes what the writer sends)
 (L_OUT, L_HOLD, L_VMAX, L_STATE, L_PARAMS, L_OFFSETS, L_CMD, L_SHADOW, L_FIRING, L_CMD_LAYOUT, L_CMD_SCALE, L_CMD_CRC,
- L_PAYLOAD) = range(13)
+ L_PAYLOAD, L_RX_RECORDS, L_RX_CTR) = range(15)
 #: tick_kernel's result: the command frames encoded into the writer's payloads, refused (a value outside
 #: 0..v_max: nothing encoded), or not asked for (a writer without CommandTables encodes in its own write)
 ENCODED, ENCODE_REFUSED, NOT_ENCODED = 1, -1, 0
+#: tick_kernel's result when it was asked to read (read=True) and a frame needs the reader's reference path: it
+#: stopped after the good frames before it (nothing else done); the caller takes the rest and calls again
+NEEDS_READER = 2
 #: ring columns the kernel fills (the starts of record_schema's fields), in L_OFFSETS, then the firing width
 ROW_FIELDS = ("tick", "time_s", "lateness_us", "accel_mps2", "age_ticks", "fresh", "cmd_raw_V", "cmd_V",
               "shadow_cmd_V", "faults", "safe", "overrun", "rejected_total", "controller_swaps",
@@ -156,15 +161,27 @@ class TickTables:
         else:  # never read: the writer encodes in its write
             frames = (np.zeros((n_dampers, 4), dtype=np.int64), np.zeros((n_dampers, 2)), np.zeros(256, dtype=np.uint8),
                       np.zeros((n_dampers, 8), dtype=np.uint8))
-        self.arrays = ArrayTable([guard.out, guard.hold, guard.vmax_V, guard.state, guard.params, self.offsets,
-                                  self.cmd, self.shadow, self.firing, *frames],
-                                 ["guard.out", "guard.hold", "guard.vmax_V", "guard.state", "guard.params", "offsets",
-                                  "cmd", "shadow", "firing", "commands.layout", "commands.scale", "commands.crc",
-                                  "commands.payload"])
-        self.table = self.arrays.table
+        self._arrays = [guard.out, guard.hold, guard.vmax_V, guard.state, guard.params, self.offsets, self.cmd,
+                        self.shadow, self.firing, *frames]
+        #: the reader's receive ring (a RecordRing) the kernel reads with read=True (set_receive_ring)
+        self.rx_ring: object | None = None
+        self._build_table((np.zeros(RECORD_SIZE, dtype=np.uint8), np.zeros(3, dtype=np.int64)))
         self.no_fis = np.zeros(1, dtype=np.int64)  # fis_on False: never read
         # id(controller) -> (controller, its FISTables or None); the entry keeps both alive
         self._programs: dict[int, tuple[object, FISTables | None]] = {}
+
+    def set_receive_ring(self, ring: object) -> None:
+        """The reader's RecordRing (its ``array`` and ``ctr``), read by the kernel when asked (read=True); set again
+        when the reader's ring changes (a reopened bus)."""
+        self._build_table((ring.array, ring.ctr))  # type: ignore[attr-defined]
+        self.rx_ring = ring
+
+    def _build_table(self, rx: tuple[np.ndarray, np.ndarray]) -> None:
+        self.arrays = ArrayTable([*self._arrays, *rx],
+                                 ["guard.out", "guard.hold", "guard.vmax_V", "guard.state", "guard.params", "offsets",
+                                  "cmd", "shadow", "firing", "commands.layout", "commands.scale", "commands.crc",
+                                  "commands.payload", "rx.records", "rx.ctr"])
+        self.table = self.arrays.table
 
     def program(self, controller: Controller) -> np.ndarray | None:
         """The FIS table of controller when the kernel evaluates it (a one-FIS compiled FIS with the rig's
@@ -192,10 +209,16 @@ _FIS_EVALUATE = FISController.evaluate
 def tick_kernel(tick: int, sensors: np.ndarray, loop: np.ndarray, fis: np.ndarray, fis_on: bool, has_cmd: bool,
                 has_shadow: bool, have_sensors: bool, faults_in: int, stale_ticks: int, row_buf: np.ndarray,
                 row_i: int, lateness_us: float, overrun: bool, rejected_total: int, swaps: int, dt_s: float,
-                encode: bool) -> int:
-    """Staleness, the FIS (fis_on) or the command the Python side put in the loop table (has_cmd), the guard,
-    the command frames (encode: the writer's payloads, mode safe while the guard is safe) and the ring row
-    (row_i >= 0); returns ENCODED, ENCODE_REFUSED or NOT_ENCODED. have_sensors False: the read failed."""
+                encode: bool, read: bool) -> int:
+    """The read (read: the frames waiting in the reader's ring, ``read_records``), staleness, the FIS (fis_on)
+    or the command the Python side put in the loop table (has_cmd), the guard, the command frames (encode: the
+    writer's payloads, mode safe while the guard is safe) and the ring row (row_i >= 0); returns ENCODED,
+    ENCODE_REFUSED, NOT_ENCODED, or NEEDS_READER (read: a frame for the reader's reference path came, and only
+    the good frames before it were taken). have_sensors False: the read failed this tick."""
+    if read:
+        ctr = i64_1(loop, L_RX_CTR)
+        if read_records(u8_1(loop, L_RX_RECORDS), ctr, tick, sensors) < ctr[HEAD]:
+            return NEEDS_READER
     accel, last_tick, fresh = f64_1(sensors, T_ACCEL), i64_1(sensors, T_LAST_TICK), u8_1(sensors, T_FRESH)
     n_floors = accel.shape[0]
     faults = faults_in
@@ -300,8 +323,8 @@ def _write_row(row: np.ndarray, o: np.ndarray, tick: int, time_s: float, latenes
             row[o[O_FIRING] + r] = firing[r] if same else np.nan
 
 
-#: tick_kernel inlines the guard's step, the array viewers, the reader's table layout and the FIS kernel
-KERNEL_SOURCES = (sys.modules[__name__], guard_module, array_table, frame_kernel, fis_compiled)
+#: tick_kernel inlines the guard's step, the array viewers, the reader's table and ring layouts and the FIS kernel
+KERNEL_SOURCES = (sys.modules[__name__], guard_module, array_table, frame_kernel, record_ring, fis_compiled)
 tie_cache_to_sources((tick_kernel,), KERNEL_SOURCES)
 
 
@@ -339,7 +362,7 @@ def warm(sensors: np.ndarray, guard: SafetyGuard, ring: TickRing, n_floors: int,
     nothing the run sees changes (the scratch tables encode into payloads of their own)."""
     scratch = TickTables(SafetyGuard(guard.cfg), ring.offsets, n_floors)
     tick_kernel(0, sensors, scratch.table, scratch.no_fis, False, False, False, True, 0, 1,
-                np.full((1, ring.width), np.nan), -1, 0.0, False, 0, 0, 0.001, scratch.encodes)
+                np.full((1, ring.width), np.nan), -1, 0.0, False, 0, 0, 0.001, scratch.encodes, False)
     tables = TickTables(guard, ring.offsets, n_floors, commands)
     tables.program(slot.active.controller)
     return tables

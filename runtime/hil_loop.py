@@ -38,12 +38,13 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from core.errors import QuakeloopError
-from core.interfaces import CommandSink, Controller, SensorSource
+from core.interfaces import CommandSink, Controller, RecordReader, SensorSource
 from drivers.frame_kernel import CommandTables
 from drivers.health import BusHealth
+from drivers.record_ring import RecordRing
 from runtime.controller_slot import ControllerSlot
 from runtime.fixed_rate import FixedRateScheduler, MonotonicClock, configure_realtime
-from runtime.fused_tick import ENCODED, NOT_ENCODED, TickTables, record_schema, tick_kernel, warm
+from runtime.fused_tick import ENCODED, NEEDS_READER, NOT_ENCODED, TickTables, record_schema, tick_kernel, warm
 from runtime.guard import F_STALE, FAULT_NAMES, SafetyGuard
 from runtime.ring import TickRing
 
@@ -137,6 +138,13 @@ class HILLoop:
         self._tables: TickTables = warm(reader.tables.table, guard, ring, n_floors, slot, commands)
         if not self._tables.encodes:
             self._send_encoded = None
+        # a reader whose frames wait in a RecordRing it decodes with read_records (SensorReader) is read inside the
+        # kernel on a tick whose controller runs there too: receive() here, then read and tick in one call
+        self._records: RecordReader | None = reader if isinstance(reader, RecordReader) \
+            and isinstance(getattr(reader, "ring", None), RecordRing) else None
+        self._read_in_kernel = self._records is not None
+        if self._records is not None:
+            self._tables.set_receive_ring(self._records.ring)
         slot.prepare = self._tables.program
         self._program_of: Controller | None = None  # the controller whose FIS table _program is (None: not a FIS)
         self._program: np.ndarray | None = None
@@ -169,11 +177,20 @@ class HILLoop:
                 if n_ticks is not None and timing.tick >= n_ticks:
                     self.stop_reason = self.stop_reason or "done"
                     break
-                read_ok = self._read(timing.tick)
-                if self._plant_finished(timing.tick):
+                tick = timing.tick
+                # the read inside the kernel when the active controller runs there and no request is due
+                fused = self._read_in_kernel and self._program is not None \
+                    and self.slot.active.controller is self._program_of and self.slot.shadow is None \
+                    and not self.slot.pending
+                if fused:
+                    read_ok = self._receive(tick)
+                else:
+                    read_ok = self._read(tick)
+                    if self._plant_finished(tick):
+                        break
+                if not self._tick(tick, read_ok, timing.lateness_ns, timing.overrun, timing.start_ns,
+                                  timing.missed_slots, read_in_kernel=fused and read_ok):
                     break
-                self._tick(timing.tick, read_ok, timing.lateness_ns, timing.overrun, timing.start_ns,
-                           timing.missed_slots)
         finally:
             self.running = False
             self.stop_reason = self.stop_reason or "stopped"
@@ -255,6 +272,17 @@ class HILLoop:
         self._read_failing = False
         return True
 
+    def _receive(self, tick: int) -> bool:
+        """The read stage's receive (what arrived into the reader's ring; the kernel decodes it): False when it
+        failed (a bus fault for this tick)."""
+        try:
+            self._records.receive()  # type: ignore[union-attr]  # only called when there is one
+        except (QuakeloopError, OSError) as exc:
+            self._read_error(tick, exc)
+            return False
+        self._read_failing = False
+        return True
+
     def _read_error(self, tick: int, exc: BaseException) -> None:
         self.counters.read_errors += 1
         self.counters.count("read", exc)
@@ -272,9 +300,10 @@ class HILLoop:
         return True
 
     def _tick(self, tick: int, read_ok: bool, lateness_ns: int, overrun: bool, start_ns: int, missed_slots: int,
-              stale: bool = False) -> None:
-        """update -> guard -> publish (one compiled call) -> write, after the caller's read."""
-        self.tick = tick
+              stale: bool = False, read_in_kernel: bool = False) -> bool:
+        """update -> guard -> publish (one compiled call) -> write, after the caller's read, or with the read's
+        decode inside the same call (read_in_kernel: the caller received). False when the plant said done (the
+        run ends before this tick)."""
         slot, guard, t = self.slot, self.guard, self._tables
         kind = slot.at_tick_boundary(tick, defer=True)
         if kind is not None:
@@ -284,7 +313,7 @@ class HILLoop:
             faults = guard.fault_bits(0, self.bus_ok, streak, missed_slots)  # age: in the kernel
             if stale:
                 faults |= F_STALE
-            if missed_slots > guard.cfg.stale_ticks:
+            if missed_slots > guard.cfg.stale_ticks and not read_in_kernel:
                 self._deadline_lost(tick, missed_slots, lateness_ns)
         else:  # a healthy tick: fault_bits(0, True, 0, 0) is 0 (the streak threshold is >= 1)
             faults = 0
@@ -293,6 +322,15 @@ class HILLoop:
         if controller is not self._program_of:  # a swap, rollback or a controller set directly: its table
             self._program, self._program_of = t.program(controller), controller
         fis = self._program
+        records = self._records
+        if read_in_kernel and (fis is None or kind is not None or slot.shadow is not None or records is None):
+            # a request came after the caller looked: the read as for any other controller
+            read_in_kernel = False
+            read_ok = self._read(tick)
+            if self._plant_finished(tick):
+                return False
+            if missed_slots > guard.cfg.stale_ticks:
+                self._deadline_lost(tick, missed_slots, lateness_ns)
         t_eval = time.monotonic_ns()
         has_cmd = fis is None and read_ok and self._evaluate(tick, controller)
         if fis is None:
@@ -303,11 +341,28 @@ class HILLoop:
         ring = self.ring
         buffer = ring.buffer
         row_i = ring.claim()
-        encoded = tick_kernel(tick, self.reader.tables.table, t.table, t.no_fis if fis is None else fis,
-                              fis is not None, has_cmd, has_shadow, read_ok, faults, guard.cfg.stale_ticks, buffer,
-                              row_i, lateness_ns * 1e-3, overrun, self._rejected(), slot.swaps, self.dt_s,
-                              t.encodes)
+        sensors = self.reader.tables.table
+        if read_in_kernel and records is not None:
+            if records.ring is not t.rx_ring:  # the first such tick, or a reopened bus
+                t.set_receive_ring(records.ring)
+            encoded = tick_kernel(tick, sensors, t.table, fis, True, False, False, True, faults,
+                                  guard.cfg.stale_ticks, buffer, row_i, lateness_ns * 1e-3, overrun, self._rejected(),
+                                  slot.swaps, self.dt_s, t.encodes, True)
+            if encoded == NEEDS_READER:  # a frame for the reader's reference path: the rest of the read there
+                records.accept_pending(tick)
+                if self._plant_finished(tick):
+                    return False  # the claimed row is never committed
+            if missed_slots > guard.cfg.stale_ticks:
+                self._deadline_lost(tick, missed_slots, lateness_ns)
+        else:
+            encoded = NEEDS_READER
+        if encoded == NEEDS_READER:
+            encoded = tick_kernel(tick, sensors, t.table, t.no_fis if fis is None else fis, fis is not None,
+                                  has_cmd, has_shadow, read_ok, faults, guard.cfg.stale_ticks, buffer, row_i,
+                                  lateness_ns * 1e-3, overrun, self._rejected(), slot.swaps, self.dt_s, t.encodes,
+                                  False)
         eval_ns = time.monotonic_ns() - t_eval
+        self.tick = tick
         # write
         self._write(tick, guard.out, encoded)
         if guard.safe != self._was_safe:
@@ -329,6 +384,7 @@ class HILLoop:
         self.ticks_run += 1
         if self._on_tick_done is not None:
             self._on_tick_done(tick)
+        return True
 
     def _deadline_lost(self, tick: int, missed_slots: int, lateness_ns: int) -> None:
         """More than stale_ticks periods passed without a tick: the guard goes safe (F_DEADLINE); said here."""
