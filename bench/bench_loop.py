@@ -1,5 +1,6 @@
 """The HIL loop at 1 kHz for 60 s (python-can virtual bus, software plant in-process, telemetry to a Rerun
-file and to the recording), and the same controller evaluated the naive way with ``skfuzzy.control``.
+file and to the recording) with the controller ``make run`` runs (the designed MISO FIS), and the same
+controller evaluated the naive way with ``skfuzzy.control``.
 
 Reported: overruns (share of ticks), lateness p50/p99/max, the tick's work (read -> update -> guard ->
 write -> publish) and the controller's evaluate time (the tick's compiled call, runtime/fused_tick.py: FIS,
@@ -21,6 +22,15 @@ Idle CPUs halting vs polling (``--idle-poll both``, the default: the whole bench
 peers included): with ``--idle-poll`` the runtime keeps idle CPUs polling at SCHED_IDLE for the run
 (runtime/idle_poll.py), so the loop's wake-up does not wait for a halted vCPU to be scheduled by the host.
 
+Stages (``--profile-seconds``, default 20 s: one more run, idle CPUs as the last run): each tick of that run split
+into read (the bus receive; the frames' decode is in the compiled call when the controller runs there), update
+(a Python controller's evaluate), guard+publish (the compiled call), write (the frames sent, the heartbeat, the
+bus health) and bookkeeping (the rest: the scheduler after its wake-up, the swap check, the ring row's timings,
+the histograms), by wrapping those methods on the run's loop (``StageProfile``).
+
+Each figure is printed as a ``FIGURE`` line beside its same-run peer (``bench.figures``; ``bench/run_all.py``
+writes them into docs/BENCHMARKS.md).
+
 Targets: overruns <= 0.1 % of ticks, lateness p99 < 100 us, tick work median < 50 us; the controller's
 compute per tick against skfuzzy's on the same inputs. Caveat printed with the result: the machine's load
 average (a shared 2-core box shows it in every number here; rerun on an idle machine for the loop's own
@@ -28,6 +38,7 @@ figures).
 
     python bench/bench_loop.py [--seconds 60] [--naive-ticks 300] [--controller FILE] [--no-rt]
                                [--telemetry process|thread] [--compare-thread] [--idle-poll off|on|both]
+                               [--profile-seconds 20]
 """
 
 from __future__ import annotations
@@ -44,6 +55,8 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
+
+from bench.figures import figure  # noqa: E402 - after the path set-up
 
 STARTER = ROOT / "configs" / "controllers" / "miso_starter.fis.json"
 #: what ``make run`` runs on the MISO rig (runtime.cli_run.default_controller_spec); the starter where it is missing
@@ -285,8 +298,9 @@ def main() -> int:
     ap.add_argument("--controller", default=str(DESIGNED if DESIGNED.exists() else STARTER)
                     if DESIGNED.exists() or STARTER.exists() else None,
                     help="FIS file (default: the designed MISO FIS, what make run runs)")
-    ap.add_argument("--profile-stages", action="store_true",
-                    help="also a run with each tick split into read / update / guard+publish / write / bookkeeping")
+    ap.add_argument("--profile-seconds", type=float, default=20.0,
+                    help="seconds of one more run with each tick split into read / update / guard+publish / write / "
+                         "bookkeeping (0: none)")
     ap.add_argument("--no-rt", action="store_true", help="no SCHED_FIFO (the loop and the plant at normal priority)")
     ap.add_argument("--telemetry", choices=("process", "thread"), default="process")
     ap.add_argument("--bare-seconds", type=float, default=5.0,
@@ -305,13 +319,18 @@ def main() -> int:
               f"{a['lateness_us']['p99']} vs {b['lateness_us']['p50']}/{b['lateness_us']['p99']} us, tick work p50 "
               f"{a['tick_work_us']['p50']} vs {b['tick_work_us']['p50']} us; bare loop p99 "
               f"{_bare_p99(a)} vs {_bare_p99(b)} us")
-    if args.profile_stages:
+    if args.profile_seconds > 0:
         plain = by_poll[-1]
-        prof = run_once(args, args.telemetry, polls[-1], profile=True)
+        prof = run_once(argparse.Namespace(**{**vars(args), "seconds": args.profile_seconds}), args.telemetry,
+                        polls[-1], profile=True, figures=False)
         st = prof["stages_us"]
-        print(f"bench_loop: stages in-run (profiled run, idle CPUs {'polling' if polls[-1] else 'halting'}), p50 / p99 "
-              "us: " + ", ".join(f"{name} {st[name]['p50']} / {st[name]['p99']}" for name in (*STAGES, "tick"))
+        print(f"bench_loop: stages in-run ({args.profile_seconds:g} s profiled run, idle CPUs "
+              f"{'polling' if polls[-1] else 'halting'}), p50 / p99 us: "
+              + ", ".join(f"{name} {st[name]['p50']} / {st[name]['p99']}" for name in (*STAGES, "tick"))
               + f"; tick work p50 {plain['tick_work_us']['p50']} us in the plain run")
+        for name in STAGES:
+            figure(f"stage {name} p50 (profiled run)", st[name]["p50"], "us", "the whole tick, same profiled run",
+                   st["tick"]["p50"], note="a share of the tick, not a race: ratio = tick / stage")
     rows = [by_poll[-1]]
     if args.compare_thread and args.telemetry != "thread":
         rows.append(run_once(args, "thread", polls[-1]))
@@ -323,11 +342,29 @@ def main() -> int:
     return 0
 
 
+def _figures(r: dict, idle: str, telemetry: str) -> None:
+    """The run's figures, each beside its same-run peer, for docs/BENCHMARKS.md (bench/run_all.py)."""
+    where = f"[idle CPUs {idle}, {telemetry} sinks]"
+    figure(f"tick work p50 {where}", r["tick_work_us"]["p50"], "us",
+           "the same tick outside the run, after a 0.9 ms sleep", r["tick_work_peer_us_p50"]["compiled_after_sleep"],
+           target="< 50 us")
+    bare = r["bare_loop"]
+    if bare is not None:
+        figure(f"lateness p99 {where}", r["lateness_us"]["p99"], "us", "a bare fixed-rate loop (empty tick)",
+               bare["lateness_us"]["p99"], target="< 100 us")
+        bare_pct = round(100.0 * bare["overruns"] / max(bare["ticks"], 1), 3)
+        figure(f"overruns {where}", r["overrun_pct"], "% of ticks", "a bare fixed-rate loop (empty tick)", bare_pct,
+               target="<= 0.1 %")
+    figure(f"controller per tick p50 {where}", r["controller_in_loop_us"]["p50"], "us",
+           "skfuzzy.control on the same inputs", r["skfuzzy_us_per_tick"])
+
+
 def _bare_p99(report: dict) -> object:
     return report["bare_loop"]["lateness_us"]["p99"] if report["bare_loop"] else "-"
 
 
-def run_once(args: argparse.Namespace, telemetry: str, idle_poll: bool, profile: bool = False) -> dict:
+def run_once(args: argparse.Namespace, telemetry: str, idle_poll: bool, profile: bool = False,
+             figures: bool = True) -> dict:
 
     import fis as fis_files
     from fis.controller import FISController
@@ -407,6 +444,8 @@ def run_once(args: argparse.Namespace, telemetry: str, idle_poll: bool, profile:
               f"and after): overruns {bare['overruns']} ({bare_pct:.2f} %), lateness p50/p99/max {b['p50']}/{b['p99']}/"
               f"{b['max']} us; HIL/bare lateness p50 {late['p50'] / max(b['p50'], 1e-9):.2f}x, p99 "
               f"{late['p99'] / max(b['p99'], 1e-9):.2f}x")
+    if figures:
+        _figures(report, "polling" if idle_poll else "halting", telemetry)
     print(f"bench_loop: peer, the same tick outside the run, the FIS as a Python controller vs inside the tick's "
           f"compiled call (runtime/fused_tick.py): "
           f"work p50 {peer_work['back_to_back']} vs {peer_work['compiled_back_to_back']} us back to back "

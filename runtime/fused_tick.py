@@ -1,12 +1,15 @@
 """The tick's update -> guard -> publish in one compiled call, for every tick and every controller.
 
 ``HILLoop._tick`` reads first (the reader's ``read``: its frames into its state arrays, ``drivers.frame_kernel``),
-evaluates a Python controller and the shadow if there are any, then calls ``tick_kernel`` once, and writes the
-guarded command. ``tick_kernel`` does, on arrays only:
+evaluates a Python controller and the shadow if there are any, then calls ``tick_kernel`` once, and sends the
+frames it encoded. ``tick_kernel`` does, on arrays only:
 
+* with a compiled FIS, the read's decode (``read=True``: ``frame_kernel.read_records`` on the reader's ring; the
+  loop only received), stopping with ``NEEDS_READER`` when a frame needs the reader's reference path,
 * the staleness of the floors (from the reader's state),
 * the FIS when the active controller is a compiled FIS (``fis.compiled.evaluate_kernel`` on its arrays),
 * the guard (``runtime.guard.guard_step``: faults, the safe state and its output, clamp and slew),
+* the command frames (``frame_kernel.encode_commands`` into the writer's ``CommandTables`` payloads),
 * the ring row (every field but the tick's and the controller's timings, which the loop adds after).
 
 Python interprets objects at ~0.1 us an attribute, so a tick walked step by step costs tens of microseconds with

@@ -9,12 +9,14 @@ Controllers come from the ControllerSlot, whose pending swap is applied between 
 Every tick, real time and lockstep alike, is ``_tick``, top to bottom:
 
 1. read: ``reader.read`` (the good frames decoded in compiled code, any other through the codec; a failed read
-   is a bus fault);
+   is a bus fault); with a compiled FIS and a ``RecordReader`` only ``reader.receive`` here, the decode inside
+   step 3's call (``accept_pending`` for a frame the codec must see);
 2. update: a swap at the tick boundary, then a Python controller's ``evaluate`` and the shadow's, if any (a
    compiled FIS is evaluated in step 3);
-3. guard + publish: ``runtime.fused_tick.tick_kernel``, one compiled call: staleness, the FIS, the guard
-   (faults, safe state, clamp, slew) and the ring row;
-4. write: ``writer.write(guard.out, tick, mode)`` (encoded in compiled code), the heartbeat, the bus health.
+3. guard + publish: ``runtime.fused_tick.tick_kernel``, one compiled call: (the decode,) staleness, the FIS,
+   the guard (faults, safe state, clamp, slew), the command frames and the ring row;
+4. write: ``writer.send_encoded`` (the frames step 3 encoded; a writer without ``CommandTables``:
+   ``writer.write(guard.out, tick, mode)``), the heartbeat, the bus health.
 
 Nothing on the tick path allocates more than a few small objects, parses, logs to Rerun or waits on Zenoh: the
 tick record goes into a preallocated ring (``runtime.ring``) that a telemetry thread drains. Exceptions from the
