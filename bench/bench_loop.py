@@ -3,9 +3,9 @@ file and to the recording) with the controller ``make run`` runs (the designed M
 controller evaluated the naive way with ``skfuzzy.control``.
 
 Reported: overruns (share of ticks), lateness p50/p99/max, the tick's work (read -> update -> guard ->
-write -> publish) and the controller's evaluate time (the tick's compiled call, runtime/fused_tick.py: FIS,
-guard and ring row), against skfuzzy's per-tick compute on the same
-FIS and the same recorded inputs (skfuzzy cannot keep 1 kHz: it runs a few hundred ticks after the
+write -> publish) and the controller's evaluate time (the tick's compiled call, runtime/fused_tick.py: with a
+FIS the frames' decode, the FIS, the guard, the frames' encoding and the ring row), against skfuzzy's per-tick
+compute on the same FIS and the same recorded inputs (skfuzzy cannot keep 1 kHz: it runs a few hundred ticks after the
 loop, and its outputs are compared with the compiled FIS's on those inputs).
 
 Set-up measured (the run's defaults where permitted): the tick thread SCHED_FIFO 50 and the in-process plant
