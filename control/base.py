@@ -1,29 +1,25 @@
 """What a law needs beyond the accelerometers: the dampers' measured forces, and an observer.
 
 The ``Controller`` interface hands ``evaluate`` the floor accelerations only. Laws that also read the
-dampers' load cells are ``ForceSensing``: the caller gives them the tick's measured forces with
-``sense_force`` right before ``evaluate`` (``analysis.simulation.simulate`` does; the HIL loop will
-once the force frames reach its reader). A law that is never given a force sees zero force, which
-makes the observer a pure accelerometer filter rather than a crash.
+dampers' load cells are ``ForceSensing`` (``core.interfaces``, repeated here): the caller gives them the
+tick's measured forces with ``sense_force`` right before ``evaluate`` (``analysis.simulation.simulate``
+with the plant's forces, the HIL loop with the forces its reader decoded from the load-cell frames). A law
+that is never given a force sees zero force, which makes the observer a pure accelerometer filter rather
+than a crash.
 """
 
 from __future__ import annotations
 
 from abc import abstractmethod
-from typing import Protocol, runtime_checkable
 
 import numpy as np
 
 from control.observer import FloorAccelObserver, ObserverConfig
+from core.interfaces import ForceSensing
 from runtime.controllers import Controller
 from sim_plant.plant import System
 
-
-@runtime_checkable
-class ForceSensing(Protocol):
-    """A controller that reads the measured damper forces (N, one per damper) each tick."""
-
-    def sense_force(self, force_N: np.ndarray) -> None: ...
+__all__ = ["ForceSensing", "ObserverController"]
 
 
 class ObserverController(Controller):

@@ -9,7 +9,7 @@ any reader or writer with these methods runs in the loop (the CAN drivers' ``Sen
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from typing import Protocol
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 
@@ -47,12 +47,22 @@ class Controller(ABC):
         return None
 
 
+@runtime_checkable
+class ForceSensing(Protocol):
+    """A controller that also reads the dampers' measured forces (N, one per damper, the load cells) each tick:
+    ``sense_force`` is called with the tick's forces right before ``evaluate`` (by ``analysis.simulation.simulate``
+    and by the HIL loop's update stage); the array is only valid during the call (copy what you keep)."""
+
+    def sense_force(self, force_N: np.ndarray) -> None: ...
+
+
 class SensorState(Protocol):
     """A reader's per-floor and truth state as arrays (``drivers.frame_kernel.SensorTables``): the loop's compiled
     tick reads them through ``table`` (addresses and shapes, ``core.array_table``)."""
 
     table: np.ndarray
     accel: np.ndarray  # (n_floors,) last valid absolute acceleration per floor, m/s^2
+    force: np.ndarray  # (n_dampers,) last valid measured damper force (load cell), N; 0 before any
 
 
 class SensorSource(Protocol):

@@ -35,8 +35,10 @@ MESSAGE_PARAMETERS = ("timestamp", "arbitration_id", "is_extended_id", "is_remot
                       "dlc", "data", "is_fd", "is_rx", "bitrate_switch", "error_state_indicator")
 
 
-def data_frame(can_id: int, data: bytearray) -> can.Message:
-    """A classic 11-bit data frame owning data (no copy)."""
+def data_frame(can_id: int, data: bytearray, fd: bool = False, brs: bool = False) -> can.Message:
+    """An 11-bit data frame owning data (no copy): classic, or CAN FD (with bit-rate switch if brs) when fd."""
+    if fd:
+        return can.Message(arbitration_id=can_id, data=data, is_extended_id=False, is_fd=True, bitrate_switch=brs)
     return can.Message(arbitration_id=can_id, data=data, is_extended_id=False)
 
 
@@ -135,12 +137,12 @@ class InProcessBus(can.BusABC):
         super().shutdown()
 
     # -- what the drivers use beyond BusABC -------------------------------------------------------------------
-    def send_data(self, can_id: int, data: bytearray) -> None:
-        """send(data_frame(can_id, data)) without building that frame: each receiver gets its record, or a
-        Message built for it (the loop's command writer sends its encoded payloads this way)."""
+    def send_data(self, can_id: int, data: bytearray, fd: bool = False, brs: bool = False) -> None:
+        """send(data_frame(can_id, data, fd, brs)) without building that frame: each receiver gets its record, or
+        a Message built for it (the loop's command writer sends its encoded payloads this way)."""
         self.check_open()
         self._deliver(0.0 if self.preserve_timestamps else time.time(), can_id, False, False, False, len(data), data,
-                      False, False, False)
+                      fd, brs, False)
 
     def drain(self) -> list[can.Message]:
         """Every frame received since the last call (never blocks)."""
@@ -279,11 +281,32 @@ def open_bus(spec: str, rig: RigConfig | None = None, *, ids: Sequence[int] | No
         if not kernel_has_can():
             raise BusError(f"cannot open CAN bus {spec!r}: this kernel has no CAN support; {_FIX_NO_CAN}")
         raise BusError(f"cannot open CAN bus {spec!r}: no CAN interface of that name; {_FIX_NO_IF.format(ch=spec)}")
+    fd = bool(rig is not None and rig.fd)
+    if fd:
+        check_fd_mtu(spec)
     try:
         return can.Bus(interface="socketcan", channel=spec, receive_own_messages=receive_own_messages,
-                       can_filters=filters)
+                       can_filters=filters, fd=fd)
     except (OSError, can.CanError) as exc:
         raise BusError(f"cannot open CAN bus {spec!r}: {exc}; check `ip link show {spec}`") from exc
+
+
+#: the MTU of a CAN interface that carries CAN FD frames (struct canfd_frame); 16 is classic only
+CANFD_MTU_BYTES = 72
+
+
+def check_fd_mtu(channel: str) -> None:
+    """A rig config with fd = true needs an FD-capable interface: a classic one (MTU 16) refuses every FD frame
+    with EINVAL at the first send, so say it before the run, with the fix."""
+    try:
+        mtu = int((NET_DIR / channel / "mtu").read_text().strip())
+    except (OSError, ValueError):
+        return  # no sysfs entry to read: the interface checks above have spoken
+    if mtu < CANFD_MTU_BYTES:
+        raise BusError(f"CAN bus {channel!r}: the rig config says [bus] fd = true but the interface's MTU is {mtu} "
+                       f"(classic CAN only); for vcan: ip link set {channel} down && ip link set {channel} mtu 72 && "
+                       f"ip link set {channel} up; for a controller: ip link set {channel} type can bitrate 1000000 "
+                       f"dbitrate 5000000 fd on (or set fd = false in the rig config)")
 
 
 def interface_up(channel: str) -> bool | None:

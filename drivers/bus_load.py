@@ -19,7 +19,7 @@ Frame lengths (11-bit identifiers; ``n`` payload bytes):
   48, 64). Without bit-rate switch everything runs at the nominal bitrate.
 
 The frames counted are those the rig config puts on the bus: one accelerometer frame per floor, one
-command and one load-cell force frame per damper (where the DBC defines it), the heartbeat, and the
+command frame per damper and one load-cell force frame per damper that has ``force_can_id``, the heartbeat, and the
 software plant's status and truth frames (a simulation puts them on the same bus, and a rig that fits
 them fits its real traffic too). Periods come from the DBC's ``GenMsgCycleTime``; the per-tick frames'
 cycle time must equal the rig's control period (and the heartbeat's ``heartbeat_every_ticks`` of it),
@@ -38,8 +38,6 @@ from drivers.dbc import load_dbc
 
 #: payload lengths a CAN FD frame can carry
 FD_LENGTHS = (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64)
-#: message names for the optional per-damper load-cell force frame
-FORCE_MSG = "DAMPER_FORCE_{}"
 DEFAULT_MAX_LOAD_PERCENT = 80.0
 
 
@@ -142,9 +140,8 @@ def rig_frames(rig: object, where: str = "rig config") -> list[tuple[str, int, i
     names = [n.message_name for n in rig.floors]  # type: ignore[attr-defined]
     for d in rig.dampers:  # type: ignore[attr-defined]
         names.append(d.message_name)
-        force = FORCE_MSG.format(d.name)
-        if force in {m.name for m in db.messages}:
-            names.append(force)
+        if d.force_can_id is not None:  # the damper's load cell is on this rig's bus (rig config, [[dampers]])
+            names.append(d.force_message_name)
     names += ["SIM_TRUTH_DRIFT", "SIM_TRUTH_FORCE"]
     out = []
     for name in names:

@@ -108,6 +108,16 @@ class AccelFrame(NamedTuple):
     timestamp: float
 
 
+class ForceFrame(NamedTuple):
+    """One damper load cell's sample (DAMPER_FORCE_<X>)."""
+
+    damper_index: int       # 0-based, in the rig's damper order
+    force_N: float
+    counter: int
+    status: int
+    timestamp: float
+
+
 class CommandFrame(NamedTuple):
     damper_index: int
     cmd_V: float
@@ -150,7 +160,7 @@ class TruthFrame(NamedTuple):
         return self.drift_m is not None and self.force_N is not None
 
 
-Frame = AccelFrame | CommandFrame | HeartbeatFrame | PlantStatusFrame | TruthFrame
+Frame = AccelFrame | ForceFrame | CommandFrame | HeartbeatFrame | PlantStatusFrame | TruthFrame
 
 
 class _Field(NamedTuple):
@@ -215,6 +225,19 @@ class _Accel(NamedTuple):
     range_raw: int
 
 
+class _Force(NamedTuple):
+    index: int              # damper index
+    name: str
+    can_id: int
+    length: int
+    value: _Field
+    counter: _Field
+    status: _Field
+    inv_scale: float
+    range_N: float
+    range_raw: int
+
+
 class _Command(NamedTuple):
     index: int
     can_id: int
@@ -258,12 +281,17 @@ class RigCodec:
 
     def __init__(self, rig: RigConfig) -> None:
         self.rig = rig
+        #: CAN FD rig: every frame sent as an FD frame (bit-rate switch where the rig has a faster data phase)
+        self.fd, self.brs = bool(rig.fd), bool(rig.brs)
         db = load_dbc(rig.dbc_path)
         self._layouts = {m.frame_id: _Layout(m) for m in db.messages}
         self._accel = tuple(self._accel_spec(i, n.can_id, n.scale_mps2_per_lsb, n.range_mps2)
                             for i, n in enumerate(rig.floors))
         self._cmd = tuple(self._command_spec(i, d.can_id, d.scale_V_per_lsb, d.v_max_V)
                           for i, d in enumerate(rig.dampers))
+        self._force = tuple(self._force_spec(i, d.name, d.force_can_id, d.force_scale_N_per_lsb, d.force_range_N)
+                            for i, d in enumerate(rig.dampers) if d.force_can_id is not None)
+        self._force_by_damper = {spec.index: spec for spec in self._force}
         self._hb = self._layouts[rig.heartbeat_id]
         self._status = self._layouts[rig.status_id]
         drift = self._layouts[rig.truth_drift_id]
@@ -275,6 +303,7 @@ class RigCodec:
         self._ground_field = force.field("ground_accel_mps2")
         self._handlers = {spec.can_id: (self._decode_accel, spec) for spec in self._accel}
         self._handlers.update({spec.can_id: (self._decode_command, spec) for spec in self._cmd})
+        self._handlers.update({spec.can_id: (self._decode_load_cell, spec) for spec in self._force})
         self._handlers[rig.heartbeat_id] = (self._decode_heartbeat, None)
         self._handlers[rig.status_id] = (self._decode_status, None)
         self._handlers[rig.truth_drift_id] = (self._decode_drift, None)
@@ -293,6 +322,13 @@ class RigCodec:
         range_raw = min(int(math.floor(range_mps2 / scale)), value.hi_raw)
         return _Accel(i, can_id, lay.length, value, lay.field("counter"), lay.field("status"), 1.0 / scale,
                       range_mps2, range_raw)
+
+    def _force_spec(self, i: int, name: str, can_id: int, scale: float, range_N: float) -> _Force:
+        lay = self._layouts[can_id]
+        value = lay.field("force_N")
+        range_raw = min(int(math.floor(range_N / scale)), value.hi_raw)
+        return _Force(i, name, can_id, lay.length, value, lay.field("counter"), lay.field("status"), 1.0 / scale,
+                      range_N, range_raw)
 
     def _command_spec(self, i: int, can_id: int, scale: float, v_max_V: float) -> _Command:
         lay = self._layouts[can_id]
@@ -320,6 +356,23 @@ class RigCodec:
                                           v.scale, spec.counter.start, spec.status.start, spec.range_raw)
         return wire
 
+    @property
+    def force_ids(self) -> tuple[int, ...]:
+        """The load cells' frame ids, in damper order (dampers without a load cell have none)."""
+        return tuple(s.can_id for s in self._force)
+
+    def force_wire(self) -> dict[int, AccelWire]:
+        """The load-cell frames by CAN id, as plain numbers in the accelerometers' layout (``floor_index`` is the
+        damper's index here); frames without a crc are left out, as in ``accel_wire``."""
+        wire = {}
+        for spec in self._force:
+            if not self._layouts[spec.can_id].has_crc:
+                continue
+            v = spec.value
+            wire[spec.can_id] = AccelWire(spec.index, spec.length, crc_seed(spec.can_id), v.start, v.mask, v.sign_bit,
+                                          v.scale, spec.counter.start, spec.status.start, spec.range_raw)
+        return wire
+
     def truth_wire(self) -> dict[int, TruthWire]:
         """The two simulation truth frames by CAN id, as plain numbers (empty where a DBC gives them a crc)."""
         wire = {}
@@ -340,14 +393,13 @@ class RigCodec:
         return self._cmd_wire
 
     # -- encoding ---------------------------------------------------------------------------------
-    @staticmethod
-    def _message(can_id: int, value: int, length: int, with_crc: bool) -> can.Message:
+    def _message(self, can_id: int, value: int, length: int, with_crc: bool) -> can.Message:
         if with_crc:
             data = bytearray(value.to_bytes(length - 1, "little"))
             data.append(frame_crc(can_id, data))
         else:
             data = bytearray(value.to_bytes(length, "little"))
-        return data_frame(can_id, data)
+        return data_frame(can_id, data, self.fd, self.brs)
 
     def encode_accel(self, floor_index: int, accel_mps2: float, counter: int, status: int = 0) -> can.Message:
         """An accelerometer frame, as the node sends it: beyond the node range it saturates and sets bit0."""
@@ -355,6 +407,23 @@ class RigCodec:
         if accel_mps2 != accel_mps2:
             raise rejected("range", f"ACCEL_F{floor_index + 1}: acceleration is NaN; a node never sends NaN")
         raw = round(accel_mps2 * spec.inv_scale)
+        if raw > spec.range_raw or raw < -spec.range_raw:
+            raw = spec.range_raw if raw > 0 else -spec.range_raw
+            status |= STATUS_SATURATED
+        value = (_put(raw, spec.value) | ((counter & 0xFF) << spec.counter.start)
+                 | ((status & 0xFF) << spec.status.start))
+        return self._message(spec.can_id, value, spec.length, True)
+
+    def encode_force(self, damper_index: int, force_N: float, counter: int, status: int = 0) -> can.Message:
+        """A load-cell frame of damper damper_index, as the node sends it: beyond its range it saturates and sets
+        bit0 (the reader rejects it, reason range), as an accelerometer node does."""
+        spec = self._force_by_damper.get(damper_index)
+        if spec is None:
+            raise rejected("unknown_id", f"damper {damper_index} of rig {self.rig.name} has no load cell "
+                                         "(force_can_id in its [[dampers]] table)")
+        if force_N != force_N:
+            raise rejected("range", f"DAMPER_FORCE_{spec.name}: force is NaN; a load cell never sends NaN")
+        raw = round(force_N * spec.inv_scale)
         if raw > spec.range_raw or raw < -spec.range_raw:
             raw = spec.range_raw if raw > 0 else -spec.range_raw
             status |= STATUS_SATURATED
@@ -373,7 +442,7 @@ class RigCodec:
         value = raw | ((counter & 0xFF) << counter_start) | ((mode & 0xFF) << mode_start)
         data = bytearray(value.to_bytes(length - 1, "little"))
         data.append(crc8_j1850(data, crc))  # from the id's precomputed seed
-        return data_frame(can_id, data)
+        return data_frame(can_id, data, self.fd, self.brs)
 
     def encode_heartbeat(self, tick: int, state: str | int, faults: int) -> can.Message:
         """The runtime heartbeat: tick (32 bit, wraps), state name or number, FAULT_* bits (8 bit)."""
@@ -421,6 +490,11 @@ class RigCodec:
         spec = self._accel[floor_index]
         return round(accel_mps2 * spec.inv_scale) * spec.value.scale
 
+    def quantize_force(self, damper_index: int, force_N: float) -> float:
+        """The force the runtime receives for a true force_N (LSB rounding; within the load cell's range)."""
+        spec = self._force_by_damper[damper_index]
+        return round(force_N * spec.inv_scale) * spec.value.scale
+
     def quantize_command(self, damper_index: int, cmd_V: float) -> float:
         """The voltage the driver applies for a commanded cmd_V (LSB rounding)."""
         spec = self._cmd[damper_index]
@@ -451,6 +525,14 @@ class RigCodec:
             raise rejected("range", f"ACCEL_F{spec.index + 1}: {raw * spec.value.scale:.4f} m/s^2 (status "
                                     f"{status:#04x}) beyond the node range +-{spec.range_mps2} m/s^2")
         return AccelFrame(spec.index, raw * spec.value.scale, (value >> spec.counter.start) & 0xFF, status, timestamp)
+
+    def _decode_load_cell(self, value: int, spec: _Force, timestamp: float) -> ForceFrame:
+        raw = _get(value, spec.value)
+        status = (value >> spec.status.start) & 0xFF
+        if status & STATUS_SATURATED or raw > spec.range_raw or raw < -spec.range_raw:
+            raise rejected("range", f"DAMPER_FORCE_{spec.name}: {raw * spec.value.scale:.2f} N (status "
+                                    f"{status:#04x}) beyond the load cell's range +-{spec.range_N:g} N")
+        return ForceFrame(spec.index, raw * spec.value.scale, (value >> spec.counter.start) & 0xFF, status, timestamp)
 
     def _decode_command(self, value: int, spec: _Command, timestamp: float) -> CommandFrame:
         raw = value & spec.value.mask
@@ -486,6 +568,6 @@ class RigCodec:
                           timestamp)
 
 
-__all__ = ["AccelFrame", "AccelWire", "TruthWire", "CRC8_TABLE", "CRC_RESIDUE", "crc_seed", "CommandFrame",
-           "HeartbeatFrame", "PlantStatusFrame", "TruthFrame", "Frame", "RigCodec", "REASONS", "crc8_j1850",
-           "frame_crc", "rejected", "TRUTH_DRIFT_MSG", "TRUTH_FORCE_MSG", "STATUS_MSG"]
+__all__ = ["AccelFrame", "AccelWire", "ForceFrame", "TruthWire", "CRC8_TABLE", "CRC_RESIDUE", "crc_seed",
+           "CommandFrame", "HeartbeatFrame", "PlantStatusFrame", "TruthFrame", "Frame", "RigCodec", "REASONS",
+           "crc8_j1850", "frame_crc", "rejected", "TRUTH_DRIFT_MSG", "TRUTH_FORCE_MSG", "STATUS_MSG"]

@@ -23,6 +23,7 @@ class CommandWriter:
 
     def __init__(self, bus: can.BusABC, codec: RigCodec, rig: RigConfig, *,
                  on_failure: Callable[[BaseException], None] | None = None) -> None:
+        self._fd, self._brs = codec.fd, codec.brs  # a CAN FD rig: the commands are FD frames too
         self._bind(bus)
         self.codec = codec
         self.rig = rig
@@ -45,8 +46,11 @@ class CommandWriter:
     def _bind(self, bus: can.BusABC) -> None:
         self.bus = bus
         send_data = getattr(bus, "send_data", None)  # InProcessBus: a data frame sent without its Message
-        self._send_data = send_data if send_data is not None else \
-            lambda can_id, data: self.bus.send(data_frame(can_id, data))
+        fd, brs = self._fd, self._brs
+        if send_data is not None:
+            self._send_data = send_data if not fd else lambda can_id, data: send_data(can_id, data, fd, brs)
+        else:
+            self._send_data = lambda can_id, data: self.bus.send(data_frame(can_id, data, fd, brs))
 
     def write(self, cmd_V: np.ndarray, counter: int, mode: int = MODE_NORMAL) -> None:
         """Send one command frame per damper with this counter (the tick whose sensors produced it); a value

@@ -1,4 +1,4 @@
-"""The good accelerometer and truth frames of a tick validated, decoded and applied in compiled code.
+"""The good accelerometer, load-cell and truth frames of a tick validated, decoded and applied in compiled code.
 
 ``SensorReader.read`` (every tick of the loop) calls ``accept_records``: frames
 as ``struct can_frame``-like records in the reader's ring (``drivers.record_ring.RecordRing``), the reader's
@@ -31,8 +31,10 @@ from drivers.record_ring import HEAD, RECORD_SIZE, TAIL
 # one record (drivers.record_ring.RECORD, 24 bytes): the id word (id | EXT << 31 | RTR << 30 | ERR << 29, as in
 # struct can_frame), dlc, the data's length, a flags byte, a pad byte, the receive timestamp (float64), then 8
 # data bytes
-#: kind_by_id codes besides a floor index (>= 0)
-KIND_OTHER, KIND_DRIFT, KIND_FORCE = -1, -2, -3
+#: kind_by_id codes besides a floor index (>= 0); damper d's load cell is KIND_LOAD_CELL - d
+KIND_OTHER, KIND_DRIFT, KIND_FORCE, KIND_LOAD_CELL = -1, -2, -3, -4
+#: what _node_raw returns for a frame the reference path must see (a raw value never reaches it: <= 63 bits)
+NOT_ACCEPTED = -(1 << 62)
 #: the reader's int64 counters and flags (SensorTables.ints)
 FRAMES, TRUTH_SEEN, DRIFT_CTR, FORCE_CTR, TRUTH_CTR, TRUTH_VERSION, MAX_STEP, N_INTS = range(8)
 #: its float64 scalars (SensorTables.scalars): the force part's ground and timestamp, the merged truth's
@@ -42,7 +44,8 @@ NEVER = 1_000_000_000
 
 # the table's arrays, in this order (SensorTables builds it; the compiled code reads it by these indices)
 (T_KIND, T_ACC_I, T_ACC_SCALE, T_TR_I, T_TR_SCALE, T_TR_META, T_ACCEL, T_LAST_TICK, T_COUNTER, T_FRESH, T_LOST,
- T_INTS, T_DRIFT_PART, T_FORCE_PART, T_TRUTH_DRIFT, T_TRUTH_FORCE, T_SCALARS, T_CRC) = range(18)
+ T_INTS, T_DRIFT_PART, T_FORCE_PART, T_TRUTH_DRIFT, T_TRUTH_FORCE, T_SCALARS, T_CRC,
+ T_LC_I, T_LC_SCALE, T_FORCE, T_FORCE_LAST_TICK, T_FORCE_COUNTER, T_FORCE_LOST) = range(24)
 #: the truth meta row: each kind's DLC and counter start
 TM_DRIFT_LEN, TM_FORCE_LEN, TM_DRIFT_CTR_START, TM_FORCE_CTR_START = range(4)
 
@@ -65,6 +68,14 @@ class SensorTables:
             self.acc_i[w.floor_index] = (w.length, w.crc_seed, w.value_start, w.value_mask, w.value_sign_bit,
                                          w.counter_start, w.status_start, w.range_raw)
             self.acc_scale[w.floor_index] = w.scale
+        # the load cells: the accelerometers' layout, one row per damper (a damper without one: never decoded)
+        self.lc_i = np.zeros((n_dampers, 8), dtype=np.int64)
+        self.lc_scale = np.zeros(n_dampers)
+        for can_id, w in (codec.force_wire() if codec is not None else {}).items():
+            self.kind_by_id[can_id] = KIND_LOAD_CELL - w.floor_index
+            self.lc_i[w.floor_index] = (w.length, w.crc_seed, w.value_start, w.value_mask, w.value_sign_bit,
+                                        w.counter_start, w.status_start, w.range_raw)
+            self.lc_scale[w.floor_index] = w.scale
         self.tr_i = np.zeros((n_floors + n_dampers + 1, 3), dtype=np.int64)
         self.tr_scale = np.zeros(n_floors + n_dampers + 1)
         self.tr_meta = np.zeros(4, dtype=np.int64)
@@ -95,12 +106,20 @@ class SensorTables:
         self.truth_force = np.zeros(n_dampers)
         self.scalars = np.zeros(N_SCALARS)
         self.crc = np.array(CRC8_TABLE, dtype=np.uint8)
+        #: per damper: the last valid measured force (0 N before any: what a force-sensing law then sees), the
+        #: tick it came (-NEVER: never), its counter and the frames its counter says were lost
+        self.force = np.zeros(n_dampers)
+        self.force_last_tick = np.full(n_dampers, -NEVER, dtype=np.int64)
+        self.force_counter = np.full(n_dampers, -1, dtype=np.int64)
+        self.force_lost = np.zeros(n_dampers, dtype=np.int64)
         self._table = ArrayTable(
             [self.kind_by_id, self.acc_i, self.acc_scale, self.tr_i, self.tr_scale, self.tr_meta, self.accel,
              self.last_tick, self.counter, self.fresh, self.lost, self.ints, self.drift_part, self.force_part,
-             self.truth_drift, self.truth_force, self.scalars, self.crc],
+             self.truth_drift, self.truth_force, self.scalars, self.crc, self.lc_i, self.lc_scale, self.force,
+             self.force_last_tick, self.force_counter, self.force_lost],
             ["kind_by_id", "acc_i", "acc_scale", "tr_i", "tr_scale", "tr_meta", "accel", "last_tick", "counter",
-             "fresh", "lost", "ints", "drift_part", "force_part", "truth_drift", "truth_force", "scalars", "crc"])
+             "fresh", "lost", "ints", "drift_part", "force_part", "truth_drift", "truth_force", "scalars", "crc",
+             "lc_i", "lc_scale", "force", "force_last_tick", "force_counter", "force_lost"])
         self.table = self._table.table
 
 
@@ -140,31 +159,23 @@ def accept_records(rec: np.ndarray, start: int, n: int, tick: int, t: np.ndarray
         kind = kind_by_id[word]
         dlc, dlen = np.int64(rec[base + 4]), np.int64(rec[base + 5])
         if kind >= 0:
-            length = acc_i[kind, 0]
-            if dlc != length or dlen != length:
+            raw = _node_raw(rec, base, dlc, dlen, acc_i, kind, crc_table, counter_of, lost, ints[MAX_STEP])
+            if raw == NOT_ACCEPTED:
                 return k
-            crc = acc_i[kind, 1]
-            for j in range(length):  # over the crc byte too: a good frame ends on CRC_RESIDUE
-                crc = crc_table[crc ^ rec[base + 16 + j]]
-            if crc != CRC_RESIDUE:
-                return k
-            value = _word(rec, base, length)
-            raw = _signed(value, acc_i[kind, 2], acc_i[kind, 3], acc_i[kind, 4])
-            status = (value >> acc_i[kind, 6]) & 0xFF
-            if status & STATUS_SATURATED or raw > acc_i[kind, 7] or raw < -acc_i[kind, 7]:
-                return k
-            counter = (value >> acc_i[kind, 5]) & 0xFF
-            last = counter_of[kind]
-            if last >= 0:
-                step = (counter - last) & 0xFF
-                if step == 0 or step > ints[MAX_STEP]:
-                    return k  # rejected with reason "counter" there; the node resynchronises on it
-                lost[kind] += step - 1
             ints[FRAMES] += 1
-            counter_of[kind] = counter
             accel[kind] = raw * acc_scale[kind]
             last_tick[kind] = tick
             fresh[kind] = 1
+            continue
+        if kind <= KIND_LOAD_CELL:
+            d = KIND_LOAD_CELL - kind
+            raw = _node_raw(rec, base, dlc, dlen, i64_2(t, T_LC_I), d, crc_table, i64_1(t, T_FORCE_COUNTER),
+                            i64_1(t, T_FORCE_LOST), ints[MAX_STEP])
+            if raw == NOT_ACCEPTED:
+                return k
+            ints[FRAMES] += 1
+            f64_1(t, T_FORCE)[d] = raw * f64_1(t, T_LC_SCALE)[d]
+            i64_1(t, T_FORCE_LAST_TICK)[d] = tick
             continue
         if kind == KIND_OTHER:
             return k
@@ -178,6 +189,36 @@ def accept_records(rec: np.ndarray, start: int, n: int, tick: int, t: np.ndarray
         ts = rec[base + 8:base + 16].view(np.float64)[0]
         _truth_part(t, drift, value, counter, ts, tr_i, tr_scale, n_floors, ints)
     return n
+
+
+@nb.njit(inline="always")
+def _node_raw(rec: np.ndarray, base: int, dlc: int, dlen: int, lay: np.ndarray, row: int, crc_table: np.ndarray,
+              counter_of: np.ndarray, lost: np.ndarray, max_step: int) -> int:
+    """A sensor node's frame (an accelerometer's or a load cell's, layout row of lay): its raw value with the
+    node's counter and lost count advanced, or NOT_ACCEPTED (nothing changed) when RigCodec.decode or the counter
+    rule would refuse it."""
+    length = lay[row, 0]
+    if dlc != length or dlen != length:
+        return NOT_ACCEPTED
+    crc = lay[row, 1]
+    for j in range(length):  # over the crc byte too: a good frame ends on CRC_RESIDUE
+        crc = crc_table[crc ^ rec[base + 16 + j]]
+    if crc != CRC_RESIDUE:
+        return NOT_ACCEPTED
+    value = _word(rec, base, length)
+    raw = _signed(value, lay[row, 2], lay[row, 3], lay[row, 4])
+    status = (value >> lay[row, 6]) & 0xFF
+    if status & STATUS_SATURATED or raw > lay[row, 7] or raw < -lay[row, 7]:
+        return NOT_ACCEPTED
+    counter = (value >> lay[row, 5]) & 0xFF
+    last = counter_of[row]
+    if last >= 0:
+        step = (counter - last) & 0xFF
+        if step == 0 or step > max_step:
+            return NOT_ACCEPTED  # rejected with reason "counter" there; the node resynchronises on it
+        lost[row] += step - 1
+    counter_of[row] = counter
+    return raw
 
 
 @nb.njit(cache=True)

@@ -51,10 +51,18 @@ class DriverNode:
     can_id: int
     v_max_V: float = 1.2
     scale_V_per_lsb: float = 0.0001
+    #: the damper's load cell node (DAMPER_FORCE_<name>): frame id, LSB size, measuring range; None: no load cell
+    force_can_id: int | None = None
+    force_scale_N_per_lsb: float = 0.01
+    force_range_N: float = 50_000.0
 
     @property
     def message_name(self) -> str:
         return f"DAMPER_CMD_{self.name}"
+
+    @property
+    def force_message_name(self) -> str:
+        return f"DAMPER_FORCE_{self.name}"
 
 
 @dataclass(frozen=True)
@@ -134,6 +142,16 @@ class RigConfig:
         return tuple(d.v_max_V for d in self.dampers)
 
     @property
+    def load_cells(self) -> tuple[DriverNode, ...]:
+        """The dampers whose load cell is on the bus (``force_can_id`` set), in damper order."""
+        return tuple(d for d in self.dampers if d.force_can_id is not None)
+
+    @property
+    def brs(self) -> bool:
+        """CAN FD frames are sent with bit-rate switch (a data bitrate above the nominal one)."""
+        return self.fd and self.data_bitrate is not None and self.data_bitrate > self.bitrate
+
+    @property
     def system_path(self) -> Path:
         """The system TOML: a name under configs/systems/ or a path relative to the rig file."""
         p = Path(self.system)
@@ -206,11 +224,19 @@ def _dampers(data: dict, where: str) -> tuple[DriverNode, ...]:
     dampers = []
     for i, entry in enumerate(entries):
         w = f"{where}: dampers[{i}]"
-        _reject_unknown(entry, {"name", "can_id", "v_max_V", "scale_V_per_lsb"}, w)
-        dampers.append(DriverNode(_get(entry, "name", str, w), _can_id(entry, "can_id", w),
-                                  _positive(_get(entry, "v_max_V", float, w, 1.2), f"{w}.v_max_V"),
-                                  _positive(_get(entry, "scale_V_per_lsb", float, w, 0.0001),
-                                            f"{w}.scale_V_per_lsb")))
+        _reject_unknown(entry, {"name", "can_id", "v_max_V", "scale_V_per_lsb", "force_can_id",
+                                "force_scale_N_per_lsb", "force_range_N"}, w)
+        has_cell = "force_can_id" in entry
+        if not has_cell and ("force_scale_N_per_lsb" in entry or "force_range_N" in entry):
+            raise ConfigError(f"{w}: force_scale_N_per_lsb / force_range_N describe a load cell: give its frame "
+                              "id too (force_can_id = 0x128 for DAMPER_FORCE_A) or remove them")
+        dampers.append(DriverNode(
+            _get(entry, "name", str, w), _can_id(entry, "can_id", w),
+            _positive(_get(entry, "v_max_V", float, w, 1.2), f"{w}.v_max_V"),
+            _positive(_get(entry, "scale_V_per_lsb", float, w, 0.0001), f"{w}.scale_V_per_lsb"),
+            _can_id(entry, "force_can_id", w) if has_cell else None,
+            _positive(_get(entry, "force_scale_N_per_lsb", float, w, 0.01), f"{w}.force_scale_N_per_lsb"),
+            _positive(_get(entry, "force_range_N", float, w, 50_000.0), f"{w}.force_range_N")))
     return tuple(dampers)
 
 
@@ -310,6 +336,8 @@ def _check_bus(rig: RigConfig, wb: str) -> None:
            ("truth_drift_id", rig.truth_drift_id), ("truth_force_id", rig.truth_force_id)]
     ids += [(f"floors[{i}].can_id", n.can_id) for i, n in enumerate(rig.floors)]
     ids += [(f"dampers[{i}].can_id", d.can_id) for i, d in enumerate(rig.dampers)]
+    ids += [(f"dampers[{i}].force_can_id", d.force_can_id) for i, d in enumerate(rig.dampers)
+            if d.force_can_id is not None]
     seen: dict[int, str] = {}
     for key, can_id in ids:
         if can_id in seen:
@@ -335,6 +363,8 @@ def _check_against_dbc(rig: RigConfig, where: str) -> None:
                for i, n in enumerate(rig.floors)]
     expect += [(f"dampers[{i}]", d.message_name, d.can_id, "cmd_V", d.scale_V_per_lsb)
                for i, d in enumerate(rig.dampers)]
+    expect += [(f"dampers[{i}].force_can_id", d.force_message_name, d.force_can_id, "force_N",
+                d.force_scale_N_per_lsb) for i, d in enumerate(rig.dampers) if d.force_can_id is not None]
     for key, name, can_id, signal, scale in expect:
         try:
             msg = db.get_message_by_name(name)
@@ -358,6 +388,12 @@ def _check_against_dbc(rig: RigConfig, where: str) -> None:
             raise ConfigError(f"{where}: dampers[{i}].v_max_V={d.v_max_V:g} exceeds damper {d.name}'s rating: "
                               f"{rig.dbc_path.name} {d.message_name}.cmd_V is 0..{rated:g} V; the rig's limit may "
                               f"only be lower (set v_max_V <= {rated:g})")
+        if d.force_can_id is not None:
+            wire = db.get_message_by_name(d.force_message_name).get_signal_by_name("force_N").maximum
+            if wire is not None and d.force_range_N > wire + 1e-9:
+                raise ConfigError(f"{where}: dampers[{i}].force_range_N={d.force_range_N:g} exceeds what "
+                                  f"{rig.dbc_path.name} {d.force_message_name}.force_N carries (+-{wire:g} N); "
+                                  f"set force_range_N <= {wire:g}")
 
 
 def damper_rating_V(model_path: Path) -> float | None:

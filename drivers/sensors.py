@@ -11,7 +11,12 @@ Counter rule (per node, 8-bit rolling): +1 is normal; a gap of up to ``max_count
 frames is accepted and counted in ``lost_frames``; a repeat (same counter: a stuck node re-sending
 its buffer) or a larger jump is rejected with reason "counter" and the node resynchronises on it.
 
-``read`` takes the good accelerometer and truth frames on a compiled inline path
+Load cells (``DAMPER_FORCE_<X>``, one per damper that has ``force_can_id`` in the rig config) are read and
+checked exactly like the accelerometers (DLC, crc, range and status, counter rule), into their own arrays
+(``tables.force``, ``force_last_tick``): a missing or refused force never holds up the accelerometers; whoever
+needs the force reads the last good value and its age (``force_age_ticks``).
+
+``read`` takes the good accelerometer, load-cell and truth frames on a compiled inline path
 (``drivers.frame_kernel.accept_records``: the checks of ``RigCodec.decode`` from precomputed numbers, the state
 in arrays) and hands every other frame to ``_handle``, the reference path through ``RigCodec.decode``, which
 counts it by reason. A frame the inline path would not accept as is goes there untouched, so what is accepted,
@@ -36,6 +41,7 @@ from core.errors import BusError, FrameError
 from drivers.bus import receiver
 from drivers.codec import (
     AccelFrame,
+    ForceFrame,
     HeartbeatFrame,
     PlantStatusFrame,
     RigCodec,
@@ -58,7 +64,7 @@ from drivers.frame_kernel import (
     accept_records,
     read_records,
 )
-from drivers.record_ring import FLAG_FD, HEAD, TAIL, RecordRing
+from drivers.record_ring import FLAG_BRS, FLAG_FD, HEAD, TAIL, RecordRing
 from drivers.rig_config import RigConfig
 
 #: struct can_frame (linux/can.h): can_id with the EFF/RTR/ERR flag bits, the DLC, 3 pad bytes, 8 data bytes
@@ -208,6 +214,8 @@ class SensorReader:
         self._table = tables.table
         self._accel, self._last_tick, self._counter = tables.accel, tables.last_tick, tables.counter
         self._fresh, self._lost, self._ints, self._scalars = tables.fresh, tables.lost, tables.ints, tables.scalars
+        #: the dampers whose load cell is on the bus (rows of tables.force)
+        self.force_rows = tuple(d for d, node in enumerate(rig.dampers) if node.force_can_id is not None)
         self.rejected: dict[str, int] = {r: 0 for r in ("unknown_id", "dlc", "checksum", "range", "error_frame",
                                                           "counter")}
         self._rejected_total = 0
@@ -254,6 +262,11 @@ class SensorReader:
     def lost_frames(self) -> list[int]:
         """Per floor: frames the counter says were lost (gaps up to max_counter_gap)."""
         return self._lost.tolist()
+
+    @property
+    def lost_force_frames(self) -> list[int]:
+        """Per damper: load-cell frames the counter says were lost."""
+        return self.tables.force_lost.tolist()
 
     @property
     def truth_seen(self) -> bool:
@@ -329,8 +342,9 @@ class SensorReader:
                 push_fields(can_id, dlc, b"" if can_id & 0x40000000 else data[:min(dlc, 8)], 0, time.time())
             elif n == CANFD_MTU:  # an FD frame: the length byte, its flags; more than 8 bytes: a Message
                 length = buf[4]
-                if length <= 8:
-                    push_fields(can_id, length, bytes(buf[8:8 + length]), FLAG_FD, time.time())
+                if length <= 8:  # buf[5]: the FD flags, bit0 bit-rate switch (CANFD_BRS)
+                    push_fields(can_id, length, bytes(buf[8:8 + length]), FLAG_FD | (FLAG_BRS if buf[5] & 1 else 0),
+                                time.time())
                 else:
                     ring.push(can.Message(arbitration_id=can_id & 0x1FFFFFFF, is_extended_id=bool(can_id >> 31),
                                           data=bytes(buf[8:8 + length]), is_fd=True, timestamp=time.time(),
@@ -353,6 +367,9 @@ class SensorReader:
             return None
         if isinstance(frame, AccelFrame):
             return self._accept_accel(frame)
+        if isinstance(frame, ForceFrame):
+            self._accept_force(frame)
+            return None
         if isinstance(frame, TruthFrame):
             self._merge_truth(frame)
         elif isinstance(frame, PlantStatusFrame):
@@ -376,6 +393,26 @@ class SensorReader:
         self._last_tick[i] = self._tick
         self._fresh[i] = 1
         return frame
+
+    def _accept_force(self, frame: ForceFrame) -> None:
+        """A load cell's frame, by the accelerometers' counter rule (frame_kernel._node_raw, the same steps)."""
+        t, d = self.tables, frame.damper_index
+        last = int(t.force_counter[d])
+        if last >= 0:
+            step = (frame.counter - last) & 0xFF
+            if step == 0 or step > self._ints[MAX_STEP]:
+                t.force_counter[d] = frame.counter
+                self._reject("counter")
+                return
+            t.force_lost[d] += step - 1
+        t.force_counter[d] = frame.counter
+        t.force[d] = frame.force_N
+        t.force_last_tick[d] = self._tick
+
+    def force_age_ticks(self, tick: int) -> int:
+        """The oldest load cell's age in ticks at tick (NEVER for one that never delivered; 0 without any)."""
+        last = self.tables.force_last_tick
+        return min(max([tick - int(last[d]) for d in self.force_rows], default=0), NEVER)
 
     def _merge_truth(self, part: TruthFrame) -> None:
         """A decoded truth part: keep the latest part of each kind (drift, or force + ground); both of one
@@ -483,4 +520,5 @@ class SensorReader:
 
     def stats(self) -> dict[str, object]:
         return {"frames": self.frames, "rejected": dict(self.rejected), "rejected_total": self.rejected_total,
-                "lost_frames": self.lost_frames, "rx_dropped": self.ring.dropped}
+                "lost_frames": self.lost_frames, "lost_force_frames": self.lost_force_frames,
+                "rx_dropped": self.ring.dropped}

@@ -43,8 +43,16 @@ def load_rig_config(path: str) -> tuple[object, dict, Path]:
     return rig, deploy, p.resolve().parent
 
 
+#: what a deploy cannot carry: the baseline laws run by name (``quakeloop run --controller NAME``), not as artifacts
+BASELINE_LAWS = ("clipped-optimal", "skyhook", "lyapunov")
+
+
 def load_fis_file(path: str) -> dict:
     p = Path(path)
+    if path in BASELINE_LAWS or p.suffix == ".toml":
+        raise DeployRejected(f"{path}: deploy sends FIS files only (.fis.json, .fis); a baseline law "
+                             f"({', '.join(BASELINE_LAWS)} or a law .toml) has no artifact kind: start the run with "
+                             f"it instead, `quakeloop run --controller {path}`")
     if not p.exists():
         raise UsageError(f"controller file {path}: no such file")
     if p.suffix == ".fis":  # MATLAB file: the artifact carries the engine's JSON document of it

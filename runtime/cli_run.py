@@ -219,7 +219,7 @@ def _controller(spec: str | None, system: object, rig: object) -> tuple[Controll
     notice = ""
     if spec is None:
         spec, notice = default_controller_spec(system.name)  # type: ignore[attr-defined]
-    ctrl = make_controller(spec, rig.n_dampers, max(rig.v_max_V))  # type: ignore[attr-defined]
+    ctrl = _build_controller(spec, system, rig)
     meta = {"name": ctrl.name, "source": spec, "deployed_by": "quakeloop run"}
     if Path(spec).exists():
         import hashlib
@@ -228,6 +228,16 @@ def _controller(spec: str | None, system: object, rig: object) -> tuple[Controll
     else:
         meta["hash"] = spec
     return ctrl, meta, notice
+
+
+def _build_controller(spec: str, system: object, rig: object) -> Controller:
+    """A baseline law by name or law .toml (control.registry, as ``sim`` and ``evaluate`` resolve them), else a FIS
+    file, passive-on/off or a voltage (runtime.controllers.make_controller) at the rig's voltage limit."""
+    from control.registry import LAWS, build_controller
+
+    if spec in LAWS or spec.endswith(".toml"):
+        return build_controller(spec, system)  # type: ignore[arg-type]
+    return make_controller(spec, rig.n_dampers, max(rig.v_max_V))  # type: ignore[attr-defined]
 
 
 def _record_spec(opts: RunOptions) -> RecordSpec:
@@ -604,7 +614,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rig", default="configs/rig.toml", help="rig config (default configs/rig.toml)")
     p.add_argument("--bus", default=None, help="vcan0 / can0 (socketcan) or virtual[:NAME]; default: the rig's "
                                                "channel, falling back to the virtual bus where there is no vcan")
-    p.add_argument("--controller", default=None, help="FIS file, passive-on, passive-off, a voltage; default: "
+    p.add_argument("--controller", default=None, help="FIS file, clipped-optimal, skyhook, lyapunov, a law .toml, "
+                                                      "passive-on, passive-off, a voltage; default: "
                                                       "configs/controllers/<system>_designed.fis.json or passive-on")
     add_record_arguments(p, default="el_centro")
     p.add_argument("--duration", type=float, default=None, help="seconds of the record to run (default: all)")

@@ -44,6 +44,8 @@ from drivers import frame_kernel
 from drivers.frame_kernel import (
     NEVER,
     T_ACCEL,
+    T_FORCE,
+    T_FORCE_LAST_TICK,
     T_FRESH,
     T_INTS,
     T_LAST_TICK,
@@ -82,9 +84,14 @@ if tuple(name for name, _, _ in FIS_SPEC[:-1]) != KERNEL_ARRAYS:  # pragma: no c
 #: ring columns the kernel fills (the starts of record_schema's fields), in L_OFFSETS, then the firing width
 ROW_FIELDS = ("tick", "time_s", "lateness_us", "accel_mps2", "age_ticks", "fresh", "cmd_raw_V", "cmd_V",
               "shadow_cmd_V", "faults", "safe", "overrun", "rejected_total", "controller_swaps",
-              "truth_ground_accel_mps2", "truth_disp_m", "truth_drift_m", "truth_force_N", "firing")
+              "truth_ground_accel_mps2", "truth_disp_m", "truth_drift_m", "truth_force_N", "force_N", "firing")
 (O_TICK, O_TIME, O_LATENESS, O_ACCEL, O_AGE, O_FRESH, O_CMD_RAW, O_CMD, O_SHADOW, O_FAULTS, O_SAFE, O_OVERRUN,
- O_REJECTED, O_SWAPS, O_GROUND, O_DISP, O_DRIFT, O_FORCE, O_FIRING, O_N_RULES) = range(len(ROW_FIELDS) + 1)
+ O_REJECTED, O_SWAPS, O_GROUND, O_DISP, O_DRIFT, O_FORCE, O_MEASURED_FORCE, O_FIRING,
+ O_N_RULES) = range(len(ROW_FIELDS) + 1)
+
+
+#: ring columns a ring may lack (a ring built before the load cells were on the bus has no force_N)
+OPTIONAL_FIELDS = ("firing", "force_N")
 
 
 def record_schema(n_floors: int, n_dampers: int, n_rules: int) -> dict[str, int]:
@@ -96,6 +103,7 @@ def record_schema(n_floors: int, n_dampers: int, n_rules: int) -> dict[str, int]
         "faults": 1, "safe": 1, "overrun": 1, "rejected_total": 1, "controller_swaps": 1,
         "truth_ground_accel_mps2": 1, "truth_disp_m": n_floors, "truth_drift_m": n_floors,
         "truth_force_N": n_dampers,
+        "force_N": n_dampers,  # measured: the load cells' last valid frame (NaN: none yet, or no load cell)
     }
     if n_rules:
         schema["firing"] = n_rules
@@ -127,7 +135,7 @@ class TickTables:
     (a Python controller's command, the shadow's, a firing vector), and each FIS controller's table."""
 
     def __init__(self, guard: SafetyGuard, offsets: dict[str, tuple[int, int]], n_floors: int) -> None:
-        missing = [name for name in ROW_FIELDS if name != "firing" and name not in offsets]
+        missing = [name for name in ROW_FIELDS if name not in OPTIONAL_FIELDS and name not in offsets]
         if missing:
             raise UsageError(f"tick ring: no column for {', '.join(missing)}; build it from record_schema")
         n_dampers = len(guard.out)
@@ -268,6 +276,11 @@ def _write_row(row: np.ndarray, o: np.ndarray, tick: int, time_s: float, latenes
             row[o[O_DRIFT] + i] = drift[i]
         for d in range(n_dampers):
             row[o[O_FORCE] + d] = force[d]
+    if o[O_MEASURED_FORCE] >= 0:
+        measured, measured_tick = f64_1(sensors, T_FORCE), i64_1(sensors, T_FORCE_LAST_TICK)
+        for d in range(n_dampers):
+            ok = have_sensors and tick - measured_tick[d] < NEVER
+            row[o[O_MEASURED_FORCE] + d] = measured[d] if ok else np.nan
     if o[O_FIRING] >= 0:  # the ring's firing columns: the controller's firing if it has as many rules, else NaN
         same = firing.shape[0] == o[O_N_RULES]
         for r in range(o[O_N_RULES]):

@@ -11,7 +11,9 @@ Every tick, real time and lockstep alike, is ``_tick``, top to bottom:
 1. read: ``reader.read`` (the good frames decoded in compiled code, any other through the codec; a failed read
    is a bus fault);
 2. update: a swap at the tick boundary, then a Python controller's ``evaluate`` and the shadow's, if any (a
-   compiled FIS is evaluated in step 3);
+   compiled FIS is evaluated in step 3); a controller with ``sense_force`` (``core.interfaces.ForceSensing``)
+   first gets the tick's measured damper forces (the reader's ``tables.force``), and its load cells' staleness
+   is a stale-sensor fault (a controller on the accelerations alone never waits for a load cell);
 3. guard + publish: ``runtime.fused_tick.tick_kernel``, one compiled call: staleness, the FIS, the guard
    (faults, safe state, clamp, slew) and the ring row;
 4. write: ``writer.write(guard.out, tick, mode)`` (encoded in compiled code), the heartbeat, the bus health.
@@ -69,6 +71,7 @@ class LoopCounters:
     write_errors: int = 0
     lockstep_timeouts: int = 0
     deadlines_lost: int = 0
+    force_stale_ticks: int = 0  # ticks a force-sensing controller ran on a load cell older than stale_ticks
     errors_by_type: dict[str, int] = field(default_factory=dict)
     last_error: str = ""
 
@@ -116,6 +119,7 @@ class HILLoop:
         self._stop = threading.Event()
         self._read_failing = False
         self._ctrl_failing = False
+        self._force_stale = False
         self.eval_hist_ns = self.sched.lateness.__class__()  # controller evaluate time histogram
         self.tick_hist_ns = self.sched.lateness.__class__()  # whole tick work time histogram
         self._was_safe = guard.safe  # a guard that starts safe (real time) is "arming", not an entry
@@ -275,6 +279,8 @@ class HILLoop:
         # update: a compiled FIS runs inside the kernel; any other controller here
         controller = slot.active.controller
         fis = t.program(controller)
+        if fis is None and read_ok and self._stale_force(tick, controller):
+            faults |= F_STALE
         t_eval = time.monotonic_ns()
         has_cmd = fis is None and read_ok and self._evaluate(tick, controller)
         if fis is None:
@@ -319,9 +325,27 @@ class HILLoop:
         self._event(tick, "deadline_lost", detail)
         log.warning("tick %d: %s", tick, detail)
 
+    def _stale_force(self, tick: int, controller: Controller) -> bool:
+        """A force-sensing controller on a load cell older than stale_ticks (counted, one event per streak)."""
+        if getattr(controller, "sense_force", None) is None:
+            return False
+        age = getattr(self.reader, "force_age_ticks", None)
+        stale = age is not None and age(tick) > self.guard.cfg.stale_ticks
+        if stale:
+            self.counters.force_stale_ticks += 1
+            if not self._force_stale:
+                self._event(tick, "force_stale", f"{controller.name} reads the damper forces: a load cell sent no "
+                                                 f"valid frame for more than {self.guard.cfg.stale_ticks} ticks")
+        self._force_stale = stale
+        return stale
+
     def _evaluate(self, tick: int, controller: Controller) -> bool:
-        """A Python controller's command into the tick table; False when it raised (a guard fault)."""
+        """A Python controller's command into the tick table (a force-sensing one given the tick's measured
+        forces first); False when it raised (a guard fault)."""
         try:
+            sense = getattr(controller, "sense_force", None)
+            if sense is not None:
+                sense(self.reader.tables.force)
             self._tables.cmd[:] = controller.evaluate(self.reader.tables.accel.copy())
             self._ctrl_failing = False
             return True
@@ -342,6 +366,9 @@ class HILLoop:
             shadow = self.slot.shadow
             if shadow is None:
                 return False
+            sense = getattr(shadow.controller, "sense_force", None)
+            if sense is not None:
+                sense(self.reader.tables.force)
             self._tables.shadow[:] = shadow.controller.evaluate(self.reader.tables.accel.copy())
             return True
         except Exception as exc:  # noqa: BLE001 - a failing shadow never touches the dampers; counted
@@ -401,6 +428,7 @@ class HILLoop:
                        "write_errors": self.counters.write_errors,
                        "lockstep_timeouts": self.counters.lockstep_timeouts,
                        "deadlines_lost": self.counters.deadlines_lost,
+                       "force_stale_ticks": self.counters.force_stale_ticks,
                        "errors_by_type": dict(self.counters.errors_by_type), "last_error": self.counters.last_error,
                        "frames_rejected": self._rejected(),
                        "frames_rejected_by_reason": dict(reader_rejected) if isinstance(reader_rejected, dict)

@@ -335,8 +335,9 @@ class ExportTable:
 
 def export_table(rec: Recording) -> ExportTable:
     """The contract's columns (``time_s``, ``ground_accel_mps2``, ``accel_<i>_mps2``, ``disp_<i>_m`` (plant
-    truth, when simulated), ``damper_<X>_force_N`` (truth), ``damper_<X>_cmd_V`` (written command)) plus ``gap``,
-    from the first to the last tick where the required channels are valid."""
+    truth, when simulated), ``damper_<X>_force_N`` (the load cells'; the plant's truth when the run had none),
+    ``damper_<X>_cmd_V`` (written command)) plus ``gap``, from the first to the last tick where the required
+    channels are valid."""
     meta = rec.meta
     names = list(meta.get("damper_names") or [chr(ord("A") + j) for j in range(rec["cmd_V"].shape[1])])
     n_floors = rec["accel_mps2"].shape[1]
@@ -346,10 +347,10 @@ def export_table(rec: Recording) -> ExportTable:
     if np.isfinite(rec["truth_disp_m"]).any():
         for i in range(n_floors):
             cols[f"disp_{i + 1}_m"] = rec["truth_disp_m"][:, i]
-    has_force = np.isfinite(rec["truth_force_N"]).any()
+    force = _force_column(rec)
     for j, name in enumerate(names):
-        if has_force:
-            cols[f"damper_{name}_force_N"] = rec["truth_force_N"][:, j]
+        if force is not None:
+            cols[f"damper_{name}_force_N"] = force[:, j]
         cols[f"damper_{name}_cmd_V"] = rec["cmd_V"][:, j]
     rate_hz = float(meta.get("rate_hz") or 1000.0)
     ticks = rec["tick"][:, 0].astype(np.int64)
@@ -371,6 +372,15 @@ def export_table(rec: Recording) -> ExportTable:
     gap[slot] = 0
     out[GAP_COLUMN] = gap
     return ExportTable(out, _export_meta(rec, out, rate_hz))
+
+
+def _force_column(rec: Recording) -> np.ndarray | None:
+    """The damper forces to export: the load cells' (measured, as on a rig) when the run had them, else the
+    simulated plant's truth, else None."""
+    for key in ("force_N", "truth_force_N"):
+        if key in rec.columns and np.isfinite(rec[key]).any():
+            return rec[key]
+    return None
 
 
 def _export_meta(rec: Recording, cols: dict[str, np.ndarray], rate_hz: float) -> dict:

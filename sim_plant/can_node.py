@@ -1,9 +1,11 @@
 """The software plant on the CAN bus: it looks like the rig (accelerometer nodes, current drivers).
 
 ``PlantNode`` steps ``SimulatedPlant`` on a ground motion and, each tick, sends one accelerometer
-frame per floor (absolute acceleration) plus the simulation-only truth frames (drift, damper
-force, ground acceleration), and applies the damper commands it receives (the current-driver
-dynamics are inside the Bouc-Wen truth model).
+frame per floor (absolute acceleration), one load-cell frame per damper that has one in the rig config
+(the damper's measured force, as the rig's load-cell nodes do), plus the simulation-only truth frames
+(drift, damper force, ground acceleration), and applies the damper commands it receives (the
+current-driver dynamics are inside the Bouc-Wen truth model). A tick's truth and load-cell frames go
+out before its accelerometer frames, so a reader that has every floor of a tick has its forces too.
 
 Timing (the same as ``analysis.simulation.simulate`` with command_delay_ticks = 1): at sample k the
 plant publishes y_k; the command computed from y_k (sent with y_k's counter) acts over the step
@@ -35,7 +37,14 @@ import can
 import numpy as np
 
 from core.errors import BusError, ConfigError, FrameError
-from drivers.codec import PLANT_FLAG_CMD_TIMEOUT, PLANT_FLAG_LOCKSTEP, CommandFrame, HeartbeatFrame, RigCodec
+from drivers.codec import (
+    PLANT_FLAG_CMD_TIMEOUT,
+    PLANT_FLAG_LOCKSTEP,
+    STATUS_SATURATED,
+    CommandFrame,
+    HeartbeatFrame,
+    RigCodec,
+)
 from drivers.rig_config import RigConfig
 from sim_plant.ground_motion import GroundMotion
 from sim_plant.plant import SimulatedPlant, System, load_system
@@ -109,6 +118,7 @@ class PlantNode:
         self._thread: threading.Thread | None = None
         self._nd = rig.n_dampers
         self._nf = rig.n_floors
+        self._load_cells = tuple(d for d, node in enumerate(rig.dampers) if node.force_can_id is not None)
         self._flags = PLANT_FLAG_LOCKSTEP if lockstep else 0
         period_s = 1.0 / rig.rate_hz
         #: real time: the plant samples this long after the runtime's start heartbeat arrived, every period
@@ -266,7 +276,8 @@ class PlantNode:
 
     def _publish(self, codec: RigCodec, send: object, plant: SimulatedPlant, tick: int, k: int,
                  accel: np.ndarray, drift: np.ndarray, force: np.ndarray) -> None:
-        """Truth first, then the accelerometers: a lockstep reader that has all floors has the truth too."""
+        """Truth and load cells first, then the accelerometers: a lockstep reader that has all floors has the
+        tick's truth and measured forces too."""
         effects, nf = self.effects, self._nf
         ground = float(self._ag[k])
         if effects is not None:
@@ -281,6 +292,12 @@ class PlantNode:
             meas = accel
         for msg in codec.encode_truth(tick, drift[:nf], force, ground):
             send(msg)  # type: ignore[operator]
+        for d in self._load_cells:
+            f = float(force[d])
+            if f == f:
+                send(codec.encode_force(d, f, tick))  # type: ignore[operator]
+            else:  # a collapsed model: the load cell reports saturation (the reader refuses it, reason range)
+                send(codec.encode_force(d, 0.0, tick, STATUS_SATURATED))  # type: ignore[operator]
         for i in range(nf):
             send(codec.encode_accel(i, float(meas[i]), tick))  # type: ignore[operator]
 

@@ -14,7 +14,7 @@ import math
 import numpy as np
 
 from core.errors import FrameError
-from drivers.codec import AccelFrame, PlantStatusFrame, RigCodec, TruthFrame
+from drivers.codec import AccelFrame, ForceFrame, PlantStatusFrame, RigCodec, TruthFrame
 
 FAULTS = {1: "stale_sensor", 2: "bus_fault", 4: "overrun_streak", 8: "nan_command", 16: "controller_error",
           32: "deadline_lost"}
@@ -34,6 +34,9 @@ class OracleReader:
         self.counter = [-1] * n
         self.fresh = [False] * n
         self.lost = [0] * n
+        nd = rig.n_dampers  # the load cells: the accelerometers' rule, a row per damper
+        self.force, self.force_tick, self.force_counter, self.force_lost = [0.0] * nd, [-NEVER] * nd, [-1] * nd, \
+            [0] * nd
         self.frames = 0
         self.rejected: dict[str, int] = {r: 0 for r in ("unknown_id", "dlc", "checksum", "range", "error_frame",
                                                           "counter")}
@@ -52,6 +55,8 @@ class OracleReader:
                 continue
             if isinstance(frame, AccelFrame):
                 self._accel(frame, tick)
+            elif isinstance(frame, ForceFrame):
+                self._force(frame, tick)
             elif isinstance(frame, TruthFrame):
                 self._truth(frame)
             elif isinstance(frame, PlantStatusFrame):
@@ -71,6 +76,19 @@ class OracleReader:
         self.last_tick[i] = tick
         self.fresh[i] = True
 
+    def _force(self, frame: ForceFrame, tick: int) -> None:
+        d = frame.damper_index
+        if self.force_counter[d] >= 0:
+            step = (frame.counter - self.force_counter[d]) % 256
+            if step == 0 or step > self.max_step:
+                self.force_counter[d] = frame.counter
+                self.rejected["counter"] += 1
+                return
+            self.force_lost[d] += step - 1
+        self.force_counter[d] = frame.counter
+        self.force[d] = frame.force_N
+        self.force_tick[d] = tick
+
     def _truth(self, part: TruthFrame) -> None:
         kind = "drift" if part.drift_m is not None else "force"
         self.parts[kind] = (part.counter, part)
@@ -86,7 +104,8 @@ class OracleReader:
 
     def stats(self) -> dict:
         return {"frames": self.frames, "rejected": dict(self.rejected),
-                "rejected_total": sum(self.rejected.values()), "lost_frames": list(self.lost)}
+                "rejected_total": sum(self.rejected.values()), "lost_frames": list(self.lost),
+                "lost_force_frames": list(self.force_lost)}
 
 
 class OracleGuard:
@@ -237,7 +256,8 @@ class OracleLoop:
                   "faults": [self.guard.faults], "safe": [float(self.guard.safe)], "overrun": [float(overrun)],
                   "rejected_total": [r.stats()["rejected_total"]], "controller_swaps": [self.slot.swaps],  # type: ignore[attr-defined]
                   "truth_ground_accel_mps2": [ground], "truth_disp_m": disp, "truth_drift_m": drift,
-                  "truth_force_N": force}
+                  "truth_force_N": force,
+                  "force_N": [f if t > -NEVER else nan for f, t in zip(r.force, r.force_tick, strict=True)]}
         if "firing" in self.schema:
             firing = getattr(controller, "firing", None)
             width = self.schema["firing"]

@@ -137,7 +137,7 @@ def _reference_command(codec: RigCodec, damper: int, cmd_V: float, counter: int,
     value = (raw << f["cmd_V"].start) | ((counter & 0xFF) << f["counter"].start) | ((mode & 0xFF) << f["mode"].start)
     payload = value.to_bytes(lay.length - 1, "little")
     return can.Message(arbitration_id=lay.frame_id, data=payload + bytes((frame_crc(lay.frame_id, payload),)),
-                       is_extended_id=False)
+                       is_extended_id=False, is_fd=codec.rig.fd, bitrate_switch=codec.rig.brs)
 
 
 def test_encode_command_matches_the_generic_encoder(codec: RigCodec, db) -> None:

@@ -271,6 +271,8 @@ def _same_state(fast: SensorReader, ref: SensorReader, snap_fast, snap_ref) -> N
         assert tf.drift_m.dtype == tr.drift_m.dtype == np.float64 and tf.force_N.dtype == np.float64
     assert snap_fast.plant_status == snap_ref.plant_status and fast.heartbeat == ref.heartbeat
     assert fast.truth_seen == ref.truth_seen
+    for name in ("force", "force_last_tick", "force_counter", "force_lost"):  # the load cells' state
+        assert np.array_equal(getattr(fast.tables, name), getattr(ref.tables, name)), name
 
 
 def test_inline_poll_path_matches_the_reference_on_random_and_corrupted_frames(rig) -> None:
@@ -282,7 +284,8 @@ def test_inline_poll_path_matches_the_reference_on_random_and_corrupted_frames(r
     errors: list[tuple[str, int]] = []
     fast = SensorReader(fast_bus, codec, rig, on_error_frame=lambda m: errors.append(("fast", m.arbitration_id)))
     ref = ReferenceReader(ref_bus, codec, rig, on_error_frame=lambda m: errors.append(("ref", m.arbitration_id)))
-    assert (fast.tables.kind_by_id >= 0).sum() == 3 and (fast.tables.kind_by_id < -1).sum() == 2  # all inline
+    # all inline: three accelerometers, the two truth frames and the load cell
+    assert (fast.tables.kind_by_id >= 0).sum() == 3 and (fast.tables.kind_by_id < -1).sum() == 3
     rng = np.random.default_rng(20240611)
     for tick in range(1500):
         for msg in mangled_tick(rng, codec, tick):

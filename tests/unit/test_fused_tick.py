@@ -80,7 +80,8 @@ class Flaky(Controller):
 
 
 def _traffic(codec: RigCodec, n_dampers: int, seed: int) -> dict[int, list]:
-    """Each tick's frames: clean node frames (floor 2 silent over 600..640), corrupted ticks now and then."""
+    """Each tick's frames: clean node frames (floor 2 silent over 600..640, load cell A over 1500..1540), corrupted
+    ticks now and then."""
     rng = np.random.default_rng(seed)
     ticks: dict[int, list] = {}
     for tick in range(N_TICKS + 60):
@@ -89,6 +90,8 @@ def _traffic(codec: RigCodec, n_dampers: int, seed: int) -> dict[int, list]:
             continue
         frames = [codec.encode_accel(i, float(rng.normal(0, 2.5)), tick) for i in range(3)
                   if not (i == 1 and 600 <= tick < 640)]
+        frames += [codec.encode_force(d, float(rng.normal(0, 1e4)), tick) for d in range(n_dampers)
+                   if not (d == 0 and 1500 <= tick < 1540)]  # a silent load cell: its last good value stays
         frames += codec.encode_truth(tick, rng.normal(0, 0.01, 3), rng.normal(0, 2e4, n_dampers),
                                      float(rng.normal(0, 3)))
         ticks[tick] = frames

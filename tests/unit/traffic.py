@@ -26,6 +26,12 @@ def mangled_tick(rng: np.random.Generator, codec: RigCodec, tick: int, n_dampers
                                       is_extended_id=False))
             continue
         frames.append(codec.encode_accel(i, accel, counter, status=status))
+    for d in range(len(codec.force_ids)):  # the load cells: the same kinds of fault as the accelerometers
+        counter = tick if rng.random() < 0.9 else tick + int(rng.choice([-1, 1, 2, 3, 5, 128]))
+        force = float(rng.normal(0, 1e4)) if rng.random() < 0.9 else float(rng.choice([
+            rng.uniform(-6e4, 6e4), 5e4, -5e4, 50000.01, -50000.01, 0.0]))
+        status = 0 if rng.random() < 0.95 else int(rng.choice([1, 2, 0xFE]))
+        frames.append(codec.encode_force(d, force, counter, status=status))
     if rng.random() < 0.9:
         drift, force = codec.encode_truth(tick + int(rng.choice([0, 0, 0, 1])), rng.normal(0, 0.05, 3),
                                           rng.normal(0, 2e4, n_dampers), float(rng.normal(0, 5)))
