@@ -166,3 +166,17 @@ def test_a_data_bitrate_without_fd_is_refused(tmp_path):
     path = _rig_variant(tmp_path, "rig.toml", **{"fd = true": "fd = false"})
     with pytest.raises(ConfigError, match="only CAN FD has a data bitrate"):
         load_rig(path)
+
+
+def test_the_load_cell_frame_is_what_classic_can_cannot_carry(tmp_path):
+    """MISO on classic CAN at 1 Mbit/s: refused with damper A's load cell on the bus, accepted without it (the
+    table counts exactly the frames the rig config sends)."""
+    classic = {"fd = true": "fd = false", "data_bitrate = 5_000_000": "# no data phase"}
+    with pytest.raises(ConfigError, match=r"worst-case load 8\d\.\d% of classic CAN at 1 Mbit/s is above "
+                                          r"max_load_percent = 80"):
+        load_rig(_rig_variant(tmp_path, "rig.toml", **classic))
+    no_cell = {"force_can_id = 0x128": "", "force_scale_N_per_lsb = 0.01": "", "force_range_N = 50000.0": ""}
+    rig = load_rig(_rig_variant(tmp_path, "rig.toml", **classic, **no_cell))
+    load = rig_bus_load(rig)
+    assert "DAMPER_FORCE_A" not in {f.name for f in load.frames} and rig.load_cells == ()
+    assert 0.70 < load.fraction < 0.80
