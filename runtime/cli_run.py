@@ -134,8 +134,9 @@ def _ensure_vcan(channel: str) -> bool:
     """Create and bring up a vcan interface when we are root and the kernel has the module."""
     if os.geteuid() != 0 or not channel.startswith("vcan") or shutil.which("ip") is None:
         return False
+    # MTU 72: a vcan that carries CAN FD frames too (a rig config with fd = true sends nothing else)
     cmds = [["modprobe", "vcan"], ["ip", "link", "add", "dev", channel, "type", "vcan"],
-            ["ip", "link", "set", "up", channel]]
+            ["ip", "link", "set", channel, "mtu", "72"], ["ip", "link", "set", "up", channel]]
     for cmd in cmds:
         if shutil.which(cmd[0]) is None:
             return False

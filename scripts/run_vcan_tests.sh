@@ -42,6 +42,10 @@ ensure_vcan() {  # create and bring up $CHANNEL if it is missing or down (needs 
     modprobe vcan 2>/dev/null || true
     ip link add dev "$CHANNEL" type vcan || { note "cannot create $CHANNEL (is the vcan module available?)"; return 1; }
   fi
+  # CAN FD (the rig configs say fd = true): vcan carries FD frames only at MTU 72, set while the link is down
+  if [ "$(cat "/sys/class/net/$CHANNEL/mtu")" != 72 ]; then
+    ip link set down "$CHANNEL" && ip link set "$CHANNEL" mtu 72 || { note "cannot set $CHANNEL mtu 72 (root needed)"; return 1; }
+  fi
   if ! ip link show "$CHANNEL" | grep -q '[<,]UP[,>]'; then
     ip link set up "$CHANNEL" || { note "cannot bring $CHANNEL up (root needed)"; return 1; }
   fi

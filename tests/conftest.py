@@ -34,7 +34,7 @@ def vcan_missing_reason() -> str | None:
         return (f"this kernel has no SocketCAN (CONFIG_CAN); run `make test-vcan` "
                 f"(scripts/run_vcan_tests.sh boots a VM with vcan) for the {VCAN_CHANNEL} tests")
     return (f"no CAN interface {VCAN_CHANNEL}; create it (modprobe vcan; ip link add dev {VCAN_CHANNEL} type vcan; "
-            f"ip link set up {VCAN_CHANNEL}) or run `make test-vcan`")
+            f"ip link set {VCAN_CHANNEL} mtu 72; ip link set up {VCAN_CHANNEL}) or run `make test-vcan`")
 
 
 def _need_vcan() -> None:

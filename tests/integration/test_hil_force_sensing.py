@@ -101,12 +101,20 @@ def _J(drift_m: np.ndarray, accel_mps2: np.ndarray, off: tuple[float, ...]) -> n
     return np.array(raw) / np.array(off)
 
 
-def hil_equals_sim(tmp_path: Path, rig_file: str, motion: GroundMotion, bus: str | None = None,
-                   plant: str = "auto", controller: str = "clipped-optimal") -> dict:
-    """A lockstep HIL run of a baseline law by name against simulate() of the same law on the wire's numbers."""
+def hil_equals_sim(tmp_path: Path, rig_file: str, motion: GroundMotion | None, bus: str | None = None,
+                   plant: str = "auto", controller: str = "clipped-optimal",
+                   record: tuple[str, float, float] | None = None, min_drift_m: float = 1e-3) -> dict:
+    """A lockstep HIL run of a baseline law by name against simulate() of the same law on the wire's numbers.
+    motion None: record = (name, pga_gal, duration_s) from its start, as a plant process loads it itself."""
     rig_path = rig_variant(tmp_path, rig_file, slew_V_per_s=float("inf"))
     rig = load_rig(rig_path)
     system = load_system(rig.system_path)
+    if motion is None:
+        name, pga_gal, duration_s = record  # type: ignore[misc]
+        motion = _short(load_record(name, system.dt_s, pga_gal), duration_s)
+        where = {"record": name, "pga_gal": pga_gal, "duration_s": duration_s}
+    else:
+        where = {"motion_object": motion, "record": motion.name}
     law = build_controller(controller, system)
     assert isinstance(law, ForceSensing)
     wire = WireForceController(law, rig)
@@ -114,8 +122,8 @@ def hil_equals_sim(tmp_path: Path, rig_file: str, motion: GroundMotion, bus: str
     written = np.array(wire.written)
     bare = simulate(system, build_controller(controller, system), motion)  # `quakeloop sim`: no wire, no guard
     opts = RunOptions(rig=rig_path, bus=bus or f"virtual:force-{tmp_path.name}", controller=controller,
-                      lockstep=True, motion_object=motion, record=motion.name, record_dir=str(tmp_path / "rec"),
-                      quiet=True, lockstep_timeout_s=10.0, plant=plant)
+                      lockstep=True, record_dir=str(tmp_path / "rec"), quiet=True, lockstep_timeout_s=10.0,
+                      plant=plant, **where)  # type: ignore[arg-type]
     s = run_hil(opts, out=_quiet).summary
     rec = read_recording(tmp_path / "rec")
     n = len(motion.accel_mps2)
@@ -136,7 +144,7 @@ def hil_equals_sim(tmp_path: Path, rig_file: str, motion: GroundMotion, bus: str
     # the bound is the frames' quantization (truth drift 1e-6 m, acceleration 1e-4 m/s^2: half a step) over the
     # passive-off measure; the summary rounds to 4 decimals on top
     bound = np.array([0.5e-6, 0.5e-4, 0.5e-6, 0.5e-4]) / np.array(off) + 1e-12
-    assert np.abs(rec["truth_drift_m"]).max() > 1e-3  # a millimetre of drift or more: the bound is a tight one
+    assert np.abs(rec["truth_drift_m"]).max() > min_drift_m  # (a millimetre of drift: the bound is a tight one)
     assert (np.abs(j_rec - j_ref) <= bound).all(), (j_rec, j_ref, bound)
     assert (np.abs(j_hil - j_ref) <= bound + 0.5e-4).all(), (j_hil, j_ref)
     j_bare = np.array(raw_measures(bare)) / np.array(off)
@@ -219,3 +227,28 @@ def test_a_silent_load_cell_stops_a_force_sensing_law_not_a_fis(tmp_path: Path) 
     other, rec_other, _ = results["0.6"]
     assert other.summary["safe_state_entries"] == 0 and other.loop.counters.force_stale_ticks == 0
     assert np.isnan(rec_other["force_N"][301:360, 0]).sum() == 0  # recorded all the same, last good value
+
+
+@pytest.mark.parametrize("spec", ["lyapunov", "configs/controllers/clipped_optimal_mimo.toml"])
+def test_quakeloop_run_takes_a_baseline_by_name_or_law_file(tmp_path: Path, spec: str) -> None:
+    import json
+    import subprocess
+    import sys
+
+    root = Path(__file__).resolve().parents[2]
+    cmd = [sys.executable, "-c", "import sys; from runtime.cli import dispatch; sys.exit(dispatch(sys.argv[1:]))",
+           "run", "--rig", "configs/rig_mimo.toml", "--bus", f"virtual:cli-law-{tmp_path.name}", "--lockstep",
+           "--duration", "0.5", "--controller", spec, "--record-dir", str(tmp_path / "rec"), "--json"]
+    proc = subprocess.run(cmd, cwd=root, capture_output=True, text=True, timeout=240)
+    assert proc.returncode == 0, proc.stderr
+    result = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert result["ticks"] == 501 and result["safe_state_entries"] == 0 and result["controller_errors"] == 0
+    rec = read_recording(tmp_path / "rec")
+    assert rec.summary["controller"] == ("lyapunov" if spec == "lyapunov" else "clipped-optimal")
+    assert np.isfinite(rec["force_N"]).all() and set(np.unique(rec["cmd_raw_V"])) <= {0.0, 1.2}
+
+
+def test_lockstep_from_a_record_name_as_a_plant_process_loads_it(tmp_path: Path) -> None:
+    """The path the vcan test takes (the plant loads the record itself), here on the in-process bus."""
+    out = hil_equals_sim(tmp_path, "rig_mimo.toml", None, record=("el_centro", 100.0, 0.6), min_drift_m=0.0)
+    assert out["switches"] >= 4

@@ -15,6 +15,7 @@ import time
 from pathlib import Path
 
 import can
+import numpy as np
 import pytest
 from test_hil_virtual import _opts, _quiet, injector, lockstep_equals_simulate, relaxed_rig, silent_accelerometer
 
@@ -45,6 +46,20 @@ def test_vcan_lockstep_with_plant_process_equals_offline_simulation_despite_malf
     for kind in counts:
         assert 0 < s["frames_rejected_by_reason"][kind] <= counts[kind]
     assert s["frames_rejected_by_reason"]["counter"] == 0
+
+
+def test_vcan_lockstep_clipped_optimal_over_can_fd_with_plant_process_equals_offline_simulation(
+        tmp_path: Path, vcan_channel: str) -> None:
+    """CAN FD frames with bit-rate switch over real SocketCAN (vcan0 at MTU 72): the plant process sends the load
+    cells' forces, the loop's reader decodes them and clipped-optimal (a ForceSensing law) gets them before each
+    evaluate; its commands equal simulate()'s on the wire's numbers, tick for tick (MIMO: two load cells)."""
+    from test_hil_force_sensing import hil_equals_sim
+
+    with open(f"/sys/class/net/{vcan_channel}/mtu") as f:
+        assert int(f.read()) == 72, "vcan0 is not CAN FD capable (scripts/run_vcan_tests.sh sets MTU 72)"
+    out = hil_equals_sim(tmp_path, "rig_mimo.toml", None, bus=vcan_channel, plant="process",
+                         record=("el_centro", 100.0, 0.6), min_drift_m=0.0)
+    assert out["switches"] >= 4 and np.isfinite(out["record"]["force_N"]).all()
 
 
 def test_vcan_silent_accelerometer_goes_safe_and_back(tmp_path: Path, vcan_channel: str) -> None:
