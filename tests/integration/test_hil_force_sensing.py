@@ -217,6 +217,7 @@ def test_a_silent_load_cell_stops_a_force_sensing_law_not_a_fis(tmp_path: Path) 
     s = law.summary
     assert s["ticks"] == len(motion.accel_mps2) and s["safe_state_entries_by_reason"]["stale_sensor"] == 1, s
     stale = law.loop.counters.force_stale_ticks
+    assert s["force_stale_ticks"] == stale and s["lost_force_frames"] == [0]  # 60 lost: beyond the counter gap
     assert 60 - rig.runtime.stale_ticks - 1 <= stale <= 60 - rig.runtime.stale_ticks + 1, stale
     assert [e["kind"] for e in rec.events].count("force_stale") == 1
     # the last good force is held while the cell is silent (the row shows it), then the new ones come
