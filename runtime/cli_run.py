@@ -134,8 +134,9 @@ def _ensure_vcan(channel: str) -> bool:
     """Create and bring up a vcan interface when we are root and the kernel has the module."""
     if os.geteuid() != 0 or not channel.startswith("vcan") or shutil.which("ip") is None:
         return False
+    # MTU 72: a vcan that carries CAN FD frames too (a rig config with fd = true sends nothing else)
     cmds = [["modprobe", "vcan"], ["ip", "link", "add", "dev", channel, "type", "vcan"],
-            ["ip", "link", "set", "up", channel]]
+            ["ip", "link", "set", channel, "mtu", "72"], ["ip", "link", "set", "up", channel]]
     for cmd in cmds:
         if shutil.which(cmd[0]) is None:
             return False
@@ -224,7 +225,7 @@ def _controller(spec: str | None, system: object, rig: object) -> tuple[Controll
     notice = ""
     if spec is None:
         spec, notice = default_controller_spec(system.name)  # type: ignore[attr-defined]
-    ctrl = make_controller(spec, rig.n_dampers, max(rig.v_max_V))  # type: ignore[attr-defined]
+    ctrl = _build_controller(spec, system, rig)
     meta = {"name": ctrl.name, "source": spec, "deployed_by": "quakeloop run"}
     if Path(spec).exists():
         import hashlib
@@ -233,6 +234,16 @@ def _controller(spec: str | None, system: object, rig: object) -> tuple[Controll
     else:
         meta["hash"] = spec
     return ctrl, meta, notice
+
+
+def _build_controller(spec: str, system: object, rig: object) -> Controller:
+    """A baseline law by name or law .toml (control.registry, as ``sim`` and ``evaluate`` resolve them), else a FIS
+    file, passive-on/off or a voltage (runtime.controllers.make_controller) at the rig's voltage limit."""
+    from control.registry import LAWS, build_controller
+
+    if spec in LAWS or spec.endswith(".toml"):
+        return build_controller(spec, system)  # type: ignore[arg-type]
+    return make_controller(spec, rig.n_dampers, max(rig.v_max_V))  # type: ignore[attr-defined]
 
 
 def _record_spec(opts: RunOptions) -> RecordSpec:
@@ -589,6 +600,9 @@ def _summary(loop: HILLoop, telemetry: Telemetry, system: object, motion: object
         "controller_errors": st["faults"]["controller_errors"],
         "write_errors": st["faults"]["write_errors"],
         "lockstep_timeouts": st["faults"]["lockstep_timeouts"],
+        # ticks a force-sensing controller ran on a load cell older than stale_ticks (safe state, stale_sensor)
+        "force_stale_ticks": st["faults"]["force_stale_ticks"],
+        "lost_force_frames": getattr(loop.reader, "lost_force_frames", []),
         "telemetry_dropped": loop.ring.dropped,
         "telemetry": telemetry.stats(),
         "stop_reason": loop.stop_reason,
@@ -609,7 +623,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rig", default="configs/rig.toml", help="rig config (default configs/rig.toml)")
     p.add_argument("--bus", default=None, help="vcan0 / can0 (socketcan) or virtual[:NAME]; default: the rig's "
                                                "channel, falling back to the virtual bus where there is no vcan")
-    p.add_argument("--controller", default=None, help="FIS file, passive-on, passive-off, a voltage; default: "
+    p.add_argument("--controller", default=None, help="FIS file, clipped-optimal, skyhook, lyapunov, a law .toml, "
+                                                      "passive-on, passive-off, a voltage; default: "
                                                       "configs/controllers/<system>_designed.fis.json or passive-on")
     add_record_arguments(p, default="el_centro")
     p.add_argument("--duration", type=float, default=None, help="seconds of the record to run (default: all)")
