@@ -2,7 +2,7 @@
 
 The tick path never blocks on this: the reader and the writer report what they saw
 (``note_error_frame``, ``note_failure``), and the runtime calls ``check()`` every few ticks (a
-sysfs read, ~10 us) and ``try_reopen()`` while the bus is not ok. After a reopen the attached
+sysfs read) and ``try_reopen()`` while the bus is not ok. After a reopen the attached
 reader and writer are rebound to the new bus object, so they keep their counters.
 
 python-can reports a down interface as ``can.CanOperationError`` (errno ENETDOWN) on send and

@@ -84,7 +84,7 @@ class RecordRing:
         self.buffer = bytearray(capacity * RECORD_SIZE)
         self.array = np.frombuffer(self.buffer, dtype=np.uint8)  # what the compiled code reads
         self.ctr = np.zeros(3, dtype=np.int64)
-        self._c = self.ctr_view = memoryview(self.ctr)  # Python ints from the same memory (a NumPy scalar: ~10x)
+        self._c = self.ctr_view = memoryview(self.ctr)  # Python ints from the same memory (no NumPy scalars)
         self._frames: list[can.Message | None] = [None] * capacity
         self.channel = channel  # the Message.channel of frames built from records
 

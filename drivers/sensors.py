@@ -103,7 +103,7 @@ def _receive_ring(bus: can.BusABC) -> RecordRing | None:
 class DecodedTruth:
     """One merged plant truth as the reader decoded it (drift per story and force per damper as lists of
     floats) and, built on first use and then kept, its ``TruthFrame``: the loop writes the lists into its
-    record directly, and two arrays and a frame a tick that nobody else reads cost ~4 us with the caches cold."""
+    record directly, and two arrays and a frame a tick that nobody else reads are tick work for nothing."""
 
     __slots__ = ("counter", "drift_m", "force_N", "ground_accel_mps2", "timestamp", "_frame")
 
@@ -133,7 +133,7 @@ class SensorSnapshot:
     Ages, fresh flags and counters are kept as tuples and become arrays (``age_ticks``, ``fresh``,
     ``counters``, built once, on first access), and the truth's arrays likewise (``truth``): the loop itself
     needs only ``oldest_age_ticks``, ``complete`` and the decoded truth's lists, and five small arrays a tick
-    that nobody reads cost ~8 us with the caches cold.
+    that nobody reads are tick work for nothing.
     """
 
     tick: int

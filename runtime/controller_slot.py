@@ -107,7 +107,7 @@ class ControllerSlot:
         defer=True (the HIL loop): the request's future is resolved only by ``resolve_deferred()``, which
         the loop calls after the tick's write. Resolving wakes the requesting thread (the deploy
         service), whose audit and reply work then competes for the GIL while the loop sleeps, not
-        in the middle of the swap tick (measured: up to 2.6 ms of swap-tick work otherwise).
+        in the middle of the swap tick (where it would be tick work: late commands).
         """
         if not self._pending:
             return None

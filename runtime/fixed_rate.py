@@ -80,7 +80,7 @@ class Histogram:
         self.span_us = span_us
         self.counts = np.zeros(span_us + 1, dtype=np.int64)
         # the same int64 bins as Python ints: add() runs up to three times a tick, and a NumPy scalar
-        # read-modify-write is ~10x the work of a memoryview one
+        # read-modify-write boxes a NumPy scalar each way where a memoryview reads and writes Python ints
         self._bins = memoryview(self.counts)
         self.n = 0
         self.max_ns = 0

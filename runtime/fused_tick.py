@@ -12,9 +12,10 @@ frames it encoded. ``tick_kernel`` does, on arrays only:
 * the command frames (``frame_kernel.encode_commands`` into the writer's ``CommandTables`` payloads),
 * the ring row (every field but the tick's and the controller's timings, which the loop adds after).
 
-Python interprets objects at ~0.1 us an attribute, so a tick walked step by step costs tens of microseconds with
-the caches cold after the loop's sleep; here the arrays are reached through address tables
-(``core.array_table``: one argument instead of ~40) and the call's own cost stays ~1 us. The pure-Python
+Python pays for every attribute and call it interprets, the more with the caches cold after the loop's sleep, so
+a tick walked step by step in Python is slow; here the arrays are reached through address tables
+(``core.array_table``: one argument instead of ~40), so the call costs the same whatever it carries, and one
+call does the work of what were three (the decode, the tick, the frames' encoding). The pure-Python
 twin the tests compare this with is ``tests/unit/oracle_tick.py`` (a whole tick of its own, never mixed in).
 """
 

@@ -204,11 +204,11 @@ class HILLoop:
     def wait_idle(self) -> None:
         """Sleep the calling thread (any but the loop's) until IDLE_AFTER_NS after the loop's next deadline.
 
-        Python work in another thread of this process takes the GIL from the loop: measured with 10 deploys
-        a second into a run, ticks overran 5-7x more often during the deploy service's own steps (decoding,
-        the signature check, building the controller) than elsewhere. Started right after a tick, a step of
-        under ~0.6 ms is done before the loop wakes again. Returns at once when the loop is not running in
-        real time (lockstep is paced by the plant, not the clock).
+        Python work in another thread of this process takes the GIL from the loop, so the deploy service's
+        own steps (decoding, the signature check, building the controller) overrun ticks when they run across
+        a deadline. Started right after a tick's work, a step shorter than the rest of the period is done
+        before the loop wakes again. Returns at once when the loop is not running in real time (lockstep is
+        paced by the plant, not the clock).
         """
         if self.lockstep or not self.running:
             return

@@ -72,7 +72,7 @@ class TickRing:
                 self.buffer[:] = np.nan
         self.columns: dict[str, np.ndarray] = {name: self.buffer[:, a:b] for name, (a, b) in self.offsets.items()}
         # the counters through a memoryview: the same int64 words, read and written as Python ints (a NumPy
-        # scalar read-modify-write is ~10x the work, four of them a tick); replaced with the views (release())
+        # scalar read-modify-write boxes NumPy scalars, four of them a tick); replaced with the views (release())
         self._ctr_view = memoryview(self._ctr)
         # head: next row the producer writes (monotonic; index = head % capacity); tail: next row to drain
         self._claimed = -1

@@ -2,8 +2,8 @@
 
 Why a process: Rerun's batching and the recording's chunk writes are Python and Rust work that holds
 the GIL in long stretches (and Rerun's own threads compete for the cores). In the loop's process that
-work delays the tick thread's wake-up by milliseconds (measured: rerun on -> overruns x3-x10 on this
-2-core box, see bench/bench_loop.py). Here the tick thread writes its record into shared memory exactly
+work delays the tick thread's wake-up by whole periods (``bench/bench_loop.py --compare-thread`` measures
+both layouts in one run). Here the tick thread writes its record into shared memory exactly
 as into the in-process ring (no lock, no syscall, no pickling) and a child process, which shares no GIL
 with it, drains it every ``period_s`` into the recording (``runtime.recording``) and Rerun
 (``runtime.rerun_view``).
