@@ -147,7 +147,8 @@ class InProcessBus(can.BusABC):
     def send_data(self, can_id: int, data: bytearray, fd: bool = False, brs: bool = False) -> None:
         """send(data_frame(can_id, data, fd, brs)) without building that frame: each receiver gets its record, or
         a Message built for it (the loop's command writer sends its encoded payloads this way)."""
-        self.check_open()
+        if not self._open:
+            self.check_open()
         self._deliver(0.0 if self.preserve_timestamps else time.time(), can_id, False, False, False, len(data), data,
                       fd, brs, False)
 

@@ -47,11 +47,8 @@ class CommandWriter:
     def _bind(self, bus: can.BusABC) -> None:
         self.bus = bus
         send_data = getattr(bus, "send_data", None)  # InProcessBus: a data frame sent without its Message
-        fd, brs = self._fd, self._brs
-        if send_data is not None:
-            self._send_data = send_data if not fd else lambda can_id, data: send_data(can_id, data, fd, brs)
-        else:
-            self._send_data = lambda can_id, data: self.bus.send(data_frame(can_id, data, fd, brs))
+        self._send_data = send_data if send_data is not None else \
+            lambda can_id, data, fd, brs: self.bus.send(data_frame(can_id, data, fd, brs))
 
     def write(self, cmd_V: np.ndarray, counter: int, mode: int = MODE_NORMAL) -> None:
         """Send one command frame per damper with this counter (the tick whose sensors produced it); a value
@@ -80,10 +77,10 @@ class CommandWriter:
 
     def _send_payloads(self) -> None:
         """One frame per damper from the encoded payloads in ``tables``."""
-        payload, send_data = self.tables.payload_bytes, self._send_data
+        payload, send_data, fd, brs = self.tables.payload_bytes, self._send_data, self._fd, self._brs
         for i, (can_id, a, b) in enumerate(self._frames):
             try:
-                send_data(can_id, payload[a:b])
+                send_data(can_id, payload[a:b], fd, brs)
             except (can.CanError, OSError) as exc:
                 self._failed(i, exc)
             self.sent += 1

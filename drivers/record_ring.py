@@ -111,13 +111,15 @@ class RecordRing:
     def push_fields(self, id_word: int, dlc: int, data: bytes | bytearray, flags: int, timestamp: float) -> bool:
         """Add a frame given as its record's fields (data at most 8 bytes: else push a Message); False when
         the ring is full (dropped and counted)."""
-        head = self._free_slot()
-        if head < 0:
+        c = self._c
+        head = c[HEAD]
+        if head - c[TAIL] >= self.capacity:  # _free_slot, inline: this is every frame's path
+            c[DROPPED] += 1
             return False
         i = head & self.mask
         RECORD.pack_into(self.buffer, i * RECORD_SIZE, id_word, dlc, len(data), flags, timestamp, data)
         self._frames[i] = None
-        self._c[HEAD] = head + 1  # last: publishes the frame
+        c[HEAD] = head + 1  # last: publishes the frame
         return True
 
     def _free_slot(self) -> int:
