@@ -70,9 +70,13 @@ class SensorSource(Protocol):
     frames (lockstep); both leave what they took in ``tables`` and raise ``core.errors.BusError`` when the bus
     failed."""
 
-    tables: SensorState
-    #: the simulated plant's latest status (its ``state``: 'done' / 'aborted' ends a run), or None
-    plant_status: object | None
+    @property
+    def tables(self) -> SensorState:
+        """The reader's state arrays (read-only here: a reader keeps its own)."""
+
+    @property
+    def plant_status(self) -> object | None:
+        """The simulated plant's latest status (its ``state``: 'done' / 'aborted' ends a run), or None."""
 
     @property
     def frames(self) -> int:
@@ -116,7 +120,9 @@ class RecordReader(SensorSource, Protocol):
     good frames decoded inside the tick's compiled call, and ``accept_pending`` for the rest when a frame needs
     the reader's reference path."""
 
-    ring: object
+    @property
+    def ring(self) -> object:
+        """The receive ring (``array``, ``ctr``); a reopened bus may give a new one."""
 
     def receive(self) -> None:
         """What arrived since the last call into ``ring``, never blocking; BusError when the bus failed."""

@@ -26,13 +26,14 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
 from core.cli_common import Parser, add_output_options, check_output_dir, check_output_file, notice, show_live_status
 from core.errors import BusError, QuakeloopError, UsageError
 from core.paths import config_path, find_config
-from drivers.rig_config import TELEMETRY_MODES
+from drivers.rig_config import TELEMETRY_MODES, RigConfig
 from runtime.controller_slot import ControllerSlot, warm_up
 from runtime.controllers import Controller, make_controller
 from runtime.fixed_rate import children_at_normal_priority
@@ -54,7 +55,24 @@ from runtime.run_report import RunTalk, summary_json, summary_text
 from runtime.telemetry import Telemetry
 from sim_plant.record_args import RecordSpec, add_record_arguments, record_spec
 
+if TYPE_CHECKING:
+    import can
+
+    from drivers.codec import RigCodec
+    from drivers.commands import CommandWriter
+    from drivers.sensors import SensorReader
+    from sim_plant.can_node import PlantNode
+    from sim_plant.ground_motion import GroundMotion
+    from sim_plant.plant import System
+
 log = logging.getLogger("quakeloop.runtime")
+
+
+class Closable(Protocol):
+    """What the run closes at its end (the deploy service a factory started)."""
+
+    def close(self) -> None: ...
+
 
 ROOT = Path(__file__).resolve().parent.parent
 CONTROLLERS_DIR = config_path("controllers")
@@ -96,7 +114,7 @@ class RunOptions:
     quiet: bool = False
     deploy_service_factory: Callable | None = None
     #: a ready ground motion instead of --record/--pga-gal (benchmarks: a 60 s artificial quake)
-    motion_object: object | None = None
+    motion_object: GroundMotion | None = None
     #: a ready Controller instead of a spec (tests, benchmarks); meta from controller_meta
     controller_object: Controller | None = None
     controller_meta: dict | None = None
@@ -146,11 +164,11 @@ def _ensure_vcan(channel: str) -> bool:
     return socketcan_available(channel)
 
 
-def choose_bus(requested: str | None, rig: object) -> tuple[str, str]:
+def choose_bus(requested: str | None, rig: RigConfig) -> tuple[str, str]:
     """(bus spec, notice). SocketCAN when available (or creatable), else an in-process virtual bus."""
     from drivers.bus import is_virtual, kernel_has_can, socketcan_available
 
-    spec = requested or rig.can_channel  # type: ignore[attr-defined]
+    spec = requested or rig.can_channel
     if is_virtual(spec):
         return (spec if ":" in spec else f"virtual:quakeloop-{os.getpid()}"), ""
     if socketcan_available(spec) or _ensure_vcan(spec):
@@ -166,12 +184,12 @@ def choose_bus(requested: str | None, rig: object) -> tuple[str, str]:
 class PlantHandle:
     """The software plant, as a thread of this process (virtual bus) or a child process (vcan)."""
 
-    def __init__(self, node: object | None = None, proc: subprocess.Popen | None = None,
-                 bus: object | None = None) -> None:
+    def __init__(self, node: PlantNode | None = None, proc: subprocess.Popen | None = None,
+                 bus: can.BusABC | None = None) -> None:
         self.node, self.proc, self.bus = node, proc, bus
 
     @classmethod
-    def thread(cls, rig: object, bus_spec: str, system: object, motion: object, lockstep: bool,
+    def thread(cls, rig: RigConfig, bus_spec: str, system: System, motion: GroundMotion, lockstep: bool,
                fifo_priority: int | None = None) -> PlantHandle:
         from drivers.bus import open_bus
         from sim_plant.can_node import PlantNode
@@ -207,9 +225,9 @@ class PlantHandle:
 
     def stop(self) -> None:
         if self.node is not None:
-            self.node.stop()  # type: ignore[attr-defined]
+            self.node.stop()
         if self.bus is not None:
-            self.bus.shutdown()  # type: ignore[attr-defined]
+            self.bus.shutdown()
             self.bus = None
         if self.proc is not None and self.proc.poll() is None:
             self.proc.terminate()
@@ -221,10 +239,10 @@ class PlantHandle:
 
 
 # -- building and running --------------------------------------------------------------------------------
-def _controller(spec: str | None, system: object, rig: object) -> tuple[Controller, dict, str]:
+def _controller(spec: str | None, system: System, rig: RigConfig) -> tuple[Controller, dict, str]:
     notice = ""
     if spec is None:
-        spec, notice = default_controller_spec(system.name)  # type: ignore[attr-defined]
+        spec, notice = default_controller_spec(system.name)
     ctrl = _build_controller(spec, system, rig)
     meta = {"name": ctrl.name, "source": spec, "deployed_by": "quakeloop run"}
     if Path(spec).exists():
@@ -236,14 +254,14 @@ def _controller(spec: str | None, system: object, rig: object) -> tuple[Controll
     return ctrl, meta, notice
 
 
-def _build_controller(spec: str, system: object, rig: object) -> Controller:
+def _build_controller(spec: str, system: System, rig: RigConfig) -> Controller:
     """A baseline law by name or law .toml (control.registry, as ``sim`` and ``evaluate`` resolve them), else a FIS
     file, passive-on/off or a voltage (runtime.controllers.make_controller) at the rig's voltage limit."""
     from control.registry import LAWS, build_controller
 
     if spec in LAWS or spec.endswith(".toml"):
-        return build_controller(spec, system)  # type: ignore[arg-type]
-    return make_controller(spec, rig.n_dampers, max(rig.v_max_V))  # type: ignore[attr-defined]
+        return build_controller(spec, system)
+    return make_controller(spec, rig.n_dampers, max(rig.v_max_V))
 
 
 def _record_spec(opts: RunOptions) -> RecordSpec:
@@ -251,13 +269,13 @@ def _record_spec(opts: RunOptions) -> RecordSpec:
     return RecordSpec(opts.record, opts.pga_gal, opts.record_units, opts.record_dt_s)
 
 
-def _truncate(motion: object, duration_s: float | None) -> object:
+def _truncate(motion: GroundMotion, duration_s: float | None) -> GroundMotion:
     if duration_s is None:
         return motion
     if duration_s <= 0:
         raise UsageError(f"--duration {duration_s}: must be > 0 s")
-    n = int(round(duration_s / motion.dt_s)) + 1  # type: ignore[attr-defined]
-    return motion.__class__(motion.name, motion.dt_s, motion.accel_mps2[:n], motion.source)  # type: ignore[attr-defined]
+    n = int(round(duration_s / motion.dt_s)) + 1
+    return motion.__class__(motion.name, motion.dt_s, motion.accel_mps2[:n], motion.source)
 
 
 def run_hil(opts: RunOptions, *, out: Callable[[str], None] = print,
@@ -368,7 +386,7 @@ def run_hil(opts: RunOptions, *, out: Callable[[str], None] = print,
         if opts.lockstep:
             heartbeat(0, False, 0)  # start handshake: the plant's sample 0 is our tick 0
         idle = stack.enter_context(idle_polling(
-            rig.runtime.idle_poll if opts.idle_poll is None else opts.idle_poll))  # type: ignore[attr-defined]
+            rig.runtime.idle_poll if opts.idle_poll is None else opts.idle_poll))
         if on_start is not None:
             on_start(loop, plant)
         sys.setswitchinterval(SWITCH_INTERVAL_S)
@@ -377,8 +395,13 @@ def run_hil(opts: RunOptions, *, out: Callable[[str], None] = print,
         # the tick limit is a backstop. Against a rig (no plant) it is the record length.
         limit = n_ticks if plant is None or opts.lockstep else 3 * n_ticks + 10 * rig.rate_hz
         if plant is not None and plant.proc is not None:  # a plant process that dies never says "done"
-            threading.Thread(target=lambda: (plant.proc.wait(), loop.limit_to(n_ticks)), daemon=True,
-                             name="quakeloop-plant-watch").start()
+            proc = plant.proc
+
+            def watch_plant() -> None:
+                proc.wait()
+                loop.limit_to(n_ticks)
+
+            threading.Thread(target=watch_plant, daemon=True, name="quakeloop-plant-watch").start()
         talk.loop_started(loop, n_ticks, rig.rate_hz)
         with frozen_heap() as gc_pauses:  # the imports' and set-up's objects are never scanned during the run
             try:
@@ -399,7 +422,7 @@ def run_hil(opts: RunOptions, *, out: Callable[[str], None] = print,
         write_summary(record_dir, summary)
     if record_dir is not None:
         if opts.export_csv:
-            export(record_dir, opts.export_csv)  # type: ignore[arg-type]
+            export(record_dir, opts.export_csv)
     return RunResult(summary, loop, record_dir, notices)
 
 
@@ -437,20 +460,20 @@ def _runtime_threads_realtime(stack: contextlib.ExitStack) -> str:
     return f"SCHED_FIFO priority {RUNTIME_FIFO_PRIORITY} (inherited by the relay, Zenoh and deploy threads)"
 
 
-def _open_telemetry(opts: RunOptions, rig: object, schema: dict, record_dir: Path | None, run_meta: dict,
+def _open_telemetry(opts: RunOptions, rig: RigConfig, schema: dict, record_dir: Path | None, run_meta: dict,
                     rerun_kwargs: dict, period_s: float, stack: contextlib.ExitStack,
                     out: Callable[[str], None]) -> Telemetry:
     """The ring and its sinks: in a child process (shared-memory ring) or on a thread of this process."""
     # QUAKELOOP_TELEMETRY overrides the rig's default where a whole environment wants it (the emulated vcan VM:
     # timing means nothing there and a second interpreter per run costs minutes)
-    mode = opts.telemetry or os.environ.get("QUAKELOOP_TELEMETRY") or rig.runtime.telemetry  # type: ignore[attr-defined]
+    mode = opts.telemetry or os.environ.get("QUAKELOOP_TELEMETRY") or rig.runtime.telemetry
     if mode not in TELEMETRY_MODES:
         raise UsageError(f"--telemetry {mode}: choose one of {', '.join(TELEMETRY_MODES)}")
     auto = mode == "auto"
     if auto:
         mode = "thread" if opts.lockstep else "process"
-    capacity = rig.runtime.telemetry_queue  # type: ignore[attr-defined]
-    flush_s = rig.runtime.recording_flush_s  # type: ignore[attr-defined]
+    capacity = rig.runtime.telemetry_queue
+    flush_s = rig.runtime.recording_flush_s
     if mode == "process" and (record_dir is not None or opts.rerun):
         from runtime.telemetry_process import SinkConfig, TelemetryProcess, TelemetryProcessError
 
@@ -482,12 +505,12 @@ def _open_telemetry(opts: RunOptions, rig: object, schema: dict, record_dir: Pat
     return Telemetry(ring, recorder=recorder, rerun=sink, period_s=period_s, flush_s=flush_s)
 
 
-def _await_plant(reader: object, plant: PlantHandle, timeout_s: float) -> None:
+def _await_plant(reader: SensorReader, plant: PlantHandle, timeout_s: float) -> None:
     """Before the loop starts: wait until the software plant announces 'waiting' (it starts on our heartbeat)."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         try:
-            reader.poll(0)  # type: ignore[attr-defined]
+            reader.poll(0)
         except BusError as exc:
             raise BusError(f"waiting for the software plant: {exc}") from exc
         status = getattr(reader, "plant_status", None)
@@ -499,25 +522,27 @@ def _await_plant(reader: object, plant: PlantHandle, timeout_s: float) -> None:
     raise BusError(f"the software plant did not announce itself within {timeout_s:.0f} s")
 
 
-def _send_stopped(writer: object, codec: object, loop: HILLoop) -> None:
+def _send_stopped(writer: CommandWriter, codec: RigCodec, loop: HILLoop) -> None:
     """Tell the plant (and the drivers) the runtime stopped; best effort, the bus may be gone."""
     try:
-        writer.bus.send(codec.encode_heartbeat(max(loop.tick, 0), "stopped", 0))  # type: ignore[attr-defined]
+        writer.bus.send(codec.encode_heartbeat(max(loop.tick, 0), "stopped", 0))
     except (OSError, BusError) as exc:
         log.info("could not send the 'stopped' heartbeat: %s", exc)
     except Exception as exc:  # noqa: BLE001 - python-can's CanError on a dead bus; shutting down anyway
         log.info("could not send the 'stopped' heartbeat: %s", exc)
 
 
-def _start_deploy(opts: RunOptions, rig: object, slot: ControllerSlot, loop: HILLoop, telemetry: Telemetry,
-                  notices: list[str], out: Callable[[str], None]) -> object | None:
+def _start_deploy(opts: RunOptions, rig: RigConfig, slot: ControllerSlot, loop: HILLoop, telemetry: Telemetry,
+                  notices: list[str], out: Callable[[str], None]) -> Closable | None:
     """The deploy engineer's Zenoh service, when the rig has an enabled [deploy] section."""
     section = getattr(rig, "deploy", {}) or {}
     if not section.get("enabled", False):
         return None
     factory = opts.deploy_service_factory
     if factory is None:
-        from runtime.deploy.service import start_deploy_service as factory  # lazily: Zenoh only when enabled
+        from runtime.deploy.service import start_deploy_service  # lazily: Zenoh only when enabled
+
+        factory = start_deploy_service
 
     def audit(event: dict) -> None:
         loop.events.append((loop.tick, "audit", json.dumps(event, default=str)))
@@ -543,7 +568,7 @@ def _restore_signal_handlers(old: dict) -> None:
 
 
 # -- results -----------------------------------------------------------------------------------------------
-def scores_from_recording(rec_dir: Path, system: object, motion: object, whole_record: bool = False) -> dict:
+def scores_from_recording(rec_dir: Path, system: System, motion: GroundMotion, whole_record: bool = False) -> dict:
     """J1-J4 of the run (truth drift, measured accelerations) against offline passive-off (compiled path).
 
     whole_record: the plant played the whole motion (it said "done"), so passive-off runs on all of it;
@@ -559,13 +584,14 @@ def scores_from_recording(rec_dir: Path, system: object, motion: object, whole_r
     ok = np.isfinite(drift).all(axis=1) & np.isfinite(accel).all(axis=1)
     if not ok.any():
         return {"J1": None, "J2": None, "J3": None, "J4": None, "scored_ticks": 0}
-    n = len(motion.accel_mps2) if whole_record else int(rec["tick"][ok, 0].max()) + 1  # type: ignore[attr-defined]
-    ref_motion = motion.__class__(motion.name, motion.dt_s, motion.accel_mps2[:n], motion.source)  # type: ignore
-    off = raw_measures(simulate_passive_population(system, np.zeros(1), ref_motion))  # type: ignore[arg-type]
+    n = len(motion.accel_mps2) if whole_record else int(rec["tick"][ok, 0].max()) + 1
+    ref_motion = motion.__class__(motion.name, motion.dt_s, motion.accel_mps2[:n], motion.source)
+    off = raw_measures(simulate_passive_population(system, np.zeros(1), ref_motion))
     d, a = np.abs(drift[ok]), accel[ok]
     run = (float(d.max()), float(np.abs(a).max()), float(np.sqrt((drift[ok] ** 2).mean(axis=0)).max()),
            float(np.sqrt((a ** 2).mean(axis=0)).max()))
-    out = {f"J{i + 1}": (round(r / o, 4) if o > 0 else None) for i, (r, o) in enumerate(zip(run, off, strict=True))}
+    out: dict[str, object] = {f"J{i + 1}": (round(r / o, 4) if o > 0 else None)
+                              for i, (r, o) in enumerate(zip(run, off, strict=True))}
     force = rec["truth_force_N"][ok]
     out.update({"scored_ticks": int(ok.sum()), "peak_drift_mm": round(run[0] * 1e3, 3),
                 "peak_accel_mps2": round(run[1], 3),
@@ -573,11 +599,11 @@ def scores_from_recording(rec_dir: Path, system: object, motion: object, whole_r
                 "peak_drift_story": int(np.argmax(d.max(axis=0))) + 1,
                 "peak_accel_floor": int(np.argmax(np.abs(a).max(axis=0))) + 1,
                 "peak_force_kN": {name: round(float(np.nanmax(np.abs(force[:, j]))) / 1e3, 2)
-                                  for j, name in enumerate(system.damper_names)}})  # type: ignore[attr-defined]
+                                  for j, name in enumerate(system.damper_names)}})
     return out
 
 
-def _summary(loop: HILLoop, telemetry: Telemetry, system: object, motion: object,
+def _summary(loop: HILLoop, telemetry: Telemetry, system: System, motion: GroundMotion,
              record_dir: Path | None, notices: list[str]) -> dict:
     """The run's counters and timing, and J1-J4 from the recording (closed or flushed by now)."""
     if telemetry.recorder is not None:
@@ -667,8 +693,10 @@ def _check_rerun(rerun: list[str] | None) -> None:
 
 def _export(result: RunResult, path: str) -> str | None:
     """The run exported (by suffix); None, or the one-line error (the run and its summary stand)."""
+    if result.record_dir is None:
+        return f"--export-csv {path}: the run was not recorded (--record-dir ''); nothing to export"
     try:
-        export(result.record_dir, path)  # type: ignore[arg-type]
+        export(result.record_dir, path)
     except OSError as exc:
         return f"--export-csv {path}: {exc.strerror or exc}; the run is recorded in {result.record_dir}"
     except QuakeloopError as exc:
