@@ -1,10 +1,11 @@
 """The HIL loop at 1 kHz for 60 s (python-can virtual bus, software plant in-process, telemetry to a Rerun
-file and to the recording), and the same controller evaluated the naive way with ``skfuzzy.control``.
+file and to the recording) with the controller ``make run`` runs (the designed MISO FIS), and the same
+controller evaluated the naive way with ``skfuzzy.control``.
 
 Reported: overruns (share of ticks), lateness p50/p99/max, the tick's work (read -> update -> guard ->
-write -> publish) and the controller's evaluate time (the tick's compiled call, runtime/fused_tick.py: FIS,
-guard and ring row), against skfuzzy's per-tick compute on the same
-FIS and the same recorded inputs (skfuzzy cannot keep 1 kHz: it runs a few hundred ticks after the
+write -> publish) and the controller's evaluate time (the tick's compiled call, runtime/fused_tick.py: with a
+FIS the frames' decode, the FIS, the guard, the frames' encoding and the ring row), against skfuzzy's per-tick
+compute on the same FIS and the same recorded inputs (skfuzzy cannot keep 1 kHz: it runs a few hundred ticks after the
 loop, and its outputs are compared with the compiled FIS's on those inputs).
 
 Set-up measured (the run's defaults where permitted): the tick thread SCHED_FIFO 50 and the in-process plant
@@ -21,6 +22,15 @@ Idle CPUs halting vs polling (``--idle-poll both``, the default: the whole bench
 peers included): with ``--idle-poll`` the runtime keeps idle CPUs polling at SCHED_IDLE for the run
 (runtime/idle_poll.py), so the loop's wake-up does not wait for a halted vCPU to be scheduled by the host.
 
+Stages (``--profile-seconds``, default 20 s: one more run, idle CPUs as the last run): each tick of that run split
+into read (the bus receive; the frames' decode is in the compiled call when the controller runs there), update
+(a Python controller's evaluate), guard+publish (the compiled call), write (the frames sent, the heartbeat, the
+bus health) and bookkeeping (the rest: the scheduler after its wake-up, the swap check, the ring row's timings,
+the histograms), by wrapping those methods on the run's loop (``StageProfile``).
+
+Each figure is printed as a ``FIGURE`` line beside its same-run peer (``bench.figures``; ``bench/run_all.py``
+writes them into docs/BENCHMARKS.md).
+
 Targets: overruns <= 0.1 % of ticks, lateness p99 < 100 us, tick work median < 50 us; the controller's
 compute per tick against skfuzzy's on the same inputs. Caveat printed with the result: the machine's load
 average (a shared 2-core box shows it in every number here; rerun on an idle machine for the loop's own
@@ -28,6 +38,7 @@ figures).
 
     python bench/bench_loop.py [--seconds 60] [--naive-ticks 300] [--controller FILE] [--no-rt]
                                [--telemetry process|thread] [--compare-thread] [--idle-poll off|on|both]
+                               [--profile-seconds 20]
 """
 
 from __future__ import annotations
@@ -45,7 +56,81 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from bench.figures import figure  # noqa: E402 - after the path set-up
+
 STARTER = ROOT / "configs" / "controllers" / "miso_starter.fis.json"
+#: what ``make run`` runs on the MISO rig (runtime.cli_run.default_controller_spec); the starter where it is missing
+DESIGNED = ROOT / "configs" / "controllers" / "miso_designed.fis.json"
+#: the stages of one tick as ``--profile-stages`` splits it (bookkeeping: the rest of the tick's work)
+STAGES = ("read", "update", "guard_publish", "write", "bookkeeping")
+
+
+class StageProfile:
+    """Per-tick time of each stage of the run's loop, in-run: the loop's stage methods (``_read`` or, when the
+    compiled call decodes the frames, ``_receive``; ``_evaluate``, ``_write``) and the compiled call
+    (``runtime.hil_loop.tick_kernel``: then the decode is in guard_publish) are wrapped on the instance for the
+    run, and each tick's share is taken when the loop adds its tick time to its histogram. The wrappers cost a
+    few clock reads a tick: the profiled run's tick is a little slower than a plain one (both are printed)."""
+
+    def __init__(self) -> None:
+        self._cur = [0, 0, 0, 0]  # read, update, guard_publish, write of the tick under way (ns)
+        self.samples: dict[str, list[int]] = {name: [] for name in (*STAGES, "tick")}
+        self._undo: list[tuple[object, str, object]] = []
+
+    def attach(self, loop: object) -> None:
+        """Wrap loop's stages (run_hil's on_start hook, before the first tick)."""
+        from runtime import hil_loop
+
+        for k, owner, name in ((0, loop, "_read"), (0, loop, "_receive"), (1, loop, "_evaluate"),
+                               (2, hil_loop, "tick_kernel"), (3, loop, "_write")):
+            if hasattr(owner, name):
+                self._wrap(owner, name, k)
+        hist = loop.tick_hist_ns  # type: ignore[attr-defined]
+        self._wrap_hist(hist)
+
+    def _wrap(self, owner: object, name: str, k: int) -> None:
+        inner, cur, clock = getattr(owner, name), self._cur, time.perf_counter_ns
+
+        def timed(*args: object) -> object:
+            t0 = clock()
+            try:
+                return inner(*args)
+            finally:
+                cur[k] += clock() - t0
+
+        self._undo.append((owner, name, inner))
+        setattr(owner, name, timed)
+
+    def _wrap_hist(self, hist: object) -> None:
+        add, cur, samples = hist.add, self._cur, self.samples  # type: ignore[attr-defined]
+        lists = [samples[name] for name in STAGES[:4]]
+        book, total = samples["bookkeeping"], samples["tick"]
+
+        def add_tick(value_ns: int) -> None:
+            add(value_ns)
+            for k in range(4):
+                lists[k].append(cur[k])
+            book.append(value_ns - sum(cur))
+            total.append(value_ns)
+            cur[0] = cur[1] = cur[2] = cur[3] = 0
+
+        hist.add = add_tick  # type: ignore[attr-defined]
+
+    def detach(self) -> None:
+        """Put the module-level kernel (and the loop's methods) back."""
+        for owner, name, original in reversed(self._undo):
+            setattr(owner, name, original)
+        self._undo.clear()
+
+    def summary_us(self) -> dict[str, dict[str, float]]:
+        """p50 / p99 / mean of each stage over the run's ticks (the first second left out: start-up)."""
+        out = {}
+        for name, values in self.samples.items():
+            v = np.asarray(values[1000:] or values, dtype=np.float64) / 1e3
+            if len(v):
+                out[name] = {"p50": round(float(np.median(v)), 1), "p99": round(float(np.percentile(v, 99)), 1),
+                             "mean": round(float(v.mean()), 1)}
+        return out
 
 
 def skfuzzy_system(fis: object) -> object:
@@ -185,8 +270,13 @@ def tick_work_peer(controller: object, ticks: int = 3000, gap_s: float = 0.0009)
                 if gap:
                     time.sleep(gap)
                 t0 = time.monotonic_ns()
-                # the loop's tick without its scheduler: read, then update -> guard -> publish -> write
-                loop._tick(t, loop._read(t), 0, False, t0, 0)  # noqa: SLF001
+                # the loop's tick without its scheduler, as run() does it: with the FIS compiled the receive, then
+                # the decode inside the tick's compiled call; else the read, then update -> guard -> write
+                if compiled:
+                    ok = loop._receive(t)  # noqa: SLF001
+                    loop._tick(t, ok, 0, False, t0, 0, read_in_kernel=ok)  # noqa: SLF001
+                else:
+                    loop._tick(t, loop._read(t), 0, False, t0, 0)  # noqa: SLF001
                 work.append(time.monotonic_ns() - t0)
                 node.drain()
                 if len(ring) > 4096:
@@ -210,7 +300,12 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seconds", type=float, default=60.0)
     ap.add_argument("--naive-ticks", type=int, default=300)
-    ap.add_argument("--controller", default=str(STARTER) if STARTER.exists() else None)
+    ap.add_argument("--controller", default=str(DESIGNED if DESIGNED.exists() else STARTER)
+                    if DESIGNED.exists() or STARTER.exists() else None,
+                    help="FIS file (default: the designed MISO FIS, what make run runs)")
+    ap.add_argument("--profile-seconds", type=float, default=20.0,
+                    help="seconds of one more run with each tick split into read / update / guard+publish / write / "
+                         "bookkeeping (0: none)")
     ap.add_argument("--no-rt", action="store_true", help="no SCHED_FIFO (the loop and the plant at normal priority)")
     ap.add_argument("--telemetry", choices=("process", "thread"), default="process")
     ap.add_argument("--bare-seconds", type=float, default=5.0,
@@ -229,6 +324,18 @@ def main() -> int:
               f"{a['lateness_us']['p99']} vs {b['lateness_us']['p50']}/{b['lateness_us']['p99']} us, tick work p50 "
               f"{a['tick_work_us']['p50']} vs {b['tick_work_us']['p50']} us; bare loop p99 "
               f"{_bare_p99(a)} vs {_bare_p99(b)} us")
+    if args.profile_seconds > 0:
+        plain = by_poll[-1]
+        prof = run_once(argparse.Namespace(**{**vars(args), "seconds": args.profile_seconds}), args.telemetry,
+                        polls[-1], profile=True, figures=False)
+        st = prof["stages_us"]
+        print(f"bench_loop: stages in-run ({args.profile_seconds:g} s profiled run, idle CPUs "
+              f"{'polling' if polls[-1] else 'halting'}), p50 / p99 us: "
+              + ", ".join(f"{name} {st[name]['p50']} / {st[name]['p99']}" for name in (*STAGES, "tick"))
+              + f"; tick work p50 {plain['tick_work_us']['p50']} us in the plain run")
+        for name in STAGES:
+            figure(f"stage {name} p50 (profiled run)", st[name]["p50"], "us", "the whole tick, same profiled run",
+                   st["tick"]["p50"], note="a share of the tick, not a race: ratio = tick / stage")
     rows = [by_poll[-1]]
     if args.compare_thread and args.telemetry != "thread":
         rows.append(run_once(args, "thread", polls[-1]))
@@ -240,11 +347,29 @@ def main() -> int:
     return 0
 
 
+def _figures(r: dict, idle: str, telemetry: str) -> None:
+    """The run's figures, each beside its same-run peer, for docs/BENCHMARKS.md (bench/run_all.py)."""
+    where = f"[idle CPUs {idle}, {telemetry} sinks]"
+    figure(f"tick work p50 {where}", r["tick_work_us"]["p50"], "us",
+           "the same tick outside the run, after a 0.9 ms sleep", r["tick_work_peer_us_p50"]["compiled_after_sleep"],
+           target="< 50 us")
+    bare = r["bare_loop"]
+    if bare is not None:
+        figure(f"lateness p99 {where}", r["lateness_us"]["p99"], "us", "a bare fixed-rate loop (empty tick)",
+               bare["lateness_us"]["p99"], target="< 100 us")
+        bare_pct = round(100.0 * bare["overruns"] / max(bare["ticks"], 1), 3)
+        figure(f"overruns {where}", r["overrun_pct"], "% of ticks", "a bare fixed-rate loop (empty tick)", bare_pct,
+               target="<= 0.1 %")
+    figure(f"controller per tick p50 {where}", r["controller_in_loop_us"]["p50"], "us",
+           "skfuzzy.control on the same inputs", r["skfuzzy_us_per_tick"])
+
+
 def _bare_p99(report: dict) -> object:
     return report["bare_loop"]["lateness_us"]["p99"] if report["bare_loop"] else "-"
 
 
-def run_once(args: argparse.Namespace, telemetry: str, idle_poll: bool) -> dict:
+def run_once(args: argparse.Namespace, telemetry: str, idle_poll: bool, profile: bool = False,
+             figures: bool = True) -> dict:
 
     import fis as fis_files
     from fis.controller import FISController
@@ -268,7 +393,13 @@ def run_once(args: argparse.Namespace, telemetry: str, idle_poll: bool) -> dict:
                           rerun=["save", str(Path(tmp) / "bench.rrd")], record_dir=str(Path(tmp) / "rec"),
                           quiet=True, motion_object=motion, rt=not args.no_rt, telemetry=telemetry,
                           idle_poll=idle_poll)
-        result = run_hil(opts, out=lambda _line: None)
+        stages = StageProfile() if profile else None
+        try:
+            result = run_hil(opts, out=lambda _line: None,
+                             on_start=None if stages is None else lambda loop, _plant: stages.attach(loop))
+        finally:
+            if stages is not None:
+                stages.detach()
         rec = read_recording(Path(tmp) / "rec")
         rrd_mb = (Path(tmp) / "bench.rrd").stat().st_size / 1e6
     with idle_polling(idle_poll):
@@ -297,6 +428,8 @@ def run_once(args: argparse.Namespace, telemetry: str, idle_poll: bool) -> dict:
         "telemetry_stats": s["telemetry"], "bare_loop": bare, "tick_work_peer_us_p50": peer_work,
         "idle_poll": s["idle_poll"],
     }
+    if stages is not None:
+        report["stages_us"] = stages.summary_us()
     print(json.dumps(report, indent=1))
     verdict = " ".join(f"{name}={'PASS' if ok else 'MISS'}" for name, ok in (
         ("overruns", overrun_pct <= 0.1), ("lateness_p99", late["p99"] < 100), ("tick_work_p50", work["p50"] < 50),
@@ -316,6 +449,8 @@ def run_once(args: argparse.Namespace, telemetry: str, idle_poll: bool) -> dict:
               f"and after): overruns {bare['overruns']} ({bare_pct:.2f} %), lateness p50/p99/max {b['p50']}/{b['p99']}/"
               f"{b['max']} us; HIL/bare lateness p50 {late['p50'] / max(b['p50'], 1e-9):.2f}x, p99 "
               f"{late['p99'] / max(b['p99'], 1e-9):.2f}x")
+    if figures:
+        _figures(report, "polling" if idle_poll else "halting", telemetry)
     print(f"bench_loop: peer, the same tick outside the run, the FIS as a Python controller vs inside the tick's "
           f"compiled call (runtime/fused_tick.py): "
           f"work p50 {peer_work['back_to_back']} vs {peer_work['compiled_back_to_back']} us back to back "

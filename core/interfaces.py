@@ -9,7 +9,7 @@ any reader or writer with these methods runs in the loop (the CAN drivers' ``Sen
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from typing import Protocol
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 
@@ -47,12 +47,22 @@ class Controller(ABC):
         return None
 
 
+@runtime_checkable
+class ForceSensing(Protocol):
+    """A controller that also reads the dampers' measured forces (N, one per damper, the load cells) each tick:
+    ``sense_force`` is called with the tick's forces right before ``evaluate`` (by ``analysis.simulation.simulate``
+    and by the HIL loop's update stage); the array is only valid during the call (copy what you keep)."""
+
+    def sense_force(self, force_N: np.ndarray) -> None: ...
+
+
 class SensorState(Protocol):
     """A reader's per-floor and truth state as arrays (``drivers.frame_kernel.SensorTables``): the loop's compiled
     tick reads them through ``table`` (addresses and shapes, ``core.array_table``)."""
 
     table: np.ndarray
     accel: np.ndarray  # (n_floors,) last valid absolute acceleration per floor, m/s^2
+    force: np.ndarray  # (n_dampers,) last valid measured damper force (load cell), N; 0 before any
 
 
 class SensorSource(Protocol):
@@ -60,9 +70,13 @@ class SensorSource(Protocol):
     frames (lockstep); both leave what they took in ``tables`` and raise ``core.errors.BusError`` when the bus
     failed."""
 
-    tables: SensorState
-    #: the simulated plant's latest status (its ``state``: 'done' / 'aborted' ends a run), or None
-    plant_status: object | None
+    @property
+    def tables(self) -> SensorState:
+        """The reader's state arrays (read-only here: a reader keeps its own)."""
+
+    @property
+    def plant_status(self) -> object | None:
+        """The simulated plant's latest status (its ``state``: 'done' / 'aborted' ends a run), or None."""
 
     @property
     def frames(self) -> int:
@@ -96,3 +110,22 @@ class Clock(Protocol):
 
 
 __all__ = ["Clock", "CommandSink", "Controller", "SensorSource", "SensorState"]
+
+
+@runtime_checkable
+class RecordReader(SensorSource, Protocol):
+    """A reader whose frames wait in a ring of ``struct can_frame``-like records (``ring``: its ``array`` and
+    ``ctr``, a ``drivers.record_ring.RecordRing``) that compiled code decodes (``drivers.sensors.SensorReader``).
+    The loop then splits ``read`` on a tick whose controller runs compiled: ``receive`` (into the ring), the
+    good frames decoded inside the tick's compiled call, and ``accept_pending`` for the rest when a frame needs
+    the reader's reference path."""
+
+    @property
+    def ring(self) -> object:
+        """The receive ring (``array``, ``ctr``); a reopened bus may give a new one."""
+
+    def receive(self) -> None:
+        """What arrived since the last call into ``ring``, never blocking; BusError when the bus failed."""
+
+    def accept_pending(self, tick: int) -> None:
+        """The ring's frames from its tail on, consumed: the good ones compiled, any other through the codec."""

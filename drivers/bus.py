@@ -35,8 +35,10 @@ MESSAGE_PARAMETERS = ("timestamp", "arbitration_id", "is_extended_id", "is_remot
                       "dlc", "data", "is_fd", "is_rx", "bitrate_switch", "error_state_indicator")
 
 
-def data_frame(can_id: int, data: bytearray) -> can.Message:
-    """A classic 11-bit data frame owning data (no copy)."""
+def data_frame(can_id: int, data: bytearray, fd: bool = False, brs: bool = False) -> can.Message:
+    """An 11-bit data frame owning data (no copy): classic, or CAN FD (with bit-rate switch if brs) when fd."""
+    if fd:
+        return can.Message(arbitration_id=can_id, data=data, is_extended_id=False, is_fd=True, bitrate_switch=brs)
     return can.Message(arbitration_id=can_id, data=data, is_extended_id=False)
 
 
@@ -58,6 +60,8 @@ RECEIVE_RING_FRAMES = 4096
 #: the same bound for a receiver that takes Messages (a plant node, a test's peer)
 RECEIVE_QUEUE_FRAMES = 1 << 16
 
+#: ids whose filter decision a receiver remembers before it starts over (random traffic cannot grow it unbounded)
+MAX_REMEMBERED_IDS = 4096
 #: the open in-process buses of each channel name (a tuple, replaced on open/close: a send reads it unlocked)
 _channels: dict[str, tuple[InProcessBus, ...]] = {}
 _channels_lock = threading.Lock()
@@ -82,11 +86,15 @@ class InProcessBus(can.BusABC):
         self.channel_info = f"in-process channel {channel!r}"
         self.receive_own_messages = receive_own_messages
         self.preserve_timestamps = preserve_timestamps
-        self._cond = threading.Condition()
+        # a plain Lock under the condition (nothing here takes it twice): a sender enters it directly, as C code,
+        # instead of through Condition.__enter__
+        self._lock = threading.Lock()
+        self._cond = threading.Condition(self._lock)
         self._messages: deque[can.Message] = deque()
         self._ring: RecordRing | None = None
         self._waiting = 0  # receivers blocked in recv (a send notifies only then)
         self._compiled: tuple[tuple[bool | None, int, int], ...] | None = None
+        self._takes_id: dict[int, bool] = {}  # (ext << 29 | id) -> whether the filters take it, filled as frames come
         self.rx_dropped = 0  # Messages dropped on a full receive queue
         self._open = True
         super().__init__(channel=channel, can_filters=can_filters, **kwargs)
@@ -97,6 +105,7 @@ class InProcessBus(can.BusABC):
     def _apply_filters(self, filters: Sequence[dict] | None) -> None:
         """set_filters(): applied to frames sent from now on (the sender matches them)."""
         self._compiled = _compile_filters(filters)
+        self._takes_id = {}
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         """The oldest frame (filtered when sent), waiting up to timeout (None: forever) on the condition."""
@@ -135,12 +144,13 @@ class InProcessBus(can.BusABC):
         super().shutdown()
 
     # -- what the drivers use beyond BusABC -------------------------------------------------------------------
-    def send_data(self, can_id: int, data: bytearray) -> None:
-        """send(data_frame(can_id, data)) without building that frame: each receiver gets its record, or a
-        Message built for it (the loop's command writer sends its encoded payloads this way)."""
-        self.check_open()
+    def send_data(self, can_id: int, data: bytearray, fd: bool = False, brs: bool = False) -> None:
+        """send(data_frame(can_id, data, fd, brs)) without building that frame: each receiver gets its record, or
+        a Message built for it (the loop's command writer sends its encoded payloads this way)."""
+        if not self._open:
+            self.check_open()
         self._deliver(0.0 if self.preserve_timestamps else time.time(), can_id, False, False, False, len(data), data,
-                      False, False, False)
+                      fd, brs, False)
 
     def drain(self) -> list[can.Message]:
         """Every frame received since the last call (never blocks)."""
@@ -183,10 +193,9 @@ class InProcessBus(can.BusABC):
             own = rx is self
             if own and not self.receive_own_messages:
                 continue
-            filters = rx._compiled  # noqa: SLF001 - the same class
-            if filters is not None and not _id_matches(filters, can_id, ext):
+            if rx._compiled is not None and not rx._takes(can_id, ext):  # noqa: SLF001 - the same class
                 continue  # the receiver's filters, as a kernel filter: never queued
-            with rx._cond:  # noqa: SLF001
+            with rx._lock:  # noqa: SLF001
                 ring = rx._ring  # noqa: SLF001
                 if ring is not None and len(data) <= 8:
                     if word < 0:
@@ -207,6 +216,19 @@ class InProcessBus(can.BusABC):
                         rx._messages.append(msg)  # noqa: SLF001
                 if rx._waiting:  # noqa: SLF001
                     rx._cond.notify()  # noqa: SLF001
+
+
+    def _takes(self, can_id: int, ext: bool) -> bool:
+        """Whether this bus's filters take the id: matched once per id, then remembered (until set_filters)."""
+        key = can_id | ext << 29
+        takes = self._takes_id.get(key)
+        if takes is None:
+            compiled = self._compiled
+            takes = compiled is None or _id_matches(compiled, can_id, ext)
+            if len(self._takes_id) >= MAX_REMEMBERED_IDS:
+                self._takes_id = {}
+            self._takes_id[key] = takes
+        return takes
 
 
 def receiver(bus: can.BusABC) -> Callable[[], list[can.Message]]:
@@ -279,11 +301,32 @@ def open_bus(spec: str, rig: RigConfig | None = None, *, ids: Sequence[int] | No
         if not kernel_has_can():
             raise BusError(f"cannot open CAN bus {spec!r}: this kernel has no CAN support; {_FIX_NO_CAN}")
         raise BusError(f"cannot open CAN bus {spec!r}: no CAN interface of that name; {_FIX_NO_IF.format(ch=spec)}")
+    fd = bool(rig is not None and rig.fd)
+    if fd:
+        check_fd_mtu(spec)
     try:
         return can.Bus(interface="socketcan", channel=spec, receive_own_messages=receive_own_messages,
-                       can_filters=filters)
+                       can_filters=filters, fd=fd)
     except (OSError, can.CanError) as exc:
         raise BusError(f"cannot open CAN bus {spec!r}: {exc}; check `ip link show {spec}`") from exc
+
+
+#: the MTU of a CAN interface that carries CAN FD frames (struct canfd_frame); 16 is classic only
+CANFD_MTU_BYTES = 72
+
+
+def check_fd_mtu(channel: str) -> None:
+    """A rig config with fd = true needs an FD-capable interface: a classic one (MTU 16) refuses every FD frame
+    with EINVAL at the first send, so say it before the run, with the fix."""
+    try:
+        mtu = int((NET_DIR / channel / "mtu").read_text().strip())
+    except (OSError, ValueError):
+        return  # no sysfs entry to read: the interface checks above have spoken
+    if mtu < CANFD_MTU_BYTES:
+        raise BusError(f"CAN bus {channel!r}: the rig config says [bus] fd = true but the interface's MTU is {mtu} "
+                       f"(classic CAN only); for vcan: ip link set {channel} down && ip link set {channel} mtu 72 && "
+                       f"ip link set {channel} up; for a controller: ip link set {channel} type can bitrate 1000000 "
+                       f"dbitrate 5000000 fd on (or set fd = false in the rig config)")
 
 
 def interface_up(channel: str) -> bool | None:

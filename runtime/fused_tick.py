@@ -1,17 +1,21 @@
 """The tick's update -> guard -> publish in one compiled call, for every tick and every controller.
 
 ``HILLoop._tick`` reads first (the reader's ``read``: its frames into its state arrays, ``drivers.frame_kernel``),
-evaluates a Python controller and the shadow if there are any, then calls ``tick_kernel`` once, and writes the
-guarded command. ``tick_kernel`` does, on arrays only:
+evaluates a Python controller and the shadow if there are any, then calls ``tick_kernel`` once, and sends the
+frames it encoded. ``tick_kernel`` does, on arrays only:
 
+* with a compiled FIS, the read's decode (``read=True``: ``frame_kernel.read_records`` on the reader's ring; the
+  loop only received), stopping with ``NEEDS_READER`` when a frame needs the reader's reference path,
 * the staleness of the floors (from the reader's state),
 * the FIS when the active controller is a compiled FIS (``fis.compiled.evaluate_kernel`` on its arrays),
 * the guard (``runtime.guard.guard_step``: faults, the safe state and its output, clamp and slew),
+* the command frames (``frame_kernel.encode_commands`` into the writer's ``CommandTables`` payloads),
 * the ring row (every field but the tick's and the controller's timings, which the loop adds after).
 
-Python interprets objects at ~0.1 us an attribute, so a tick walked step by step costs tens of microseconds with
-the caches cold after the loop's sleep; here the arrays are reached through address tables
-(``core.array_table``: one argument instead of ~40) and the call's own cost stays ~1 us. The pure-Python
+Python pays for every attribute and call it interprets, the more with the caches cold after the loop's sleep, so
+a tick walked step by step in Python is slow; here the arrays are reached through address tables
+(``core.array_table``: one argument instead of ~40), so the call costs the same whatever it carries, and one
+call does the work of what were three (the decode, the tick, the frames' encoding). The pure-Python
 twin the tests compare this with is ``tests/unit/oracle_tick.py`` (a whole tick of its own, never mixed in).
 """
 
@@ -34,16 +38,21 @@ from core.array_table import (
     f64_4,
     f64_5,
     i64_1,
+    i64_2,
     i64_3,
     u8_1,
+    u8_2,
 )
 from core.errors import UsageError
 from core.interfaces import Controller
 from core.numba_cache import tie_cache_to_sources
-from drivers import frame_kernel
+from drivers import frame_kernel, record_ring
+from drivers.codec import MODE_NORMAL, MODE_SAFE
 from drivers.frame_kernel import (
     NEVER,
     T_ACCEL,
+    T_FORCE,
+    T_FORCE_LAST_TICK,
     T_FRESH,
     T_INTS,
     T_LAST_TICK,
@@ -52,13 +61,17 @@ from drivers.frame_kernel import (
     T_TRUTH_FORCE,
     TRUTH_GROUND,
     TRUTH_VERSION,
+    CommandTables,
+    encode_commands,
+    read_records,
 )
+from drivers.record_ring import HEAD, RECORD_SIZE
 from fis import compiled as fis_compiled
 from fis.compiled import KERNEL_ARRAYS, CompiledFIS, evaluate_kernel
 from fis.controller import FISController
 from runtime import guard as guard_module
 from runtime.controller_slot import ControllerSlot
-from runtime.guard import F_BUS, F_STALE, SafetyGuard, guard_step
+from runtime.guard import F_BUS, F_STALE, G_SAFE, SafetyGuard, guard_step
 from runtime.ring import TickRing
 
 #: each FIS array the tick passes to evaluate_kernel: (CompiledFIS attribute, dtype, ndim), in its argument order
@@ -77,14 +90,27 @@ _FIS_INDEX = {name: k for k, (name, _, _) in enumerate(FIS_SPEC)}
 if tuple(name for name, _, _ in FIS_SPEC[:-1]) != KERNEL_ARRAYS:  # pragma: no cover - fis.compiled changed
     raise ImportError("runtime.fused_tick.FIS_SPEC no longer matches fis.compiled.KERNEL_ARRAYS: update FIS_SPEC")
 
-#: the loop table's arrays (TickTables): the guard's state, the row's columns, and the Python side's inputs
-(L_OUT, L_HOLD, L_VMAX, L_STATE, L_PARAMS, L_OFFSETS, L_CMD, L_SHADOW, L_FIRING) = range(9)
+#: the loop table's arrays (TickTables): the guard's state, the row's columns, the Python side's inputs, and the
+#: command frames' layout and payloads (the writer's ``CommandTables``: the kernel encodes what the writer sends)
+(L_OUT, L_HOLD, L_VMAX, L_STATE, L_PARAMS, L_OFFSETS, L_CMD, L_SHADOW, L_FIRING, L_CMD_LAYOUT, L_CMD_SCALE, L_CMD_CRC,
+ L_PAYLOAD, L_RX_RECORDS, L_RX_CTR) = range(15)
+#: tick_kernel's result: the command frames encoded into the writer's payloads, refused (a value outside
+#: 0..v_max: nothing encoded), or not asked for (a writer without CommandTables encodes in its own write)
+ENCODED, ENCODE_REFUSED, NOT_ENCODED = 1, -1, 0
+#: tick_kernel's result when it was asked to read (read=True) and a frame needs the reader's reference path: it
+#: stopped after the good frames before it (nothing else done); the caller takes the rest and calls again
+NEEDS_READER = 2
 #: ring columns the kernel fills (the starts of record_schema's fields), in L_OFFSETS, then the firing width
 ROW_FIELDS = ("tick", "time_s", "lateness_us", "accel_mps2", "age_ticks", "fresh", "cmd_raw_V", "cmd_V",
               "shadow_cmd_V", "faults", "safe", "overrun", "rejected_total", "controller_swaps",
-              "truth_ground_accel_mps2", "truth_disp_m", "truth_drift_m", "truth_force_N", "firing")
+              "truth_ground_accel_mps2", "truth_disp_m", "truth_drift_m", "truth_force_N", "force_N", "firing")
 (O_TICK, O_TIME, O_LATENESS, O_ACCEL, O_AGE, O_FRESH, O_CMD_RAW, O_CMD, O_SHADOW, O_FAULTS, O_SAFE, O_OVERRUN,
- O_REJECTED, O_SWAPS, O_GROUND, O_DISP, O_DRIFT, O_FORCE, O_FIRING, O_N_RULES) = range(len(ROW_FIELDS) + 1)
+ O_REJECTED, O_SWAPS, O_GROUND, O_DISP, O_DRIFT, O_FORCE, O_MEASURED_FORCE, O_FIRING,
+ O_N_RULES) = range(len(ROW_FIELDS) + 1)
+
+
+#: ring columns a ring may lack (a ring built before the load cells were on the bus has no force_N)
+OPTIONAL_FIELDS = ("firing", "force_N")
 
 
 def record_schema(n_floors: int, n_dampers: int, n_rules: int) -> dict[str, int]:
@@ -96,6 +122,7 @@ def record_schema(n_floors: int, n_dampers: int, n_rules: int) -> dict[str, int]
         "faults": 1, "safe": 1, "overrun": 1, "rejected_total": 1, "controller_swaps": 1,
         "truth_ground_accel_mps2": 1, "truth_disp_m": n_floors, "truth_drift_m": n_floors,
         "truth_force_N": n_dampers,
+        "force_N": n_dampers,  # measured: the load cells' last valid frame (NaN: none yet, or no load cell)
     }
     if n_rules:
         schema["firing"] = n_rules
@@ -126,8 +153,9 @@ class TickTables:
     """What one loop's ticks share: the guard's arrays, the ring's columns, the inputs the Python side fills
     (a Python controller's command, the shadow's, a firing vector), and each FIS controller's table."""
 
-    def __init__(self, guard: SafetyGuard, offsets: dict[str, tuple[int, int]], n_floors: int) -> None:
-        missing = [name for name in ROW_FIELDS if name != "firing" and name not in offsets]
+    def __init__(self, guard: SafetyGuard, offsets: dict[str, tuple[int, int]], n_floors: int,
+                 commands: CommandTables | None = None) -> None:
+        missing = [name for name in ROW_FIELDS if name not in OPTIONAL_FIELDS and name not in offsets]
         if missing:
             raise UsageError(f"tick ring: no column for {', '.join(missing)}; build it from record_schema")
         n_dampers = len(guard.out)
@@ -138,14 +166,34 @@ class TickTables:
         self.cmd = np.zeros(n_dampers)
         self.shadow = np.full(n_dampers, np.nan)
         self.firing = np.full(max(1, self.n_rules), np.nan)
-        self.arrays = ArrayTable([guard.out, guard.hold, guard.vmax_V, guard.state, guard.params, self.offsets,
-                                  self.cmd, self.shadow, self.firing],
-                                 ["guard.out", "guard.hold", "guard.vmax_V", "guard.state", "guard.params", "offsets",
-                                  "cmd", "shadow", "firing"])
-        self.table = self.arrays.table
+        #: the kernel encodes the command frames (into commands.payload) when the writer gave its tables
+        self.encodes = commands is not None and commands.layout.shape[0] == n_dampers
+        if self.encodes:
+            frames = (commands.layout, commands.scale, commands.crc, commands.payload)
+        else:  # never read: the writer encodes in its write
+            frames = (np.zeros((n_dampers, 4), dtype=np.int64), np.zeros((n_dampers, 2)), np.zeros(256, dtype=np.uint8),
+                      np.zeros((n_dampers, 8), dtype=np.uint8))
+        self._arrays = [guard.out, guard.hold, guard.vmax_V, guard.state, guard.params, self.offsets, self.cmd,
+                        self.shadow, self.firing, *frames]
+        #: the reader's receive ring (a RecordRing) the kernel reads with read=True (set_receive_ring)
+        self.rx_ring: object | None = None
+        self._build_table((np.zeros(RECORD_SIZE, dtype=np.uint8), np.zeros(3, dtype=np.int64)))
         self.no_fis = np.zeros(1, dtype=np.int64)  # fis_on False: never read
         # id(controller) -> (controller, its FISTables or None); the entry keeps both alive
         self._programs: dict[int, tuple[object, FISTables | None]] = {}
+
+    def set_receive_ring(self, ring: object) -> None:
+        """The reader's RecordRing (its ``array`` and ``ctr``), read by the kernel when asked (read=True); set again
+        when the reader's ring changes (a reopened bus)."""
+        self._build_table((ring.array, ring.ctr))  # type: ignore[attr-defined]
+        self.rx_ring = ring
+
+    def _build_table(self, rx: tuple[np.ndarray, np.ndarray]) -> None:
+        self.arrays = ArrayTable([*self._arrays, *rx],
+                                 ["guard.out", "guard.hold", "guard.vmax_V", "guard.state", "guard.params", "offsets",
+                                  "cmd", "shadow", "firing", "commands.layout", "commands.scale", "commands.crc",
+                                  "commands.payload", "rx.records", "rx.ctr"])
+        self.table = self.arrays.table
 
     def program(self, controller: Controller) -> np.ndarray | None:
         """The FIS table of controller when the kernel evaluates it (a one-FIS compiled FIS with the rig's
@@ -172,9 +220,17 @@ _FIS_EVALUATE = FISController.evaluate
 @nb.njit(cache=True)
 def tick_kernel(tick: int, sensors: np.ndarray, loop: np.ndarray, fis: np.ndarray, fis_on: bool, has_cmd: bool,
                 has_shadow: bool, have_sensors: bool, faults_in: int, stale_ticks: int, row_buf: np.ndarray,
-                row_i: int, lateness_us: float, overrun: bool, rejected_total: int, swaps: int, dt_s: float) -> int:
-    """Staleness, the FIS (fis_on) or the command the Python side put in the loop table (has_cmd), the guard and
-    the ring row (row_i >= 0); returns the tick's faults. have_sensors False: the read failed this tick."""
+                row_i: int, lateness_us: float, overrun: bool, rejected_total: int, swaps: int, dt_s: float,
+                encode: bool, read: bool) -> int:
+    """The read (read: the frames waiting in the reader's ring, ``read_records``), staleness, the FIS (fis_on)
+    or the command the Python side put in the loop table (has_cmd), the guard, the command frames (encode: the
+    writer's payloads, mode safe while the guard is safe) and the ring row (row_i >= 0); returns ENCODED,
+    ENCODE_REFUSED, NOT_ENCODED, or NEEDS_READER (read: a frame for the reader's reference path came, and only
+    the good frames before it were taken). have_sensors False: the read failed this tick."""
+    if read:
+        ctr = i64_1(loop, L_RX_CTR)
+        if read_records(u8_1(loop, L_RX_RECORDS), ctr, tick, sensors) < ctr[HEAD]:
+            return NEEDS_READER
     accel, last_tick, fresh = f64_1(sensors, T_ACCEL), i64_1(sensors, T_LAST_TICK), u8_1(sensors, T_FRESH)
     n_floors = accel.shape[0]
     faults = faults_in
@@ -209,11 +265,16 @@ def tick_kernel(tick: int, sensors: np.ndarray, loop: np.ndarray, fis: np.ndarra
     state = i64_1(loop, L_STATE)
     faults = guard_step(cmd, has_cmd, faults, out, f64_1(loop, L_HOLD), f64_1(loop, L_VMAX), state,
                         f64_1(loop, L_PARAMS))
+    encoded = NOT_ENCODED
+    if encode:
+        encoded = ENCODED if encode_commands(out, tick, MODE_SAFE if state[G_SAFE] else MODE_NORMAL,
+                                             i64_2(loop, L_CMD_LAYOUT), f64_2(loop, L_CMD_SCALE),
+                                             u8_1(loop, L_CMD_CRC), u8_2(loop, L_PAYLOAD)) else ENCODE_REFUSED
     if row_i >= 0:
         _write_row(row_buf[row_i], i64_1(loop, L_OFFSETS), tick, tick * dt_s, lateness_us, have_sensors, accel, age,
                    complete, has_cmd, cmd, out, has_shadow, f64_1(loop, L_SHADOW), faults, state[0], overrun,
                    rejected_total, swaps, sensors, fis_firing)
-    return faults
+    return encoded
 
 
 @nb.njit(inline="always")
@@ -268,14 +329,19 @@ def _write_row(row: np.ndarray, o: np.ndarray, tick: int, time_s: float, latenes
             row[o[O_DRIFT] + i] = drift[i]
         for d in range(n_dampers):
             row[o[O_FORCE] + d] = force[d]
+    if o[O_MEASURED_FORCE] >= 0:
+        measured, measured_tick = f64_1(sensors, T_FORCE), i64_1(sensors, T_FORCE_LAST_TICK)
+        for d in range(n_dampers):
+            ok = have_sensors and tick - measured_tick[d] < NEVER
+            row[o[O_MEASURED_FORCE] + d] = measured[d] if ok else np.nan
     if o[O_FIRING] >= 0:  # the ring's firing columns: the controller's firing if it has as many rules, else NaN
         same = firing.shape[0] == o[O_N_RULES]
         for r in range(o[O_N_RULES]):
             row[o[O_FIRING] + r] = firing[r] if same else np.nan
 
 
-#: tick_kernel inlines the guard's step, the array viewers, the reader's table layout and the FIS kernel
-KERNEL_SOURCES = (sys.modules[__name__], guard_module, array_table, frame_kernel, fis_compiled)
+#: tick_kernel inlines the guard's step, the array viewers, the reader's table and ring layouts and the FIS kernel
+KERNEL_SOURCES = (sys.modules[__name__], guard_module, array_table, frame_kernel, record_ring, fis_compiled)
 tie_cache_to_sources((tick_kernel,), KERNEL_SOURCES)
 
 
@@ -307,12 +373,13 @@ def compile_kernels(rig_path: str | None = None) -> None:
         bus.shutdown()
 
 
-def warm(sensors: np.ndarray, guard: SafetyGuard, ring: TickRing, n_floors: int, slot: ControllerSlot) -> TickTables:
+def warm(sensors: np.ndarray, guard: SafetyGuard, ring: TickRing, n_floors: int, slot: ControllerSlot,
+         commands: CommandTables | None = None) -> TickTables:
     """The loop's TickTables, with the kernel compiled (or loaded) for its argument types on copies of the state:
-    nothing the run sees changes."""
+    nothing the run sees changes (the scratch tables encode into payloads of their own)."""
     scratch = TickTables(SafetyGuard(guard.cfg), ring.offsets, n_floors)
     tick_kernel(0, sensors, scratch.table, scratch.no_fis, False, False, False, True, 0, 1,
-                np.full((1, ring.width), np.nan), -1, 0.0, False, 0, 0, 0.001)
-    tables = TickTables(guard, ring.offsets, n_floors)
+                np.full((1, ring.width), np.nan), -1, 0.0, False, 0, 0, 0.001, scratch.encodes, False)
+    tables = TickTables(guard, ring.offsets, n_floors, commands)
     tables.program(slot.active.controller)
     return tables
