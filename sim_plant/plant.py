@@ -236,6 +236,58 @@ def plant_advance(x, dst, dpar, story, bw_mask, f, Ad, Bg0, Bg1, Bf, ag0, ag1, c
             x[p, r] = work[r]
 
 
+@njit(cache=True, inline="always")
+def member_sense(x, dst, dpar, story, Ca, Da, f, a, d):
+    """One rig's damper forces f, absolute floor accelerations a and drifts d at the current tick.
+
+    x (2n,), dst (nd, 3): one member's states, every damper Bouc-Wen. The one sensing step of every
+    compiled whole-record path (the passive runs here, the GA's member kernel), so they cannot disagree.
+    """
+    ns = x.shape[0]
+    n = ns // 2
+    nd = story.shape[0]
+    for j in range(nd):
+        s = story[j]
+        if s >= 2:
+            dr, dv = x[s - 1] - x[s - 2], x[n + s - 1] - x[n + s - 2]
+        else:
+            dr, dv = x[0], x[n]
+        f[j] = bw_force(dst[j], dpar[j], dr * 100.0, dv * 100.0)
+    for i in range(n):
+        acc = 0.0
+        for c in range(ns):
+            acc += Ca[i, c] * x[c]
+        for j in range(nd):
+            acc += Da[i, j] * f[j]
+        a[i] = acc
+        d[i] = x[i] - x[i - 1] if i >= 1 else x[0]
+
+
+@njit(cache=True, inline="always")
+def member_advance(x, dst, dpar, story, Ad, Bg0, Bg1, Bf, f, ag0, ag1, cmd, dt, nsub, work):
+    """One rig to the next tick: the structure with forces f held, then its Bouc-Wen states at commands cmd."""
+    ns = x.shape[0]
+    n = ns // 2
+    nd = story.shape[0]
+    for r in range(ns):
+        acc = Bg0[r] * ag0 + Bg1[r] * ag1
+        for c in range(ns):
+            acc += Ad[r, c] * x[c]
+        for j in range(nd):
+            acc += Bf[r, j] * f[j]
+        work[r] = acc
+    for j in range(nd):
+        s = story[j]
+        if s >= 2:
+            d0, v0 = x[s - 1] - x[s - 2], x[n + s - 1] - x[n + s - 2]
+            d1, v1 = work[s - 1] - work[s - 2], work[n + s - 1] - work[n + s - 2]
+        else:
+            d0, v0, d1, v1 = x[0], x[n], work[0], work[n]
+        bw_advance(dst[j], dpar[j], d0 * 100.0, v0 * 100.0, d1 * 100.0, v1 * 100.0, cmd[j], dt, nsub[j])
+    for r in range(ns):
+        x[r] = work[r]
+
+
 @njit(cache=True)
 def _run_one_constant(x, dst, dpar, story, Ad, Bg0, Bg1, Bf, Ca, Da, ag, cmd, dt, nsub,
                       peak_drift, sumsq_drift, peak_acc, sumsq_acc, peak_force, k_start, k_stop, hist):
@@ -249,6 +301,8 @@ def _run_one_constant(x, dst, dpar, story, Ad, Bg0, Bg1, Bf, Ca, Da, ag, cmd, dt
     n = ns // 2
     nd = story.shape[0]
     f = np.zeros(nd)
+    a = np.zeros(n)
+    d = np.zeros(n)
     work = np.zeros(ns)
     N = ag.shape[0]
     record = hist.shape[0] > 0
@@ -256,56 +310,28 @@ def _run_one_constant(x, dst, dpar, story, Ad, Bg0, Bg1, Bf, Ca, Da, ag, cmd, dt
         if record:
             for c in range(ns):
                 hist[k, c] = x[c]
+        member_sense(x, dst, dpar, story, Ca, Da, f, a, d)
         for j in range(nd):
-            s = story[j]
-            if s >= 2:
-                dr, dv = x[s - 1] - x[s - 2], x[n + s - 1] - x[n + s - 2]
-            else:
-                dr, dv = x[0], x[n]
-            f[j] = bw_force(dst[j], dpar[j], dr * 100.0, dv * 100.0)
             af = abs(f[j])
             if af > peak_force[j]:
                 peak_force[j] = af
             if record:
                 hist[k, 4 * n + j] = f[j]
         for i in range(n):
-            acc = 0.0
-            for c in range(ns):
-                acc += Ca[i, c] * x[c]
-            for j in range(nd):
-                acc += Da[i, j] * f[j]
-            aa = abs(acc)
+            aa = abs(a[i])
             if aa > peak_acc[i]:
                 peak_acc[i] = aa
-            sumsq_acc[i] += acc * acc
-            d = x[i] - x[i - 1] if i >= 1 else x[0]
-            ad = abs(d)
+            sumsq_acc[i] += a[i] * a[i]
+            ad = abs(d[i])
             if ad > peak_drift[i]:
                 peak_drift[i] = ad
-            sumsq_drift[i] += d * d
+            sumsq_drift[i] += d[i] * d[i]
             if record:
-                hist[k, 2 * n + i] = d
-                hist[k, 3 * n + i] = acc
+                hist[k, 2 * n + i] = d[i]
+                hist[k, 3 * n + i] = a[i]
         if k + 1 == N:
             break
-        ag0, ag1 = ag[k], ag[k + 1]
-        for r in range(ns):
-            acc = Bg0[r] * ag0 + Bg1[r] * ag1
-            for c in range(ns):
-                acc += Ad[r, c] * x[c]
-            for j in range(nd):
-                acc += Bf[r, j] * f[j]
-            work[r] = acc
-        for j in range(nd):
-            s = story[j]
-            if s >= 2:
-                d0, v0 = x[s - 1] - x[s - 2], x[n + s - 1] - x[n + s - 2]
-                d1, v1 = work[s - 1] - work[s - 2], work[n + s - 1] - work[n + s - 2]
-            else:
-                d0, v0, d1, v1 = x[0], x[n], work[0], work[n]
-            bw_advance(dst[j], dpar[j], d0 * 100.0, v0 * 100.0, d1 * 100.0, v1 * 100.0, cmd[j], dt, nsub[j])
-        for r in range(ns):
-            x[r] = work[r]
+        member_advance(x, dst, dpar, story, Ad, Bg0, Bg1, Bf, f, ag[k], ag[k + 1], cmd, dt, nsub, work)
 
 
 @njit(cache=True, parallel=True)
@@ -346,8 +372,8 @@ def run_constant_command(x, dst, dpar, story, Ad, Bg0, Bg1, Bf, Ca, Da, ag, cmd,
                               peak_drift, sumsq_drift, peak_acc, sumsq_acc, peak_force, 0, ag.shape[0])
 
 
-KERNELS = (plant_outputs, plant_advance, _run_one_constant, run_constant_command_span, run_constant_command,
-           run_constant_history)
+KERNELS = (plant_outputs, plant_advance, member_sense, member_advance, _run_one_constant, run_constant_command_span,
+           run_constant_command, run_constant_history)
 KERNEL_SOURCES = (sys.modules[__name__], mr_damper)
 tie_cache_to_sources(KERNELS, KERNEL_SOURCES)  # the damper step is inlined: its edits recompile too
 
