@@ -1,10 +1,12 @@
 """The controller-design problem: J1..J4 of a population of FIS controllers on one ground motion.
 
-Every individual is one controller (``population_fis`` layout); the population is simulated in
-lockstep on ``SimulatedPlant(system, population=P)``: each tick the population kernel turns each
-rig's own floor accelerations into its command, and the command acts from tick k + delay on, exactly
-as ``analysis.simulation.simulate`` runs one controller (so the GA's J's and a later ``simulate`` of
-the exported controller agree up to the output grid). J1..J4 are the thesis's (eqs. 16-19, calcpi.m):
+Every individual is one controller (``population_fis`` layout). On Bouc-Wen dampers each member steps
+the whole record in compiled code (``member_kernel.simulate_members``, every core); a system with a
+stateless (FIS) damper model takes the per-tick path, the population stepped in lockstep on
+``SimulatedPlant(system, population=P)`` (``simulate_fis_population``, accelerometer inputs only). Both
+apply the command from tick k + delay on, exactly as ``analysis.simulation.simulate`` runs one
+controller (so the GA's J's and a later ``simulate`` of the exported controller agree up to the
+output grid), and give the same numbers (tests compare them). J1..J4 are the thesis's (eqs. 16-19, calcpi.m):
 max over floors first, then divided by the passive-off (0 V) response to the same motion.
 """
 
@@ -15,6 +17,7 @@ import time
 import numpy as np
 from numba import njit
 
+from analysis.design.member_kernel import KernelSetup, kernel_setup, simulate_members
 from analysis.design.population_fis import GA_GRID_POINTS, ControllerLayout, PopulationFIS
 from analysis.design.problem import Problem
 from analysis.evaluation import raw_measures
@@ -70,6 +73,30 @@ def simulate_fis_population(system: System, pfis: PopulationFIS, ag_mps2: np.nda
     return np.column_stack([peak_d.max(1), peak_a.max(1), np.sqrt(ss_d / N).max(1), np.sqrt(ss_a / N).max(1)])
 
 
+class MemberSimulator:
+    """Raw measures of a population on a record: the member kernel where it applies, else the per-tick path."""
+
+    def __init__(self, system: System, layout: ControllerLayout, n_grid: int = GA_GRID_POINTS,
+                 observer_config: object = None) -> None:
+        self.system, self.layout, self.n_grid = system, layout, n_grid
+        self.setup: KernelSetup | None = None
+        if all(d.is_bouc_wen for d in system.dampers):
+            self.setup = kernel_setup(system, layout, n_grid, observer_config)
+        elif not layout.is_accel_mamdani:
+            raise ConfigError(f"{system.name}: a FIS damper model runs on the per-tick path, which knows only "
+                              "floor-acceleration inputs and Mamdani outputs; use a Bouc-Wen system")
+        if layout.n_outputs != system.n_dampers:
+            raise ConfigError(f"layout has {layout.n_outputs} outputs; {system.name} has {system.n_dampers} dampers")
+        if self.setup is None and layout.n_inputs != system.n_floors:
+            raise ConfigError(f"layout {layout.n_inputs} in does not fit {system.name} ({system.n_floors} floors)")
+
+    def raw(self, X: np.ndarray, ag_mps2: np.ndarray) -> np.ndarray:
+        """(P, 4) max over floors of peak drift, peak accel, RMS drift, RMS accel."""
+        if self.setup is not None:
+            return simulate_members(self.setup, self.layout, X, ag_mps2)[0]
+        return simulate_fis_population(self.system, PopulationFIS(self.layout, X, self.n_grid), ag_mps2)
+
+
 def passive_off_measures(system: System, motion: GroundMotion) -> tuple[float, float, float, float]:
     """The J denominators: the 0 V response's max-over-floors peak/RMS drift and acceleration."""
     stats = simulate_passive_population(system, np.zeros(1), motion)
@@ -85,9 +112,7 @@ class ControllerDesignProblem(Problem):
                  n_grid: int = GA_GRID_POINTS) -> None:
         self.system = system
         self.layout = layout or ControllerLayout(n_outputs=system.n_dampers)
-        if self.layout.n_outputs != system.n_dampers or self.layout.n_inputs != system.n_floors:
-            raise ConfigError(f"layout {self.layout.n_inputs} in / {self.layout.n_outputs} out does not fit "
-                             f"{system.name} ({system.n_floors} floors, {system.n_dampers} dampers)")
+        self.simulator = MemberSimulator(system, self.layout, n_grid)
         self.motion = motion.resampled(system.dt_s)
         self.n_grid = n_grid
         self.passive_off = passive_off_measures(system, self.motion)
@@ -101,7 +126,6 @@ class ControllerDesignProblem(Problem):
 
     def _evaluate(self, X: np.ndarray) -> np.ndarray:
         t0 = time.perf_counter()
-        raw = simulate_fis_population(self.system, PopulationFIS(self.layout, X, self.n_grid),
-                                      self.motion.accel_mps2)
+        raw = self.simulator.raw(X, self.motion.accel_mps2)
         self.eval_seconds.append(time.perf_counter() - t0)
         return raw / np.asarray(self.passive_off)[None, :]

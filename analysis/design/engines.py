@@ -4,10 +4,14 @@ Every individual's objectives depend on its genes only (each rig of a population
 own; nothing mixes across members), so splitting a population into chunks and evaluating them
 anywhere gives bit-identical objectives: the engine changes the wall time, never the run.
 
-* ``serial``: ``problem.evaluate`` here (one core: the population kernel is one thread).
+* ``serial``: ``problem.evaluate`` here; the member kernel spreads the members over every core (numba threads).
 * ``processes``: a ``ProcessPoolExecutor`` with one chunk per worker; the problem is sent once per worker.
 * ``dask``: Dask ``distributed``; an embedded ``LocalCluster`` on 127.0.0.1 (no dashboard) by default,
   or a lab's scheduler by address. The problem is scattered to the workers once, chunks are submitted.
+
+The member kernel is itself parallel, so a worker runs it on as many numba threads as it has cores of its
+own (cores / workers here, the worker's Dask threads on a cluster): workers x threads never exceeds the
+cores, which would only add thread hand-off cost.
 """
 
 from __future__ import annotations
@@ -58,8 +62,16 @@ class SerialEngine:
 _WORKER_PROBLEM: Problem | None = None
 
 
-def _init_worker(blob: bytes) -> None:
+def set_kernel_threads(n_threads: int) -> None:
+    """numba threads for the member kernel's prange in this process (at least 1, at most numba's pool)."""
+    import numba
+
+    numba.set_num_threads(max(1, min(int(n_threads), numba.config.NUMBA_NUM_THREADS)))
+
+
+def _init_worker(blob: bytes, n_threads: int) -> None:
     global _WORKER_PROBLEM
+    set_kernel_threads(n_threads)
     _WORKER_PROBLEM = pickle.loads(blob)
 
 
@@ -84,7 +96,8 @@ class ProcessEngine:
             self.close()
             # spawn: a fresh interpreter per worker (no forked numba threads or open sockets)
             self._pool = ProcessPoolExecutor(self.n_workers, mp_context=get_context("spawn"),
-                                             initializer=_init_worker, initargs=(pickle.dumps(problem),))
+                                             initializer=_init_worker,
+                                             initargs=(pickle.dumps(problem), default_workers() // self.n_workers))
             self._problem_id = id(problem)
         parts = list(self._pool.map(_evaluate_in_worker, _chunks(X, self.n_workers)))
         return np.vstack(parts)
@@ -95,7 +108,8 @@ class ProcessEngine:
             self._pool = None
 
 
-def _evaluate_chunk(problem: Problem, X: np.ndarray) -> np.ndarray:
+def _evaluate_chunk(problem: Problem, X: np.ndarray, n_threads: int) -> np.ndarray:
+    set_kernel_threads(n_threads)
     return problem.evaluate(X)
 
 
@@ -115,7 +129,10 @@ class DaskEngine:
                                          processes=True, host="127.0.0.1", dashboard_address=None,
                                          worker_dashboard_address=None, silence_logs=40)
             self.client = Client(self._cluster)
-        self.n_workers = max(1, len(self.client.scheduler_info().get("workers", {})))
+        workers = self.client.scheduler_info().get("workers", {})
+        self.n_workers = max(1, len(workers))
+        # one chunk per worker: it may use the threads Dask gives it (1 on the embedded cluster)
+        self._threads = max(1, min((w.get("nthreads", 1) for w in workers.values()), default=1))
         self._scattered = None
         self._problem_id: int | None = None
 
@@ -123,7 +140,7 @@ class DaskEngine:
         if self._problem_id != id(problem):
             self._scattered = self.client.scatter(problem, broadcast=True)
             self._problem_id = id(problem)
-        futures = [self.client.submit(_evaluate_chunk, self._scattered, c, pure=False)
+        futures = [self.client.submit(_evaluate_chunk, self._scattered, c, self._threads, pure=False)
                    for c in _chunks(X, self.n_workers)]
         return np.vstack(self.client.gather(futures))
 

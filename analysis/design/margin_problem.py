@@ -12,9 +12,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from analysis.design.controller_problem import simulate_fis_population
+from analysis.design.controller_problem import MemberSimulator
 from analysis.design.nsga2 import Population
-from analysis.design.population_fis import GA_GRID_POINTS, ControllerLayout, PopulationFIS
+from analysis.design.population_fis import GA_GRID_POINTS, ControllerLayout
 from analysis.design.problem import Problem
 from analysis.evaluation import MARGIN, raw_measures
 from analysis.simulation import simulate_passive_population
@@ -41,9 +41,8 @@ class MarginDesignProblem(Problem):
                  n_grid: int = GA_GRID_POINTS) -> None:
         if not motions:
             raise ConfigError("margin design: the training set is empty")
-        if layout.n_outputs != system.n_dampers or layout.n_inputs != system.n_floors:
-            raise ConfigError(f"layout {layout.n_inputs} in / {layout.n_outputs} out does not fit {system.name}")
         self.system, self.layout, self.n_grid = system, layout, n_grid
+        self.simulator = MemberSimulator(system, layout, n_grid)
         self.motions = [m.resampled(system.dt_s) for m in motions]
         self.best = np.stack([best_passive_measures(system, m) for m in self.motions])  # (M, 4)
         xl, xu = layout.bounds()
@@ -55,8 +54,7 @@ class MarginDesignProblem(Problem):
 
     def case_ratios(self, X: np.ndarray) -> np.ndarray:
         """(P, M, 4) J_i / min(J_i,off, J_i,on) of every member on every training excitation."""
-        pfis = PopulationFIS(self.layout, X, self.n_grid)
-        return np.stack([simulate_fis_population(self.system, pfis, m.accel_mps2) / self.best[i][None, :]
+        return np.stack([self.simulator.raw(X, m.accel_mps2) / self.best[i][None, :]
                          for i, m in enumerate(self.motions)], axis=1)
 
     def _evaluate(self, X: np.ndarray) -> np.ndarray:

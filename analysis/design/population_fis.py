@@ -25,6 +25,7 @@ from core.errors import ConfigError
 from fis.compiled import trapezoid_weights
 
 GA_GRID_POINTS = 101
+OUTPUT_FORMS = ("mamdani", "sugeno")
 
 
 @dataclass(frozen=True)
@@ -38,42 +39,93 @@ class ControllerLayout:
     output_range: tuple[float, float] = (0.0, 1.2)     # V, command to the damper's current driver
     sigma_min: float = 0.02   # the seed code's sigma range is (0, 0.4]; 0 would be a degenerate MF
     sigma_max: float = 0.4
+    #: what each input reads (``accel:N``, ``drift:N``, ``drift_vel:N``, ``force:X``); () = accel:1..n_inputs
+    sources: tuple[str, ...] = ()
+    #: each input's universe; () = input_range for every input
+    input_ranges: tuple[tuple[float, float], ...] = ()
+    output_form: str = "mamdani"    # "mamdani" (centroid) or "sugeno" (zero order: one constant per rule)
+    switch: bool = False            # one more gene per output: the threshold of an on/off command
 
     def __post_init__(self) -> None:
         if self.n_rules < 1 or self.n_inputs < 1 or self.n_outputs < 1:
             raise ConfigError("controller layout: rules, inputs and outputs must all be >= 1")
         if not 0 < self.sigma_min < self.sigma_max:
             raise ConfigError(f"controller layout: need 0 < sigma_min={self.sigma_min} < sigma_max={self.sigma_max}")
+        if self.sources and len(self.sources) != self.n_inputs:
+            raise ConfigError(f"controller layout: {len(self.sources)} sources for {self.n_inputs} inputs")
+        if self.input_ranges and len(self.input_ranges) != self.n_inputs:
+            raise ConfigError(f"controller layout: {len(self.input_ranges)} input ranges for {self.n_inputs} inputs")
+        if any(not lo < hi for lo, hi in self.input_ranges):
+            raise ConfigError(f"controller layout: input ranges {self.input_ranges} need lower < upper")
+        if self.output_form not in OUTPUT_FORMS:
+            raise ConfigError(f"controller layout: output form {self.output_form!r}; use one of {OUTPUT_FORMS}")
 
     @property
     def n_vars(self) -> int:
         return self.n_inputs + self.n_outputs
 
     @property
-    def n_genes(self) -> int:
+    def n_mf_genes(self) -> int:
         return self.n_rules * self.n_vars * 2
+
+    @property
+    def n_genes(self) -> int:
+        return self.n_mf_genes + (self.n_outputs if self.switch else 0)
+
+    @property
+    def input_sources(self) -> tuple[str, ...]:
+        return self.sources or tuple(f"accel:{i + 1}" for i in range(self.n_inputs))
+
+    @property
+    def ranges(self) -> tuple[tuple[float, float], ...]:
+        """Each input's universe."""
+        return self.input_ranges or tuple(self.input_range for _ in range(self.n_inputs))
+
+    @property
+    def is_accel_mamdani(self) -> bool:
+        """The thesis's form: floor accelerations in order, centroid outputs, no switch."""
+        return (self.input_sources == tuple(f"accel:{i + 1}" for i in range(self.n_inputs))
+                and self.output_form == "mamdani" and not self.switch)
 
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """(xl, xu) per gene: centers in the variable's universe, sigmas in [sigma_min, sigma_max]."""
         lo = np.zeros((self.n_rules, self.n_vars, 2))
         hi = np.zeros_like(lo)
-        # input sigmas scale with the universe's half-width (1 on the thesis's +-1 m/s^2), so a universe
-        # widened to the training PGA keeps the thesis's MF shapes relative to it
-        half_width = (self.input_range[1] - self.input_range[0]) / 2
+        ranges = self.ranges
         for v in range(self.n_vars):
-            a, b = self.input_range if v < self.n_inputs else self.output_range
-            scale = half_width if v < self.n_inputs else 1.0
+            a, b = ranges[v] if v < self.n_inputs else self.output_range
+            # input sigmas scale with the universe's half-width (1 on the thesis's +-1 m/s^2), so a universe
+            # widened to the training PGA keeps the thesis's MF shapes relative to it
+            scale = (b - a) / 2 if v < self.n_inputs else 1.0
             lo[:, v, 0], hi[:, v, 0] = a, b
             lo[:, v, 1], hi[:, v, 1] = self.sigma_min * scale, self.sigma_max * scale
-        return lo.ravel(), hi.ravel()
+        xl, xu = lo.ravel(), hi.ravel()
+        if self.switch:  # thresholds strictly inside the output range, so both states stay reachable
+            a, b = self.output_range
+            margin = 0.02 * (b - a)
+            xl = np.concatenate([xl, np.full(self.n_outputs, a + margin)])
+            xu = np.concatenate([xu, np.full(self.n_outputs, b - margin)])
+        return xl, xu
 
     def decode(self, X: np.ndarray) -> np.ndarray:
         """(P, n_genes) -> params (P, rules, vars, 2) with [..., 0] = center and [..., 1] = sigma."""
+        X = self._genes(X)
+        return X[:, : self.n_mf_genes].reshape(X.shape[0], self.n_rules, self.n_vars, 2).copy()
+
+    def thresholds(self, X: np.ndarray) -> np.ndarray:
+        """(P, n_outputs) switch thresholds in V; NaN where the output does not switch."""
+        X = self._genes(X)
+        if not self.switch:
+            return np.full((X.shape[0], self.n_outputs), np.nan)
+        return X[:, self.n_mf_genes:].copy()
+
+    def _genes(self, X: np.ndarray) -> np.ndarray:
         X = np.atleast_2d(np.asarray(X, dtype=float))
         if X.shape[1] != self.n_genes:
             raise ConfigError(f"controller layout: {X.shape[1]} genes, expected {self.n_genes} "
-                              f"({self.n_rules} rules x {self.n_vars} variables x 2)")
-        return X.reshape(X.shape[0], self.n_rules, self.n_vars, 2).copy()
+                              f"({self.n_rules} rules x {self.n_vars} variables x 2"
+                              + (f" + {self.n_outputs} thresholds)" if self.switch else ")"))
+        return X
 
 
 @njit(cache=True)
@@ -172,7 +224,9 @@ class PopulationFIS:
 
 def individual_to_fis(layout: ControllerLayout, x: np.ndarray, name: str = "ga_designed",
                       description: str = "", damper_names: tuple[str, ...] = ()):  # noqa: ANN201 - fis.model.FIS
-    """The fis.model FIS of one chromosome: every variable has one gaussmf [sigma c] per rule.
+    """The fis.model FIS of one chromosome: every variable has one MF per rule (gaussmf [sigma c], or a
+    Sugeno constant [c]); inputs carry their source and outputs their switch threshold unless the layout is
+    the thesis's accelerometer-only Mamdani form (whose file is the thesis's, unchanged).
 
     Outputs are named after the dampers they drive (``cmd_A_V``) when damper_names are given.
     """
@@ -180,15 +234,35 @@ def individual_to_fis(layout: ControllerLayout, x: np.ndarray, name: str = "ga_d
 
     n_out = layout.n_outputs
     labels = damper_names if len(damper_names) == n_out else tuple(str(o + 1) for o in range(n_out))
-
     params = layout.decode(x)[0]
-    inputs = [Variable(f"accel_{i + 1}_mps2", layout.input_range,
-                       [MF(f"r{r + 1}", "gaussmf", (params[r, i, 1], params[r, i, 0])) for r in range(layout.n_rules)])
-              for i in range(layout.n_inputs)]
+    thresholds = layout.thresholds(x)[0]
+    plain = layout.is_accel_mamdani
+    inputs = []
+    for i, (src, rng) in enumerate(zip(layout.input_sources, layout.ranges, strict=True)):
+        extra = {} if plain else {"source": src}
+        inputs.append(Variable(source_variable_name(src), rng,
+                               [MF(f"r{r + 1}", "gaussmf", (params[r, i, 1], params[r, i, 0]))
+                                for r in range(layout.n_rules)], **extra))
     n_in = layout.n_inputs
-    outputs = [Variable(f"cmd_{labels[o]}_V", layout.output_range,
-                        [MF(f"r{r + 1}", "gaussmf", (params[r, n_in + o, 1], params[r, n_in + o, 0]))
-                         for r in range(layout.n_rules)])
-               for o in range(layout.n_outputs)]
+    sugeno = layout.output_form == "sugeno"
+    outputs = []
+    for o in range(n_out):
+        mfs = [MF(f"r{r + 1}", "constant", (params[r, n_in + o, 0],)) if sugeno
+               else MF(f"r{r + 1}", "gaussmf", (params[r, n_in + o, 1], params[r, n_in + o, 0]))
+               for r in range(layout.n_rules)]
+        extra = {"switch_threshold_V": float(thresholds[o])} if layout.switch else {}
+        outputs.append(Variable(f"cmd_{labels[o]}_V", layout.output_range, mfs, **extra))
     rules = [Rule(tuple([r + 1] * layout.n_inputs), tuple([r + 1] * layout.n_outputs)) for r in range(layout.n_rules)]
-    return FIS(name, "mamdani", inputs, outputs, rules, description=description).validate()
+    ops = {"defuzz_method": "wtaver"} if sugeno else {}
+    return FIS(name, "sugeno" if sugeno else "mamdani", inputs, outputs, rules, description=description,
+               **ops).validate()
+
+
+#: the unit each source kind's variable name carries
+_SOURCE_UNITS = {"accel": "mps2", "drift": "m", "drift_vel": "mps", "force": "N"}
+
+
+def source_variable_name(source: str) -> str:
+    """``accel:1`` -> ``accel_1_mps2``, ``drift_vel:2`` -> ``drift_vel_2_mps``, ``force:A`` -> ``force_A_N``."""
+    kind, _, arg = source.partition(":")
+    return f"{kind}_{arg}_{_SOURCE_UNITS.get(kind, '')}".rstrip("_")
