@@ -9,8 +9,14 @@ Populations are evaluated on every core (``--engine processes``, default), on a 
 (``serial``); every engine gives the same objectives. ``--checkpoint FILE`` is rewritten after each
 generation; ``--resume FILE`` continues such a run to the result it would have had uninterrupted.
 
-Genes: 10 rules x (3 inputs + n_dampers outputs) Gaussian MFs x (center, sigma); inputs are the
-absolute floor accelerations on [-1, 1] m/s^2 (saturated), outputs the damper commands on [0, 1.2] V.
+Genes: 10 rules x (inputs + n_dampers outputs) Gaussian MFs x (center, sigma); by default the inputs are
+the absolute floor accelerations on [-1, 1] m/s^2 (saturated), the outputs the damper commands on
+[0, 1.2] V (the thesis's accelerometer-only Mamdani FLC). ``--inputs`` picks other inputs: ``accel:N``,
+``drift:N`` and ``drift_vel:N`` (story N, estimated by the Kalman observer of control/observer.py from the
+floor accelerations and damper forces), ``force:X`` (damper X's load cell); their universes are the
+largest passive-on (1.2 V) response of the training motions (accelerations: +-2 x the PGA in m/s^2 per
+100 gal for margin). ``--output sugeno`` makes each rule's output one constant (weighted average);
+``--switch`` adds one gene per output, a threshold: the command is 1.2 V when the output reaches it, else 0 V.
 Objectives J1..J4 (peak/RMS drift and acceleration, max over floors, over passive-off) on the training
 record, the whole population simulated in lockstep. The compromise controller (``--compromise
 minmax``: smallest worst J; ``sum``: smallest sum) of the final first front is re-simulated with the
@@ -29,16 +35,19 @@ import numpy as np
 from analysis.design.controller_problem import OBJECTIVE_NAMES, ControllerDesignProblem
 from analysis.design.engines import ENGINES, make_engine
 from analysis.design.margin_problem import CaseRatioView, MarginDesignProblem, margin_wins, most_margin_wins
+from analysis.design.member_kernel import parse_source
 from analysis.design.nsga2 import CROSSOVERS, NSGA2CE, Population
-from analysis.design.population_fis import ControllerLayout
+from analysis.design.population_fis import OUTPUT_FORMS, ControllerLayout
 from analysis.design.training_set import load_training_motion, training_records
 from analysis.design.tuning import (
     ChromosomeController,
     DesignResult,
     deployed_controller,
     objective_table,
+    passive_on_peaks,
     run_design,
     validate,
+    validate_with_kernel,
     write_fis_json,
 )
 from core.cli_common import (
@@ -51,7 +60,7 @@ from core.cli_common import (
     seed_int,
     show_progress,
 )
-from core.errors import UsageError
+from core.errors import ConfigError, UsageError
 from sim_plant.ground_motion import GroundMotion
 from sim_plant.plant import System, load_system
 from sim_plant.record_args import add_record_arguments, motion_from_args
@@ -94,6 +103,13 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     p.add_argument("--training", default=",".join(training_records()),
                    help="margin: comma-separated training records (artificial-SEED or built-in names)")
     p.add_argument("--training-pga", default="100,200", help="margin: comma-separated training PGAs (gal)")
+    p.add_argument("--inputs", default=None, metavar="SRC,SRC,..",
+                   help="FIS inputs, e.g. drift_vel:1,force:A,accel:1 (accel:N, drift:N, drift_vel:N, force:X; "
+                        "default: accel:1..n_floors)")
+    p.add_argument("--output", choices=OUTPUT_FORMS, default="mamdani",
+                   help="output form: mamdani (centroid, the thesis's) or sugeno (zero order, one constant per rule)")
+    p.add_argument("--switch", action="store_true",
+                   help="on/off commands: 1.2 V when the FIS output reaches a designed threshold, else 0 V")
     p.add_argument("--input-range-mps2", type=float, default=None,
                    help="input universe +-R (default: 1 for thesis, 2 x the largest training PGA for margin)")
     p.add_argument("--engine", choices=ENGINES, default="processes", help="where populations are evaluated")
@@ -184,15 +200,39 @@ def margin_setup(args: argparse.Namespace, system: System, ga_system: System) ->
     pgas = _pgas(args.training_pga)
     motions = [_truncated(load_training_motion(r, system.dt_s, g), args.duration_s).resampled(ga_system.dt_s)
                for r in records for g in pgas]
-    return MarginDesignProblem(ga_system, motions, _layout(args, system, max(pgas)))
+    return MarginDesignProblem(ga_system, motions, _layout(args, system, max(pgas), motions))
 
 
-def _layout(args: argparse.Namespace, system: System, pga_gal: float) -> ControllerLayout:
+def parse_inputs(text: str | None, system: System) -> tuple[str, ...]:
+    """--inputs as a tuple of sources (checked against the system); () = the thesis's accelerations."""
+    if text is None:
+        return ()
+    sources = tuple(t.strip() for t in text.split(",") if t.strip())
+    if not sources:
+        raise UsageError("--inputs is empty; give sources, e.g. drift_vel:1,force:A,accel:1")
+    try:
+        for s in sources:
+            parse_source(s, system, "--inputs:")
+    except ConfigError as exc:
+        raise UsageError(str(exc)) from None
+    if len(set(sources)) != len(sources):
+        raise UsageError(f"--inputs {text!r}: a source is listed twice")
+    return sources
+
+
+def _layout(args: argparse.Namespace, system: System, pga_gal: float, motions: list[GroundMotion]) -> ControllerLayout:
     r = args.input_range_mps2 if args.input_range_mps2 is not None else (
         2.0 * pga_gal / 100.0 if args.objective == "margin" else 1.0)
     if not 0 < r < 100:
         raise UsageError(f"--input-range-mps2 {r}: the universe half-width must be in (0, 100) m/s^2")
-    return ControllerLayout(n_inputs=system.n_floors, n_outputs=system.n_dampers, input_range=(-r, r))
+    sources = parse_inputs(args.inputs, system)
+    n_in = len(sources) or system.n_floors
+    ranges: tuple[tuple[float, float], ...] = ()
+    if sources:
+        peaks = passive_on_peaks(system, motions)
+        ranges = tuple((-r, r) if s.startswith("accel:") else (-peaks[s], peaks[s]) for s in sources)
+    return ControllerLayout(n_inputs=n_in, n_outputs=system.n_dampers, input_range=(-r, r), sources=sources,
+                            input_ranges=ranges, output_form=args.output, switch=args.switch)
 
 
 def fingerprint(args: argparse.Namespace) -> dict:
@@ -207,7 +247,7 @@ def main(argv: list[str]) -> int:
     if args.resume is not None and not args.resume.is_file():
         raise UsageError(f"--resume {args.resume}: no such checkpoint file")
     problem = (margin_setup(args, system, ga_system) if args.objective == "margin"
-               else ControllerDesignProblem(ga_system, train, _layout(args, system, args.pga_gal)))
+               else ControllerDesignProblem(ga_system, train, _layout(args, system, args.pga_gal, [train])))
     engine = make_engine(args.engine, args.workers, args.scheduler)
     step, bar = _progress_bar(args.gen, show_progress(args))
     training_ratios: np.ndarray | None = None
@@ -254,10 +294,7 @@ def main(argv: list[str]) -> int:
         summary["chosen"]["training_cases_won_1pct"] = int(wins[result.chosen])
         summary["chosen"]["training_cases"] = int(training_ratios.shape[1])
     if not args.no_validate:
-        controller = deployed_controller(out, system.n_dampers) or ChromosomeController(
-            problem.layout, result.chosen_x, problem.n_grid)
-        summary["validation"] = {"record": args.record, "dt_s": system.dt_s, "duration_s": full.duration_s,
-                                 "evaluator": type(controller).__name__, **validate(system, controller, full)}
+        summary["validation"] = _validation(args, system, problem.layout, result.chosen_x, problem.n_grid, out, full)
     if args.plots is not None:
         summary["plots"] = _plots(args, result, f"quakeloop tune: {system.name}, {args.record} {args.pga_gal:g} gal")
     if args.json:
@@ -267,6 +304,19 @@ def main(argv: list[str]) -> int:
         for path in [summary["out"], *summary.get("plots", [])]:
             notice(args, f"wrote {path}")
     return 0
+
+
+def _validation(args: argparse.Namespace, system: System, layout: ControllerLayout, x: np.ndarray, n_grid: int,
+                out: Path, full: GroundMotion) -> dict:
+    """The pick re-simulated on the system's own step: the deployed FIS evaluator when the FIS engine runs
+    this form, else the GA's own evaluator (ChromosomeController, or the member kernel for the new forms)."""
+    head = {"record": args.record, "dt_s": system.dt_s, "duration_s": full.duration_s}
+    controller = deployed_controller(out, system.n_dampers)
+    if controller is None and layout.is_accel_mamdani:
+        controller = ChromosomeController(layout, x, n_grid)
+    if controller is None:
+        return {**head, "evaluator": "member_kernel", **validate_with_kernel(system, layout, x, n_grid, full)}
+    return {**head, "evaluator": type(controller).__name__, **validate(system, controller, full)}
 
 
 def _text(s: dict) -> str:

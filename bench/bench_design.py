@@ -1,34 +1,48 @@
-"""GA population evaluations per second: one core, every core (processes) and a Dask LocalCluster, one run.
+"""GA population evaluations per second: the member kernel beside the per-tick path, on every engine, one run.
 
 Problem: the thesis's controller design (10-rule Mamdani FIS, MISO) on the artificial training quake
-at 100 gal, the system's own 1 kHz step. Each engine first evaluates one warm-up population (worker
-start, numba cache load), then ``--repeats`` populations of ``--pop``; evaluations/s = individuals /
-wall time. The objectives of every engine are compared bit for bit (the engines must not change a run).
-The pop 200 x gen 200 design (40,200 evaluations on the full 30 s record) is extrapolated from the
-fastest engine's rate measured on the first ``--record-s`` seconds (evaluation cost is linear in the
-record's length); ``--record-s 30`` measures on the full record. Target: under 15 min on this 2-core
-machine. Run as a script; the last line is the summary bench/run_all.py collects.
+at 100 gal, the system's own 1 kHz step. Peers in the same run: the per-tick path
+(``simulate_fis_population``: the population stepped tick by tick through ``SimulatedPlant``, the FIS kernel
+once per tick) and the whole-member kernel (``member_kernel``) on one numba thread, on every core (numba
+threads, ``--engine serial``), on processes and on a Dask LocalCluster. Each first evaluates one warm-up
+population (worker start, numba cache load), then ``--repeats`` populations of ``--pop``; evaluations/s =
+individuals / wall time. The kernel's objectives must equal the per-tick path's (rtol 1e-12) and be
+identical on every engine.
+
+``--tune-gen G`` (G > 0) also runs ``quakeloop tune --pop 200 --gen G`` on the full 30 s record (one
+training record, the thesis's objective, default engine) in a subprocess and reports its measured wall
+time; G = 200 is the thesis's scale, a smaller G is extrapolated linearly and says so. Target: under
+15 min on this 2-core machine. Run as a script; the last line is the summary bench/run_all.py collects.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import subprocess
 import sys
 import time
 from pathlib import Path
 
+import numba
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
 
-from analysis.design.controller_problem import ControllerDesignProblem  # noqa: E402
+from analysis.design.controller_problem import ControllerDesignProblem, simulate_fis_population  # noqa: E402
 from analysis.design.engines import default_workers, make_engine  # noqa: E402
+from analysis.design.population_fis import PopulationFIS  # noqa: E402
+from bench.figures import figure  # noqa: E402
 from sim_plant.ground_motion import GroundMotion, load_record  # noqa: E402
 from sim_plant.plant import load_system  # noqa: E402
 
 TARGET_MIN = 15.0
-THESIS_EVALS = 200 * 201   # initial population + 200 generations of 200 children
 FULL_RECORD_S = 30.0
+
+
+def thesis_evaluations(pop: int, gen: int) -> int:
+    return pop * (gen + 1)  # initial population + gen generations of pop children
 
 
 def measure(engine_name: str, problem: ControllerDesignProblem, X: np.ndarray, repeats: int,
@@ -45,12 +59,32 @@ def measure(engine_name: str, problem: ControllerDesignProblem, X: np.ndarray, r
     return repeats * len(X) / wall, F
 
 
+def per_tick_rate(problem: ControllerDesignProblem, X: np.ndarray) -> tuple[float, np.ndarray]:
+    """The per-tick path, one population (its FIS kernel is one thread)."""
+    ag = problem.motion.accel_mps2
+    simulate_fis_population(problem.system, PopulationFIS(problem.layout, X[:2]), ag[:50])  # compile / load
+    t0 = time.perf_counter()
+    raw = simulate_fis_population(problem.system, PopulationFIS(problem.layout, X), ag)
+    return len(X) / (time.perf_counter() - t0), raw / np.asarray(problem.passive_off)[None, :]
+
+
+def tune_wall_s(gen: int) -> tuple[float, dict]:
+    """Wall time of `quakeloop tune --pop 200 --gen gen` on the full training record (a fresh process)."""
+    cmd = [sys.executable, "-c", "import sys; from runtime.cli import dispatch; sys.exit(dispatch(sys.argv[1:]))",
+           "tune", "--pop", "200", "--gen", str(gen), "--seed", "1",
+           "--no-validate", "--json", "--no-progress", "--out", "/tmp/bench_design_tune.fis.json"]
+    t0 = time.perf_counter()
+    out = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, check=True)
+    return time.perf_counter() - t0, json.loads(out.stdout)
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--pop", type=int, default=16)
     p.add_argument("--repeats", type=int, default=2)
     p.add_argument("--record-s", type=float, default=5.0)
     p.add_argument("--workers", type=int, default=default_workers())
+    p.add_argument("--tune-gen", type=int, default=0, help="also time `quakeloop tune --pop 200 --gen G` (0: skip)")
     args = p.parse_args()
     system = load_system("miso")
     full = load_record("artificial", system.dt_s, 100.0)
@@ -60,23 +94,43 @@ def main() -> int:
     rng = np.random.default_rng(1)
     X = problem.xl + rng.random((args.pop, problem.n_var)) * (problem.xu - problem.xl)
     rates, objectives = {}, {}
-    for name in ("serial", "processes", "dask"):
-        rates[name], objectives[name] = measure(name, problem, X, args.repeats, args.workers)
-        print(f"{name:<10} {rates[name]:8.2f} evaluations/s ({args.record_s:g} s record, pop {args.pop}, "
-              f"workers {1 if name == 'serial' else args.workers})", flush=True)
-    same = all(np.array_equal(objectives["serial"], F) for F in objectives.values())
-    best = max(rates, key=rates.get)
-    full_rate = rates[best] * args.record_s / FULL_RECORD_S
-    minutes = THESIS_EVALS / full_rate / 60
-    print(f"identical objectives across engines: {same}")
-    how = f"extrapolated from {args.record_s:g} s" if args.record_s < FULL_RECORD_S else "measured rate"
-    print(f"pop 200 x gen 200 on the full {FULL_RECORD_S:g} s record with {best}: {minutes:.1f} min "
-          f"({how}; target < {TARGET_MIN:g} min)")
-    print(f"bench_design: serial {rates['serial']:.1f}/s, processes {rates['processes']:.1f}/s "
-          f"(x{rates['processes'] / rates['serial']:.2f}), dask {rates['dask']:.1f}/s "
-          f"(x{rates['dask'] / rates['serial']:.2f}) on {args.workers} workers; 200x200 design {minutes:.1f} min "
-          f"[{'met' if minutes < TARGET_MIN else 'MISSED'} < {TARGET_MIN:g}]; identical {same}")
-    return 0 if same else 1
+    rates["per-tick"], objectives["per-tick"] = per_tick_rate(problem, X)
+    all_threads = numba.get_num_threads()
+    numba.set_num_threads(1)
+    rates["kernel 1 thread"], objectives["kernel 1 thread"] = measure("serial", problem, X, args.repeats, 1)
+    numba.set_num_threads(all_threads)
+    rates[f"kernel {all_threads} threads"], objectives[f"kernel {all_threads} threads"] = measure(
+        "serial", problem, X, args.repeats, 1)
+    for name in ("processes", "dask"):
+        rates[f"kernel {name}"], objectives[f"kernel {name}"] = measure(name, problem, X, args.repeats, args.workers)
+    for name, rate in rates.items():
+        print(f"{name:<18} {rate:9.2f} evaluations/s ({args.record_s:g} s record, pop {args.pop})", flush=True)
+    kernel_F = objectives["kernel 1 thread"]
+    same = all(np.array_equal(kernel_F, F) for k, F in objectives.items() if k.startswith("kernel"))
+    close = bool(np.allclose(kernel_F, objectives["per-tick"], rtol=1e-12, atol=0))
+    print(f"kernel objectives identical across engines: {same}; equal to the per-tick path (rtol 1e-12): {close}")
+    figure("member kernel, one thread", rates["kernel 1 thread"], "evaluations/s", "per-tick path, one thread",
+           rates["per-tick"], better="higher", note=f"{args.record_s:g} s record at 1 kHz, pop {args.pop}")
+    best = max((k for k in rates if k.startswith("kernel")), key=rates.get)
+    figure(f"member kernel, {best}", rates[best], "evaluations/s", "member kernel, one thread",
+           rates["kernel 1 thread"], better="higher", note=f"{args.workers} cores")
+    us = 1e6 / (rates[best] * args.record_s / full.dt_s)
+    extrapolated = thesis_evaluations(200, 200) / (rates[best] * args.record_s / FULL_RECORD_S) / 60
+    line = (f"bench_design: per-tick {rates['per-tick']:.1f}/s, kernel 1 thread {rates['kernel 1 thread']:.1f}/s "
+            f"(x{rates['kernel 1 thread'] / rates['per-tick']:.1f}), best {best} {rates[best]:.1f}/s "
+            f"({us:.2f} us wall per member-tick); 200x200 extrapolated {extrapolated:.1f} min")
+    if args.tune_gen > 0:
+        wall, summary = tune_wall_s(args.tune_gen)
+        minutes = wall / 60 * (200 / args.tune_gen)
+        how = "measured" if args.tune_gen == 200 else f"extrapolated from gen {args.tune_gen}"
+        print(f"quakeloop tune --pop 200 --gen {args.tune_gen}: {wall:.1f} s wall (GA loop "
+              f"{summary['seconds_total']:.1f} s, engine {summary['engine']}, {summary['workers']} workers)")
+        figure("tune pop 200 x gen 200, one 30 s record", minutes, "min", "target", TARGET_MIN, better="lower",
+               target=f"< {TARGET_MIN:g} min", note=how)
+        line += f"; tune 200x{args.tune_gen} {wall / 60:.1f} min wall -> 200x200 {minutes:.1f} min ({how}) " \
+                f"[{'met' if minutes < TARGET_MIN else 'MISSED'} < {TARGET_MIN:g}]"
+    print(line + f"; identical {same}, equal to per-tick {close}")
+    return 0 if same and close else 1
 
 
 if __name__ == "__main__":

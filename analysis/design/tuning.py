@@ -126,6 +126,44 @@ def validate(system: System, controller: Controller, motion: GroundMotion) -> di
     return out
 
 
+def passive_on_peaks(system: System, motions: list[GroundMotion], v_on: float = 1.2) -> dict[str, float]:
+    """Largest |response| of passive-on over the motions, per source: the universes of non-acceleration inputs.
+
+    Passive-on is the response the controller must beat, so its range covers what a good controller sees;
+    larger excursions saturate at the universe's ends, as the thesis's accelerations do.
+    """
+    peaks: dict[str, float] = {}
+    n = system.n_floors
+    for m in motions:
+        r = simulate(system, Passive(system.n_dampers, v_on), m)
+        vel_below = np.hstack([np.zeros((len(r.vel_mps), 1)), r.vel_mps[:, :-1]])
+        values = {**{f"accel:{i + 1}": np.abs(r.accel_mps2[:, i]).max() for i in range(n)},
+                  **{f"drift:{i + 1}": np.abs(r.drift_m[:, i]).max() for i in range(n)},
+                  **{f"drift_vel:{i + 1}": np.abs(r.vel_mps[:, i] - vel_below[:, i]).max() for i in range(n)},
+                  **{f"force:{name}": np.abs(r.force_N[:, j]).max() for j, name in enumerate(system.damper_names)}}
+        for k, v in values.items():
+            peaks[k] = max(peaks.get(k, 0.0), float(v))
+    if any(not v > 0 for v in peaks.values()):
+        raise UsageError("the training motions leave an input at rest under passive-on; its universe would be "
+                         "empty (give longer or stronger training motions)")
+    return peaks
+
+
+def validate_with_kernel(system: System, layout: ControllerLayout, x: np.ndarray, n_grid: int,
+                         motion: GroundMotion) -> dict[str, dict[str, float]]:
+    """validate() for a form the FIS engine does not run: the member kernel on the system's own step."""
+    from analysis.design.controller_problem import MemberSimulator, passive_off_measures
+
+    motion = motion.resampled(system.dt_s)
+    off = np.asarray(passive_off_measures(system, motion))
+    on = simulate(system, Passive(system.n_dampers, 1.2), motion)
+    raw_on = np.array([on.peak_drift_m().max(), on.peak_accel_mps2().max(), on.rms_drift_m().max(),
+                       on.rms_accel_mps2().max()])
+    raw = MemberSimulator(system, layout, n_grid).raw(np.atleast_2d(x), motion.accel_mps2)[0]
+    return {name: dict(zip(("J1", "J2", "J3", "J4"), (float(v) for v in values / off), strict=True))
+            for name, values in (("controller", raw), ("passive_on", raw_on))}
+
+
 def write_fis_json(layout: ControllerLayout, x: np.ndarray, path: Path, description: str,
                    damper_names: tuple[str, ...] = ()) -> Path:
     """Export a chromosome as a fis.model FIS through the FIS engine's JSON writer."""
