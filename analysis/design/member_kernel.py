@@ -53,8 +53,8 @@ def parse_source(text: str, system: System, where: str = "source") -> tuple[int,
                               f"its dampers are {', '.join(system.damper_names) or 'none'}")
         return _FORCE, system.damper_names.index(arg)
     if not arg.isdigit() or not 1 <= int(arg) <= system.n_floors:
-        what = "floor" if kind == "accel" else "story"
-        raise ConfigError(f"{where} {text!r}: {system.name} has {what}s 1..{system.n_floors}")
+        what = "floors" if kind == "accel" else "stories"
+        raise ConfigError(f"{where} {text!r}: {system.name} has {what} 1..{system.n_floors}")
     return SOURCE_KINDS.index(kind), int(arg) - 1
 
 

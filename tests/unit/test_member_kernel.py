@@ -150,7 +150,7 @@ def test_source_errors_name_the_source_and_the_fix() -> None:
     miso = load_system("miso")
     assert parse_source("force:A", miso) == (3, 0)
     assert parse_source("drift_vel:3", miso) == (2, 2)
-    for bad, match in (("velocity:1", "use accel:N"), ("accel:4", "floors 1..3"), ("drift:0", "storys? 1..3"),
+    for bad, match in (("velocity:1", "use accel:N"), ("accel:4", "floors 1..3"), ("drift:0", "stories 1..3"),
                        ("force:B", "no damper 'B'"), ("accel", "use accel:N")):
         with pytest.raises(ConfigError, match=match):
             parse_source(bad, miso, "--inputs")
