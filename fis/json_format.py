@@ -3,6 +3,10 @@
 Why a native format next to MATLAB's: JSON carries a description, is diffable and needs no custom
 parser. The fields mirror ``fis.model`` one to one (rule indices keep MATLAB's signed 1-based
 convention, 0 = don't care); every error names the JSON path at fault.
+
+Optional keys (absent = the thesis's accelerometer-only FLC): an input's ``"source"`` (``"accel:N"``,
+``"drift:N"``, ``"drift_vel:N"``, ``"force:X"``), an output's ``"switch": {"threshold_V": t}`` and the
+top-level ``"observer": {"ground_accel_std_mps2": .., "sensor_noise_std_mps2": ..}``.
 """
 
 from __future__ import annotations
@@ -14,7 +18,7 @@ from typing import Any
 
 from core.errors import FISFileError
 from core.textfile import MAX_FIS_BYTES, read_text, short
-from fis.model import FIS, MF, Rule, Variable
+from fis.model import FIS, MF, OBSERVER_KEYS, Rule, Variable, parse_source
 
 FORMAT_NAME = "quakeloop-fis"
 FORMAT_VERSION = 1
@@ -23,7 +27,7 @@ _CONNECTIONS = {"and": 1, "or": 2}
 
 def to_dict(fis: FIS) -> dict[str, Any]:
     """The JSON document of a FIS (plain lists and numbers)."""
-    return {
+    doc: dict[str, Any] = {
         "format": FORMAT_NAME,
         "version": FORMAT_VERSION,
         "name": fis.name,
@@ -39,11 +43,19 @@ def to_dict(fis: FIS) -> dict[str, Any]:
         "rules": [{"if": list(r.antecedent), "then": list(r.consequent), "weight": r.weight,
                    "connection": "and" if r.connection == 1 else "or"} for r in fis.rules],
     }
+    if fis.observer is not None:
+        doc["observer"] = dict(fis.observer)
+    return doc
 
 
 def _variable_dict(var: Variable) -> dict[str, Any]:
-    return {"name": var.name, "range": list(var.range),
-            "mfs": [{"name": mf.name, "type": mf.type, "params": list(mf.params)} for mf in var.mfs]}
+    doc: dict[str, Any] = {"name": var.name, "range": list(var.range)}
+    if var.source is not None:
+        doc["source"] = var.source
+    if var.switch_threshold_V is not None:
+        doc["switch"] = {"threshold_V": var.switch_threshold_V}
+    doc["mfs"] = [{"name": mf.name, "type": mf.type, "params": list(mf.params)} for mf in var.mfs]
+    return doc
 
 
 def dumps_json(fis: FIS) -> str:
@@ -88,8 +100,8 @@ def from_dict(doc: Any, source: str = "<json>") -> FIS:
     fis = FIS(
         name=reader.string(doc, "name", "fis"),
         type=reader.string(doc, "type"),  # type: ignore[arg-type]
-        inputs=[reader.variable(v, f"inputs[{i}]") for i, v in enumerate(reader.array(doc, "inputs"))],
-        outputs=[reader.variable(v, f"outputs[{i}]") for i, v in enumerate(reader.array(doc, "outputs"))],
+        inputs=[reader.variable(v, f"inputs[{i}]", "input") for i, v in enumerate(reader.array(doc, "inputs"))],
+        outputs=[reader.variable(v, f"outputs[{i}]", "output") for i, v in enumerate(reader.array(doc, "outputs"))],
         rules=[reader.rule(r, f"rules[{i}]") for i, r in enumerate(reader.array(doc, "rules"))],
         and_method=reader.string(doc, "and_method", "min"),
         or_method=reader.string(doc, "or_method", "max"),
@@ -97,6 +109,7 @@ def from_dict(doc: Any, source: str = "<json>") -> FIS:
         agg_method=reader.string(doc, "agg_method", "max"),
         defuzz_method=reader.string(doc, "defuzz_method", "centroid" if doc.get("type") == "mamdani" else "wtaver"),
         description=reader.string(doc, "description", ""),
+        observer=reader.observer(doc),
     )
     try:
         return fis.validate()
@@ -143,7 +156,12 @@ class _Reader:
                 raise self.fail(f"{where}.{key}[{j}]", f"must be {kind}, got {short(v)}")
         return values
 
-    def variable(self, obj: Any, where: str) -> Variable:
+    def number(self, value: Any, where: str, what: str) -> float:
+        if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+            raise self.fail(where, f"must be {what}, got {short(value)}")
+        return float(value)
+
+    def variable(self, obj: Any, where: str, side: str) -> Variable:
         rng = self.numbers(obj, "range", where)
         if len(rng) != 2:
             raise self.fail(f"{where}.range", f"must be [lo, hi], got {rng}")
@@ -152,7 +170,56 @@ class _Reader:
             w = f"{where}.mfs[{k}]"
             mfs.append(MF(self.string(m, "name", f"mf{k + 1}", w) if isinstance(m, dict) else "",
                           self.string(m, "type", where=w), tuple(self.numbers(m, "params", w))))
-        return Variable(self.string(obj, "name", where=where), (rng[0], rng[1]), mfs)
+        var = Variable(self.string(obj, "name", where=where), (rng[0], rng[1]), mfs)
+        if side == "input":
+            if "switch" in obj:
+                raise self.fail(f"{where}.switch", "an input cannot switch; put \"switch\" on an output")
+            var.source = self.input_source(obj, where)
+        else:
+            if "source" in obj:
+                raise self.fail(f"{where}.source", "an output has no source; \"source\" belongs on inputs")
+            var.switch_threshold_V = self.switch(obj, where, var.range)
+        return var
+
+    def input_source(self, obj: dict[str, Any], where: str) -> str | None:
+        if "source" not in obj:
+            return None
+        value = obj["source"]
+        if not isinstance(value, str):
+            raise self.fail(f"{where}.source", f"must be a string like \"drift_vel:1\", got {short(value)}")
+        try:
+            parse_source(value)
+        except FISFileError as exc:
+            raise self.fail(f"{where}.source", str(exc)) from None
+        return value
+
+    def switch(self, obj: dict[str, Any], where: str, rng: tuple[float, float]) -> float | None:
+        if "switch" not in obj:
+            return None
+        w = f"{where}.switch"
+        spec = obj["switch"]
+        if not isinstance(spec, dict) or set(spec) != {"threshold_V"}:
+            raise self.fail(w, f"must be {{\"threshold_V\": t}}, got {short(spec)}")
+        t = self.number(spec["threshold_V"], f"{w}.threshold_V", "a finite number of volts")
+        if not rng[0] <= t <= rng[1]:
+            raise self.fail(f"{w}.threshold_V", f"{t:g} V is outside the output range [{rng[0]:g}, {rng[1]:g}] V; "
+                                                "pick a threshold inside it")
+        return t
+
+    def observer(self, doc: dict[str, Any]) -> dict[str, float] | None:
+        if "observer" not in doc:
+            return None
+        obs = doc["observer"]
+        if not isinstance(obs, dict):
+            raise self.fail("observer", f"must be an object with keys {', '.join(OBSERVER_KEYS)}")
+        unknown = sorted(set(obs) - set(OBSERVER_KEYS))
+        if unknown:
+            raise self.fail("observer", f"unknown key(s) {unknown}; known: {', '.join(OBSERVER_KEYS)}")
+        values = {k: self.number(v, f"observer.{k}", "a positive number (m/s^2)") for k, v in obs.items()}
+        for k, v in values.items():
+            if v <= 0:
+                raise self.fail(f"observer.{k}", f"must be a positive number (m/s^2), got {v:g}")
+        return values
 
     def rule(self, obj: Any, where: str) -> Rule:
         antecedent = self.numbers(obj, "if", where, integer=True)

@@ -19,7 +19,7 @@ from pathlib import Path
 
 from core.errors import FISFileError
 from core.textfile import MAX_FIS_BYTES, read_bytes, short
-from fis.model import FIS, MF, Rule, Variable
+from fis.model import FIS, MF, Rule, Variable, default_source
 
 _SECTION = re.compile(r"^\[(System|Input(\d+)|Output(\d+)|Rules)\]$")
 _KEYVAL = re.compile(r"^([A-Za-z][A-Za-z0-9]*)\s*=\s*(.*)$")
@@ -52,9 +52,22 @@ def _quote(text: str, where: str) -> str:
     return "'" + text.replace("'", "''") + "'"
 
 
+def _check_exportable(fis: FIS) -> None:
+    """MATLAB's .fis has no place for an input's source or an output's switch; refuse rather than drop them."""
+    for i, (var, src) in enumerate(zip(fis.inputs, fis.sources, strict=True)):
+        if src != default_source(i):
+            raise FISFileError(f"Input{i + 1} ({var.name!r}) reads {src!r}, which MATLAB's .fis format cannot "
+                               "record; keep this FIS as .json (quakeloop-fis)")
+    for j, var in enumerate(fis.outputs):
+        if var.switch_threshold_V is not None:
+            raise FISFileError(f"Output{j + 1} ({var.name!r}) switches at {var.switch_threshold_V:g} V, which "
+                               "MATLAB's .fis format cannot record; keep this FIS as .json (quakeloop-fis)")
+
+
 def dumps_fis(fis: FIS) -> str:
-    """The .fis text of a validated FIS."""
+    """The .fis text of a validated FIS; FISFileError for one MATLAB's format cannot hold."""
     fis.validate()
+    _check_exportable(fis)
     lines = [f"% {line}".rstrip() for line in fis.description.splitlines()]
     lines += [
         "[System]",

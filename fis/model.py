@@ -9,6 +9,11 @@ Conventions follow MATLAB's Fuzzy Logic Toolbox so ``.fis`` files map one to one
   "rule does not act on this output"; a negative index ``-k`` means NOT MF k (``1 - mu``).
 * ``connection`` 1 = AND, 2 = OR; ``weight`` in [0, 1] scales the rule's firing strength.
 
+Beyond MATLAB's format (quakeloop-fis JSON only): an input's ``source`` says what it reads
+(``accel:N``, ``drift:N``, ``drift_vel:N``, ``force:X``; absent = floor i+1's acceleration, the thesis's
+accelerometer-only FLC), an output's ``switch_threshold_V`` turns it into an on/off command, and
+``FIS.observer`` sets the Kalman filter's noise levels for the observer-state sources.
+
 The data model never evaluates anything; ``fis.compiled.compile_fis`` turns it into arrays.
 ``FIS.validate()`` raises ``FISFileError`` naming the field at fault, so loaders call it last.
 """
@@ -16,6 +21,7 @@ The data model never evaluates anything; ``fis.compiled.compile_fis`` turns it i
 from __future__ import annotations
 
 import math
+import re
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Literal
@@ -36,6 +42,29 @@ AGG_METHODS = ("max", "sum")
 MAMDANI_DEFUZZ = ("centroid", "bisector", "mom", "som", "lom")
 SUGENO_DEFUZZ = ("wtaver", "wtsum")
 
+#: what an input can read: floor N's absolute acceleration (m/s^2), story N's drift (m) or drift velocity (m/s)
+#: as the observer estimates them, damper X's measured force (N)
+SOURCE_KINDS = ("accel", "drift", "drift_vel", "force")
+_SOURCE_RE = re.compile(r"^(accel|drift|drift_vel):([1-9][0-9]*)$|^force:([A-Z])$")
+#: the observer's settings a FIS may carry (m/s^2; control.observer.ObserverConfig's fields)
+OBSERVER_KEYS = ("ground_accel_std_mps2", "sensor_noise_std_mps2")
+
+
+def default_source(i: int) -> str:
+    """Input i (0-based) without a source reads floor i+1's acceleration: the thesis's FLC."""
+    return f"accel:{i + 1}"
+
+
+def parse_source(text: str) -> tuple[str, int | str]:
+    """``"drift_vel:2"`` -> ``("drift_vel", 2)``, ``"force:A"`` -> ``("force", "A")``; FISFileError otherwise."""
+    m = _SOURCE_RE.match(text) if isinstance(text, str) else None
+    if m is None:
+        raise FISFileError(f"source {text!r} is not known; use accel:N, drift:N, drift_vel:N (N = 1, 2, ...) "
+                           "or force:X (X = a damper letter, e.g. force:A)")
+    if m.group(3):
+        return "force", m.group(3)
+    return m.group(1), int(m.group(2))
+
 
 @dataclass
 class MF:
@@ -51,14 +80,23 @@ class MF:
 
 @dataclass
 class Variable:
-    """An input or output variable: a universe ``range = (lo, hi)`` and its MFs."""
+    """An input or output variable: a universe ``range = (lo, hi)`` and its MFs.
+
+    ``source`` (inputs only): what the input reads, see ``SOURCE_KINDS``; None = the default
+    ``accel:<i+1>``. ``switch_threshold_V`` (outputs only): the command is the range's upper end when the
+    FIS output is >= the threshold, else the lower end; None = the FIS output itself.
+    """
 
     name: str
     range: tuple[float, float]
     mfs: list[MF] = field(default_factory=list)
+    source: str | None = None
+    switch_threshold_V: float | None = None
 
     def __post_init__(self) -> None:
         self.range = (float(self.range[0]), float(self.range[1]))
+        if self.switch_threshold_V is not None:
+            self.switch_threshold_V = float(self.switch_threshold_V)
 
 
 @dataclass
@@ -92,6 +130,27 @@ class FIS:
     agg_method: str = "max"
     defuzz_method: str = "centroid"
     description: str = ""
+    observer: dict[str, float] | None = None
+
+    @property
+    def sources(self) -> list[str]:
+        """What each input reads, defaults filled in (``accel:<i+1>``)."""
+        return [v.source if v.source is not None else default_source(i) for i, v in enumerate(self.inputs)]
+
+    @property
+    def switches(self) -> bool:
+        """True when any output is an on/off command."""
+        return any(v.switch_threshold_V is not None for v in self.outputs)
+
+    @property
+    def is_accel_only(self) -> bool:
+        """The thesis's form: input i reads floor i+1's acceleration and every output is the FIS output itself."""
+        return self.sources == [default_source(i) for i in range(self.n_inputs)] and not self.switches
+
+    @property
+    def needs_observer(self) -> bool:
+        """True when an input reads a drift or a drift velocity (the Kalman filter's estimate)."""
+        return any(parse_source(s)[0] in ("drift", "drift_vel") for s in self.sources)
 
     @property
     def n_inputs(self) -> int:
@@ -128,10 +187,12 @@ class FIS:
             raise FISFileError("the FIS has no outputs; add at least one [Output1] section")
         for i, var in enumerate(self.inputs, 1):
             _check_variable(f"Input{i}", var)
+            _check_source(f"Input{i}", var)
             for k, mf in enumerate(var.mfs, 1):
                 _check_input_mf(f"Input{i} MF{k} ({mf.name!r})", mf)
         for j, var in enumerate(self.outputs, 1):
             _check_variable(f"Output{j}", var)
+            _check_switch(f"Output{j}", var)
             for k, mf in enumerate(var.mfs, 1):
                 where = f"Output{j} MF{k} ({mf.name!r})"
                 if self.type == "mamdani":
@@ -142,6 +203,7 @@ class FIS:
             raise FISFileError("the FIS has no rules; add lines to the [Rules] section")
         for r, rule in enumerate(self.rules, 1):
             self._check_rule(r, rule)
+        _check_observer(self.observer)
         return self
 
     def _check_rule(self, r: int, rule: Rule) -> None:
@@ -186,6 +248,43 @@ def _check_variable(where: str, var: Variable) -> None:
                            f"{MAX_UNIVERSE:g} (a physical quantity's range in its unit)")
     if not var.mfs:
         raise FISFileError(f"{where} ({var.name!r}) has no membership functions; set NumMFs >= 1 and add MF1=...")
+
+
+def _check_source(where: str, var: Variable) -> None:
+    if var.switch_threshold_V is not None:
+        raise FISFileError(f"{where} ({var.name!r}): an input cannot switch; put the threshold on an output")
+    if var.source is None:
+        return
+    try:
+        parse_source(var.source)
+    except FISFileError as exc:
+        raise FISFileError(f"{where} ({var.name!r}): {exc}") from None
+
+
+def _check_switch(where: str, var: Variable) -> None:
+    if var.source is not None:
+        raise FISFileError(f"{where} ({var.name!r}): an output has no source; sources belong on inputs")
+    t = var.switch_threshold_V
+    if t is None:
+        return
+    lo, hi = var.range
+    if not (math.isfinite(t) and lo <= t <= hi):
+        raise FISFileError(f"{where} ({var.name!r}) switch threshold {t:g} V must be a finite number inside the "
+                           f"output range [{lo:g}, {hi:g}] V")
+
+
+def _check_observer(observer: dict[str, float] | None) -> None:
+    if observer is None:
+        return
+    if not isinstance(observer, dict):
+        raise FISFileError("observer must be an object with " + " and ".join(OBSERVER_KEYS))
+    unknown = sorted(set(observer) - set(OBSERVER_KEYS))
+    if unknown:
+        raise FISFileError(f"observer: unknown key(s) {unknown}; known: {', '.join(OBSERVER_KEYS)}")
+    for key, value in observer.items():
+        ok = isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value) and value > 0
+        if not ok:
+            raise FISFileError(f"observer.{key}={value!r} must be a positive number (m/s^2)")
 
 
 def _check_params(where: str, mf: MF, count: int) -> None:
