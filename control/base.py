@@ -33,7 +33,8 @@ class ObserverController(Controller):
         super().__init__(system.n_dampers)
         self.system = system
         self.v_max_V = float(v_max_V)
-        self.observer = FloorAccelObserver(system, observer)
+        self.observer_config = observer or ObserverConfig()
+        self.observer = FloorAccelObserver(system, self.observer_config)
         self._force = np.zeros(system.n_dampers)
         self._stories = np.array(system.stories, dtype=int)
 

@@ -2,8 +2,10 @@
 
 ``clipped-optimal``, ``skyhook`` and ``lyapunov`` read ``configs/controllers/<law>_<system>.toml``
 when it exists (e.g. ``clipped_optimal_miso.toml``, the weights picked on the training quake), else
-the law's defaults; a ``.toml`` path names its law with ``law = "..."``. Any other spec (passive,
-a voltage, a FIS file) goes to ``runtime.controllers.make_controller``.
+the law's defaults; a ``.toml`` path names its law with ``law = "..."``. A FIS file whose inputs read
+observer states or forces, or whose outputs switch, is a ``control.fis_observer.FISObserverController``
+(it needs the system's model); any other spec (passive, a voltage, the thesis's accelerometer-only FIS)
+goes to ``runtime.controllers.make_controller``.
 """
 
 from __future__ import annotations
@@ -90,4 +92,19 @@ def build_controller(spec: str, system: System) -> Controller:
         return law_from_config(data, system, str(path or spec), law=spec)
     if spec.endswith(".toml"):
         return law_from_config(_read(Path(spec)), system, spec)
+    if spec.endswith((".json", ".fis")):
+        fis_controller = sourced_fis_controller(spec, system)
+        if fis_controller is not None:
+            return fis_controller
     return make_controller(spec, system.n_dampers)
+
+
+def sourced_fis_controller(path: str | Path, system: System) -> Controller | None:
+    """The FIS file's controller when it is not the thesis's accelerometer-only form, else None."""
+    import fis as fis_files
+    from control.fis_observer import FISObserverController
+
+    model = fis_files.load(path)
+    if model.is_accel_only:
+        return None  # the compiled tick's FISController, as make_controller builds it
+    return FISObserverController(model, system, source=str(path))

@@ -25,6 +25,11 @@ class FISController(Controller):
 
     def __init__(self, fis: FIS, n_dampers: int, n_grid: int = DEFAULT_GRID_POINTS, source: str = "") -> None:
         where = source or f"FIS {fis.name!r}"
+        if not fis.is_accel_only:
+            raise ConfigError(f"{where} reads {', '.join(fis.sources)}"
+                              + (" and switches its output" if fis.switches else "")
+                              + "; this controller takes floor accelerations 1..3 in order only: load it through "
+                              "control.registry.build_controller (sim, evaluate, run do)")
         if fis.n_inputs != N_FLOOR_INPUTS:
             raise ConfigError(f"{where} has {fis.n_inputs} inputs; a controller FIS needs {N_FLOOR_INPUTS} "
                               "(absolute accelerations of floors 1, 2, 3 in m/s^2)")

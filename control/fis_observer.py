@@ -1,0 +1,122 @@
+"""A FIS on what the observer estimates and the load cells measure, with outputs that may switch.
+
+The thesis's FLC reads the three floor accelerations and its centroid output is the command; that form
+runs in the HIL loop's compiled tick (``fis.controller.FISController``). A FIS whose inputs have other
+sources (``drift:N``, ``drift_vel:N`` from the Kalman filter ``control.observer.FloorAccelObserver``,
+``force:X`` from damper X's load cell, ``accel:N`` in any order) or whose outputs switch is this
+controller: each tick it runs the observer on the tick's accelerations and forces, gathers the inputs
+in the FIS's order into a preallocated vector (one matrix-vector product over [accel, x_hat, force]),
+evaluates the compiled single-FIS engine and applies the switches. It is ``ForceSensing``: the caller
+hands it the tick's measured forces with ``sense_force`` before ``evaluate``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+import fis as fis_files
+from control.observer import FloorAccelObserver, ObserverConfig
+from core.errors import ConfigError
+from fis.compiled import DEFAULT_GRID_POINTS, CompiledFIS
+from fis.model import FIS, parse_source
+from runtime.controllers import Controller
+from sim_plant.plant import System
+
+
+def feature_matrix(fis: FIS, system: System, where: str = "") -> np.ndarray:
+    """S (n_inputs x (n + 2n + n_dampers)): input i = S[i] @ [accel; x_hat; force].
+
+    x_hat = [floor displacements relative to the ground; their velocities] (the observer's state), so a
+    story's drift is floor N minus floor N-1 (floor 0 = ground). ConfigError names the input's JSON path
+    when the system has no such floor, story or damper.
+    """
+    n, nd = system.n_floors, system.n_dampers
+    names = system.damper_names
+    S = np.zeros((fis.n_inputs, 3 * n + nd))
+    for i, src in enumerate(fis.sources):
+        kind, index = parse_source(src)
+        path = f"{where}: inputs[{i}].source" if where else f"inputs[{i}].source"
+        if kind == "force":
+            if index not in names:
+                raise ConfigError(f"{path}={src!r}: system {system.name!r} has dampers {', '.join(names)}; "
+                                  f"use force:{names[0]}" + (f" .. force:{names[-1]}" if nd > 1 else ""))
+            S[i, 3 * n + names.index(index)] = 1.0  # type: ignore[arg-type]
+            continue
+        if not 1 <= int(index) <= n:
+            what = "floors" if kind == "accel" else "stories"
+            raise ConfigError(f"{path}={src!r}: system {system.name!r} has {n} {what}; use {kind}:1 .. {kind}:{n}")
+        k = int(index) - 1
+        if kind == "accel":
+            S[i, k] = 1.0
+            continue
+        base = n if kind == "drift" else 2 * n  # displacements, then velocities, in x_hat
+        S[i, base + k] = 1.0
+        if k > 0:
+            S[i, base + k - 1] = -1.0
+    return S
+
+
+def observer_config(fis: FIS) -> ObserverConfig:
+    """The FIS's own observer noise levels, else the default ones."""
+    return ObserverConfig(**fis.observer) if fis.observer else ObserverConfig()
+
+
+class FISObserverController(Controller):
+    """A FIS whose inputs are observer states, forces or accelerations; switching outputs give on/off."""
+
+    def __init__(self, fis: FIS, system: System, n_grid: int = DEFAULT_GRID_POINTS, source: str = "") -> None:
+        where = source or f"FIS {fis.name!r}"
+        fis.validate()
+        if fis.n_outputs != system.n_dampers:
+            raise ConfigError(f"{where} has {fis.n_outputs} outputs but system {system.name!r} has "
+                              f"{system.n_dampers} dampers; use a FIS with one voltage output per damper")
+        super().__init__(system.n_dampers)
+        self.fis = fis
+        self.system = system
+        self.source = source
+        self.name = f"FIS {fis.name}"
+        self.compiled = CompiledFIS(fis, n_grid=n_grid)
+        self.select = feature_matrix(fis, system, source)
+        self.observer = FloorAccelObserver(system, observer_config(fis)) if fis.needs_observer else None
+        n = system.n_floors
+        self._z = np.zeros(self.select.shape[1])  # [accel; x_hat; force]
+        self._accel = self._z[:n]
+        self._x_hat = self._z[n:3 * n]
+        self._force = self._z[3 * n:]
+        self.features = np.zeros(fis.n_inputs)
+        self._switch = [(j, v.switch_threshold_V, v.range[0], v.range[1]) for j, v in enumerate(fis.outputs)
+                        if v.switch_threshold_V is not None]
+
+    @classmethod
+    def from_file(cls, path: str | Path, system: System, n_grid: int = DEFAULT_GRID_POINTS) -> FISObserverController:
+        return cls(fis_files.load(path), system, n_grid=n_grid, source=str(path))
+
+    @property
+    def firing(self) -> np.ndarray:
+        """Per-rule firing strengths of the last ``evaluate`` call (reused buffer)."""
+        return self.compiled.firing
+
+    def reset(self) -> None:
+        if self.observer is not None:
+            self.observer.reset()
+        self._z[:] = 0.0
+
+    def sense_force(self, force_N: np.ndarray) -> None:
+        self._force[:] = force_N
+
+    def evaluate(self, accel_mps2: np.ndarray) -> np.ndarray:
+        self._accel[:] = accel_mps2
+        if self.observer is not None:
+            self._x_hat[:] = self.observer.update(self._accel, self._force)
+        np.dot(self.select, self._z, out=self.features)
+        y = self.compiled.evaluate(self.features)
+        self._out[:] = y
+        for j, threshold, lo, hi in self._switch:
+            if y[j] >= threshold:
+                self._out[j] = hi
+            elif y[j] < threshold:
+                self._out[j] = lo
+            # a NaN output stays NaN: the guard's safe state, not a silent "off"
+        return self._out
