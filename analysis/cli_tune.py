@@ -311,7 +311,7 @@ def _validation(args: argparse.Namespace, system: System, layout: ControllerLayo
     """The pick re-simulated on the system's own step: the deployed FIS evaluator when the FIS engine runs
     this form, else the GA's own evaluator (ChromosomeController, or the member kernel for the new forms)."""
     head = {"record": args.record, "dt_s": system.dt_s, "duration_s": full.duration_s}
-    controller = deployed_controller(out, system.n_dampers)
+    controller = deployed_controller(out, system)
     if controller is None and layout.is_accel_mamdani:
         controller = ChromosomeController(layout, x, n_grid)
     if controller is None:

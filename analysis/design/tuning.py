@@ -105,13 +105,15 @@ def run_design(problem: Problem, pop_size: int, n_gen: int, seed: int | None,
     return DesignResult(pop, chosen, compromise if pick is None else "pick", total, per_gen, algo.history)
 
 
-def deployed_controller(fis_path: Path, n_dampers: int) -> Controller | None:
-    """The FIS engine's controller for a written file, or None when the engine does not provide it."""
+def deployed_controller(fis_path: Path, system: System) -> Controller | None:
+    """The controller the product builds for a written file (the compiled tick's FISController for the
+    thesis's form, control.fis_observer.FISObserverController for sources and switches), or None when the
+    FIS engine does not provide it."""
     try:
-        from fis.controller import FISController
+        from control.registry import build_controller
     except ImportError:
         return None
-    return FISController.from_file(str(fis_path), n_dampers)
+    return build_controller(str(fis_path), system)
 
 
 def validate(system: System, controller: Controller, motion: GroundMotion) -> dict[str, dict[str, float]]:

@@ -9,6 +9,9 @@ measured forces through ``sense_force``, stepped by the per-tick plant.
 
 from __future__ import annotations
 
+import tempfile
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -163,3 +166,36 @@ def test_switch_adds_one_threshold_gene_per_output() -> None:
     assert np.all(xl[-2:] > 0.0) and np.all(xu[-2:] < 1.2)
     assert layout.thresholds(xu).tolist() == [xu[-2:].tolist()]
     assert np.isnan(ControllerLayout().thresholds(np.zeros(80))).all()
+
+
+@pytest.mark.parametrize(("config", "sources", "form", "switch"), FORMS)
+def test_kernel_equals_the_exported_fis_through_the_product_controller(config: str, sources: tuple[str, ...],
+                                                                       form: str, switch: bool) -> None:
+    """The chromosome exported as FIS JSON and run by control.fis_observer.FISObserverController (the compiled
+    single-FIS engine, the product's observer) gives the kernel's commands: the GA designs what ships."""
+    from analysis.design.population_fis import individual_to_fis
+    from control.fis_observer import FISObserverController
+    from fis.json_format import load_json, save_json
+
+    system = load_system(config)
+    width = {"accel": 4.0, "drift": 0.01, "drift_vel": 0.2, "force": 8e3}
+    ranges = tuple((-width[s.split(":")[0]], width[s.split(":")[0]]) for s in sources)
+    layout = ControllerLayout(n_inputs=len(sources), n_outputs=system.n_dampers, sources=sources,
+                              input_ranges=ranges, output_form=form, switch=switch)
+    X = _population(layout, 2, seed=7 + len(sources))
+    motion = _quake(1.5)
+    raw, trace = simulate_members(kernel_setup(system, layout, 101), layout, X, motion.accel_mps2, trace=True)
+    delay = system.command_delay_ticks
+    for m in range(len(X)):
+        fis = individual_to_fis(layout, X[m], damper_names=system.damper_names)
+        assert [v.source for v in fis.inputs] == list(sources)
+        path = Path(tempfile.mkdtemp()) / "design.fis.json"
+        save_json(fis, path)
+        resp = simulate(system, FISObserverController(load_json(path), system, n_grid=101), motion)
+        # the engine's centroid is exact to ~1e-7 of the range (float32 samples): a switch may differ only
+        # on a tick whose output sits that close to its threshold
+        agree = np.isclose(trace[m, :-delay], resp.cmd_V[delay:], rtol=0, atol=1e-5)
+        assert agree.mean() > 0.999, (m, agree.mean())
+        ref = np.array([resp.peak_drift_m().max(), resp.peak_accel_mps2().max(), resp.rms_drift_m().max(),
+                        resp.rms_accel_mps2().max()])
+        np.testing.assert_allclose(raw[m], ref, rtol=1e-4)
