@@ -72,9 +72,10 @@ def tune_wall_s(gen: int) -> tuple[float, dict]:
     """Wall time of `quakeloop tune --pop 200 --gen gen` on the full training record (a fresh process)."""
     cmd = [sys.executable, "-c", "import sys; from runtime.cli import dispatch; sys.exit(dispatch(sys.argv[1:]))",
            "tune", "--pop", "200", "--gen", str(gen), "--seed", "1",
-           "--no-validate", "--json", "--no-progress", "--out", "/tmp/bench_design_tune.fis.json"]
+           "--no-validate", "--json", "--out", "/tmp/bench_design_tune.fis.json"]
     t0 = time.perf_counter()
-    out = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, check=True)
+    # stderr (the progress bar) passes through: a long run shows how far it is
+    out = subprocess.run(cmd, cwd=ROOT, stdout=subprocess.PIPE, text=True, check=True)
     return time.perf_counter() - t0, json.loads(out.stdout)
 
 
