@@ -4,9 +4,10 @@
 a set of seeded artificial quakes (``--training``, at ``--training-pga``), minimizes per J the mean of
 J / min(J_off, J_on), widens the input universes to the training PGA and picks the member of the
 final population that wins the most training cases by >= 1 % against both passive cases.
-Populations are evaluated on every core (``--engine processes``, default), on a Dask cluster
-(``--engine dask``: an embedded LocalCluster on 127.0.0.1, or ``--scheduler ADDRESS``) or here
-(``serial``); every engine gives the same objectives. ``--checkpoint FILE`` is rewritten after each
+Populations are evaluated in this process (``--engine serial``, default: the member kernel runs the
+members on every core with numba threads), on a pool of processes (``processes``: each worker with its
+share of the cores) or on a Dask cluster (``--engine dask``: an embedded LocalCluster on 127.0.0.1, or
+``--scheduler ADDRESS``); every engine gives the same objectives. ``--checkpoint FILE`` is rewritten after each
 generation; ``--resume FILE`` continues such a run to the result it would have had uninterrupted.
 
 Genes: 10 rules x (inputs + n_dampers outputs) Gaussian MFs x (center, sigma); by default the inputs are
@@ -112,7 +113,8 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
                    help="on/off commands: 1.2 V when the FIS output reaches a designed threshold, else 0 V")
     p.add_argument("--input-range-mps2", type=float, default=None,
                    help="input universe +-R (default: 1 for thesis, 2 x the largest training PGA for margin)")
-    p.add_argument("--engine", choices=ENGINES, default="processes", help="where populations are evaluated")
+    p.add_argument("--engine", choices=ENGINES, default="serial",
+                   help="where populations are evaluated (serial: here, on every core through numba threads)")
     p.add_argument("--workers", type=int, default=None, help="processes / LocalCluster workers (default: all cores)")
     p.add_argument("--scheduler", default=None, help="Dask scheduler address (tcp://HOST:PORT); implies --engine dask")
     p.add_argument("--checkpoint", type=Path, default=None, help="rewrite this checkpoint after every generation")

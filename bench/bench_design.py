@@ -22,6 +22,7 @@ import json
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numba
@@ -104,6 +105,11 @@ def main() -> int:
         "serial", problem, X, args.repeats, 1)
     for name in ("processes", "dask"):
         rates[f"kernel {name}"], objectives[f"kernel {name}"] = measure(name, problem, X, args.repeats, args.workers)
+    # the centroid's cost: the same genes as a zero-order Sugeno (no output grid), one thread, same run
+    sugeno = ControllerDesignProblem(system, motion, replace(problem.layout, output_form="sugeno"))
+    numba.set_num_threads(1)
+    rates["kernel 1 thread, Sugeno"], _ = measure("serial", sugeno, X, args.repeats, 1)
+    numba.set_num_threads(all_threads)
     for name, rate in rates.items():
         print(f"{name:<18} {rate:9.2f} evaluations/s ({args.record_s:g} s record, pop {args.pop})", flush=True)
     kernel_F = objectives["kernel 1 thread"]
@@ -112,9 +118,13 @@ def main() -> int:
     print(f"kernel objectives identical across engines: {same}; equal to the per-tick path (rtol 1e-12): {close}")
     figure("member kernel, one thread", rates["kernel 1 thread"], "evaluations/s", "per-tick path, one thread",
            rates["per-tick"], better="higher", note=f"{args.record_s:g} s record at 1 kHz, pop {args.pop}")
-    best = max((k for k in rates if k.startswith("kernel")), key=rates.get)
+    best = max((k for k in rates if k.startswith("kernel") and "Sugeno" not in k), key=rates.get)
     figure(f"member kernel, {best}", rates[best], "evaluations/s", "member kernel, one thread",
            rates["kernel 1 thread"], better="higher", note=f"{args.workers} cores")
+    tick_us = {k: 1e6 / (rates[k] * args.record_s / full.dt_s) for k in ("kernel 1 thread", "kernel 1 thread, Sugeno")}
+    print(f"one thread: {tick_us['kernel 1 thread']:.2f} us per member-tick with the 101-point centroid, "
+          f"{tick_us['kernel 1 thread, Sugeno']:.2f} us as Sugeno (the centroid's share: "
+          f"{1 - tick_us['kernel 1 thread, Sugeno'] / tick_us['kernel 1 thread']:.0%})")
     us = 1e6 / (rates[best] * args.record_s / full.dt_s)
     extrapolated = thesis_evaluations(200, 200) / (rates[best] * args.record_s / FULL_RECORD_S) / 60
     line = (f"bench_design: per-tick {rates['per-tick']:.1f}/s, kernel 1 thread {rates['kernel 1 thread']:.1f}/s "
