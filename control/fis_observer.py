@@ -21,6 +21,7 @@ from control.observer import FloorAccelObserver, ObserverConfig
 from core.errors import ConfigError
 from fis.compiled import DEFAULT_GRID_POINTS, CompiledFIS
 from fis.model import FIS, parse_source
+from fis.switch import apply_switches, switch_table
 from runtime.controllers import Controller
 from sim_plant.plant import System
 
@@ -86,8 +87,7 @@ class FISObserverController(Controller):
         self._x_hat = self._z[n:3 * n]
         self._force = self._z[3 * n:]
         self.features = np.zeros(fis.n_inputs)
-        self._switch = [(j, v.switch_threshold_V, v.range[0], v.range[1]) for j, v in enumerate(fis.outputs)
-                        if v.switch_threshold_V is not None]
+        self._switches = switch_table(fis)
 
     @classmethod
     def from_file(cls, path: str | Path, system: System, n_grid: int = DEFAULT_GRID_POINTS) -> FISObserverController:
@@ -111,12 +111,8 @@ class FISObserverController(Controller):
         if self.observer is not None:
             self._x_hat[:] = self.observer.update(self._accel, self._force)
         np.dot(self.select, self._z, out=self.features)
-        y = self.compiled.evaluate(self.features)
-        self._out[:] = y
-        for j, threshold, lo, hi in self._switch:
-            if y[j] >= threshold:
-                self._out[j] = hi
-            elif y[j] < threshold:
-                self._out[j] = lo
-            # a NaN output stays NaN: the guard's safe state, not a silent "off"
-        return self._out
+        return self.evaluate_features(self.features)
+
+    def evaluate_features(self, features: np.ndarray) -> np.ndarray:
+        """The command for an input vector in the FIS's own order (what ``quakeloop fis eval`` takes)."""
+        return apply_switches(self.compiled.evaluate(features), self._switches, self._out)

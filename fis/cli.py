@@ -2,6 +2,9 @@
 
     quakeloop fis eval FILE --inputs -0.3,0.2,0.5 [--json] [--rules]
     quakeloop fis convert IN OUT [--json]   (format from each extension: .fis or .json)
+
+``eval`` takes the FIS's inputs in its own order, whatever they read (accelerations, observer drifts,
+forces): no observer runs here. A switching output prints the FIS output and the command it gives.
 """
 
 from __future__ import annotations
@@ -14,15 +17,23 @@ import fis as fis_files
 from core.cli_common import Parser, add_output_options, check_output_file, notice
 from core.errors import UsageError
 from fis.compiled import CompiledFIS
+from fis.switch import apply_switches, switch_table
 
 
 def _parser() -> argparse.ArgumentParser:
     parser = Parser(prog="quakeloop fis", description="evaluate or convert a FIS file (.json / MATLAB .fis)")
     sub = parser.add_subparsers(dest="action", required=True, parser_class=Parser)
-    ev = sub.add_parser("eval", help="evaluate the FIS on one input vector")
+    ev = sub.add_parser("eval", help="evaluate the FIS on one input vector",
+                        description="Evaluate the FIS on one input vector. The values are the FIS's inputs in its "
+                                    "own order, in their units (e.g. drift_vel:1 in m/s, force:A in N): they are "
+                                    "the features themselves, no observer runs. A switching output also prints "
+                                    "its command (the range's upper end at or above the threshold, else its "
+                                    "lower end).")
     ev.add_argument("file", help="FIS file (.json or .fis)")
-    ev.add_argument("--inputs", required=True, help="comma-separated input values, e.g. -0.3,0.2,0.5")
-    ev.add_argument("--json", action="store_true", help='print {"outputs": [...]} as JSON')
+    ev.add_argument("--inputs", required=True,
+                    help="comma-separated input values in the FIS's input order, e.g. -0.3,0.2,0.5")
+    ev.add_argument("--json", action="store_true",
+                    help='print {"outputs": [...]} as JSON (and "commands" when an output switches)')
     ev.add_argument("--rules", action="store_true", help="also print the per-rule firing strengths")
     add_output_options(ev)
     cv = sub.add_parser("convert", help="convert between .fis and .json (by extension)")
@@ -39,7 +50,8 @@ def _parse_inputs(text: str, n_inputs: int) -> list[float]:
     except ValueError:
         raise UsageError(f"--inputs {text!r}: give comma-separated numbers, e.g. 0.3,-0.2,0.5") from None
     if len(values) != n_inputs:
-        raise UsageError(f"--inputs has {len(values)} values but the FIS has {n_inputs} inputs")
+        raise UsageError(f"--inputs has {len(values)} values but the FIS has {n_inputs} inputs; give them in the "
+                         "FIS's input order")
     if not all(math.isfinite(v) for v in values):
         raise UsageError(f"--inputs {text!r}: values must be finite")
     return values
@@ -49,16 +61,25 @@ def _eval(args: argparse.Namespace) -> int:
     fis = fis_files.load(args.file)
     values = _parse_inputs(args.inputs, fis.n_inputs)
     compiled = CompiledFIS(fis)
-    outputs = [float(v) for v in compiled.evaluate(values)]
+    y = compiled.evaluate(values)
+    outputs = [float(v) for v in y]
     firing = [float(v) for v in compiled.firing]
+    commands = [float(v) for v in apply_switches(y, switch_table(fis), y.copy())]
     if args.json:
-        doc: dict[str, list[float]] = {"outputs": outputs}
+        doc: dict[str, list[float] | list[str]] = {"outputs": outputs}
+        if fis.switches:
+            doc["commands"] = commands
+        if not fis.is_accel_only:
+            doc["sources"] = fis.sources
         if args.rules:
             doc["firing"] = firing
         print(json.dumps(doc))
         return 0
-    for var, value in zip(fis.outputs, outputs, strict=True):
-        print(f"{var.name} = {value:.6g}")
+    for var, value, cmd in zip(fis.outputs, outputs, commands, strict=True):
+        if var.switch_threshold_V is None:
+            print(f"{var.name} = {value:.6g}")
+        else:
+            print(f"{var.name} = {cmd:.6g} (FIS output {value:.6g}, switches at {var.switch_threshold_V:g} V)")
     if args.rules:
         for r, w in enumerate(firing, 1):
             print(f"rule {r}: firing {w:.6g}")
