@@ -235,8 +235,8 @@ def test_output_count_and_the_thesis_controller_refusal() -> None:
 
 
 def _cli(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([str(Path(sys.executable).with_name("quakeloop")), *args], capture_output=True, text=True, cwd=ROOT,
-                          timeout=300)
+    quakeloop = Path(sys.executable).with_name("quakeloop")
+    return subprocess.run([str(quakeloop), *args], capture_output=True, text=True, cwd=ROOT, timeout=300)
 
 
 def test_cli_sim_refuses_a_source_the_system_lacks(tmp_path: Path) -> None:
