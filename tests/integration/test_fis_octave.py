@@ -29,6 +29,8 @@ Known differences of the toolkit from MATLAB, worked around here (none is in our
 * it has no ``probor`` function (its name is ``algebraic_sum``), so an OR rule of a MATLAB file with
   ``OrMethod='probor'`` fails; a two-line ``probor.m`` forwarding to the toolkit's ``algebraic_sum`` is put
   on Octave's path;
+* its ``trapmf`` refuses vertical sides (a == b or c == d), which MATLAB allows; for the shipped
+  controllers (the switching ones' crisp sign MFs) a ``trapmf.m`` with MATLAB's formula is put on the path;
 * its ``gbellmf`` refuses a non-integer b (MATLAB allows any b); random FISs use integer b, and only for the
   damper models (trained b = 1.56..10.8) a ``gbellmf.m`` with the toolkit's own formula minus that check is
   put on the path;
@@ -42,6 +44,7 @@ Known differences of the toolkit from MATLAB, worked around here (none is in our
 
 from __future__ import annotations
 
+import copy
 import shutil
 import subprocess
 from collections.abc import Sequence
@@ -55,6 +58,7 @@ import fis as fis_files
 from fis.compiled import DEFAULT_GRID_POINTS, CompiledFIS
 from fis.matlab_fis import dumps_fis, save_fis
 from fis.model import FIS, MF, Rule, Variable
+from fis.switch import apply_switches, switch_table
 
 ROOT = Path(__file__).resolve().parents[2]
 CONTROLLERS = ROOT / "configs" / "controllers"
@@ -72,6 +76,20 @@ end
 GBELLMF_M = """function y = gbellmf (x, params)
   % the toolkit's gbellmf formula without its check that b is an integer (MATLAB allows any b)
   y = 1 ./ (1 + abs ((x - params(3)) ./ params(1)) .^ (2 * params(2)));
+end
+"""
+TRAPMF_M = """function y = trapmf (x, params)
+  % MATLAB's trapmf, vertical sides (a == b or c == d) included; the toolkit's refuses them
+  a = params(1); b = params(2); c = params(3); d = params(4);
+  y1 = ones (size (x)); y1(x < a) = 0;
+  if (a != b)
+    k = (a <= x) & (x < b); y1(k) = (x(k) - a) / (b - a);
+  end
+  y2 = ones (size (x)); y2(x > d) = 0;
+  if (c != d)
+    k = (c < x) & (x <= d); y2(k) = (d - x(k)) / (d - c);
+  end
+  y = min (y1, y2);
 end
 """
 
@@ -370,6 +388,17 @@ def random_fis(rng: np.random.Generator, n: int, sugeno: bool) -> FIS:
 
 # ------------------------------------------------------------------------------------------------ tests
 
+def matlab_core(fis: FIS) -> FIS:
+    """The FIS without what MATLAB's format cannot hold (inputs' sources, outputs' switches): its inference."""
+    core = copy.deepcopy(fis)
+    for var in core.inputs:
+        var.source = None
+    for var in core.outputs:
+        var.switch_threshold_V = None
+    core.observer = None
+    return core
+
+
 def _check_cases(octave: str, tmp_path: Path, items: list[tuple[str, FIS, Path, int]], shims: dict[str, str],
                  rng: np.random.Generator, n_random: int = 30) -> dict[str, Diff]:
     cases, fises = [], {}
@@ -391,13 +420,14 @@ def _report(cid: str, fis: FIS, d: Diff) -> None:
 
 
 def test_shipped_controllers_and_dampers_in_octave(octave: str, tmp_path: Path) -> None:
-    """Controllers (Mamdani, gaussmf, centroid, 1001 points) and damper ANFIS models (first-order Sugeno, gbellmf).
+    """Controllers (Mamdani, gaussmf, centroid, 1001 points; the switching ones' Sugeno inference without its
+    sources and switches) and damper ANFIS models (first-order Sugeno, gbellmf).
 
     Measured: centroid within 1.6e-8 V (1.3e-8 of the range), damper forces within 1.1e-11 N (7.4e-15 relative).
     """
     items: list[tuple[str, FIS, Path, int]] = []
     for src in sorted(CONTROLLERS.glob("*.fis.json")) + sorted(DAMPERS.glob("*_fis.json")):
-        fis = fis_files.load(src)
+        fis = matlab_core(fis_files.load(src))
         dst = tmp_path / (src.name.removesuffix(".json").removesuffix(".fis") + ".fis")
         save_fis(fis, dst)
         items.append((src.name, fis, dst, DEFAULT_GRID_POINTS))
@@ -409,9 +439,54 @@ def test_shipped_controllers_and_dampers_in_octave(octave: str, tmp_path: Path) 
     items.append((shipped.name, fis_files.load(shipped), shipped, DEFAULT_GRID_POINTS))
     n_shipped = len(list(CONTROLLERS.glob("*.fis.json"))) + len(list(DAMPERS.glob("*_fis.json")))
     assert {fis.type for _, fis, _, _ in items} == {"mamdani", "sugeno"} and len(items) == n_shipped >= 4
-    diffs = _check_cases(octave, tmp_path, items, {"probor": PROBOR_M, "gbellmf": GBELLMF_M},
+    diffs = _check_cases(octave, tmp_path, items, {"probor": PROBOR_M, "gbellmf": GBELLMF_M, "trapmf": TRAPMF_M},
                          np.random.default_rng(2024), n_random=20)
     assert all(d.no_fire_rows == 0 and d.tie_rows == 0 for d in diffs.values())  # Gaussian / gbell: all fire
+
+
+def test_switching_sugeno_controllers_in_octave(octave: str, tmp_path: Path) -> None:
+    """The shipped switching FISs (zero- and first-order Sugeno on observer states and forces): Octave's evalfis
+    of their inference, switched by the threshold, gives our controller's command on every row.
+
+    Rows: random points in the input ranges, the MF breakpoints (0: the force's sign changes there) and the
+    same points with states a thousand times smaller. Their crisp MFs are trapezoids with vertical sides,
+    which MATLAB's trapmf takes and the toolkit's refuses: a ``trapmf.m`` with MATLAB's formula is put on
+    the path (the toolkit's evalfis, rules, negation and weighted average do the rest).
+    """
+    from control.fis_observer import FISObserverController
+    from sim_plant.plant import load_system
+
+    system = load_system("miso")
+    rng = np.random.default_rng(99)
+    cases, ours = [], {}
+    for name in ("miso_observer_switch", "miso_lyapunov", "miso_clipped_optimal"):
+        fis = fis_files.load(CONTROLLERS / f"{name}.fis.json")
+        assert fis.switches and fis.type == "sugeno"
+        path = tmp_path / f"{name}.fis"
+        save_fis(matlab_core(fis), path)
+        X = input_batch(fis, rng, 40)
+        small = X.copy()
+        small[:, :-1] *= 1e-3  # states of a few mm and cm/s, the force as drawn
+        X = np.vstack([X, small])
+        controller = FISObserverController(fis, system)
+        ours[name] = (fis, np.array([controller.evaluate_features(x).copy() for x in X]))
+        cases.append(Case(name, path, X, DEFAULT_GRID_POINTS))
+    results = octave_evaluate(octave, tmp_path, cases, {"trapmf": TRAPMF_M})
+    for case in cases:
+        fis, commands = ours[case.id]
+        theirs = results[case.id].Y
+        assert not np.isnan(theirs).any(), results[case.id].first_error
+        raw = CompiledFIS(fis).evaluate_batch(case.X)  # type: ignore[arg-type]
+        assert np.all(np.abs(raw - theirs) <= SUGENO_REL_TOL * np.maximum(1.0, np.abs(theirs))), case.id
+        table = switch_table(fis)
+        switched = np.array([apply_switches(y, table, y.copy()) for y in theirs])
+        # a row whose FIS output sits within rounding of the threshold could switch either way: none may
+        near = np.abs(theirs - np.array([t for _, t, _, _ in table])) <= 1e-12 * np.maximum(1.0, np.abs(theirs))
+        assert not near.any(), case.id
+        assert np.array_equal(switched, commands), case.id
+        on = (commands > 0).mean()
+        print(f"{case.id}: {len(commands)} rows, {on:.0%} on, all commands equal")
+        assert 0.1 < on < 0.9
 
 
 @pytest.mark.parametrize("sugeno", [False, True], ids=["mamdani", "sugeno"])
