@@ -170,6 +170,25 @@ def _check_outputs(fis: FIS, out_units: list[str], rig: RigFacts) -> list[str]:
     return problems
 
 
+def _refuse_sourced(fis: FIS, rig: RigFacts) -> None:
+    """A FIS on observer states, forces or with switching outputs is not deployable (yet): refuse it by name.
+
+    The deploy service swaps compiled accelerometer-only FISs into the tick; a FIS reading drifts, drift
+    velocities or damper forces needs the observer and the rig's measured-force frames in the loop, which
+    ``quakeloop run --controller FILE`` provides and a hot swap does not.
+    """
+    if fis.is_accel_only:
+        return
+    what = []
+    if fis.sources != [f"accel:{i + 1}" for i in range(fis.n_inputs)]:
+        what.append(f"its inputs read {', '.join(fis.sources)}")
+    if fis.switches:
+        what.append("its outputs switch")
+    raise DeployRejected(f"controller {fis.name!r}: {' and '.join(what)}; rig {rig.name!r} deploys the thesis's "
+                         "accelerometer-only FIS (inputs accel:1..3 in order, no switch) only: run this one with "
+                         "`quakeloop run --controller FILE`")
+
+
 def validate_structure(doc: object, rig: RigFacts) -> FIS:
     """The engine's validated model of doc, checked against rig; one DeployRejected lists every problem."""
     bad = all_numbers_finite(doc)
@@ -177,6 +196,7 @@ def validate_structure(doc: object, rig: RigFacts) -> FIS:
         raise DeployRejected(f"FIS has NaN/inf parameters at {', '.join(bad[:8])}{' ...' if len(bad) > 8 else ''}; "
                              "every centre, width and range must be a finite number")
     fis = parse_fis(doc)  # schema, MF types/params, rules referring to existing MFs (the engine's checks)
+    _refuse_sourced(fis, rig)
     problems = (_check_inputs(fis, units(doc, "inputs"), rig)  # type: ignore[arg-type]
                 + _check_outputs(fis, units(doc, "outputs"), rig))  # type: ignore[arg-type]
     if problems:

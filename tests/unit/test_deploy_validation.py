@@ -97,3 +97,21 @@ def test_rig_facts_from_a_rig_object_and_the_deploy_section():
     assert rig_facts({"name": "x"}, {"rig_name": "y", "v_max_V": 1.2}).name == "y"
     with pytest.raises(ConfigError, match="rig name"):
         rig_facts({"name": "bad name/with slash"}, {})
+
+
+@pytest.mark.parametrize("edit,message", [
+    (lambda d: d["inputs"][0].update(source="drift_vel:1"), "its inputs read drift_vel:1, accel:2, accel:3;"),
+    (lambda d: d["inputs"][1].update(source="force:A"), "its inputs read accel:1, force:A, accel:3;"),
+    (lambda d: d["outputs"][0].update(switch={"threshold_V": 0.6}), ": its outputs switch; rig 'lab' deploys the "
+                                                                    "thesis's accelerometer-only FIS"),
+])
+def test_fis_on_observer_states_forces_or_switching_is_refused_by_name(edit, message):
+    doc = _edit(edit)
+    with pytest.raises(DeployRejected, match=message) as exc:
+        validate_structure(doc, RIG)
+    assert "quakeloop run --controller FILE" in str(exc.value) and "\n" not in str(exc.value)
+
+
+def test_explicit_accelerometer_sources_in_order_still_deploy():
+    doc = _edit(lambda d: [v.update(source=f"accel:{i + 1}") for i, v in enumerate(d["inputs"])])
+    assert validate_structure(doc, RIG).is_accel_only
