@@ -231,12 +231,18 @@ def _controller(spec: str | None, system: object, rig: object) -> tuple[Controll
 
 
 def _build_controller(spec: str, system: object, rig: object) -> Controller:
-    """A baseline law by name or law .toml (control.registry, as ``sim`` and ``evaluate`` resolve them), else a FIS
-    file, passive-on/off or a voltage (runtime.controllers.make_controller) at the rig's voltage limit."""
-    from control.registry import LAWS, build_controller
+    """A baseline law by name or law .toml, or a FIS file that is not the accelerometer-only form (control.registry,
+    as ``sim`` and ``evaluate`` resolve them), else a FIS file, passive-on/off or a voltage
+    (runtime.controllers.make_controller) at the rig's voltage limit."""
+    from control.registry import LAWS, build_controller, sourced_fis_controller
 
     if spec in LAWS or spec.endswith(".toml"):
         return build_controller(spec, system)  # type: ignore[arg-type]
+    if spec.endswith((".json", ".fis")) and Path(spec).is_file():
+        # a FIS on observer states or forces, or with switching outputs, runs in the loop's update stage
+        sourced = sourced_fis_controller(spec, system)  # type: ignore[arg-type]
+        if sourced is not None:
+            return sourced
     return make_controller(spec, rig.n_dampers, max(rig.v_max_V))  # type: ignore[attr-defined]
 
 
