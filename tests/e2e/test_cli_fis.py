@@ -72,3 +72,27 @@ def test_real_console_entry_point() -> None:
     assert done.returncode == 0, done.stderr
     volts = json.loads(done.stdout)["outputs"]
     assert len(volts) == 1 and 1.0 < volts[0] <= 1.2 and np.isfinite(volts[0])
+
+
+SWITCH = STARTER.with_name("miso_observer_switch.fis.json")
+
+
+@pytest.mark.parametrize(("inputs", "command"), [("0.1,-500", 1.2), ("-0.1,500", 1.2), ("0.1,500", 0.0),
+                                                 ("0,-500", 0.0)])
+def test_eval_of_a_sourced_switching_fis_takes_the_features(inputs: str, command: float,
+                                                            capsys: pytest.CaptureFixture[str]) -> None:
+    """drift_vel:1 (m/s) and force:A (N) in the FIS's order; on when they differ in sign."""
+    assert dispatch(["fis", "eval", str(SWITCH), "--inputs", inputs, "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["sources"] == ["drift_vel:1", "force:A"] and doc["commands"] == [command]
+    assert doc["outputs"] == [command]  # crisp rules: the Sugeno output is already 0 or 1.2
+    assert dispatch(["fis", "eval", str(SWITCH), "--inputs", inputs]) == 0
+    assert capsys.readouterr().out.strip() == (f"cmd_A_V = {command:.6g} (FIS output {command:.6g}, "
+                                               "switches at 0.6 V)")
+
+
+def test_convert_to_matlab_refuses_sources(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert dispatch(["fis", "convert", str(SWITCH), str(tmp_path / "s.fis")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "reads 'drift_vel:1', which MATLAB's .fis format cannot record" in err
+    assert not (tmp_path / "s.fis").exists()
