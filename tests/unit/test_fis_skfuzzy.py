@@ -113,3 +113,40 @@ def test_compiled_matches_skfuzzy_on_thesis_shape() -> None:
     assert len(diffs) >= 0.95 * 10 * N_INPUTS_PER_FIS
     print(f"skfuzzy vs compiled, thesis shape: {len(diffs)} pairs, max {diffs.max():.3g} V")
     assert diffs.max() < TOLERANCE_SMOOTH_V
+
+
+def test_switching_mamdani_controller_on_observer_sources_matches_skfuzzy() -> None:
+    """A thesis-shaped Mamdani FIS on drift_vel:1, force:A and drift:2 with a 0.6 V switch: the controller's
+    command (FISObserverController.evaluate_features) is skfuzzy's centroid, thresholded."""
+    from control.fis_observer import FISObserverController
+    from sim_plant.plant import load_system
+
+    rng = np.random.default_rng(31)
+    ranges = [(-0.3, 0.3), (-2e4, 2e4), (-0.01, 0.01)]
+    fis = thesis_fis(rng)
+    for var, src, (lo, hi) in zip(fis.inputs, ("drift_vel:1", "force:A", "drift:2"), ranges, strict=True):
+        half = 0.5 * (hi - lo)
+        var.source, var.range = src, (lo, hi)
+        for mf in var.mfs:
+            mf.params = (mf.params[0] * half, mf.params[1] * half)  # the [-1, 1] genes on this universe
+    fis.outputs[0].switch_threshold_V = 0.6
+    controller = FISObserverController(fis.validate(), load_system("miso"))
+    sim = skfuzzy_system(fis)
+    nodes = [np.linspace(lo, hi, IN_GRID) for lo, hi in ranges]
+    commands = []
+    for _ in range(200):
+        x = np.array([rng.choice(n) for n in nodes])
+        for var, value in zip(fis.inputs, x, strict=True):
+            sim.input[var.name] = value
+        try:
+            sim.compute()
+        except (ValueError, AssertionError):  # nothing fires: skfuzzy refuses, ours gives mid-range
+            continue
+        y = sim.output[fis.outputs[0].name]
+        if abs(y - 0.6) <= TOLERANCE_SMOOTH_V:  # within the engines' difference of the threshold: either way
+            continue
+        cmd = float(controller.evaluate_features(x)[0])
+        assert cmd == (1.2 if y >= 0.6 else 0.0), (x, y, cmd)
+        commands.append(cmd)
+    print(f"switching Mamdani vs skfuzzy: {len(commands)} rows, {commands.count(1.2)} on, all equal")
+    assert len(commands) >= 150 and min(commands.count(0.0), commands.count(1.2)) >= 20
