@@ -134,8 +134,9 @@ def _ensure_vcan(channel: str) -> bool:
     """Create and bring up a vcan interface when we are root and the kernel has the module."""
     if os.geteuid() != 0 or not channel.startswith("vcan") or shutil.which("ip") is None:
         return False
+    # MTU 72: a vcan that carries CAN FD frames too (a rig config with fd = true sends nothing else)
     cmds = [["modprobe", "vcan"], ["ip", "link", "add", "dev", channel, "type", "vcan"],
-            ["ip", "link", "set", "up", channel]]
+            ["ip", "link", "set", channel, "mtu", "72"], ["ip", "link", "set", "up", channel]]
     for cmd in cmds:
         if shutil.which(cmd[0]) is None:
             return False
@@ -176,6 +177,11 @@ class PlantHandle:
         from sim_plant.can_node import PlantNode
 
         bus = open_bus(bus_spec, rig)
+        keep_records = getattr(bus, "keep_records", None)
+        if keep_records is not None:
+            # an in-process bus: the loop's command frames reach the plant as records packed by the sender,
+            # and the plant's recv builds their Messages on its own thread, off the tick's write
+            keep_records()
         node = PlantNode(rig, bus, system, motion, lockstep=lockstep, wait_start=True, fifo_priority=fifo_priority)
         node.start_thread()
         return cls(node=node, bus=bus)
@@ -600,6 +606,9 @@ def _summary(loop: HILLoop, telemetry: Telemetry, system: object, motion: object
         "controller_errors": st["faults"]["controller_errors"],
         "write_errors": st["faults"]["write_errors"],
         "lockstep_timeouts": st["faults"]["lockstep_timeouts"],
+        # ticks a force-sensing controller ran on a load cell older than stale_ticks (safe state, stale_sensor)
+        "force_stale_ticks": st["faults"]["force_stale_ticks"],
+        "lost_force_frames": getattr(loop.reader, "lost_force_frames", []),
         "telemetry_dropped": loop.ring.dropped,
         "telemetry": telemetry.stats(),
         "stop_reason": loop.stop_reason,
