@@ -12,6 +12,7 @@ hands it the tick's measured forces with ``sense_force`` before ``evaluate``.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -57,6 +58,11 @@ def feature_matrix(fis: FIS, system: System, where: str = "") -> np.ndarray:
         if k > 0:
             S[i, base + k - 1] = -1.0
     return S
+
+
+def force_sources_without_load_cell(fis: FIS, load_cells: Sequence[str]) -> list[str]:
+    """The FIS's ``force:X`` sources whose damper X has no load cell on the rig's bus (``load_cells``: names)."""
+    return [src for src in fis.sources if src.startswith("force:") and src.split(":", 1)[1] not in load_cells]
 
 
 def observer_config(fis: FIS) -> ObserverConfig:

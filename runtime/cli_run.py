@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from core.cli_common import Parser, add_output_options, check_output_dir, check_output_file, notice, show_live_status
-from core.errors import BusError, QuakeloopError, UsageError
+from core.errors import BusError, ConfigError, QuakeloopError, UsageError
 from core.paths import config_path, find_config
 from drivers.rig_config import TELEMETRY_MODES
 from runtime.controller_slot import ControllerSlot, warm_up
@@ -248,8 +248,21 @@ def _build_controller(spec: str, system: object, rig: object) -> Controller:
         # a FIS on observer states or forces, or with switching outputs, runs in the loop's update stage
         sourced = sourced_fis_controller(spec, system)  # type: ignore[arg-type]
         if sourced is not None:
+            _check_load_cells(spec, sourced, rig)
             return sourced
     return make_controller(spec, rig.n_dampers, max(rig.v_max_V))  # type: ignore[attr-defined]
+
+
+def _check_load_cells(spec: str, controller: Controller, rig: object) -> None:
+    """A FIS reading force:X needs damper X's load cell on the bus; without it the input would be a constant 0."""
+    from control.fis_observer import force_sources_without_load_cell
+
+    cells = [d.name for d in rig.load_cells]  # type: ignore[attr-defined]
+    missing = force_sources_without_load_cell(controller.fis, cells)  # type: ignore[attr-defined]
+    if missing:
+        have = ", ".join(cells) or "no damper"
+        raise ConfigError(f"{spec} reads {', '.join(missing)} but rig {rig.name!r} has load cells on the bus for "  # type: ignore[attr-defined]
+                          f"{have}; set force_can_id for that damper in the rig config or use a FIS without that input")
 
 
 def _record_spec(opts: RunOptions) -> RecordSpec:

@@ -7,12 +7,15 @@ and the FIS-written clipped-optimal law must command what the Python law command
 
 from __future__ import annotations
 
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
-from test_hil_force_sensing import _short, hil_equals_sim
+from test_hil_force_sensing import _short, hil_equals_sim, rig_variant
 
+import fis as fis_files
 from control.fis_observer import FISObserverController
 from control.registry import build_controller
 from sim_plant.ground_motion import load_record
@@ -44,3 +47,24 @@ def test_lockstep_sourced_fis_equals_offline_simulation(tmp_path: Path, rig_file
           f"{same:.4f} of its commands equal the Python law's in the same HIL run")
     if "clipped" in fis_file:
         np.testing.assert_array_equal(law["record"]["cmd_V"], out["record"]["cmd_V"])
+
+
+def test_run_refuses_a_force_source_without_its_load_cell(tmp_path: Path) -> None:
+    """A rig with no load cell on the bus: a FIS on force:A is refused in one line naming the input, a FIS on
+    drift velocities only is not (its observer then sees zero force: a pure accelerometer filter)."""
+    path = Path(rig_variant(tmp_path, "rig.toml"))
+    path.write_text("".join(ln for ln in path.read_text().splitlines(keepends=True) if not ln.startswith("force_")))
+    exe = Path(sys.executable).with_name("quakeloop")
+    argv = [str(exe), "run", "--rig", str(path), "--lockstep", "--bus", f"virtual:nocell-{tmp_path.name}",
+            "--duration", "0.2", "--record-dir", str(tmp_path / "rec"), "--no-progress", "--controller"]
+    proc = subprocess.run([*argv, str(CONTROLLERS / "miso_observer_switch.fis.json")], capture_output=True,
+                          text=True, timeout=300)
+    assert proc.returncode == 2, proc.stderr
+    err = proc.stderr.strip().splitlines()
+    assert len(err) == 1 and "reads force:A but rig" in err[0] and "has load cells on the bus for no damper" in err[0]
+    drift_only = tmp_path / "drift_only.fis.json"
+    model = fis_files.load(CONTROLLERS / "miso_observer_switch.fis.json")
+    model.inputs[1].source = "drift:1"
+    fis_files.save(model, drift_only)
+    proc = subprocess.run([*argv, str(drift_only)], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
