@@ -87,13 +87,29 @@ class FISObserverController(Controller):
         self.compiled = CompiledFIS(fis, n_grid=n_grid)
         self.select = feature_matrix(fis, system, source)
         self.observer = FloorAccelObserver(system, observer_config(fis)) if fis.needs_observer else None
-        n = system.n_floors
         self._z = np.zeros(self.select.shape[1])  # [accel; x_hat; force]
+        self._bind_views()
+        self.features = np.zeros(fis.n_inputs)
+        self._switches = switch_table(fis)
+
+    def _bind_views(self) -> None:
+        n = self.system.n_floors
         self._accel = self._z[:n]
         self._x_hat = self._z[n:3 * n]
         self._force = self._z[3 * n:]
-        self.features = np.zeros(fis.n_inputs)
-        self._switches = switch_table(fis)
+
+    def __getstate__(self) -> dict:
+        """Pickled without the views into ``_z``: a pickle copies a view, and the restored controller would
+        write its accelerations and forces into arrays the feature product never reads (the deploy verifier
+        ships controllers by pickle)."""
+        state = dict(self.__dict__)
+        for key in ("_accel", "_x_hat", "_force"):
+            del state[key]
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._bind_views()
 
     @classmethod
     def from_file(cls, path: str | Path, system: System, n_grid: int = DEFAULT_GRID_POINTS) -> FISObserverController:

@@ -248,3 +248,16 @@ def test_cli_sim_refuses_a_source_the_system_lacks(tmp_path: Path) -> None:
     assert proc.returncode == 2, proc.stderr
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and "inputs[1].source='force:B'" in lines[0] and "Traceback" not in proc.stderr
+
+
+def test_a_pickled_controller_commands_as_the_original() -> None:
+    """The deploy verifier ships controllers by pickle: the restored one must still feed its feature product."""
+    import pickle
+
+    system = load_system("miso")
+    r = passive_response(system, 3.0)
+    original = build_controller(str(CONTROLLERS / "miso_lyapunov.fis.json"), system)
+    restored = pickle.loads(pickle.dumps(original))
+    _, want = drive(original, r)  # type: ignore[arg-type]
+    _, got = drive(restored, r)
+    assert np.array_equal(want, got) and 0.1 < (want > 0).mean() < 0.99
