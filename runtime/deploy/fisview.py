@@ -1,7 +1,8 @@
 """The deploy side's view of a FIS: the engine's model for checks, the engine's compiled controller.
 
 This module is the one place the deploy path touches the FIS engine (``fis.json_format`` for the
-``quakeloop-fis`` JSON, ``fis.controller.FISController`` for the compiled evaluator), so a change of
+``quakeloop-fis`` JSON, ``fis.controller.FISController`` for the compiled evaluator,
+``control.fis_observer.FISObserverController`` for a FIS on observer states or forces), so a change of
 the engine's API is a change here only. Artifacts carry the FIS as that JSON document; the optional
 ``"unit"`` key on a variable (not read by the engine) is checked against the rig when present.
 """
@@ -48,17 +49,28 @@ def units(doc: dict, side: str) -> list[str]:
     return [str(v.get("unit", "")) if isinstance(v, dict) else "" for v in doc.get(side, [])]
 
 
-def build_controller(doc: dict, n_dampers: int) -> Controller:
+def build_controller(doc: dict, n_dampers: int, system_name: str = "") -> Controller:
     """The FIS compiled into the engine's controller; called off the tick thread, never inside the loop."""
-    return compile_controller(parse_fis(doc), n_dampers)
+    return compile_controller(parse_fis(doc), n_dampers, system_name)
 
 
-def compile_controller(model: FIS, n_dampers: int) -> Controller:
-    """The engine's controller for a parsed FIS (the second half of build_controller)."""
-    from fis.controller import FISController
+def compile_controller(model: FIS, n_dampers: int, system_name: str = "") -> Controller:
+    """The engine's controller for a parsed FIS (the second half of build_controller).
 
+    The thesis's accelerometer-only FIS is a ``fis.controller.FISController`` (the compiled tick runs it); any
+    other (inputs on observer states or forces, switching outputs) a ``control.fis_observer.FISObserverController``
+    on the rig's system model (``system_name``: a system config name or path; "" = by damper count).
+    """
     try:
-        return FISController(model, n_dampers, source=f"FIS {model.name!r}")
+        if model.is_accel_only:
+            from fis.controller import FISController
+
+            return FISController(model, n_dampers, source=f"FIS {model.name!r}")
+        from control.fis_observer import FISObserverController
+        from sim_plant.plant import load_system
+
+        system = load_system(system_name or ("mimo" if n_dampers == 2 else "miso"))
+        return FISObserverController(model, system, source=f"FIS {model.name!r}")
     except ConfigError as exc:
         raise DeployRejected(str(exc)) from None
 

@@ -38,6 +38,7 @@ class RigFacts:
     preflight_record: str = "el_centro"
     preflight_pga_gal: float = 100.0
     drift_limit_m: float = 0.03  # the frame's linear range (NCREE: 30 mm)
+    load_cells: tuple[str, ...] = ()  # dampers whose measured force is on the bus (force:X sources need it)
 
     @property
     def budget_us(self) -> float:
@@ -125,7 +126,15 @@ def rig_facts(rig: object, deploy: dict) -> RigFacts:
     return RigFacts(name, _sensors(rig, deploy), tuple(_item_name(d) for d in dampers_raw),
                     _v_max(rig, deploy, dampers_raw), rate, float(deploy.get("tick_budget_fraction", 0.2)),
                     _system(rig, deploy), str(deploy.get("preflight_record", "el_centro")),
-                    float(deploy.get("preflight_pga_gal", 100.0)))
+                    float(deploy.get("preflight_pga_gal", 100.0)), load_cells=_load_cells(rig, deploy))
+
+
+def _load_cells(rig: object, deploy: dict) -> tuple[str, ...]:
+    """The dampers with a load cell on the bus: drivers.rig_config's ``load_cells``, or [deploy] load_cells."""
+    raw = deploy.get("load_cells")
+    if raw is None:
+        raw = _get(rig, "load_cells", default=()) or ()
+    return tuple(_item_name(d) for d in raw)
 
 
 # -- structure -------------------------------------------------------------------------------------
@@ -170,23 +179,23 @@ def _check_outputs(fis: FIS, out_units: list[str], rig: RigFacts) -> list[str]:
     return problems
 
 
-def _refuse_sourced(fis: FIS, rig: RigFacts) -> None:
-    """A FIS on observer states, forces or with switching outputs is not deployable (yet): refuse it by name.
+def _check_sourced(fis: FIS, rig: RigFacts) -> list[str]:
+    """What a FIS on observer states, forces or accelerations in another order needs from the rig.
 
-    The deploy service swaps compiled accelerometer-only FISs into the tick; a FIS reading drifts, drift
-    velocities or damper forces needs the observer and the rig's measured-force frames in the loop, which
-    ``quakeloop run --controller FILE`` provides and a hot swap does not.
+    It runs as ``control.fis_observer.FISObserverController`` in the loop's update stage (the observer on the
+    floor accelerations and the measured forces); a ``force:X`` input needs damper X's load cell on the bus.
     """
-    if fis.is_accel_only:
-        return
-    what = []
-    if fis.sources != [f"accel:{i + 1}" for i in range(fis.n_inputs)]:
-        what.append(f"its inputs read {', '.join(fis.sources)}")
-    if fis.switches:
-        what.append("its outputs switch")
-    raise DeployRejected(f"controller {fis.name!r}: {' and '.join(what)}; rig {rig.name!r} deploys the thesis's "
-                         "accelerometer-only FIS (inputs accel:1..3 in order, no switch) only: run this one with "
-                         "`quakeloop run --controller FILE`")
+    problems = []
+    for i, (var, src) in enumerate(zip(fis.inputs, fis.sources, strict=True)):
+        kind, _, arg = src.partition(":")
+        if kind == "force" and arg not in rig.load_cells:
+            have = ", ".join(rig.load_cells) or "no damper"
+            problems.append(f"input {i + 1} {var.name!r} reads {src} but rig {rig.name!r} has load cells on the bus "
+                            f"for {have}; add damper {arg}'s force frame (force_can_id) or drop this input")
+        elif kind == "accel" and int(arg) > len(rig.sensors):
+            problems.append(f"input {i + 1} {var.name!r} reads {src} but rig {rig.name!r} has {len(rig.sensors)} "
+                            "accelerometer channels")
+    return problems
 
 
 def validate_structure(doc: object, rig: RigFacts) -> FIS:
@@ -196,9 +205,8 @@ def validate_structure(doc: object, rig: RigFacts) -> FIS:
         raise DeployRejected(f"FIS has NaN/inf parameters at {', '.join(bad[:8])}{' ...' if len(bad) > 8 else ''}; "
                              "every centre, width and range must be a finite number")
     fis = parse_fis(doc)  # schema, MF types/params, rules referring to existing MFs (the engine's checks)
-    _refuse_sourced(fis, rig)
-    problems = (_check_inputs(fis, units(doc, "inputs"), rig)  # type: ignore[arg-type]
-                + _check_outputs(fis, units(doc, "outputs"), rig))  # type: ignore[arg-type]
+    inputs = _check_inputs(fis, units(doc, "inputs"), rig) if fis.is_accel_only else _check_sourced(fis, rig)  # type: ignore[arg-type]
+    problems = inputs + _check_outputs(fis, units(doc, "outputs"), rig)  # type: ignore[arg-type]
     if problems:
         raise DeployRejected(f"controller {fis.name!r} does not fit rig {rig.name!r}: " + "; ".join(problems))
     return fis
@@ -216,6 +224,14 @@ def timing_inputs(fis: FIS, n_random: int = 2000, seed: int = 0) -> np.ndarray:
     span = hi - lo
     extra = np.stack([(lo + hi) / 2, lo - span, hi + span, np.zeros(n)])
     return np.vstack([rng.uniform(lo, hi, size=(n_random, n)), corners, extra])
+
+
+def timing_accels(n_floors: int, n_random: int = 2000, seed: int = 0) -> np.ndarray:
+    """Floor accelerations for a controller that reads them through an observer: up to 2 g, zero, and past it."""
+    rng = np.random.default_rng(seed)
+    g = 9.81
+    return np.vstack([rng.uniform(-2 * g, 2 * g, size=(n_random, n_floors)), np.zeros((1, n_floors)),
+                      np.full((1, n_floors), 10 * g), np.full((1, n_floors), -10 * g)])
 
 
 @dataclass
@@ -284,12 +300,16 @@ def measure_timing(controller: Controller, fis: FIS, rig: RigFacts, repeats: int
     slow one cannot keep the rig busy timing the other inputs). Outputs are checked too: finite and inside
     0..v_max for every input. deadline: a ``time.monotonic`` instant; past it the measurement is refused.
     """
-    xs = timing_inputs(fis)
+    sense = getattr(controller, "sense_force", None)
+    xs = timing_inputs(fis) if sense is None else timing_accels(len(rig.sensors))
+    forces = np.random.default_rng(1).uniform(-2e4, 2e4, (len(xs), len(rig.dampers)))
     times = np.zeros(len(xs))
     bad: list[str] = []
     for k, x in enumerate(xs):
         if k % DEADLINE_EVERY == 0:
             check_deadline(deadline, f"timing (input {k} of {len(xs)})")
+        if sense is not None:
+            sense(forces[k])
         us, y = _best_us(controller, x, repeats)
         if us > rig.budget_us:
             us = _confirmed_slow(controller, x, us, rig.budget_us, repeats)
@@ -369,9 +389,10 @@ def validate(fis: object, rig: RigFacts, run_preflight: bool = True, deadline: f
     """
     model = validate_structure(fis, rig)
     check_deadline(deadline, "parsing")
-    controller = build_controller(fis, len(rig.dampers))  # type: ignore[arg-type]
+    controller = build_controller(fis, len(rig.dampers), rig.system_name)  # type: ignore[arg-type]
     check_deadline(deadline, "compiling")
-    controller.evaluate(np.zeros(model.n_inputs))  # first call: numba dispatch warm-up, not timed
+    width = model.n_inputs if model.is_accel_only else len(rig.sensors)
+    controller.evaluate(np.zeros(width))  # first call: numba dispatch warm-up, not timed
     timing = check_timing(controller, model, rig, deadline)
     check_deadline(deadline, "timing")
     pre = preflight(controller, rig) if run_preflight else None

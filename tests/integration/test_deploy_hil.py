@@ -100,7 +100,7 @@ def _wait_tick(loop, runner: threading.Thread, tick: int) -> None:
         time.sleep(0.05)
 
 
-def _run_and_deploy(tmp_path: Path, bus: str, plant: str, budget: Budget) -> dict:
+def _run_and_deploy(tmp_path: Path, bus: str, plant: str, budget: Budget, fis: dict | None = None) -> dict:
     from drivers.rig_config import load_rig
     from runtime.cli_run import RunOptions, run_hil
     from runtime.recording import read_recording
@@ -111,7 +111,7 @@ def _run_and_deploy(tmp_path: Path, bus: str, plant: str, budget: Budget) -> dic
     facts = rig_facts(rig, rig.deploy)
     dep = lab["pki"]["deployers"]["deployer"]
     key = load_private_key(dep["signing_key"])
-    fis = example_fis(level_V=0.9, name="hil-deploy")
+    fis = fis or example_fis(level_V=0.9, name="hil-deploy")
     artifact = sign_artifact(build_artifact(fis, validate(fis, facts, run_preflight=False).compat(facts)), key)
 
     started = threading.Event()
@@ -220,3 +220,26 @@ def test_deploy_into_a_running_hil_run_on_vcan(tmp_path, vcan_channel):
     """The plant as its own process on vcan0 (`make test-vcan` runs this as its own stage, in the VM here)."""
     budget = EMULATED_BUDGET if EMULATED else Budget(start_s=300.0)  # a plant process: numba imports
     _check(_run_and_deploy(tmp_path, vcan_channel, "process", budget), budget)
+
+
+def test_deploy_a_switching_fis_on_observer_states_and_the_load_cell(tmp_path):
+    """miso_observer_switch (drift_vel:1 from the observer, force:A from the load cell, a switching Sugeno) into
+    a running run: the verifier builds the observer controller, the loop feeds it the load cell's forces, and
+    from the swap's tick the command is bang-bang (0 or 1.2 V) until the rollback's tick."""
+    budget = Budget(lockstep=True, lockstep_timeout_s=10.0, timing_checked=False, active_ticks=2000)
+    doc = json.loads((ROOT / "configs" / "controllers" / "miso_observer_switch.fis.json").read_text())
+    out = _run_and_deploy(tmp_path, "virtual:deploy-hil-switch", "thread", budget, fis=doc)
+    ack, back, rec = out["ack"], out["back"], out["rec"]
+    assert ack["ok"] and back["ok"] and back["hash"] == ack["previous_hash"], (ack, back)
+    ticks = rec["tick"][:, 0].astype(int)
+    raw = rec["cmd_raw_V"][:, 0]
+    i, j = int(np.searchsorted(ticks, ack["tick"])), int(np.searchsorted(ticks, back["tick"]))
+    assert ticks[i] == ack["tick"] and ticks[j] == back["tick"] and j - i > 100
+    assert np.all(raw[:i] == 0.0) and np.all(raw[j:] == 0.0)
+    deployed = raw[i:j]
+    assert set(np.unique(deployed)) == {0.0, 1.2}, np.unique(deployed)
+    assert np.count_nonzero(np.diff(deployed)) >= 4  # it switches on the observer's and the load cell's signs
+    assert out["summary"]["safe_state_entries"] == 0, out["summary"]
+    print(f"switching FIS deployed at tick {ack['tick']}, rolled back at {back['tick']}: "
+          f"{(deployed == 1.2).mean():.0%} on, {np.count_nonzero(np.diff(deployed))} switches; "
+          f"verifier timing max {ack['timing']['max_us']:.0f} us")

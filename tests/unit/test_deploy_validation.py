@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import copy
+import json
+import re
+from pathlib import Path
 
 import pytest
 
@@ -99,17 +102,61 @@ def test_rig_facts_from_a_rig_object_and_the_deploy_section():
         rig_facts({"name": "bad name/with slash"}, {})
 
 
-@pytest.mark.parametrize("edit,message", [
-    (lambda d: d["inputs"][0].update(source="drift_vel:1"), "its inputs read drift_vel:1, accel:2, accel:3;"),
-    (lambda d: d["inputs"][1].update(source="force:A"), "its inputs read accel:1, force:A, accel:3;"),
-    (lambda d: d["outputs"][0].update(switch={"threshold_V": 0.6}), ": its outputs switch; rig 'lab' deploys the "
-                                                                    "thesis's accelerometer-only FIS"),
+CELLS = RigFacts("lab", load_cells=("A",))
+SHIPPED = Path(__file__).resolve().parents[2] / "configs" / "controllers"
+
+
+@pytest.mark.parametrize("edit,rig", [
+    (lambda d: d["inputs"][0].update(source="drift_vel:1"), RIG),  # observer states: the accelerometers suffice
+    (lambda d: d["outputs"][0].update(switch={"threshold_V": 0.6}), RIG),
+    (lambda d: d["inputs"][1].update(source="force:A"), CELLS),
 ])
-def test_fis_on_observer_states_forces_or_switching_is_refused_by_name(edit, message):
-    doc = _edit(edit)
-    with pytest.raises(DeployRejected, match=message) as exc:
-        validate_structure(doc, RIG)
-    assert "quakeloop run --controller FILE" in str(exc.value) and "\n" not in str(exc.value)
+def test_fis_on_observer_states_forces_or_switching_fits_a_rig_that_supplies_them(edit, rig):
+    assert not validate_structure(_edit(edit), rig).is_accel_only
+
+
+@pytest.mark.parametrize("edit,rig,message", [
+    (lambda d: d["inputs"][1].update(source="force:A"), RIG,
+     "input 2 'a2' reads force:A but rig 'lab' has load cells on the bus for no damper; add damper A's force "
+     "frame"),
+    (lambda d: d["inputs"][1].update(source="force:B"), CELLS, "reads force:B but rig 'lab' has load cells on the "
+                                                               "bus for A"),
+    (lambda d: d["inputs"][0].update(source="accel:4"), RIG, "reads accel:4 but rig 'lab' has 3 accelerometer"),
+])
+def test_a_source_the_rig_does_not_supply_is_refused_by_name(edit, rig, message):
+    with pytest.raises(DeployRejected, match=re.escape(message)) as exc:
+        validate_structure(_edit(edit), rig)
+    assert "\n" not in str(exc.value)
+
+
+def test_a_story_the_system_lacks_is_refused_when_compiling():
+    doc = _edit(lambda d: d["inputs"][0].update(source="drift:4"))
+    with pytest.raises(DeployRejected, match=re.escape("inputs[0].source='drift:4': system 'miso' has 3 stories")):
+        validate(doc, RIG, run_preflight=False)
+
+
+def test_shipped_switching_fis_passes_every_check_on_a_rig_with_its_load_cell():
+    """Structure, the observer controller on the rig's system, timing on accelerations and forces, pre-flight."""
+    from control.fis_observer import FISObserverController
+    from runtime.deploy.validation import measure_timing
+
+    doc = json.loads((SHIPPED / "miso_observer_switch.fis.json").read_text())
+    verdict = validate(doc, CELLS, run_preflight=True)
+    assert isinstance(verdict.controller, FISObserverController)
+    assert verdict.timing.ok and verdict.timing.n_inputs > 2000
+    assert 0 < verdict.preflight["J1"] < 1
+    report = measure_timing(verdict.controller, verdict.fis, CELLS)
+    assert report.max_us < CELLS.budget_us and not report.out_of_range
+    with pytest.raises(DeployRejected, match="reads force:A"):
+        validate(doc, RIG, run_preflight=False)
+
+
+def test_rig_facts_list_the_load_cells():
+    from drivers.rig_config import CONFIG_DIR, load_rig
+
+    assert rig_facts(load_rig(CONFIG_DIR / "rig_mimo.toml"), {}).load_cells == ("A", "B")
+    assert rig_facts({"name": "x"}, {"load_cells": ["B"]}).load_cells == ("B",)
+    assert rig_facts({"name": "x"}, {}).load_cells == ()
 
 
 def test_explicit_accelerometer_sources_in_order_still_deploy():
