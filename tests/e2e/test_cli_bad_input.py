@@ -293,3 +293,24 @@ def test_non_utf8_controller_for_deploy(tmp_path: Path, capsys: pytest.CaptureFi
     lab = make_lab(tmp_path / "lab", base_rig=str(CONFIGS / "rig.toml"))
     path = latin1(tmp_path, "c.fis.json", STARTER_JSON)
     bad(["deploy", str(path), "--rig", str(lab["rig_toml"]), "--dry-run"], capsys, "UTF-8", "c.fis.json")
+
+
+SWITCH_JSON = CONFIGS / "controllers" / "miso_observer_switch.fis.json"
+
+
+@pytest.mark.parametrize(("edit", "needles"), [
+    (lambda d: d["inputs"][0].update(source="velocity:1"), ("inputs[0].source", "velocity:1", "drift_vel:N")),
+    (lambda d: d["inputs"][0].update(source="drift_vel:7"), ("inputs[0].source='drift_vel:7'", "3 stories")),
+    (lambda d: d["inputs"][1].update(source="force:B"), ("inputs[1].source='force:B'", "dampers A")),
+    (lambda d: d["outputs"][0].update(switch={"threshold_V": 2.0}), ("outputs[0].switch.threshold_V",
+                                                                     "outside the output range")),
+    (lambda d: d.update(observer={"ground_accel_std_mps2": -1}), ("observer.ground_accel_std_mps2", "positive")),
+])
+def test_sim_and_evaluate_refuse_bad_sources_in_one_line(edit, needles, tmp_path: Path,
+                                                         capsys: pytest.CaptureFixture[str]) -> None:
+    doc = json.loads(SWITCH_JSON.read_text())
+    edit(doc)
+    path = tmp_path / "bad.fis.json"
+    path.write_text(json.dumps(doc))
+    bad(["sim", "--config", "miso", "--controller", str(path), "--record", "el_centro"], capsys, *needles)
+    bad(["evaluate", "--config", "miso", "--controller", str(path), "--records", "el_centro"], capsys, *needles)
