@@ -188,9 +188,9 @@ def test_switch_gives_the_range_ends_and_keeps_nan() -> None:
 
 def test_thesis_form_fis_stays_on_the_compiled_tick_controller() -> None:
     system = load_system("miso")
-    ctrl = build_controller(str(CONTROLLERS / "miso_designed.fis.json"), system)
+    ctrl = build_controller(str(CONTROLLERS / "miso_thesis_form.fis.json"), system)
     assert type(ctrl) is FISController
-    explicit = fis_files.load(CONTROLLERS / "miso_designed.fis.json")
+    explicit = fis_files.load(CONTROLLERS / "miso_thesis_form.fis.json")
     for i, var in enumerate(explicit.inputs):
         var.source = f"accel:{i + 1}"
     assert type(FISController(explicit, 1)) is FISController
@@ -198,7 +198,7 @@ def test_thesis_form_fis_stays_on_the_compiled_tick_controller() -> None:
 
 def test_accel_inputs_in_another_order_run_on_the_observer_controller() -> None:
     system = load_system("miso")
-    fis = fis_files.load(CONTROLLERS / "miso_designed.fis.json")
+    fis = fis_files.load(CONTROLLERS / "miso_thesis_form.fis.json")
     base = FISController(fis, 1)
     for var, src in zip(fis.inputs, ("accel:3", "accel:1", "accel:2"), strict=True):
         var.source = src

@@ -51,7 +51,8 @@ def test_sources_switch_and_observer_round_trip(kind: str, tmp_path: Path) -> No
 
 
 def test_fis_without_the_new_keys_is_the_thesis_form() -> None:
-    for path in sorted(CONTROLLERS.glob("*_designed.fis.json")) + [CONTROLLERS / "miso_thesis_form.fis.json"]:
+    for path in (CONTROLLERS / "miso_thesis_form.fis.json", CONTROLLERS / "miso_starter.fis.json",
+                 CONTROLLERS / "miso_starter.fis"):
         fis = fis_files.load(path)
         assert fis.sources == ["accel:1", "accel:2", "accel:3"] and fis.is_accel_only and not fis.needs_observer
         doc = to_dict(fis)
