@@ -12,6 +12,7 @@ hands it the tick's measured forces with ``sense_force`` before ``evaluate``.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -21,6 +22,7 @@ from control.observer import FloorAccelObserver, ObserverConfig
 from core.errors import ConfigError
 from fis.compiled import DEFAULT_GRID_POINTS, CompiledFIS
 from fis.model import FIS, parse_source
+from fis.switch import apply_switches, switch_table
 from runtime.controllers import Controller
 from sim_plant.plant import System
 
@@ -58,6 +60,11 @@ def feature_matrix(fis: FIS, system: System, where: str = "") -> np.ndarray:
     return S
 
 
+def force_sources_without_load_cell(fis: FIS, load_cells: Sequence[str]) -> list[str]:
+    """The FIS's ``force:X`` sources whose damper X has no load cell on the rig's bus (``load_cells``: names)."""
+    return [src for src in fis.sources if src.startswith("force:") and src.split(":", 1)[1] not in load_cells]
+
+
 def observer_config(fis: FIS) -> ObserverConfig:
     """The FIS's own observer noise levels, else the default ones."""
     return ObserverConfig(**fis.observer) if fis.observer else ObserverConfig()
@@ -80,14 +87,29 @@ class FISObserverController(Controller):
         self.compiled = CompiledFIS(fis, n_grid=n_grid)
         self.select = feature_matrix(fis, system, source)
         self.observer = FloorAccelObserver(system, observer_config(fis)) if fis.needs_observer else None
-        n = system.n_floors
         self._z = np.zeros(self.select.shape[1])  # [accel; x_hat; force]
+        self._bind_views()
+        self.features = np.zeros(fis.n_inputs)
+        self._switches = switch_table(fis)
+
+    def _bind_views(self) -> None:
+        n = self.system.n_floors
         self._accel = self._z[:n]
         self._x_hat = self._z[n:3 * n]
         self._force = self._z[3 * n:]
-        self.features = np.zeros(fis.n_inputs)
-        self._switch = [(j, v.switch_threshold_V, v.range[0], v.range[1]) for j, v in enumerate(fis.outputs)
-                        if v.switch_threshold_V is not None]
+
+    def __getstate__(self) -> dict:
+        """Pickled without the views into ``_z``: a pickle copies a view, and the restored controller would
+        write its accelerations and forces into arrays the feature product never reads (the deploy verifier
+        ships controllers by pickle)."""
+        state = dict(self.__dict__)
+        for key in ("_accel", "_x_hat", "_force"):
+            del state[key]
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._bind_views()
 
     @classmethod
     def from_file(cls, path: str | Path, system: System, n_grid: int = DEFAULT_GRID_POINTS) -> FISObserverController:
@@ -111,12 +133,8 @@ class FISObserverController(Controller):
         if self.observer is not None:
             self._x_hat[:] = self.observer.update(self._accel, self._force)
         np.dot(self.select, self._z, out=self.features)
-        y = self.compiled.evaluate(self.features)
-        self._out[:] = y
-        for j, threshold, lo, hi in self._switch:
-            if y[j] >= threshold:
-                self._out[j] = hi
-            elif y[j] < threshold:
-                self._out[j] = lo
-            # a NaN output stays NaN: the guard's safe state, not a silent "off"
-        return self._out
+        return self.evaluate_features(self.features)
+
+    def evaluate_features(self, features: np.ndarray) -> np.ndarray:
+        """The command for an input vector in the FIS's own order (what ``quakeloop fis eval`` takes)."""
+        return apply_switches(self.compiled.evaluate(features), self._switches, self._out)

@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from core.cli_common import Parser, add_output_options, check_output_dir, check_output_file, notice, show_live_status
-from core.errors import BusError, QuakeloopError, UsageError
+from core.errors import BusError, ConfigError, QuakeloopError, UsageError
 from core.paths import config_path, find_config
 from drivers.rig_config import TELEMETRY_MODES
 from runtime.controller_slot import ControllerSlot, warm_up
@@ -134,8 +134,9 @@ def _ensure_vcan(channel: str) -> bool:
     """Create and bring up a vcan interface when we are root and the kernel has the module."""
     if os.geteuid() != 0 or not channel.startswith("vcan") or shutil.which("ip") is None:
         return False
+    # MTU 72: a vcan that carries CAN FD frames too (a rig config with fd = true sends nothing else)
     cmds = [["modprobe", "vcan"], ["ip", "link", "add", "dev", channel, "type", "vcan"],
-            ["ip", "link", "set", "up", channel]]
+            ["ip", "link", "set", channel, "mtu", "72"], ["ip", "link", "set", "up", channel]]
     for cmd in cmds:
         if shutil.which(cmd[0]) is None:
             return False
@@ -176,6 +177,11 @@ class PlantHandle:
         from sim_plant.can_node import PlantNode
 
         bus = open_bus(bus_spec, rig)
+        keep_records = getattr(bus, "keep_records", None)
+        if keep_records is not None:
+            # an in-process bus: the loop's command frames reach the plant as records packed by the sender,
+            # and the plant's recv builds their Messages on its own thread, off the tick's write
+            keep_records()
         node = PlantNode(rig, bus, system, motion, lockstep=lockstep, wait_start=True, fifo_priority=fifo_priority)
         node.start_thread()
         return cls(node=node, bus=bus)
@@ -231,18 +237,32 @@ def _controller(spec: str | None, system: object, rig: object) -> tuple[Controll
 
 
 def _build_controller(spec: str, system: object, rig: object) -> Controller:
-    """A baseline law by name or law .toml (control.registry, as ``sim`` and ``evaluate`` resolve them), else a FIS
-    file, passive-on/off or a voltage (runtime.controllers.make_controller) at the rig's voltage limit."""
+    """A baseline law by name or law .toml, or a FIS file that is not the accelerometer-only form (control.registry,
+    as ``sim`` and ``evaluate`` resolve them), else a FIS file, passive-on/off or a voltage
+    (runtime.controllers.make_controller) at the rig's voltage limit."""
     from control.registry import LAWS, build_controller, sourced_fis_controller
 
     if spec in LAWS or spec.endswith(".toml"):
         return build_controller(spec, system)  # type: ignore[arg-type]
     if spec.endswith((".json", ".fis")) and Path(spec).is_file():
-        # a FIS on observer states or forces, or with switching outputs: the loop's generic update stage
+        # a FIS on observer states or forces, or with switching outputs, runs in the loop's update stage
         sourced = sourced_fis_controller(spec, system)  # type: ignore[arg-type]
         if sourced is not None:
+            _check_load_cells(spec, sourced, rig)
             return sourced
     return make_controller(spec, rig.n_dampers, max(rig.v_max_V))  # type: ignore[attr-defined]
+
+
+def _check_load_cells(spec: str, controller: Controller, rig: object) -> None:
+    """A FIS reading force:X needs damper X's load cell on the bus; without it the input would be a constant 0."""
+    from control.fis_observer import force_sources_without_load_cell
+
+    cells = [d.name for d in rig.load_cells]  # type: ignore[attr-defined]
+    missing = force_sources_without_load_cell(controller.fis, cells)  # type: ignore[attr-defined]
+    if missing:
+        have = ", ".join(cells) or "no damper"
+        raise ConfigError(f"{spec} reads {', '.join(missing)} but rig {rig.name!r} has load cells on the bus for "  # type: ignore[attr-defined]
+                          f"{have}; set force_can_id for that damper in the rig config or use a FIS without that input")
 
 
 def _record_spec(opts: RunOptions) -> RecordSpec:
@@ -599,6 +619,9 @@ def _summary(loop: HILLoop, telemetry: Telemetry, system: object, motion: object
         "controller_errors": st["faults"]["controller_errors"],
         "write_errors": st["faults"]["write_errors"],
         "lockstep_timeouts": st["faults"]["lockstep_timeouts"],
+        # ticks a force-sensing controller ran on a load cell older than stale_ticks (safe state, stale_sensor)
+        "force_stale_ticks": st["faults"]["force_stale_ticks"],
+        "lost_force_frames": getattr(loop.reader, "lost_force_frames", []),
         "telemetry_dropped": loop.ring.dropped,
         "telemetry": telemetry.stats(),
         "stop_reason": loop.stop_reason,
