@@ -96,11 +96,15 @@ def main() -> int:
     rng = np.random.default_rng(1)
     X = problem.xl + rng.random((args.pop, problem.n_var)) * (problem.xu - problem.xl)
     rates, objectives = {}, {}
-    rates["per-tick"], objectives["per-tick"] = per_tick_rate(problem, X)
     all_threads = numba.get_num_threads()
-    numba.set_num_threads(1)
-    rates["kernel 1 thread"], objectives["kernel 1 thread"] = measure("serial", problem, X, args.repeats, 1)
-    numba.set_num_threads(all_threads)
+    # the one-thread peers alternate, best of three each: the shared machine's load drifts within a run
+    for _ in range(3):
+        rate, objectives["per-tick"] = per_tick_rate(problem, X)
+        rates["per-tick"] = max(rates.get("per-tick", 0.0), rate)
+        numba.set_num_threads(1)
+        rate, objectives["kernel 1 thread"] = measure("serial", problem, X, args.repeats, 1)
+        rates["kernel 1 thread"] = max(rates.get("kernel 1 thread", 0.0), rate)
+        numba.set_num_threads(all_threads)
     rates[f"kernel {all_threads} threads"], objectives[f"kernel {all_threads} threads"] = measure(
         "serial", problem, X, args.repeats, 1)
     for name in ("processes", "dask"):
