@@ -31,7 +31,7 @@ from typing import TYPE_CHECKING, Protocol
 import numpy as np
 
 from core.cli_common import Parser, add_output_options, check_output_dir, check_output_file, notice, show_live_status
-from core.errors import BusError, QuakeloopError, UsageError
+from core.errors import BusError, ConfigError, QuakeloopError, UsageError
 from core.paths import config_path, find_config
 from drivers.rig_config import TELEMETRY_MODES, RigConfig
 from runtime.controller_slot import ControllerSlot, warm_up
@@ -255,13 +255,32 @@ def _controller(spec: str | None, system: System, rig: RigConfig) -> tuple[Contr
 
 
 def _build_controller(spec: str, system: System, rig: RigConfig) -> Controller:
-    """A baseline law by name or law .toml (control.registry, as ``sim`` and ``evaluate`` resolve them), else a FIS
-    file, passive-on/off or a voltage (runtime.controllers.make_controller) at the rig's voltage limit."""
-    from control.registry import LAWS, build_controller
+    """A baseline law by name or law .toml, or a FIS file that is not the accelerometer-only form (control.registry,
+    as ``sim`` and ``evaluate`` resolve them), else a FIS file, passive-on/off or a voltage
+    (runtime.controllers.make_controller) at the rig's voltage limit."""
+    from control.registry import LAWS, build_controller, sourced_fis_controller
 
     if spec in LAWS or spec.endswith(".toml"):
         return build_controller(spec, system)
+    if spec.endswith((".json", ".fis")) and Path(spec).is_file():
+        # a FIS on observer states or forces, or with switching outputs, runs in the loop's update stage
+        sourced = sourced_fis_controller(spec, system)
+        if sourced is not None:
+            _check_load_cells(spec, sourced, rig)
+            return sourced
     return make_controller(spec, rig.n_dampers, max(rig.v_max_V))
+
+
+def _check_load_cells(spec: str, controller: Controller, rig: RigConfig) -> None:
+    """A FIS reading force:X needs damper X's load cell on the bus; without it the input would be a constant 0."""
+    from control.fis_observer import force_sources_without_load_cell
+
+    cells = [d.name for d in rig.load_cells]
+    missing = force_sources_without_load_cell(controller.fis, cells)  # type: ignore[attr-defined]
+    if missing:
+        have = ", ".join(cells) or "no damper"
+        raise ConfigError(f"{spec} reads {', '.join(missing)} but rig {rig.name!r} has load cells on the bus for "
+                          f"{have}; set force_can_id for that damper in the rig config or use a FIS without that input")
 
 
 def _record_spec(opts: RunOptions) -> RecordSpec:
