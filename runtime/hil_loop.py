@@ -9,14 +9,16 @@ Controllers come from the ControllerSlot, whose pending swap is applied between 
 Every tick, real time and lockstep alike, is ``_tick``, top to bottom:
 
 1. read: ``reader.read`` (the good frames decoded in compiled code, any other through the codec; a failed read
-   is a bus fault);
+   is a bus fault); with a compiled FIS and a ``RecordReader`` only ``reader.receive`` here, the decode inside
+   step 3's call (``accept_pending`` for a frame the codec must see);
 2. update: a swap at the tick boundary, then a Python controller's ``evaluate`` and the shadow's, if any (a
    compiled FIS is evaluated in step 3); a controller with ``sense_force`` (``core.interfaces.ForceSensing``)
    first gets the tick's measured damper forces (the reader's ``tables.force``), and its load cells' staleness
    is a stale-sensor fault (a controller on the accelerations alone never waits for a load cell);
-3. guard + publish: ``runtime.fused_tick.tick_kernel``, one compiled call: staleness, the FIS, the guard
-   (faults, safe state, clamp, slew) and the ring row;
-4. write: ``writer.write(guard.out, tick, mode)`` (encoded in compiled code), the heartbeat, the bus health.
+3. guard + publish: ``runtime.fused_tick.tick_kernel``, one compiled call: (the decode,) staleness, the FIS,
+   the guard (faults, safe state, clamp, slew), the command frames and the ring row;
+4. write: ``writer.send_encoded`` (the frames step 3 encoded; a writer without ``CommandTables``:
+   ``writer.write(guard.out, tick, mode)``), the heartbeat, the bus health.
 
 Nothing on the tick path allocates more than a few small objects, parses, logs to Rerun or waits on Zenoh: the
 tick record goes into a preallocated ring (``runtime.ring``) that a telemetry thread drains. Exceptions from the
@@ -40,12 +42,13 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from core.errors import QuakeloopError
-from core.interfaces import CommandSink, Controller, SensorSource
+from core.interfaces import CommandSink, Controller, RecordReader, SensorSource
 from drivers.frame_kernel import CommandTables
 from drivers.health import BusHealth
+from drivers.record_ring import RecordRing
 from runtime.controller_slot import ControllerSlot
 from runtime.fixed_rate import FixedRateScheduler, MonotonicClock, configure_realtime
-from runtime.fused_tick import ENCODED, NOT_ENCODED, TickTables, record_schema, tick_kernel, warm
+from runtime.fused_tick import ENCODED, NEEDS_READER, NOT_ENCODED, TickTables, record_schema, tick_kernel, warm
 from runtime.guard import F_STALE, FAULT_NAMES, SafetyGuard
 from runtime.ring import TickRing
 
@@ -141,6 +144,13 @@ class HILLoop:
         self._tables: TickTables = warm(reader.tables.table, guard, ring, n_floors, slot, commands)
         if not self._tables.encodes:
             self._send_encoded = None
+        # a reader whose frames wait in a RecordRing it decodes with read_records (SensorReader) is read inside the
+        # kernel on a tick whose controller runs there too: receive() here, then read and tick in one call
+        self._records: RecordReader | None = reader if isinstance(reader, RecordReader) \
+            and isinstance(getattr(reader, "ring", None), RecordRing) else None
+        self._read_in_kernel = self._records is not None
+        if self._records is not None:
+            self._tables.set_receive_ring(self._records.ring)
         slot.prepare = self._tables.program
         self._program_of: Controller | None = None  # the controller whose FIS table _program is (None: not a FIS)
         self._program: np.ndarray | None = None
@@ -173,11 +183,20 @@ class HILLoop:
                 if n_ticks is not None and timing.tick >= n_ticks:
                     self.stop_reason = self.stop_reason or "done"
                     break
-                read_ok = self._read(timing.tick)
-                if self._plant_finished(timing.tick):
+                tick = timing.tick
+                # the read inside the kernel when the active controller runs there and no request is due
+                fused = self._read_in_kernel and self._program is not None \
+                    and self.slot.active.controller is self._program_of and self.slot.shadow is None \
+                    and not self.slot.pending
+                if fused:
+                    read_ok = self._receive(tick)
+                else:
+                    read_ok = self._read(tick)
+                    if self._plant_finished(tick):
+                        break
+                if not self._tick(tick, read_ok, timing.lateness_ns, timing.overrun, timing.start_ns,
+                                  timing.missed_slots, read_in_kernel=fused and read_ok):
                     break
-                self._tick(timing.tick, read_ok, timing.lateness_ns, timing.overrun, timing.start_ns,
-                           timing.missed_slots)
         finally:
             self.running = False
             self.stop_reason = self.stop_reason or "stopped"
@@ -185,11 +204,11 @@ class HILLoop:
     def wait_idle(self) -> None:
         """Sleep the calling thread (any but the loop's) until IDLE_AFTER_NS after the loop's next deadline.
 
-        Python work in another thread of this process takes the GIL from the loop: measured with 10 deploys
-        a second into a run, ticks overran 5-7x more often during the deploy service's own steps (decoding,
-        the signature check, building the controller) than elsewhere. Started right after a tick, a step of
-        under ~0.6 ms is done before the loop wakes again. Returns at once when the loop is not running in
-        real time (lockstep is paced by the plant, not the clock).
+        Python work in another thread of this process takes the GIL from the loop, so the deploy service's
+        own steps (decoding, the signature check, building the controller) overrun ticks when they run across
+        a deadline. Started right after a tick's work, a step shorter than the rest of the period is done
+        before the loop wakes again. Returns at once when the loop is not running in real time (lockstep is
+        paced by the plant, not the clock).
         """
         if self.lockstep or not self.running:
             return
@@ -259,6 +278,17 @@ class HILLoop:
         self._read_failing = False
         return True
 
+    def _receive(self, tick: int) -> bool:
+        """The read stage's receive (what arrived into the reader's ring; the kernel decodes it): False when it
+        failed (a bus fault for this tick)."""
+        try:
+            self._records.receive()  # type: ignore[union-attr]  # only called when there is one
+        except (QuakeloopError, OSError) as exc:
+            self._read_error(tick, exc)
+            return False
+        self._read_failing = False
+        return True
+
     def _read_error(self, tick: int, exc: BaseException) -> None:
         self.counters.read_errors += 1
         self.counters.count("read", exc)
@@ -276,9 +306,10 @@ class HILLoop:
         return True
 
     def _tick(self, tick: int, read_ok: bool, lateness_ns: int, overrun: bool, start_ns: int, missed_slots: int,
-              stale: bool = False) -> None:
-        """update -> guard -> publish (one compiled call) -> write, after the caller's read."""
-        self.tick = tick
+              stale: bool = False, read_in_kernel: bool = False) -> bool:
+        """update -> guard -> publish (one compiled call) -> write, after the caller's read, or with the read's
+        decode inside the same call (read_in_kernel: the caller received). False when the plant said done (the
+        run ends before this tick)."""
         slot, guard, t = self.slot, self.guard, self._tables
         kind = slot.at_tick_boundary(tick, defer=True)
         if kind is not None:
@@ -288,7 +319,7 @@ class HILLoop:
             faults = guard.fault_bits(0, self.bus_ok, streak, missed_slots)  # age: in the kernel
             if stale:
                 faults |= F_STALE
-            if missed_slots > guard.cfg.stale_ticks:
+            if missed_slots > guard.cfg.stale_ticks and not read_in_kernel:
                 self._deadline_lost(tick, missed_slots, lateness_ns)
         else:  # a healthy tick: fault_bits(0, True, 0, 0) is 0 (the streak threshold is >= 1)
             faults = 0
@@ -297,6 +328,15 @@ class HILLoop:
         if controller is not self._program_of:  # a swap, rollback or a controller set directly: its table
             self._program, self._program_of = t.program(controller), controller
         fis = self._program
+        records = self._records
+        if read_in_kernel and (fis is None or kind is not None or slot.shadow is not None or records is None):
+            # a request came after the caller looked: the read as for any other controller
+            read_in_kernel = False
+            read_ok = self._read(tick)
+            if self._plant_finished(tick):
+                return False
+            if missed_slots > guard.cfg.stale_ticks:
+                self._deadline_lost(tick, missed_slots, lateness_ns)
         if fis is None and read_ok and self._stale_force(tick, controller):
             faults |= F_STALE
         t_eval = time.monotonic_ns()
@@ -309,11 +349,28 @@ class HILLoop:
         ring = self.ring
         buffer = ring.buffer
         row_i = ring.claim()
-        encoded = tick_kernel(tick, self.reader.tables.table, t.table, t.no_fis if fis is None else fis,
-                              fis is not None, has_cmd, has_shadow, read_ok, faults, guard.cfg.stale_ticks, buffer,
-                              row_i, lateness_ns * 1e-3, overrun, self._rejected(), slot.swaps, self.dt_s,
-                              t.encodes)
+        sensors = self.reader.tables.table
+        if read_in_kernel and records is not None:
+            if records.ring is not t.rx_ring:  # the first such tick, or a reopened bus
+                t.set_receive_ring(records.ring)
+            encoded = tick_kernel(tick, sensors, t.table, fis, True, False, False, True, faults,
+                                  guard.cfg.stale_ticks, buffer, row_i, lateness_ns * 1e-3, overrun, self._rejected(),
+                                  slot.swaps, self.dt_s, t.encodes, True)
+            if encoded == NEEDS_READER:  # a frame for the reader's reference path: the rest of the read there
+                records.accept_pending(tick)
+                if self._plant_finished(tick):
+                    return False  # the claimed row is never committed
+            if missed_slots > guard.cfg.stale_ticks:
+                self._deadline_lost(tick, missed_slots, lateness_ns)
+        else:
+            encoded = NEEDS_READER
+        if encoded == NEEDS_READER:
+            encoded = tick_kernel(tick, sensors, t.table, t.no_fis if fis is None else fis, fis is not None,
+                                  has_cmd, has_shadow, read_ok, faults, guard.cfg.stale_ticks, buffer, row_i,
+                                  lateness_ns * 1e-3, overrun, self._rejected(), slot.swaps, self.dt_s, t.encodes,
+                                  False)
         eval_ns = time.monotonic_ns() - t_eval
+        self.tick = tick
         # write
         self._write(tick, guard.out, encoded)
         if guard.safe != self._was_safe:
@@ -335,6 +392,7 @@ class HILLoop:
         self.ticks_run += 1
         if self._on_tick_done is not None:
             self._on_tick_done(tick)
+        return True
 
     def _deadline_lost(self, tick: int, missed_slots: int, lateness_ns: int) -> None:
         """More than stale_ticks periods passed without a tick: the guard goes safe (F_DEADLINE); said here."""
