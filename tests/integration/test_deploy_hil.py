@@ -226,7 +226,10 @@ def test_deploy_a_switching_fis_on_observer_states_and_the_load_cell(tmp_path):
     """miso_observer_switch (drift_vel:1 from the observer, force:A from the load cell, a switching Sugeno) into
     a running run: the verifier builds the observer controller, the loop feeds it the load cell's forces, and
     from the swap's tick the command is bang-bang (0 or 1.2 V) until the rollback's tick."""
-    budget = Budget(lockstep=True, lockstep_timeout_s=10.0, timing_checked=False, active_ticks=2000)
+    # lockstep runs as fast as the machine allows: a record long enough that the run is still going when the
+    # status and rollback requests arrive; the test stops it after the rollback
+    budget = Budget(lockstep=True, lockstep_timeout_s=10.0, timing_checked=False, duration_s=30.0,
+                    active_ticks=2000, stop_after_ticks=200)
     doc = json.loads((ROOT / "configs" / "controllers" / "miso_observer_switch.fis.json").read_text())
     out = _run_and_deploy(tmp_path, "virtual:deploy-hil-switch", "thread", budget, fis=doc)
     ack, back, rec = out["ack"], out["back"], out["rec"]
