@@ -406,7 +406,11 @@ class RigCodec:
         spec = self._accel[floor_index]
         if accel_mps2 != accel_mps2:
             raise rejected("range", f"ACCEL_F{floor_index + 1}: acceleration is NaN; a node never sends NaN")
-        raw = round(accel_mps2 * spec.inv_scale)
+        return self._sensor_frame(spec, accel_mps2, counter, status)
+
+    def _sensor_frame(self, spec: _Accel | _Force, value_si: float, counter: int, status: int) -> can.Message:
+        """A sensor node's frame (accelerometer or load cell): value, counter, status; saturated values set bit0."""
+        raw = round(value_si * spec.inv_scale)
         if raw > spec.range_raw or raw < -spec.range_raw:
             raw = spec.range_raw if raw > 0 else -spec.range_raw
             status |= STATUS_SATURATED
@@ -423,13 +427,7 @@ class RigCodec:
                                          "(force_can_id in its [[dampers]] table)")
         if force_N != force_N:
             raise rejected("range", f"DAMPER_FORCE_{spec.name}: force is NaN; a load cell never sends NaN")
-        raw = round(force_N * spec.inv_scale)
-        if raw > spec.range_raw or raw < -spec.range_raw:
-            raw = spec.range_raw if raw > 0 else -spec.range_raw
-            status |= STATUS_SATURATED
-        value = (_put(raw, spec.value) | ((counter & 0xFF) << spec.counter.start)
-                 | ((status & 0xFF) << spec.status.start))
-        return self._message(spec.can_id, value, spec.length, True)
+        return self._sensor_frame(spec, force_N, counter, status)
 
     def encode_command(self, damper_index: int, cmd_V: float, counter: int, mode: int = MODE_NORMAL) -> can.Message:
         """A current-driver command. The guard clamps; a value outside 0..v_max here is a bug: FrameError."""

@@ -288,6 +288,20 @@ def member_advance(x, dst, dpar, story, Ad, Bg0, Bg1, Bf, f, ag0, ag1, cmd, dt, 
         x[r] = work[r]
 
 
+@njit(cache=True, inline="always")
+def member_stats(d, a, peak_drift, sumsq_drift, peak_acc, sumsq_acc):
+    """One rig's running peaks and sums of squares of drift and acceleration per floor (the J statistics)."""
+    for i in range(d.shape[0]):
+        ad = abs(d[i])
+        if ad > peak_drift[i]:
+            peak_drift[i] = ad
+        sumsq_drift[i] += d[i] * d[i]
+        aa = abs(a[i])
+        if aa > peak_acc[i]:
+            peak_acc[i] = aa
+        sumsq_acc[i] += a[i] * a[i]
+
+
 @njit(cache=True)
 def _run_one_constant(x, dst, dpar, story, Ad, Bg0, Bg1, Bf, Ca, Da, ag, cmd, dt, nsub,
                       peak_drift, sumsq_drift, peak_acc, sumsq_acc, peak_force, k_start, k_stop, hist):
@@ -317,16 +331,9 @@ def _run_one_constant(x, dst, dpar, story, Ad, Bg0, Bg1, Bf, Ca, Da, ag, cmd, dt
                 peak_force[j] = af
             if record:
                 hist[k, 4 * n + j] = f[j]
-        for i in range(n):
-            aa = abs(a[i])
-            if aa > peak_acc[i]:
-                peak_acc[i] = aa
-            sumsq_acc[i] += a[i] * a[i]
-            ad = abs(d[i])
-            if ad > peak_drift[i]:
-                peak_drift[i] = ad
-            sumsq_drift[i] += d[i] * d[i]
-            if record:
+        member_stats(d, a, peak_drift, sumsq_drift, peak_acc, sumsq_acc)
+        if record:
+            for i in range(n):
                 hist[k, 2 * n + i] = d[i]
                 hist[k, 3 * n + i] = a[i]
         if k + 1 == N:
@@ -372,8 +379,8 @@ def run_constant_command(x, dst, dpar, story, Ad, Bg0, Bg1, Bf, Ca, Da, ag, cmd,
                               peak_drift, sumsq_drift, peak_acc, sumsq_acc, peak_force, 0, ag.shape[0])
 
 
-KERNELS = (plant_outputs, plant_advance, member_sense, member_advance, _run_one_constant, run_constant_command_span,
-           run_constant_command, run_constant_history)
+KERNELS = (plant_outputs, plant_advance, member_sense, member_advance, member_stats, _run_one_constant,
+           run_constant_command_span, run_constant_command, run_constant_history)
 KERNEL_SOURCES = (sys.modules[__name__], mr_damper)
 tie_cache_to_sources(KERNELS, KERNEL_SOURCES)  # the damper step is inlined: its edits recompile too
 

@@ -12,19 +12,22 @@ max over floors first, then divided by the passive-off (0 V) response to the sam
 
 from __future__ import annotations
 
+import sys
 import time
 
 import numpy as np
 from numba import njit
 
+import sim_plant.plant as plant_module
 from analysis.design.member_kernel import KernelSetup, kernel_setup, simulate_members
 from analysis.design.population_fis import GA_GRID_POINTS, ControllerLayout, PopulationFIS
 from analysis.design.problem import Problem
 from analysis.evaluation import raw_measures
 from analysis.simulation import simulate_passive_population
 from core.errors import ConfigError
+from core.numba_cache import tie_cache_to_sources
 from sim_plant.ground_motion import GroundMotion
-from sim_plant.plant import SimulatedPlant, System
+from sim_plant.plant import SimulatedPlant, System, member_stats
 
 OBJECTIVE_NAMES = ("J1 peak drift", "J2 peak accel", "J3 RMS drift", "J4 RMS accel")
 
@@ -33,17 +36,11 @@ OBJECTIVE_NAMES = ("J1 peak drift", "J2 peak accel", "J3 RMS drift", "J4 RMS acc
 def accumulate_stats(drift: np.ndarray, accel: np.ndarray, peak_d: np.ndarray, ss_d: np.ndarray,
                      peak_a: np.ndarray, ss_a: np.ndarray) -> None:
     """Running peaks and sums of squares per rig and floor (no per-tick history is kept)."""
-    P, n = drift.shape
-    for p in range(P):
-        for i in range(n):
-            d = abs(drift[p, i])
-            if d > peak_d[p, i]:
-                peak_d[p, i] = d
-            ss_d[p, i] += drift[p, i] * drift[p, i]
-            a = abs(accel[p, i])
-            if a > peak_a[p, i]:
-                peak_a[p, i] = a
-            ss_a[p, i] += accel[p, i] * accel[p, i]
+    for p in range(drift.shape[0]):
+        member_stats(drift[p], accel[p], peak_d[p], ss_d[p], peak_a[p], ss_a[p])
+
+
+tie_cache_to_sources((accumulate_stats,), (sys.modules[__name__], plant_module))  # member_stats is inlined
 
 
 def simulate_fis_population(system: System, pfis: PopulationFIS, ag_mps2: np.ndarray) -> np.ndarray:

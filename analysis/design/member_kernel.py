@@ -35,7 +35,7 @@ from core.numba_cache import tie_cache_to_sources
 from fis.compiled import trapezoid_weights
 from sim_plant import mr_damper
 from sim_plant import plant as plant_module
-from sim_plant.plant import System, member_advance, member_sense
+from sim_plant.plant import System, member_advance, member_sense, member_stats
 
 SOURCE_KINDS = ("accel", "drift", "drift_vel", "force")
 _ACCEL, _DRIFT, _DRIFT_VEL, _FORCE = range(4)
@@ -272,15 +272,7 @@ def _run_member(params, thr, src_kind, src_index, in_lo, in_hi, sugeno, grid, w,
                 cmd[j] = y[j]
             if record:
                 trace[k, j] = y[j]
-        for i in range(n):
-            ad = abs(dr[i])
-            if ad > pk_d[i]:
-                pk_d[i] = ad
-            ss_d[i] += dr[i] * dr[i]
-            aa = abs(a[i])
-            if aa > pk_a[i]:
-                pk_a[i] = aa
-            ss_a[i] += a[i] * a[i]
+        member_stats(dr, a, pk_d, ss_d, pk_a, ss_a)
         if k + 1 < N:
             member_advance(x, dst, dpar, story, Ad, Bg0, Bg1, Bf, f, ag[k], ag[k + 1], cmd, dt, nsub, work)
     raw[:] = 0.0
