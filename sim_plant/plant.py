@@ -185,6 +185,33 @@ def _drift(x: np.ndarray, p: int, s: int, n: int) -> tuple[float, float]:
     return x[p, 0], x[p, n]
 
 
+@njit(cache=True, inline="always")
+def linear_step(Ad, Bg0, Bg1, Bf, x, g0, g1, u, out):
+    """out = Ad x + Bg0 g0 + Bg1 g1 + Bf u: the structure's exact discrete step (ground ramp g0 -> g1, inputs u held).
+
+    The one state update of every compiled path (the plant, the GA's member kernel, the diagnosis's
+    variants), summed in one order so that paths which should agree bit for bit do.
+    """
+    for r in range(out.shape[0]):
+        acc = Bg0[r] * g0 + Bg1[r] * g1
+        for c in range(x.shape[0]):
+            acc += Ad[r, c] * x[c]
+        for j in range(u.shape[0]):
+            acc += Bf[r, j] * u[j]
+        out[r] = acc
+
+
+@njit(cache=True, inline="always")
+def linear_output(Ca, Da, x, u, i):
+    """Row i of y = Ca x + Da u: floor i's absolute acceleration from the states and the inputs."""
+    acc = 0.0
+    for c in range(x.shape[0]):
+        acc += Ca[i, c] * x[c]
+    for j in range(u.shape[0]):
+        acc += Da[i, j] * u[j]
+    return acc
+
+
 @njit(cache=True)
 def plant_outputs(x, dst, dpar, story, bw_mask, f_ext, Ca, Da, f_out, a_out, d_out):
     """Forces, absolute accelerations and drifts at the current tick (writes f_out, a_out, d_out)."""
@@ -199,12 +226,7 @@ def plant_outputs(x, dst, dpar, story, bw_mask, f_ext, Ca, Da, f_out, a_out, d_o
             else:
                 f_out[p, j] = f_ext[p, j]
         for i in range(n):
-            acc = 0.0
-            for c in range(ns):
-                acc += Ca[i, c] * x[p, c]
-            for j in range(nd):
-                acc += Da[i, j] * f_out[p, j]
-            a_out[p, i] = acc
+            a_out[p, i] = linear_output(Ca, Da, x[p], f_out[p], i)
             d_out[p, i] = x[p, i] - x[p, i - 1] if i >= 1 else x[p, 0]
 
 
@@ -215,13 +237,7 @@ def plant_advance(x, dst, dpar, story, bw_mask, f, Ad, Bg0, Bg1, Bf, ag0, ag1, c
     n = ns // 2
     nd = story.shape[0]
     for p in range(P):
-        for r in range(ns):
-            acc = Bg0[r] * ag0 + Bg1[r] * ag1
-            for c in range(ns):
-                acc += Ad[r, c] * x[p, c]
-            for j in range(nd):
-                acc += Bf[r, j] * f[p, j]
-            work[r] = acc
+        linear_step(Ad, Bg0, Bg1, Bf, x[p], ag0, ag1, f[p], work)
         for j in range(nd):
             if bw_mask[j]:
                 d0, v0 = _drift(x, p, story[j], n)
@@ -254,12 +270,7 @@ def member_sense(x, dst, dpar, story, Ca, Da, f, a, d):
             dr, dv = x[0], x[n]
         f[j] = bw_force(dst[j], dpar[j], dr * 100.0, dv * 100.0)
     for i in range(n):
-        acc = 0.0
-        for c in range(ns):
-            acc += Ca[i, c] * x[c]
-        for j in range(nd):
-            acc += Da[i, j] * f[j]
-        a[i] = acc
+        a[i] = linear_output(Ca, Da, x, f, i)
         d[i] = x[i] - x[i - 1] if i >= 1 else x[0]
 
 
@@ -269,13 +280,7 @@ def member_advance(x, dst, dpar, story, Ad, Bg0, Bg1, Bf, f, ag0, ag1, cmd, dt, 
     ns = x.shape[0]
     n = ns // 2
     nd = story.shape[0]
-    for r in range(ns):
-        acc = Bg0[r] * ag0 + Bg1[r] * ag1
-        for c in range(ns):
-            acc += Ad[r, c] * x[c]
-        for j in range(nd):
-            acc += Bf[r, j] * f[j]
-        work[r] = acc
+    linear_step(Ad, Bg0, Bg1, Bf, x, ag0, ag1, f, work)
     for j in range(nd):
         s = story[j]
         if s >= 2:
@@ -379,8 +384,8 @@ def run_constant_command(x, dst, dpar, story, Ad, Bg0, Bg1, Bf, Ca, Da, ag, cmd,
                               peak_drift, sumsq_drift, peak_acc, sumsq_acc, peak_force, 0, ag.shape[0])
 
 
-KERNELS = (plant_outputs, plant_advance, member_sense, member_advance, member_stats, _run_one_constant,
-           run_constant_command_span, run_constant_command, run_constant_history)
+KERNELS = (linear_step, linear_output, plant_outputs, plant_advance, member_sense, member_advance, member_stats,
+           _run_one_constant, run_constant_command_span, run_constant_command, run_constant_history)
 KERNEL_SOURCES = (sys.modules[__name__], mr_damper)
 tie_cache_to_sources(KERNELS, KERNEL_SOURCES)  # the damper step is inlined: its edits recompile too
 

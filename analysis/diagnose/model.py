@@ -27,7 +27,15 @@ from analysis.measured_data import MeasuredData
 from core.errors import DataError
 from sim_plant.effects import n_main_floors
 from sim_plant.mr_damper import BoucWenParams, bw_prescribed
-from sim_plant.plant import StatelessDamper, System, plant_advance, plant_outputs, tie_cache_to_sources
+from sim_plant.plant import (
+    StatelessDamper,
+    System,
+    linear_output,
+    linear_step,
+    plant_advance,
+    plant_outputs,
+    tie_cache_to_sources,
+)
 from sim_plant.small_expm import small_expm
 from sim_plant.structure import ShearBuilding
 
@@ -325,12 +333,7 @@ def _static_run(Ad, Bg0, Bg1, Bf, Ca, Da, par, story, nsub, ag, cmd, acc, xs):
     for k in range(N):
         _static_forces(x, par, story, cmd[k], n_all, f)
         for i in range(na):
-            s = 0.0
-            for c in range(ns):
-                s += Ca[i, c] * x[c]
-            for j in range(nd):
-                s += Da[i, j] * f[j]
-            acc[k, i] = s
+            acc[k, i] = linear_output(Ca, Da, x, f, i)
         for c in range(ns):
             xs[k, c] = x[c]
         if k + 1 == N:
@@ -340,13 +343,7 @@ def _static_run(Ad, Bg0, Bg1, Bf, Ca, Da, par, story, nsub, ag, cmd, acc, xs):
             g1 = ag[k] + (ag[k + 1] - ag[k]) * (q + 1) / nsub
             if q > 0:
                 _static_forces(x, par, story, cmd[k], n_all, f)
-            for r in range(ns):
-                s = Bg0[r] * g0 + Bg1[r] * g1
-                for c in range(ns):
-                    s += Ad[r, c] * x[c]
-                for j in range(nd):
-                    s += Bf[r, j] * f[j]
-                nx[r] = s
+            linear_step(Ad, Bg0, Bg1, Bf, x, g0, g1, f, nx)
             for r in range(ns):
                 x[r] = nx[r]
 
@@ -385,25 +382,14 @@ def _softening_run(Ad, Bg0, Bg1, Bf, Ca, Da, kb, nsub, ag, f, acc, xs):
                 u[nd + s] = kb[s, 0] * d * (1.0 - 1.0 / np.sqrt(1.0 + kb[s, 1] * d * d))
             if q == 0:
                 for i in range(na):
-                    acc_i = 0.0
-                    for c in range(ns):
-                        acc_i += Ca[i, c] * x[c]
-                    for j in range(nd + n):
-                        acc_i += Da[i, j] * u[j]
-                    acc[k, i] = acc_i
+                    acc[k, i] = linear_output(Ca, Da, x, u, i)
                 for c in range(ns):
                     xs[k, c] = x[c]
             if k + 1 == N:
                 break
             g0 = ag[k] + (ag[k + 1] - ag[k]) * q / nsub
             g1 = ag[k] + (ag[k + 1] - ag[k]) * (q + 1) / nsub
-            for r in range(ns):
-                acc_r = Bg0[r] * g0 + Bg1[r] * g1
-                for c in range(ns):
-                    acc_r += Ad[r, c] * x[c]
-                for j in range(nd + n):
-                    acc_r += Bf[r, j] * u[j]
-                nx[r] = acc_r
+            linear_step(Ad, Bg0, Bg1, Bf, x, g0, g1, u, nx)
             for r in range(ns):
                 x[r] = nx[r]
 
@@ -450,6 +436,7 @@ def _sense(x: np.ndarray, sm: SensorMap | None, dt_s: float) -> np.ndarray:
 
 
 
-# _coupled_run inlines the plant's kernels: key its numba cache on their sources too, or an edit to
-# plant.py / mr_damper.py would leave it running the old compiled damper step.
-tie_cache_to_sources((_coupled_run,), (sys.modules[__name__], _plant_module, _damper_module))
+# these kernels inline the plant's steps: key their numba cache on its sources too, or an edit to
+# plant.py / mr_damper.py would leave them running the old compiled step.
+tie_cache_to_sources((_coupled_run, _static_run, _softening_run),
+                     (sys.modules[__name__], _plant_module, _damper_module))
