@@ -17,58 +17,20 @@ from pathlib import Path
 import numpy as np
 import pytest
 from test_hil_virtual import DroppingBus, _quiet
+from wire_controller import WireForceController
 
 from analysis.evaluation import raw_measures
 from analysis.simulation import simulate, simulate_passive_population
 from control.registry import build_controller
 from core.interfaces import ForceSensing
 from drivers.bus import open_bus
-from drivers.codec import RigCodec
 from drivers.rig_config import CONFIG_DIR, load_rig
 from runtime.cli_run import PlantHandle, RunOptions, run_hil
-from runtime.controllers import Controller
-from runtime.guard import SafetyGuard, guard_config
 from runtime.recording import export, read_recording
 from sim_plant.ground_motion import GroundMotion, load_record
 from sim_plant.plant import load_system
 
 pytestmark = pytest.mark.timeout(600)
-
-
-class WireForceController(Controller):
-    """What the runtime does to a force-sensing law's view and output, for simulate(): the accelerations and the
-    forces through the codec, the law, the guard, the command through the codec."""
-
-    def __init__(self, inner: Controller, rig: object) -> None:
-        super().__init__(inner.n_dampers)
-        self.inner, self.rig = inner, rig
-        self.codec = RigCodec(rig)
-        self.guard = SafetyGuard(guard_config(rig))
-        self.name = f"wire({inner.name})"
-        self.written: list[np.ndarray] = []
-        self._a = np.zeros(rig.n_floors)
-        self._f = np.zeros(rig.n_dampers)
-
-    def reset(self) -> None:
-        self.inner.reset()
-        self.guard = SafetyGuard(guard_config(self.rig))
-        self.written = []
-
-    def sense_force(self, force_N: np.ndarray) -> None:
-        c = self.codec
-        for d in range(len(self._f)):
-            self._f[d] = c.decode(c.encode_force(d, float(force_N[d]), 0)).force_N
-        self.inner.sense_force(self._f)  # type: ignore[attr-defined]
-
-    def evaluate(self, accel_mps2: np.ndarray) -> np.ndarray:
-        c = self.codec
-        for i in range(len(self._a)):
-            self._a[i] = c.decode(c.encode_accel(i, float(accel_mps2[i]), 0)).accel_mps2
-        out = self.guard.apply(self.inner.evaluate(self._a), 0)
-        self.written.append(out.copy())
-        for j in range(self.n_dampers):
-            self._out[j] = c.decode(c.encode_command(j, float(out[j]), 0)).cmd_V
-        return self._out
 
 
 def rig_variant(tmp_path: Path, rig_file: str, **keys: object) -> str:

@@ -20,6 +20,7 @@ from pathlib import Path
 import can
 import numpy as np
 import pytest
+from wire_controller import WireController
 
 from analysis.simulation import simulate
 from drivers.bus import open_bus
@@ -27,7 +28,6 @@ from drivers.codec import RigCodec, frame_crc
 from drivers.rig_config import CONFIG_DIR, load_rig
 from runtime.cli_run import PlantHandle, RunOptions, run_hil
 from runtime.controllers import Controller
-from runtime.guard import SafetyGuard, guard_config
 from runtime.recording import read_recording
 from sim_plant.ground_motion import load_record
 from sim_plant.plant import load_system
@@ -46,34 +46,6 @@ class Proportional(Controller):
 
     def evaluate(self, accel_mps2: np.ndarray) -> np.ndarray:
         self._out[:] = self.gain * abs(float(accel_mps2[0])) + self.gain2 * abs(float(accel_mps2[2]))
-        return self._out
-
-
-class WireController(Controller):
-    """What the runtime does to a controller's view and output, for simulate(): codec, controller, guard, codec."""
-
-    def __init__(self, inner: Controller, rig: object) -> None:
-        super().__init__(inner.n_dampers)
-        self.inner, self.rig = inner, rig
-        self.codec = RigCodec(rig)
-        self.guard = SafetyGuard(guard_config(rig))
-        self.name = f"wire({inner.name})"
-        self.written: list[np.ndarray] = []   # what the runtime records as cmd_V (guard output)
-        self._a = np.zeros(rig.n_floors)
-
-    def reset(self) -> None:
-        self.inner.reset()
-        self.guard = SafetyGuard(guard_config(self.rig))
-        self.written = []
-
-    def evaluate(self, accel_mps2: np.ndarray) -> np.ndarray:
-        c = self.codec
-        for i in range(len(self._a)):
-            self._a[i] = c.decode(c.encode_accel(i, float(accel_mps2[i]), 0)).accel_mps2
-        out = self.guard.apply(self.inner.evaluate(self._a), 0)
-        self.written.append(out.copy())
-        for j in range(self.n_dampers):
-            self._out[j] = c.decode(c.encode_command(j, float(out[j]), 0)).cmd_V
         return self._out
 
 
