@@ -242,27 +242,36 @@ def tick_work_peer(controller: object, ticks: int = 3000, gap_s: float = 0.0009)
         def evaluate(self, accel_mps2: np.ndarray) -> np.ndarray:
             return self.compiled.evaluate(accel_mps2)
 
-    python_fis = PythonFIS(controller.fis, controller.n_dampers)  # type: ignore[attr-defined]
+    # a FIS on observer states or forces runs only as a Python controller: its compiled rows are left out
+    in_kernel = isinstance(controller, FISController)
+    python_fis = PythonFIS(controller.fis, controller.n_dampers) if in_kernel else controller  # type: ignore[attr-defined]
 
     rig = load_rig(ROOT / "configs" / "rig.toml")
     codec = RigCodec(rig)
     channel = f"virtual:tick-peer-{os.getpid()}"
     runtime_bus, node = open_bus(channel, rig), open_bus(channel)
     reader, writer = SensorReader(runtime_bus, codec, rig), CommandWriter(runtime_bus, codec, rig)
-    ring = TickRing(record_schema(rig.n_floors, rig.n_dampers, len(controller.firing)), capacity=8192)
+    n_rules = len(controller.firing) if in_kernel else 0  # type: ignore[attr-defined]
+    ring = TickRing(record_schema(rig.n_floors, rig.n_dampers, n_rules), capacity=8192)
     loop = HILLoop(reader, writer, ControllerSlot(controller, {"name": controller.name}), SafetyGuard(
         guard_config(rig), start_safe=False), ring, rate_hz=rig.rate_hz, n_floors=rig.n_floors,
         n_dampers=rig.n_dampers, heartbeat=lambda tick, safe, faults: runtime_bus.send(
             codec.encode_heartbeat(tick, "safe" if safe else "ok", faults)))
+    cells = [j for j, d in enumerate(rig.dampers) if d.force_can_id is not None]
     result = {}
     t = 0
     try:
         for name, gap, compiled in (("back_to_back", 0.0, False), ("after_sleep", gap_s, False),
                                     ("compiled_back_to_back", 0.0, True), ("compiled_after_sleep", gap_s, True)):
+            if compiled and not in_kernel:
+                result[name] = None
+                continue
             loop.slot.active.controller = controller if compiled else python_fis
             work = []
             for _ in range(ticks):
                 t += 1
+                for j in cells:
+                    node.send(codec.encode_force(j, 100.0, t))
                 for i in range(rig.n_floors):
                     node.send(codec.encode_accel(i, 0.1 * (i + 1), t))
                 for m in codec.encode_truth(t, [1e-3] * rig.n_floors, [10.0] * rig.n_dampers, 0.2):
@@ -351,7 +360,8 @@ def _figures(r: dict, idle: str, telemetry: str) -> None:
     """The run's figures, each beside its same-run peer, for docs/BENCHMARKS.md (bench/run_all.py)."""
     where = f"[idle CPUs {idle}, {telemetry} sinks]"
     figure(f"tick work p50 {where}", r["tick_work_us"]["p50"], "us",
-           "the same tick outside the run, after a 0.9 ms sleep", r["tick_work_peer_us_p50"]["compiled_after_sleep"],
+           "the same tick outside the run, after a 0.9 ms sleep",
+           r["tick_work_peer_us_p50"]["compiled_after_sleep"] or r["tick_work_peer_us_p50"]["after_sleep"],
            target="< 50 us")
     bare = r["bare_loop"]
     if bare is not None:
@@ -372,16 +382,21 @@ def run_once(args: argparse.Namespace, telemetry: str, idle_poll: bool, profile:
              figures: bool = True) -> dict:
 
     import fis as fis_files
+    from control.registry import sourced_fis_controller
+    from fis.compiled import CompiledFIS
     from fis.controller import FISController
     from runtime.cli_run import RunOptions, run_hil
     from runtime.idle_poll import idle_polling
     from runtime.recording import read_recording
     from sim_plant.ground_motion import artificial_earthquake
+    from sim_plant.plant import load_system
 
     if args.controller is None:
         raise SystemExit("bench_loop: no configs/controllers/miso_starter.fis.json; pass --controller FILE")
+    # as `quakeloop run` builds it: a FIS on observer states or forces runs in the loop's update stage
     fis = fis_files.load(args.controller)
-    controller = FISController(fis, 1, source=args.controller)
+    controller = (sourced_fis_controller(args.controller, load_system("miso"))
+                  or FISController(fis, 1, source=args.controller))
     motion = artificial_earthquake(dt_s=0.001, duration_s=args.seconds).scaled_to(100.0)
     load_before = os.getloadavg()[0]
     fifo = None if args.no_rt else 50
@@ -409,7 +424,7 @@ def run_once(args: argparse.Namespace, telemetry: str, idle_poll: bool, profile:
     load_after = os.getloadavg()[0]
     inputs = rec["accel_mps2"][np.isfinite(rec["accel_mps2"]).all(axis=1)]
     pick = inputs[np.linspace(0, len(inputs) - 1, args.naive_ticks).astype(int)]
-    naive_us, naive_diff, naive_n = naive_per_tick_us(fis, pick, FISController(fis, 1).compiled)
+    naive_us, naive_diff, naive_n = naive_per_tick_us(fis, pick, CompiledFIS(fis))
     compiled_us = compiled_per_call_us(controller, pick)
     ticks = s["ticks"]
     slots = ticks + s["skipped_slots"]
@@ -451,6 +466,11 @@ def run_once(args: argparse.Namespace, telemetry: str, idle_poll: bool, profile:
               f"{late['p99'] / max(b['p99'], 1e-9):.2f}x")
     if figures:
         _figures(report, "polling" if idle_poll else "halting", telemetry)
+    if peer_work["compiled_back_to_back"] is None:
+        print(f"bench_loop: peer, the same tick outside the run ({controller.name} in the update stage, in Python): "
+              f"work p50 {peer_work['back_to_back']} us back to back, {peer_work['after_sleep']} us after a 0.9 ms "
+              f"sleep; the run's tick: {work['p50']} us")
+        return report
     print(f"bench_loop: peer, the same tick outside the run, the FIS as a Python controller vs inside the tick's "
           f"compiled call (runtime/fused_tick.py): "
           f"work p50 {peer_work['back_to_back']} vs {peer_work['compiled_back_to_back']} us back to back "
