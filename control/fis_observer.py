@@ -8,6 +8,10 @@ controller: each tick it runs the observer on the tick's accelerations and force
 in the FIS's order into a preallocated vector (one matrix-vector product over [accel, x_hat, force]),
 evaluates the compiled single-FIS engine and applies the switches. It is ``ForceSensing``: the caller
 hands it the tick's measured forces with ``sense_force`` before ``evaluate``.
+
+In the HIL loop the same tick runs compiled (``runtime.fused_tick``: ``control.observer.observe_step``,
+``select_inputs``, the FIS kernel, ``fis.switch.switch_outputs``) on this object's own arrays
+(``tick_arrays``), so its observer state, inputs, firing and output read as after an ``evaluate``.
 """
 
 from __future__ import annotations
@@ -15,6 +19,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from pathlib import Path
 
+import numba as nb
 import numpy as np
 
 import fis as fis_files
@@ -22,7 +27,7 @@ from control.observer import FloorAccelObserver, ObserverConfig
 from core.errors import ConfigError
 from fis.compiled import DEFAULT_GRID_POINTS, CompiledFIS
 from fis.model import FIS, parse_source
-from fis.switch import apply_switches, switch_table
+from fis.switch import apply_switches, switch_array, switch_table
 from runtime.controllers import Controller
 from sim_plant.plant import System
 
@@ -58,6 +63,17 @@ def feature_matrix(fis: FIS, system: System, where: str = "") -> np.ndarray:
         if k > 0:
             S[i, base + k - 1] = -1.0
     return S
+
+
+@nb.njit(inline="always")
+def select_inputs(S: np.ndarray, z: np.ndarray, features: np.ndarray) -> None:
+    """features = S @ z in compiled code (what evaluate's np.dot computes: each row has at most two non-zeros,
+    so the sum is exact in any order)."""
+    for i in range(features.shape[0]):
+        acc = 0.0
+        for k in range(z.shape[0]):
+            acc += S[i, k] * z[k]
+        features[i] = acc
 
 
 def force_sources_without_load_cell(fis: FIS, load_cells: Sequence[str]) -> list[str]:
@@ -127,6 +143,24 @@ class FISObserverController(Controller):
 
     def sense_force(self, force_N: np.ndarray) -> None:
         self._force[:] = force_N
+
+    def tick_arrays(self) -> dict[str, np.ndarray]:
+        """What a compiled tick needs to do ``sense_force`` + ``evaluate``: the observer's matrices (contiguous
+        copies; stand-ins without an observer), and this object's own state and buffers (the
+        observer's prediction and estimate, [accel; x_hat; force], the inputs, the output), S and the switches."""
+        obs = self.observer
+        n_y = self.system.n_floors
+        if obs is None:
+            empty = np.zeros((1, 1))
+            matrices = {"Ca": empty, "Da": empty, "gain": empty, "Ad": empty, "Bf": empty}
+            state = {"pred": np.zeros(1), "x_hat": np.zeros(1)}
+        else:
+            matrices = {name: np.array(getattr(obs, name), dtype=np.float64, order="C")
+                        for name in ("Ca", "Da", "gain", "Ad", "Bf")}
+            state = {"pred": obs.prediction, "x_hat": obs.x_hat}
+        return {**matrices, **state, "innovation": np.zeros(n_y), "select": np.ascontiguousarray(self.select),
+                "z": self._z, "features": self.features, "switches": switch_array(self._switches, self.n_dampers),
+                "out": self._out}
 
     def evaluate(self, accel_mps2: np.ndarray) -> np.ndarray:
         self._accel[:] = accel_mps2

@@ -6,12 +6,16 @@ Model (the structure's exact discretization at the control step, forces held ove
 x = [floor displacements relative to the ground; their velocities]. The measured damper force f
 enters as a known input, so the filter needs no damper model at all (Dyke et al. 1996). The gain is
 the steady-state one (solved once), so a tick is two small matrix-vector products.
+
+``FloorAccelObserver.update`` is the Python step; ``observe_step`` the same step on its arrays for compiled
+callers (the HIL loop's tick, ``runtime.fused_tick``), its sums grouped as ``update`` groups them.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba as nb
 import numpy as np
 from scipy.linalg import solve_discrete_are
 
@@ -63,9 +67,36 @@ class FloorAccelObserver:
         return self.x_hat
 
     @property
+    def prediction(self) -> np.ndarray:
+        """The state predicted for the next tick (the array update corrects; reset zeroes it in place)."""
+        return self._pred
+
+    @property
     def displacement_m(self) -> np.ndarray:
         return self.x_hat[: self.n_floors]
 
     @property
     def velocity_mps(self) -> np.ndarray:
         return self.x_hat[self.n_floors:]
+
+
+@nb.njit(inline="always")
+def _dot_row(M: np.ndarray, r: int, v: np.ndarray) -> float:
+    acc = 0.0
+    for c in range(v.shape[0]):
+        acc += M[r, c] * v[c]
+    return acc
+
+
+@nb.njit(inline="always")
+def observe_step(Ca: np.ndarray, Da: np.ndarray, gain: np.ndarray, Ad: np.ndarray, Bf: np.ndarray,
+                 accel_mps2: np.ndarray, force_N: np.ndarray, pred: np.ndarray, x_hat: np.ndarray,
+                 innovation: np.ndarray) -> None:
+    """FloorAccelObserver.update on its arrays: x_hat corrected with this tick's measurement, pred the next tick's
+    prediction (innovation: a scratch vector of one entry per floor)."""
+    for i in range(innovation.shape[0]):
+        innovation[i] = (accel_mps2[i] - _dot_row(Ca, i, pred)) - _dot_row(Da, i, force_N)
+    for r in range(x_hat.shape[0]):
+        x_hat[r] = pred[r] + _dot_row(gain, r, innovation)
+    for r in range(pred.shape[0]):
+        pred[r] = _dot_row(Ad, r, x_hat) + _dot_row(Bf, r, force_N)

@@ -7,7 +7,9 @@ frames it encoded. ``tick_kernel`` does, on arrays only:
 * with a compiled FIS, the read's decode (``read=True``: ``frame_kernel.read_records`` on the reader's ring; the
   loop only received), stopping with ``NEEDS_READER`` when a frame needs the reader's reference path,
 * the staleness of the floors (from the reader's state),
-* the FIS when the active controller is a compiled FIS (``fis.compiled.evaluate_kernel`` on its arrays),
+* the FIS when the active controller is a compiled FIS (``fis.compiled.evaluate_kernel`` on its arrays): a FIS on
+  the floor accelerations (``FISController``), or the whole tick of a ``control.fis_observer.FISObserverController``
+  (its load cells' staleness, the observer's step, its inputs S @ [accel; x_hat; force], the FIS, the switches),
 * the guard (``runtime.guard.guard_step``: faults, the safe state and its output, clamp and slew),
 * the command frames (``frame_kernel.encode_commands`` into the writer's ``CommandTables`` payloads),
 * the ring row (every field but the tick's and the controller's timings, which the loop adds after).
@@ -22,10 +24,15 @@ twin the tests compare this with is ``tests/unit/oracle_tick.py`` (a whole tick 
 from __future__ import annotations
 
 import sys
+from collections.abc import Sequence
 
 import numba as nb
 import numpy as np
 
+from control import fis_observer as fis_observer_module
+from control import observer as observer_module
+from control.fis_observer import FISObserverController, select_inputs
+from control.observer import observe_step
 from core import array_table
 from core.array_table import (
     ArrayTable,
@@ -67,8 +74,10 @@ from drivers.frame_kernel import (
 )
 from drivers.record_ring import HEAD, RECORD_SIZE
 from fis import compiled as fis_compiled
+from fis import switch as switch_module
 from fis.compiled import KERNEL_ARRAYS, CompiledFIS, evaluate_kernel
 from fis.controller import FISController
+from fis.switch import switch_outputs
 from runtime import guard as guard_module
 from runtime.controller_slot import ControllerSlot
 from runtime.guard import F_BUS, F_STALE, G_SAFE, SafetyGuard, guard_step
@@ -89,6 +98,21 @@ _FIS_INDEX = {name: k for k, (name, _, _) in enumerate(FIS_SPEC)}
  F_X1) = (_FIS_INDEX[name] for name, _, _ in FIS_SPEC)
 if tuple(name for name, _, _ in FIS_SPEC[:-1]) != KERNEL_ARRAYS:  # pragma: no cover - fis.compiled changed
     raise ImportError("runtime.fused_tick.FIS_SPEC no longer matches fis.compiled.KERNEL_ARRAYS: update FIS_SPEC")
+
+#: a FIS table's arrays after FIS_SPEC's: its kind (KIND_ACCEL or KIND_SOURCED, then 1 when it has an observer),
+#: a sourced FIS's arrays (FISObserverController.tick_arrays: the observer's matrices and state, S, [accel; x_hat;
+#: force], its inputs, switches and output) and the dampers whose load cell is on the bus (1/0 per damper); a FIS
+#: on the accelerations has stand-ins there, never read
+SOURCED_SPEC = (("kind", np.int64, 1), ("Ca", np.float64, 2), ("Da", np.float64, 2), ("gain", np.float64, 2),
+                ("Ad", np.float64, 2), ("Bf", np.float64, 2), ("pred", np.float64, 1), ("x_hat", np.float64, 1),
+                ("innovation", np.float64, 1), ("select", np.float64, 2), ("z", np.float64, 1),
+                ("features", np.float64, 1), ("switches", np.float64, 2), ("out", np.float64, 1),
+                ("load_cells", np.int64, 1))
+(S_KIND, S_CA, S_DA, S_GAIN, S_AD, S_BF, S_PRED, S_X_HAT, S_INNOVATION, S_SELECT, S_Z, S_FEATURES, S_SWITCHES, S_OUT,
+ S_LOAD_CELLS) = range(len(FIS_SPEC), len(FIS_SPEC) + len(SOURCED_SPEC))
+#: the FIS table's kind: the thesis's form (inputs = the floor accelerations, the output the command), or a FIS on
+#: observer states, load-cell forces and accelerations with outputs that may switch (FISObserverController)
+KIND_ACCEL, KIND_SOURCED = 0, 1
 
 #: the loop table's arrays (TickTables): the guard's state, the row's columns, the Python side's inputs, and the
 #: command frames' layout and payloads (the writer's ``CommandTables``: the kernel encodes what the writer sends)
@@ -132,21 +156,51 @@ def record_schema(n_floors: int, n_dampers: int, n_rules: int) -> dict[str, int]
 class FISTables:
     """A compiled FIS's arrays in one ArrayTable (its work buffers are the controller's own: its ``output`` and
     ``firing`` see every tick; a constant table that is not C-contiguous is viewed through a contiguous copy,
-    kept here). Built once per controller (``TickTables.program``)."""
+    kept here), then SOURCED_SPEC's: a sourced FIS's (``sourced``, with ``load_cells``), else stand-ins. Built
+    once per controller (``TickTables.program``)."""
 
-    def __init__(self, compiled: CompiledFIS) -> None:
+    def __init__(self, compiled: CompiledFIS, sourced: dict[str, np.ndarray] | None = None,
+                 observes: bool = False, load_cells: np.ndarray | None = None) -> None:
         arrays = []
         for name, dtype, ndim in FIS_SPEC:
             a = getattr(compiled, name)
             if not name.startswith("_") and not a.flags.c_contiguous:
                 a = np.ascontiguousarray(a)
-            if a.dtype != dtype or a.ndim != ndim:
-                raise UsageError(f"compiled FIS array {name}: {a.dtype} with {a.ndim} dimensions, the tick kernel "
-                                 f"reads {np.dtype(dtype)} with {ndim}: update runtime.fused_tick.FIS_SPEC")
-            arrays.append(a)
+            if name in _CURVES and compiled.ops[0] == OP_SUGENO and a.dtype != dtype:
+                a = np.zeros(a.shape, dtype=dtype)  # never read by a Sugeno FIS: a stand-in of the kernel's type
+            arrays.append(_checked(f"compiled FIS array {name}", a, dtype, ndim))
+        self.kind = KIND_ACCEL if sourced is None else KIND_SOURCED
+        extra = _stand_ins() if sourced is None else {**sourced, "load_cells": load_cells}
+        extra["kind"] = np.array([self.kind, int(observes)], dtype=np.int64)
+        for name, dtype, ndim in SOURCED_SPEC:
+            arrays.append(_checked(f"sourced FIS array {name}", extra[name], dtype, ndim))
         self.compiled = compiled
-        self.arrays = ArrayTable(arrays, [name for name, _, _ in FIS_SPEC])
+        self.arrays = ArrayTable(arrays, [name for name, _, _ in FIS_SPEC + SOURCED_SPEC])
         self.table = self.arrays.table
+
+
+#: a Mamdani FIS's output curves and their work buffers: float32 for a centroid FIS (the types the kernel reads);
+#: another defuzzifier keeps them float64 and runs through its evaluate; a Sugeno FIS never reads them
+_CURVES = ("out_mu", "_agg", "_cast")
+#: CompiledFIS.ops[0], the FIS's type (0: Mamdani)
+OP_SUGENO = 1
+
+
+def runs_in_tick(compiled: CompiledFIS) -> bool:
+    """The tick kernel can evaluate this FIS (its curves have the types the kernel was compiled for)."""
+    return compiled.ops[0] == OP_SUGENO or all(getattr(compiled, name).dtype == np.float32 for name in _CURVES)
+
+
+def _checked(what: str, a: np.ndarray, dtype: type, ndim: int) -> np.ndarray:
+    if a.dtype != dtype or a.ndim != ndim:
+        raise UsageError(f"{what}: {a.dtype} with {a.ndim} dimensions, the tick kernel reads {np.dtype(dtype)} with "
+                         f"{ndim}: update runtime.fused_tick's FIS_SPEC / SOURCED_SPEC")
+    return a
+
+
+def _stand_ins() -> dict[str, np.ndarray]:
+    """SOURCED_SPEC's arrays for a FIS on the accelerations (never read: its kind is KIND_ACCEL)."""
+    return {name: np.zeros((1,) * ndim, dtype=dtype) for name, dtype, ndim in SOURCED_SPEC}
 
 
 class TickTables:
@@ -154,12 +208,16 @@ class TickTables:
     (a Python controller's command, the shadow's, a firing vector), and each FIS controller's table."""
 
     def __init__(self, guard: SafetyGuard, offsets: dict[str, tuple[int, int]], n_floors: int,
-                 commands: CommandTables | None = None) -> None:
+                 commands: CommandTables | None = None, load_cells: Sequence[int] = ()) -> None:
+        """load_cells: the dampers whose load cell is on the bus (the reader's ``force_rows``): a sourced FIS
+        run here raises the force-stale fault on their age, as the loop does for a Python force-sensing one."""
         missing = [name for name in ROW_FIELDS if name not in OPTIONAL_FIELDS and name not in offsets]
         if missing:
             raise UsageError(f"tick ring: no column for {', '.join(missing)}; build it from record_schema")
         n_dampers = len(guard.out)
         self.n_floors, self.n_dampers = n_floors, n_dampers
+        self.load_cells = np.zeros(n_dampers, dtype=np.int64)
+        self.load_cells[list(load_cells)] = 1
         self.n_rules = offsets["firing"][1] - offsets["firing"][0] if "firing" in offsets else 0
         self.offsets = np.array([*(offsets[name][0] if name in offsets else -1 for name in ROW_FIELDS), self.n_rules],
                                 dtype=np.int64)
@@ -197,7 +255,8 @@ class TickTables:
 
     def program(self, controller: Controller) -> np.ndarray | None:
         """The FIS table of controller when the kernel evaluates it (a one-FIS compiled FIS with the rig's
-        inputs and outputs), else None (the loop calls its ``evaluate``)."""
+        outputs: a FISController on the rig's floors, or a FISObserverController on the rig's system whose tick
+        steps are its class's own), else None (the loop calls its ``evaluate``)."""
         entry = self._programs.get(id(controller))
         if entry is None or entry[0] is not controller:
             entry = (controller, self._build(controller))
@@ -207,14 +266,25 @@ class TickTables:
     def _build(self, controller: Controller) -> FISTables | None:
         compiled = getattr(controller, "compiled", None)
         if not isinstance(compiled, CompiledFIS) or compiled.n_population != 1 \
-                or compiled.n_inputs != self.n_floors or compiled.n_outputs != self.n_dampers \
-                or type(controller).evaluate is not _FIS_EVALUATE:
+                or compiled.n_outputs != self.n_dampers or not runs_in_tick(compiled):
             return None
-        return FISTables(compiled)
+        if type(controller).evaluate is _FIS_EVALUATE:
+            return FISTables(compiled) if compiled.n_inputs == self.n_floors else None
+        if isinstance(controller, FISObserverController) and _runs_as_written(type(controller)) \
+                and controller.system.n_floors == self.n_floors and controller.system.n_dampers == self.n_dampers:
+            return FISTables(compiled, controller.tick_arrays(), controller.observer is not None, self.load_cells)
+        return None
 
 
 #: a subclass that overrides evaluate is run through its evaluate, not the compiled FIS it holds
 _FIS_EVALUATE = FISController.evaluate
+#: nor one of FISObserverController's that overrides a step of its tick
+_SOURCED_STEPS = ("evaluate", "evaluate_features", "sense_force")
+
+
+def _runs_as_written(cls: type) -> bool:
+    """cls computes its tick as FISObserverController does (what the kernel computes in its place)."""
+    return all(getattr(cls, name) is getattr(FISObserverController, name) for name in _SOURCED_STEPS)
 
 
 @nb.njit(cache=True)
@@ -222,8 +292,9 @@ def tick_kernel(tick: int, sensors: np.ndarray, loop: np.ndarray, fis: np.ndarra
                 has_shadow: bool, have_sensors: bool, faults_in: int, stale_ticks: int, row_buf: np.ndarray,
                 row_i: int, lateness_us: float, overrun: bool, rejected_total: int, swaps: int, dt_s: float,
                 encode: bool, read: bool) -> int:
-    """The read (read: the frames waiting in the reader's ring, ``read_records``), staleness, the FIS (fis_on)
-    or the command the Python side put in the loop table (has_cmd), the guard, the command frames (encode: the
+    """The read (read: the frames waiting in the reader's ring, ``read_records``), staleness, the FIS (fis_on: on
+    the accelerations, or a sourced FIS's tick, by the kind in its table) or the command the Python side put in the
+    loop table (has_cmd), the guard, the command frames (encode: the
     writer's payloads, mode safe while the guard is safe) and the ring row (row_i >= 0); returns ENCODED,
     ENCODE_REFUSED, NOT_ENCODED, or NEEDS_READER (read: a frame for the reader's reference path came, and only
     the good frames before it were taken). have_sensors False: the read failed this tick."""
@@ -255,11 +326,24 @@ def tick_kernel(tick: int, sensors: np.ndarray, loop: np.ndarray, fis: np.ndarra
         x1, y1 = f64_2(fis, F_X1), f64_2(fis, F_Y1)
         fis_firing = f64_2(fis, F_FIRING1)[0]
         if have_sensors:
-            for i in range(n_floors):
-                x1[0, i] = accel[i]
+            kind = i64_1(fis, S_KIND)
+            sourced = kind[0] == KIND_SOURCED
+            if sourced:  # the loop's sense_force + evaluate of a FISObserverController, and its load cells' age
+                if _load_cell_age(tick, i64_1(sensors, T_FORCE_LAST_TICK), i64_1(fis, S_LOAD_CELLS)) > stale_ticks:
+                    faults |= F_STALE
+                _sourced_inputs(accel, f64_1(sensors, T_FORCE), kind[1] != 0, fis, x1)
+            else:
+                for i in range(n_floors):
+                    x1[0, i] = accel[i]
             _evaluate_fis(x1, fis)
-            for d in range(cmd.shape[0]):
-                cmd[d] = y1[0, d]
+            if sourced:
+                out_c = f64_1(fis, S_OUT)
+                switch_outputs(y1[0], f64_2(fis, S_SWITCHES), out_c)
+                for d in range(cmd.shape[0]):
+                    cmd[d] = out_c[d]
+            else:
+                for d in range(cmd.shape[0]):
+                    cmd[d] = y1[0, d]
             has_cmd = True
     out = f64_1(loop, L_OUT)
     state = i64_1(loop, L_STATE)
@@ -286,6 +370,38 @@ def _evaluate_fis(x1: np.ndarray, f: np.ndarray) -> None:
                     f32_4(f, F_RULE_CURVE), f32_5(f, F_RULE_BOUNDS), f64_5(f, F_RULE_MOM), f64_2(f, F_Y1),
                     f64_2(f, F_FIRING1), f64_2(f, F_MU), f64_2(f, F_XS), f64_2(f, F_FIRE), f32_2(f, F_AGG),
                     f32_2(f, F_CAST), f64_3(f, F_ACT), i64_3(f, F_ORDER))
+
+
+@nb.njit(inline="always")
+def _load_cell_age(tick: int, last_tick: np.ndarray, load_cells: np.ndarray) -> int:
+    """The oldest load cell's age in ticks (NEVER at most; 0 without a load cell): the reader's force_age_ticks."""
+    age = 0
+    for d in range(load_cells.shape[0]):
+        if load_cells[d] != 0 and tick - last_tick[d] > age:
+            age = tick - last_tick[d]
+    return NEVER if age >= NEVER else age
+
+
+@nb.njit(inline="always")
+def _sourced_inputs(accel: np.ndarray, force: np.ndarray, observes: bool, f: np.ndarray, x1: np.ndarray) -> None:
+    """FISObserverController's sense_force and the start of its evaluate: z = [accel; x_hat; force] (the observer
+    stepped first), its inputs S @ z into the FIS's input row x1."""
+    z = f64_1(f, S_Z)
+    n, nd = accel.shape[0], force.shape[0]
+    for i in range(n):
+        z[i] = accel[i]
+    for d in range(nd):
+        z[3 * n + d] = force[d]
+    if observes:
+        x_hat = f64_1(f, S_X_HAT)
+        observe_step(f64_2(f, S_CA), f64_2(f, S_DA), f64_2(f, S_GAIN), f64_2(f, S_AD), f64_2(f, S_BF), accel, force,
+                     f64_1(f, S_PRED), x_hat, f64_1(f, S_INNOVATION))
+        for r in range(2 * n):
+            z[n + r] = x_hat[r]
+    features = f64_1(f, S_FEATURES)
+    select_inputs(f64_2(f, S_SELECT), z, features)
+    for i in range(features.shape[0]):
+        x1[0, i] = features[i]
 
 
 @nb.njit(inline="always")
@@ -340,8 +456,10 @@ def _write_row(row: np.ndarray, o: np.ndarray, tick: int, time_s: float, latenes
             row[o[O_FIRING] + r] = firing[r] if same else np.nan
 
 
-#: tick_kernel inlines the guard's step, the array viewers, the reader's table and ring layouts and the FIS kernel
-KERNEL_SOURCES = (sys.modules[__name__], guard_module, array_table, frame_kernel, record_ring, fis_compiled)
+#: tick_kernel inlines the guard's step, the array viewers, the reader's table and ring layouts, the FIS kernel and
+#: a sourced FIS's steps (the observer, the inputs' gather, the switches)
+KERNEL_SOURCES = (sys.modules[__name__], guard_module, array_table, frame_kernel, record_ring, fis_compiled,
+                  observer_module, fis_observer_module, switch_module)
 tie_cache_to_sources((tick_kernel,), KERNEL_SOURCES)
 
 
@@ -374,12 +492,13 @@ def compile_kernels(rig_path: str | None = None) -> None:
 
 
 def warm(sensors: np.ndarray, guard: SafetyGuard, ring: TickRing, n_floors: int, slot: ControllerSlot,
-         commands: CommandTables | None = None) -> TickTables:
+         commands: CommandTables | None = None, load_cells: Sequence[int] = ()) -> TickTables:
     """The loop's TickTables, with the kernel compiled (or loaded) for its argument types on copies of the state:
-    nothing the run sees changes (the scratch tables encode into payloads of their own)."""
+    nothing the run sees changes (the scratch tables encode into payloads of their own). load_cells: the dampers
+    whose load cell is on the bus (TickTables)."""
     scratch = TickTables(SafetyGuard(guard.cfg), ring.offsets, n_floors)
     tick_kernel(0, sensors, scratch.table, scratch.no_fis, False, False, False, True, 0, 1,
                 np.full((1, ring.width), np.nan), -1, 0.0, False, 0, 0, 0.001, scratch.encodes, False)
-    tables = TickTables(guard, ring.offsets, n_floors, commands)
+    tables = TickTables(guard, ring.offsets, n_floors, commands, load_cells)
     tables.program(slot.active.controller)
     return tables

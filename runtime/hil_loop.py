@@ -141,7 +141,8 @@ class HILLoop:
         if not isinstance(commands, CommandTables) or send_encoded is None:
             commands = send_encoded = None
         self._send_encoded: Callable[[np.ndarray, bool], None] | None = send_encoded
-        self._tables: TickTables = warm(reader.tables.table, guard, ring, n_floors, slot, commands)
+        self._tables: TickTables = warm(reader.tables.table, guard, ring, n_floors, slot, commands,
+                                        getattr(reader, "force_rows", ()))
         if not self._tables.encodes:
             self._send_encoded = None
         # a reader whose frames wait in a RecordRing it decodes with read_records (SensorReader) is read inside the
@@ -369,6 +370,8 @@ class HILLoop:
                                   has_cmd, has_shadow, read_ok, faults, guard.cfg.stale_ticks, buffer, row_i,
                                   lateness_ns * 1e-3, overrun, self._rejected(), slot.swaps, self.dt_s, t.encodes,
                                   False)
+        if fis is not None and read_ok:  # a sourced FIS: the kernel raised the force-stale fault; counted here
+            self._stale_force(tick, controller)
         eval_ns = time.monotonic_ns() - t_eval
         self.tick = tick
         # write

@@ -4,7 +4,9 @@ It shares no code with what it checks: frames are decoded by ``RigCodec.decode``
 ``accept_records``), the per-floor counter rule, the truth merge, the staleness check, the guard (limits, slew,
 every safe state, recovery), the ring row and the command encoding (``RigCodec.encode_command``) are written
 here again from their documented rules. It uses the scheduler and the controller slot as the loop does (they
-are not what is compared), and the controllers themselves (a FIS through its ``evaluate``).
+are not what is compared), and the controllers themselves (a FIS through its ``evaluate``; a force-sensing one,
+such as a FIS on observer states and load-cell forces, given the measured forces first with ``sense_force``,
+and its load cells' age checked against stale_ticks here).
 """
 
 from __future__ import annotations
@@ -102,6 +104,10 @@ class OracleReader:
     def age(self, tick: int) -> int:
         return max(min(tick - t, NEVER) for t in self.last_tick)
 
+    def load_cell_age(self, tick: int, load_cells: list[int]) -> int:
+        """The oldest load cell's age (0 when there is none on the bus)."""
+        return max((min(tick - self.force_tick[d], NEVER) for d in load_cells), default=0)
+
     def stats(self) -> dict:
         return {"frames": self.frames, "rejected": dict(self.rejected),
                 "rejected_total": sum(self.rejected.values()), "lost_frames": list(self.lost),
@@ -187,6 +193,9 @@ class OracleLoop:
         self.bus_ok = True
         self.was_safe = True
         self.failing = False
+        self.force_stale = False
+        self.force_stale_ticks = 0
+        self.load_cells = [d for d, node in enumerate(rig.dampers) if node.force_can_id is not None]
         self.dt_s = 1.0 / rig.rate_hz
 
     def run(self, n_ticks: int) -> None:
@@ -212,7 +221,10 @@ class OracleLoop:
             self.events.append((tick, "deadline_lost", ""))
         accel = np.array(r.accel)
         controller = slot.active.controller  # type: ignore[attr-defined]
+        faults |= self.force_check(tick, controller)
         try:
+            if hasattr(controller, "sense_force"):
+                controller.sense_force(np.array(r.force))
             cmd = [float(v) for v in controller.evaluate(accel.copy())]
             self.failing = False
         except Exception as exc:  # noqa: BLE001 - the loop's rule: any controller failure is a fault
@@ -222,7 +234,10 @@ class OracleLoop:
             self.failing = True
         shadow = None
         if slot.shadow is not None:  # type: ignore[attr-defined]
-            shadow = [float(v) for v in slot.shadow.controller.evaluate(accel.copy())]  # type: ignore[attr-defined]
+            candidate = slot.shadow.controller  # type: ignore[attr-defined]
+            if hasattr(candidate, "sense_force"):
+                candidate.sense_force(np.array(r.force))
+            shadow = [float(v) for v in candidate.evaluate(accel.copy())]
         out = list(g.apply(cmd, faults))
         self.write(tick, out)
         if g.safe != self.was_safe:
@@ -230,6 +245,19 @@ class OracleLoop:
             reasons = ",".join(n for b, n in FAULTS.items() if g.reason & b)
             self.events.append((tick, "safe_enter" if g.safe else ("safe_leave" if g.entries else "armed"), reasons))
         self.rows.append(self.row(tick, lateness_ns, overrun, age, cmd, out, shadow, controller))
+
+    def force_check(self, tick: int, controller: object) -> int:
+        """A force-sensing controller on a load cell older than stale_ticks: the stale fault (1), counted, one
+        event per streak; 0 for any other controller or fresh load cells."""
+        if not hasattr(controller, "sense_force"):
+            return 0
+        stale = self.reader.load_cell_age(tick, self.load_cells) > self.guard.cfg.stale_ticks
+        if stale:
+            self.force_stale_ticks += 1
+            if not self.force_stale:
+                self.events.append((tick, "force_stale", ""))
+        self.force_stale = stale
+        return 1 if stale else 0
 
     def write(self, tick: int, out: list[float]) -> None:
         mode = 1 if self.guard.safe else 0

@@ -111,8 +111,11 @@ def _schedule(slot: ControllerSlot, tick: int, second: Controller, first: Contro
         slot.request_rollback()
 
 
-def _run(rig, traffic: dict[int, list], controllers: tuple, oracle: bool) -> dict:
+def _run(rig, traffic: dict[int, list], controllers: tuple, oracle: bool, schedule: object = None) -> dict:
+    """One run, the loop's or the oracle's; schedule(slot, tick, second, first, flaky): the requests before tick's
+    deadline (default _schedule)."""
     first, second, flaky = controllers
+    schedule = schedule or _schedule
     codec = RigCodec(rig)
     channel = f"virtual:test-tick-{next(_names)}"
     runtime_bus, node = open_bus(channel, rig), open_bus(channel)
@@ -121,7 +124,7 @@ def _run(rig, traffic: dict[int, list], controllers: tuple, oracle: bool) -> dic
 
     def send_tick(tick: int) -> None:
         sent[tick - 1] = [(m.arbitration_id, bytes(m.data)) for m in node.drain()]  # what the last tick wrote
-        _schedule(state["slot"], tick, second, first, flaky)
+        schedule(state["slot"], tick, second, first, flaky)  # type: ignore[operator]
         for m in traffic.get(tick, []):
             node.send(m)
 
@@ -155,7 +158,8 @@ def _run(rig, traffic: dict[int, list], controllers: tuple, oracle: bool) -> dic
         columns = {name: rows[:, a:b] for name, (a, b) in TickRing(schema, 2).offsets.items()}
         stats = loop.reader.stats()
         return {"rows": columns, "sent": sent, "guard": loop.guard.counters(), "reader": stats,
-                "events": loop.events, "swaps": slot.swaps, "writes": loop.sent, "ticks": len(loop.rows)}
+                "events": loop.events, "swaps": slot.swaps, "writes": loop.sent, "ticks": len(loop.rows),
+                "force_stale_ticks": loop.force_stale_ticks}
     stats = reader.stats()
     stats.pop("rx_dropped")
     return {"rows": ring.drain(), "sent": sent, "guard": loop.guard.counters(), "reader": stats,
