@@ -225,6 +225,7 @@ def tick_work_peer(controller: object, ticks: int = 3000, gap_s: float = 0.0009)
     sleep of most of a period, as in the real loop (the difference is what cold caches cost on this machine),
     with the FIS evaluated inside the tick's compiled call and, as peer, the same FIS as a Python controller
     (its evaluate called from the tick, as any Python Controller is), same run."""
+    from control.fis_observer import FISObserverController
     from drivers.bus import open_bus
     from drivers.codec import RigCodec
     from drivers.commands import CommandWriter
@@ -242,9 +243,20 @@ def tick_work_peer(controller: object, ticks: int = 3000, gap_s: float = 0.0009)
         def evaluate(self, accel_mps2: np.ndarray) -> np.ndarray:
             return self.compiled.evaluate(accel_mps2)
 
-    # a FIS on observer states or forces runs only as a Python controller: its compiled rows are left out
-    in_kernel = isinstance(controller, FISController)
-    python_fis = PythonFIS(controller.fis, controller.n_dampers) if in_kernel else controller  # type: ignore[attr-defined]
+    class PythonSourcedFIS(FISObserverController):
+        """The same FIS on observer states and forces through its evaluate (its tick steps in Python)."""
+
+        def evaluate(self, accel_mps2: np.ndarray) -> np.ndarray:
+            return super().evaluate(accel_mps2)
+
+    # a FIS the tick kernel evaluates (a FISController or a FISObserverController), peered by its Python twin; any
+    # other controller runs in Python only: its compiled rows are left out
+    python_fis: object = controller
+    if type(controller) is FISController:
+        python_fis = PythonFIS(controller.fis, controller.n_dampers)  # type: ignore[attr-defined]
+    elif type(controller) is FISObserverController:
+        python_fis = PythonSourcedFIS(controller.fis, controller.system, n_grid=controller.compiled.n_grid)
+    in_kernel = python_fis is not controller
 
     rig = load_rig(ROOT / "configs" / "rig.toml")
     codec = RigCodec(rig)
@@ -393,7 +405,8 @@ def run_once(args: argparse.Namespace, telemetry: str, idle_poll: bool, profile:
 
     if args.controller is None:
         raise SystemExit("bench_loop: no configs/controllers/miso_starter.fis.json; pass --controller FILE")
-    # as `quakeloop run` builds it: a FIS on observer states or forces runs in the loop's update stage
+    # as `quakeloop run` builds it: a FIS on observer states or forces is a FISObserverController (evaluated in the
+    # tick's compiled call, as the thesis's accelerometer FIS)
     fis = fis_files.load(args.controller)
     controller = (sourced_fis_controller(args.controller, load_system("miso"))
                   or FISController(fis, 1, source=args.controller))
