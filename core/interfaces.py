@@ -92,6 +92,10 @@ class SensorSource(Protocol):
     def read_lockstep(self, tick: int, counter: int, timeout_s: float) -> bool:
         """Wait up to timeout_s for every floor's frame with this counter; True when they all came."""
 
+    def force_age_ticks(self, tick: int) -> int:
+        """The oldest load cell's age in ticks at tick (0 on a rig without load cells): a force-sensing
+        controller's staleness."""
+
 
 class CommandSink(Protocol):
     """The loop's writer: one command per damper a tick, never retried; ``core.errors.BusError`` on a failed
@@ -116,9 +120,9 @@ __all__ = ["Clock", "CommandSink", "Controller", "SensorSource", "SensorState"]
 class RecordReader(SensorSource, Protocol):
     """A reader whose frames wait in a ring of ``struct can_frame``-like records (``ring``: its ``array`` and
     ``ctr``, a ``drivers.record_ring.RecordRing``) that compiled code decodes (``drivers.sensors.SensorReader``).
-    The loop then splits ``read`` on a tick whose controller runs compiled: ``receive`` (into the ring), the
-    good frames decoded inside the tick's compiled call, and ``accept_pending`` for the rest when a frame needs
-    the reader's reference path."""
+    The loop then splits ``read`` on a tick whose controller runs compiled: ``receive`` (into the ring), and the
+    read itself (``drivers.frame_kernel.read_records``, the one ``read`` calls) inside the tick's compiled
+    call."""
 
     @property
     def ring(self) -> object:
@@ -127,5 +131,5 @@ class RecordReader(SensorSource, Protocol):
     def receive(self) -> None:
         """What arrived since the last call into ``ring``, never blocking; BusError when the bus failed."""
 
-    def accept_pending(self, tick: int) -> None:
-        """The ring's frames from its tail on, consumed: the good ones compiled, any other through the codec."""
+    def report_error_frames(self) -> None:
+        """The error frames the last compiled read kept, to whoever watches the bus's health."""

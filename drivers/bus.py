@@ -174,6 +174,20 @@ class InProcessBus(can.BusABC):
                 self._ring = ring
             return self._ring
 
+    def wait_for_frames(self, timeout: float) -> bool:
+        """Block until a frame waits for this bus (without taking it) or timeout seconds passed; whether one waits
+        (a lockstep reader waits here, then reads the records ring in compiled code)."""
+        with self._cond:
+            if not self._pending() and timeout > 0:
+                self.check_open()
+                self._waiting += 1
+                try:
+                    self._cond.wait_for(lambda: self._pending() or not self._open, timeout)
+                finally:
+                    self._waiting -= 1
+            self.check_open()
+            return self._pending()
+
     def check_open(self) -> None:
         """Raise CanOperationError if this bus was shut down (a records receiver takes its frames from the ring
         without calling the bus: it checks this instead)."""
@@ -193,8 +207,8 @@ class InProcessBus(can.BusABC):
             own = rx is self
             if own and not self.receive_own_messages:
                 continue
-            if rx._compiled is not None and not rx._takes(can_id, ext):  # noqa: SLF001 - the same class
-                continue  # the receiver's filters, as a kernel filter: never queued
+            if rx._compiled is not None and not err and not rx._takes(can_id, ext):  # noqa: SLF001 - the same class
+                continue  # the receiver's id filters, as a kernel filter: never queued (an error frame passes them)
             with rx._lock:  # noqa: SLF001
                 ring = rx._ring  # noqa: SLF001
                 if ring is not None and len(data) <= 8:

@@ -345,12 +345,9 @@ class RigCodec:
         return tuple(s.can_id for s in self._cmd)
 
     def accel_wire(self) -> dict[int, AccelWire]:
-        """The accelerometer frames by CAN id, as plain numbers (frames without a crc field are left out:
-        the reader decodes those through ``decode``)."""
+        """The accelerometer frames by CAN id, as plain numbers (the crc: ``frame_checks``)."""
         wire = {}
         for spec in self._accel:
-            if not self._layouts[spec.can_id].has_crc:  # (a crc is always the last byte: _Layout checks)
-                continue
             v = spec.value
             wire[spec.can_id] = AccelWire(spec.index, spec.length, crc_seed(spec.can_id), v.start, v.mask, v.sign_bit,
                                           v.scale, spec.counter.start, spec.status.start, spec.range_raw)
@@ -363,29 +360,43 @@ class RigCodec:
 
     def force_wire(self) -> dict[int, AccelWire]:
         """The load-cell frames by CAN id, as plain numbers in the accelerometers' layout (``floor_index`` is the
-        damper's index here); frames without a crc are left out, as in ``accel_wire``."""
+        damper's index here)."""
         wire = {}
         for spec in self._force:
-            if not self._layouts[spec.can_id].has_crc:
-                continue
             v = spec.value
             wire[spec.can_id] = AccelWire(spec.index, spec.length, crc_seed(spec.can_id), v.start, v.mask, v.sign_bit,
                                           v.scale, spec.counter.start, spec.status.start, spec.range_raw)
         return wire
 
     def truth_wire(self) -> dict[int, TruthWire]:
-        """The two simulation truth frames by CAN id, as plain numbers (empty where a DBC gives them a crc)."""
+        """The two simulation truth frames by CAN id, as plain numbers (a crc, if the DBC gives one, is checked by
+        ``frame_checks``)."""
         wire = {}
         for lay, is_drift, fields, ground in (
                 (self._drift_layout, True, self._drift_fields, None),
                 (self._force_layout, False, self._force_fields, self._ground_field)):
-            if lay.has_crc:
-                continue
             wire[lay.frame_id] = TruthWire(lay.length, lay.fields["counter"].start, is_drift,
                                            tuple((f.start, f.mask, f.sign_bit, f.scale) for f in fields),
                                            None if ground is None else (ground.start, ground.mask, ground.sign_bit,
                                                                         ground.scale))
         return wire
+
+    def frame_checks(self) -> dict[int, tuple[int, int]]:
+        """Every frame id ``decode`` takes: (its DLC, its crc seed or -1 without a crc), the checks ``decode``
+        makes before it looks at the signals (drivers.frame_kernel applies the same to every frame)."""
+        return {can_id: (self._layouts[can_id].length, crc_seed(can_id) if self._layouts[can_id].has_crc else -1)
+                for can_id in self._handlers}
+
+    def command_ranges(self) -> dict[int, tuple[int, int, int]]:
+        """Per command frame id: (damper index, the value field's mask, the largest raw value ``decode`` takes)."""
+        return {c.can_id: (c.index, c.value.mask, c.v_max_raw) for c in self._cmd}
+
+    def status_wire(self) -> tuple[int, int, int, int, int, int]:
+        """(plant status id, its state's start bit, its flags' start bit, heartbeat id, its state's start bit,
+        its faults' start bit): the tick is the low 32 bits of both."""
+        s, h = self._status.fields, self._hb.fields
+        return (self.rig.status_id, s["state"].start, s["flags"].start, self.rig.heartbeat_id, h["state"].start,
+                h["fault_stale_sensor"].start)
 
     def command_wire(self) -> tuple[tuple[int, int, float, float, int, int, int], ...]:
         """Per damper (can_id, length, v_max_V, inv_scale, counter_start, mode_start, crc_seed): what

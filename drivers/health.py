@@ -61,9 +61,9 @@ class BusHealth:
         self._users.extend(users)
 
     # -- reports from the reader / writer ----------------------------------------------------------
-    def note_error_frame(self, msg: can.Message) -> None:
+    def note_error_frame(self, cls: int) -> None:
+        """An error frame's class bits (its can_id without CAN_ERR_FLAG: bus-off, restarted, controller, ...)."""
         self.error_frames += 1
-        cls = msg.arbitration_id
         if cls & CAN_ERR_BUSOFF:
             self.bus_off_events += 1
             self._set("bus-off", "controller reported bus-off")

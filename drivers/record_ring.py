@@ -6,7 +6,7 @@ DLC, length, flags, timestamp, 8 data bytes) sit in a power-of-two buffer; the h
 frame counts in an int64 array, so ``drivers.frame_kernel.accept_records`` and the loop's compiled tick take
 a tick's frames without any Python: they read head and tail, decode records ``tail..head-1`` and advance the
 tail. A frame's Message (the sender's, or one built from the record when the sender gave none) is there for
-the frames the reference path must see (``frame(k)``) and for ``recv``/``drain`` callers.
+``recv``/``drain`` callers (``frame(k)``).
 
 Publishing: a producer writes the record (and the Message, if any) first and moves the head last, in one
 store. A Python producer may lose the GIL between those statements, but a consumer only reads slots below

@@ -16,17 +16,17 @@ checked exactly like the accelerometers (DLC, crc, range and status, counter rul
 (``tables.force``, ``force_last_tick``): a missing or refused force never holds up the accelerometers; whoever
 needs the force reads the last good value and its age (``force_age_ticks``).
 
-``read`` takes the good accelerometer, load-cell and truth frames on a compiled inline path
-(``drivers.frame_kernel.accept_records``: the checks of ``RigCodec.decode`` from precomputed numbers, the state
-in arrays) and hands every other frame to ``_handle``, the reference path through ``RigCodec.decode``, which
-counts it by reason. A frame the inline path would not accept as is goes there untouched, so what is accepted,
-rejected and counted is decided by the same rules either way (tests/unit/test_drivers_sensors.py compares the
-two on random and corrupted frames).
+``read`` takes every frame in one compiled call (``drivers.frame_kernel.read_records``: the checks of
+``RigCodec.decode`` from precomputed numbers, the state in arrays), the loop's compiled tick the same call;
+lockstep (``read_lockstep``) waits for frames and applies them with the same compiled code. The frames are
+never decoded in Python here: tests/unit/oracle_reader.py is a reader of its own on ``RigCodec.decode`` that
+tests/unit/test_drivers_sensors.py compares with this one on random and corrupted traffic.
 """
 
 from __future__ import annotations
 
 import os
+import select
 import socket
 import struct
 import time
@@ -37,24 +37,32 @@ from functools import cached_property
 import can
 import numpy as np
 
-from core.errors import BusError, FrameError
+from core.errors import BusError
 from drivers.bus import receiver
 from drivers.codec import (
-    AccelFrame,
-    ForceFrame,
+    HEARTBEAT_STATES,
+    PLANT_STATES,
+    REASONS,
     HeartbeatFrame,
     PlantStatusFrame,
     RigCodec,
     TruthFrame,
 )
 from drivers.frame_kernel import (
-    DRIFT_CTR,
-    FORCE_CTR,
-    FORCE_GROUND,
-    FORCE_TS,
+    ERR_FRAMES,
+    ERR_KEEP,
     FRAMES,
-    MAX_STEP,
+    HB_FAULTS,
+    HB_STATE,
+    HB_TICK,
+    HB_TS,
+    HB_VERSION,
     NEVER,
+    PLANT_FLAGS,
+    PLANT_STATE,
+    PLANT_TICK,
+    PLANT_TS,
+    PLANT_VERSION,
     TRUTH_CTR,
     TRUTH_GROUND,
     TRUTH_SEEN,
@@ -70,6 +78,8 @@ from drivers.rig_config import RigConfig
 #: struct can_frame (linux/can.h): can_id with the EFF/RTR/ERR flag bits, the DLC, 3 pad bytes, 8 data bytes
 CAN_FRAME = struct.Struct("=IB3x8s")
 CAN_MTU, CANFD_MTU = 16, 72
+#: the plant states that end a run against the plant
+PLANT_ENDED_CODES = (PLANT_STATES.index("done"), PLANT_STATES.index("aborted"))
 
 
 def _raw_socket(bus: can.BusABC) -> socket.socket | None:
@@ -196,12 +206,12 @@ class SensorSnapshot:
 class SensorReader:
     """Drains the bus each tick, validates, and tracks per-floor last value, age and counters.
 
-    The per-floor and truth state lives in arrays (``tables``, a ``drivers.frame_kernel.SensorTables``), shared
-    by the compiled inline path (``accept_records``, also called from the loop's compiled tick) and the
-    reference path here (``_handle``), which the loop's compiled tick (runtime.fused_tick) reads."""
+    The per-floor and truth state lives in arrays (``tables``, a ``drivers.frame_kernel.SensorTables``) that the
+    compiled read writes and the loop's compiled tick (runtime.fused_tick) reads. ``on_error_frame`` gets the
+    class bits (``can_id`` of a ``CAN_ERR_FLAG`` frame) of each error frame, up to ERR_KEEP a read."""
 
     def __init__(self, bus: can.BusABC, codec: RigCodec, rig: RigConfig, *,
-                 on_error_frame: Callable[[can.Message], None] | None = None,
+                 on_error_frame: Callable[[int], None] | None = None,
                  on_failure: Callable[[BaseException], None] | None = None) -> None:
         self.bus = bus
         self._own_ring = RecordRing()  # the frames of a bus that does not keep records (SocketCAN), from recv
@@ -214,21 +224,17 @@ class SensorReader:
         self._table = tables.table
         self._accel, self._last_tick, self._counter = tables.accel, tables.last_tick, tables.counter
         self._fresh, self._lost, self._ints, self._scalars = tables.fresh, tables.lost, tables.ints, tables.scalars
+        self._rejected = tables.rejected
         #: the dampers whose load cell is on the bus (rows of tables.force)
         self.force_rows = tuple(d for d, node in enumerate(rig.dampers) if node.force_can_id is not None)
-        self.rejected: dict[str, int] = {r: 0 for r in ("unknown_id", "dlc", "checksum", "range", "error_frame",
-                                                          "counter")}
-        self._rejected_total = 0
         self._truth_cache: DecodedTruth | None = None  # the DecodedTruth of _truth_version, built when read
         self._truth_version = 0
-        self.plant_status: PlantStatusFrame | None = None
-        self.heartbeat: HeartbeatFrame | None = None
+        self._status_cache: tuple[int, PlantStatusFrame | None] = (0, None)
+        self._heartbeat_cache: tuple[int, HeartbeatFrame | None] = (0, None)
         self._on_error_frame = on_error_frame
         self._on_failure = on_failure
-        self._tick = 0
-        accept_records(self.ring.array, 0, 0, 0, tables.table)  # compiled (or loaded) now, not at a first poll
         probe = RecordRing(1)
-        read_records(probe.array, probe.ctr, 0, SensorTables(codec, n, rig.n_dampers, 1).table)
+        read_records(probe.array, probe.ctr, 0, SensorTables(codec, n, rig.n_dampers, 1).table)  # compiled now
 
     def rebind(self, bus: can.BusABC) -> None:
         """Use a reopened bus (BusHealth.reopen); counters and last values are kept."""
@@ -252,6 +258,7 @@ class SensorReader:
             ring.consume_to(int(ring.ctr[HEAD]))
         self.ring = ring
         self._check_open = getattr(bus, "check_open", None)
+        self._wait_frames = getattr(bus, "wait_for_frames", None)
 
     @property
     def frames(self) -> int:
@@ -293,19 +300,53 @@ class SensorReader:
         return None if decoded is None else decoded.frame()
 
     @property
-    def rejected_total(self) -> int:
-        """Frames rejected, all reasons (kept as a count: the loop's every tick reads it)."""
-        return self._rejected_total
+    def plant_status(self) -> PlantStatusFrame | None:
+        """The simulated plant's last status frame (None before one came); one object per frame."""
+        ints = self._ints
+        version = int(ints[PLANT_VERSION])
+        if version != self._status_cache[0]:
+            frame = PlantStatusFrame(int(ints[PLANT_TICK]), PLANT_STATES[int(ints[PLANT_STATE])],
+                                     int(ints[PLANT_FLAGS]), float(self._scalars[PLANT_TS]))
+            self._status_cache = (version, frame)
+        return self._status_cache[1]
 
-    # -- per frame ---------------------------------------------------------------------------------
-    def _recv(self, timeout: float) -> can.Message | None:
-        try:
-            return self.bus.recv(timeout=timeout)
-        except (can.CanOperationError, OSError) as exc:
-            if self._on_failure is not None:
-                self._on_failure(exc)
-            raise BusError(f"CAN receive on {self.rig.can_channel} failed: {exc}; the runtime goes safe until "
-                           "the bus is back (BusHealth.try_reopen)") from exc
+    @property
+    def plant_ended(self) -> bool:
+        """The plant said done or aborted (what ends a run against it)."""
+        return int(self._ints[PLANT_STATE]) in PLANT_ENDED_CODES
+
+    @property
+    def heartbeat(self) -> HeartbeatFrame | None:
+        """The last heartbeat frame of another runtime on the bus (None before one came)."""
+        ints = self._ints
+        version = int(ints[HB_VERSION])
+        if version != self._heartbeat_cache[0]:
+            frame = HeartbeatFrame(int(ints[HB_TICK]), HEARTBEAT_STATES[int(ints[HB_STATE])], int(ints[HB_FAULTS]),
+                                   float(self._scalars[HB_TS]))
+            self._heartbeat_cache = (version, frame)
+        return self._heartbeat_cache[1]
+
+    @property
+    def rejected(self) -> dict[str, int]:
+        """Frames rejected, by reason (drivers.codec.REASONS)."""
+        return dict(zip(REASONS, self._rejected.tolist(), strict=True))
+
+    @property
+    def rejected_total(self) -> int:
+        """Frames rejected, all reasons."""
+        return int(self._rejected.sum())
+
+    def force_age_ticks(self, tick: int) -> int:
+        """The oldest load cell's age in ticks at tick (NEVER for one that never delivered; 0 without any)."""
+        last = self.tables.force_last_tick
+        return min(max([tick - int(last[d]) for d in self.force_rows], default=0), NEVER)
+
+    # -- receiving ---------------------------------------------------------------------------------
+    def _bus_failed(self, exc: BaseException) -> BusError:
+        if self._on_failure is not None:
+            self._on_failure(exc)
+        return BusError(f"CAN receive on {self.rig.can_channel} failed: {exc}; the runtime goes safe until "
+                        "the bus is back (BusHealth.try_reopen)")
 
     def receive(self) -> None:
         """Everything received since the last call into ``ring`` (never blocks): a bus that keeps records put it
@@ -320,10 +361,22 @@ class SensorReader:
             else:
                 self._check_open()  # type: ignore[misc]
         except (can.CanOperationError, OSError) as exc:
-            if self._on_failure is not None:
-                self._on_failure(exc)
-            raise BusError(f"CAN receive on {self.rig.can_channel} failed: {exc}; the runtime goes safe until "
-                           "the bus is back (BusHealth.try_reopen)") from exc
+            raise self._bus_failed(exc) from exc
+
+    def _wait(self, timeout_s: float) -> None:
+        """Block until a frame arrived (or timeout_s passed), without taking it: the socket's readiness, the
+        records bus's own wait, or a recv whose frame goes into our ring."""
+        try:
+            if self._sock is not None:
+                select.select([self._sock], [], [], max(0.0, timeout_s))
+            elif self._wait_frames is not None:
+                self._wait_frames(max(0.0, timeout_s))
+            else:
+                msg = self.bus.recv(timeout=max(0.0, timeout_s))
+                if msg is not None:
+                    self.ring.push(msg)
+        except (can.CanOperationError, OSError) as exc:
+            raise self._bus_failed(exc) from exc
 
     def _receive_socket(self) -> None:
         """Every struct can_frame waiting on the socket into our ring as records (no can.Message), one
@@ -350,116 +403,24 @@ class SensorReader:
                                           data=bytes(buf[8:8 + length]), is_fd=True, timestamp=time.time(),
                                           channel=self.rig.can_channel))
 
-    def _reject(self, reason: str) -> None:
-        self.rejected[reason] = self.rejected.get(reason, 0) + 1
-        self._rejected_total += 1
-
-    def _handle(self, msg: can.Message) -> AccelFrame | None:
-        """Validate one frame and update state (the reference path); returns the accel frame if accepted."""
-        self._ints[FRAMES] += 1
-        try:
-            frame = self.codec.decode(msg)
-        except FrameError as exc:
-            reason = getattr(exc, "reason", "range")
-            self._reject(reason)
-            if reason == "error_frame" and self._on_error_frame is not None:
-                self._on_error_frame(msg)
-            return None
-        if isinstance(frame, AccelFrame):
-            return self._accept_accel(frame)
-        if isinstance(frame, ForceFrame):
-            self._accept_force(frame)
-            return None
-        if isinstance(frame, TruthFrame):
-            self._merge_truth(frame)
-        elif isinstance(frame, PlantStatusFrame):
-            self.plant_status = frame
-        elif isinstance(frame, HeartbeatFrame):
-            self.heartbeat = frame
-        return None
-
-    def _accept_accel(self, frame: AccelFrame) -> AccelFrame | None:
-        i = frame.floor_index
-        last = int(self._counter[i])
-        if last >= 0:
-            step = (frame.counter - last) & 0xFF
-            if step == 0 or step > self._ints[MAX_STEP]:
-                self._counter[i] = frame.counter  # resynchronise on this node's sequence
-                self._reject("counter")
-                return None
-            self._lost[i] += step - 1
-        self._counter[i] = frame.counter
-        self._accel[i] = frame.accel_mps2
-        self._last_tick[i] = self._tick
-        self._fresh[i] = 1
-        return frame
-
-    def _accept_force(self, frame: ForceFrame) -> None:
-        """A load cell's frame, by the accelerometers' counter rule (frame_kernel._node_raw, the same steps)."""
-        t, d = self.tables, frame.damper_index
-        last = int(t.force_counter[d])
-        if last >= 0:
-            step = (frame.counter - last) & 0xFF
-            if step == 0 or step > self._ints[MAX_STEP]:
-                t.force_counter[d] = frame.counter
-                self._reject("counter")
-                return
-            t.force_lost[d] += step - 1
-        t.force_counter[d] = frame.counter
-        t.force[d] = frame.force_N
-        t.force_last_tick[d] = self._tick
-
-    def force_age_ticks(self, tick: int) -> int:
-        """The oldest load cell's age in ticks at tick (NEVER for one that never delivered; 0 without any)."""
-        last = self.tables.force_last_tick
-        return min(max([tick - int(last[d]) for d in self.force_rows], default=0), NEVER)
-
-    def _merge_truth(self, part: TruthFrame) -> None:
-        """A decoded truth part: keep the latest part of each kind (drift, or force + ground); both of one
-        counter make ``truth`` (frame_kernel._truth_part, the same steps on the same arrays)."""
-        t, ints, scalars = self.tables, self._ints, self._scalars
-        ints[TRUTH_SEEN] = 1
-        if part.drift_m is not None:
-            t.drift_part[:] = part.drift_m
-            ints[DRIFT_CTR] = part.counter
-        else:
-            t.force_part[:] = part.force_N
-            scalars[FORCE_GROUND] = np.nan if part.ground_accel_mps2 is None else part.ground_accel_mps2
-            scalars[FORCE_TS] = part.timestamp
-            ints[FORCE_CTR] = part.counter
-        if ints[DRIFT_CTR] >= 0 and ints[DRIFT_CTR] == ints[FORCE_CTR]:
-            t.truth_drift[:] = t.drift_part
-            t.truth_force[:] = t.force_part
-            scalars[TRUTH_GROUND], scalars[TRUTH_TS] = scalars[FORCE_GROUND], scalars[FORCE_TS]
-            ints[TRUTH_CTR] = ints[DRIFT_CTR]
-            ints[TRUTH_VERSION] += 1
-            ints[DRIFT_CTR] = ints[FORCE_CTR] = -1
-
-    def accept_pending(self, tick: int) -> None:
-        """The ring's frames from its tail on, consumed: the good accelerometer and truth frames in compiled code
-        (accept_records), any other through ``_handle``, in arrival order."""
-        self._tick = tick
-        ring, table, handle = self.ring, self.tables.table, self._handle
-        rec, c = ring.array, ring.ctr
-        k, stop = int(c[TAIL]), int(c[HEAD])
-        try:
-            k = accept_records(rec, k, stop, tick, table)
-            while k < stop:
-                handle(ring.frame(k))
-                k = accept_records(rec, k + 1, stop, tick, table)
-        finally:
-            ring.consume_to(stop)
-
     # -- per tick ----------------------------------------------------------------------------------
     def read(self, tick: int) -> None:
         """The loop's read: what arrived since the last tick into the state arrays (``tables``), never blocking;
-        no snapshot is built (the loop's compiled tick reads the arrays). The good frames in one compiled call
-        (read_records); from the first frame it leaves, the rest as accept_pending takes them."""
-        self._tick = tick
+        no snapshot is built (the loop's compiled tick reads the arrays)."""
         self.receive()
         ring = self.ring
-        if read_records(ring.array, ring.ctr, tick, self._table) < ring.ctr_view[HEAD]:
-            self.accept_pending(tick)
+        read_records(ring.array, ring.ctr, tick, self._table)
+        if self._ints[ERR_FRAMES]:
+            self.report_error_frames()
+
+    def report_error_frames(self) -> None:
+        """The error frames of the last read to ``on_error_frame`` (their class bits), then forgotten."""
+        ints = self._ints
+        n = int(ints[ERR_FRAMES])
+        ints[ERR_FRAMES] = 0
+        if self._on_error_frame is not None:
+            for cls in self.tables.err_class[:min(n, ERR_KEEP)].tolist():
+                self._on_error_frame(cls)
 
     def read_lockstep(self, tick: int, counter: int, timeout_s: float) -> bool:
         """``poll_lockstep`` into the state arrays without a snapshot; True when every floor's frame came."""
@@ -471,11 +432,6 @@ class SensorReader:
                               tuple([age if (age := tick - t) < NEVER else NEVER for t in self._last_tick.tolist()]),
                               tuple([f == 1 for f in self._fresh.tolist()]), tuple(self._counter.tolist()),
                               self._truth, self.plant_status)
-
-    def begin_tick(self, tick: int) -> None:
-        """No floor fresh yet at this tick (the loop's compiled tick does the same in its kernel)."""
-        self._tick = tick
-        self._fresh[:] = 0
 
     def poll(self, tick: int) -> SensorSnapshot:
         """What arrived since the last tick (never blocks) and a snapshot of the sensors at tick."""
@@ -489,36 +445,38 @@ class SensorReader:
         return self.snapshot(tick)
 
     def _wait_lockstep(self, tick: int, counter: int, timeout_s: float) -> bool:
-        self.begin_tick(tick)
+        """Apply what arrives (the compiled read, batch by batch) until every floor's frame of this counter came
+        (and, once truth flows, its truth), the plant said done or aborted, or timeout_s passed; fresh is then
+        the floors whose frame of this counter came."""
         want = counter & 0xFF
-        got = [False] * self._n
+        ring, table = self.ring, self._table
+        self._fresh[:] = 0
         deadline = time.monotonic() + timeout_s
-        timeout = 0.0
         while True:
-            msg = self._recv(timeout)
-            if msg is None:
-                if self._lockstep_done(got, want):
-                    break
-                timeout = deadline - time.monotonic()
-                if timeout <= 0:
-                    break
-                continue
-            timeout = 0.0
-            frame = self._handle(msg)
-            if frame is not None and frame.counter == want:
-                got[frame.floor_index] = True
+            self.receive()
+            head = int(ring.ctr[HEAD])
+            accept_records(ring.array, int(ring.ctr[TAIL]), head, tick, table)
+            ring.consume_to(head)
+            if self._ints[ERR_FRAMES]:
+                self.report_error_frames()
+            got = (self._fresh == 1) & (self._counter == want)
+            if self._lockstep_done(bool(got.all()), want):
+                break
+            left = deadline - time.monotonic()
+            if left <= 0:
+                break
+            self._wait(left)
         self._fresh[:] = got
-        return all(got)
+        return bool(got.all())
 
-    def _lockstep_done(self, got: list[bool], want: int) -> bool:
-        status = self.plant_status
-        if status is not None and status.state in ("done", "aborted"):
+    def _lockstep_done(self, all_floors: bool, want: int) -> bool:
+        if self.plant_ended:
             return True
-        if not all(got):
+        if not all_floors:
             return False
         return not self.truth_seen or (self._truth is not None and self._truth.counter == want)
 
     def stats(self) -> dict[str, object]:
-        return {"frames": self.frames, "rejected": dict(self.rejected), "rejected_total": self.rejected_total,
+        return {"frames": self.frames, "rejected": self.rejected, "rejected_total": self.rejected_total,
                 "lost_frames": self.lost_frames, "lost_force_frames": self.lost_force_frames,
                 "rx_dropped": self.ring.dropped}

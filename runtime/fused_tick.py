@@ -4,8 +4,8 @@
 evaluates a Python controller and the shadow if there are any, then calls ``tick_kernel`` once, and sends the
 frames it encoded. ``tick_kernel`` does, on arrays only:
 
-* with a compiled FIS, the read's decode (``read=True``: ``frame_kernel.read_records`` on the reader's ring; the
-  loop only received), stopping with ``NEEDS_READER`` when a frame needs the reader's reference path,
+* with a compiled FIS, the read (``read=True``: ``frame_kernel.read_records`` on the reader's ring, every frame;
+  the loop only received), ending the tick there (``PLANT_ENDED``) when the plant said done or aborted,
 * the staleness of the floors (from the reader's state),
 * the FIS when the active controller is a compiled FIS (``fis.compiled.evaluate_kernel`` on its arrays),
 * the guard (``runtime.guard.guard_step``: faults, the safe state and its output, clamp and slew),
@@ -47,15 +47,17 @@ from core.errors import UsageError
 from core.interfaces import Controller
 from core.numba_cache import tie_cache_to_sources
 from drivers import frame_kernel, record_ring
-from drivers.codec import MODE_NORMAL, MODE_SAFE
+from drivers.codec import MODE_NORMAL, MODE_SAFE, PLANT_STATES
 from drivers.frame_kernel import (
     NEVER,
+    PLANT_STATE,
     T_ACCEL,
     T_FORCE,
     T_FORCE_LAST_TICK,
     T_FRESH,
     T_INTS,
     T_LAST_TICK,
+    T_REJECTED,
     T_SCALARS,
     T_TRUTH_DRIFT,
     T_TRUTH_FORCE,
@@ -65,7 +67,7 @@ from drivers.frame_kernel import (
     encode_commands,
     read_records,
 )
-from drivers.record_ring import HEAD, RECORD_SIZE
+from drivers.record_ring import RECORD_SIZE
 from fis import compiled as fis_compiled
 from fis.compiled import KERNEL_ARRAYS, CompiledFIS, evaluate_kernel
 from fis.controller import FISController
@@ -97,9 +99,11 @@ if tuple(name for name, _, _ in FIS_SPEC[:-1]) != KERNEL_ARRAYS:  # pragma: no c
 #: tick_kernel's result: the command frames encoded into the writer's payloads, refused (a value outside
 #: 0..v_max: nothing encoded), or not asked for (a writer without CommandTables encodes in its own write)
 ENCODED, ENCODE_REFUSED, NOT_ENCODED = 1, -1, 0
-#: tick_kernel's result when it was asked to read (read=True) and a frame needs the reader's reference path: it
-#: stopped after the good frames before it (nothing else done); the caller takes the rest and calls again
-NEEDS_READER = 2
+#: tick_kernel's result when it read (read=True) the plant's done or aborted: the run ends before this tick (the
+#: frames are applied, nothing else done)
+PLANT_ENDED = 2
+#: the plant status codes that end a run (drivers.codec.PLANT_STATES)
+_ENDED = (PLANT_STATES.index("done"), PLANT_STATES.index("aborted"))
 #: ring columns the kernel fills (the starts of record_schema's fields), in L_OFFSETS, then the firing width
 ROW_FIELDS = ("tick", "time_s", "lateness_us", "accel_mps2", "age_ticks", "fresh", "cmd_raw_V", "cmd_V",
               "shadow_cmd_V", "faults", "safe", "overrun", "rejected_total", "controller_swaps",
@@ -220,17 +224,18 @@ _FIS_EVALUATE = FISController.evaluate
 @nb.njit(cache=True)
 def tick_kernel(tick: int, sensors: np.ndarray, loop: np.ndarray, fis: np.ndarray, fis_on: bool, has_cmd: bool,
                 has_shadow: bool, have_sensors: bool, faults_in: int, stale_ticks: int, row_buf: np.ndarray,
-                row_i: int, lateness_us: float, overrun: bool, rejected_total: int, swaps: int, dt_s: float,
-                encode: bool, read: bool) -> int:
+                row_i: int, lateness_us: float, overrun: bool, swaps: int, dt_s: float, encode: bool,
+                read: bool) -> int:
     """The read (read: the frames waiting in the reader's ring, ``read_records``), staleness, the FIS (fis_on)
     or the command the Python side put in the loop table (has_cmd), the guard, the command frames (encode: the
     writer's payloads, mode safe while the guard is safe) and the ring row (row_i >= 0); returns ENCODED,
-    ENCODE_REFUSED, NOT_ENCODED, or NEEDS_READER (read: a frame for the reader's reference path came, and only
-    the good frames before it were taken). have_sensors False: the read failed this tick."""
+    ENCODE_REFUSED, NOT_ENCODED, or PLANT_ENDED (read: the plant said done or aborted; nothing after the read
+    done). have_sensors False: the read failed this tick."""
     if read:
-        ctr = i64_1(loop, L_RX_CTR)
-        if read_records(u8_1(loop, L_RX_RECORDS), ctr, tick, sensors) < ctr[HEAD]:
-            return NEEDS_READER
+        read_records(u8_1(loop, L_RX_RECORDS), i64_1(loop, L_RX_CTR), tick, sensors)
+        state = i64_1(sensors, T_INTS)[PLANT_STATE]
+        if state == _ENDED[0] or state == _ENDED[1]:
+            return PLANT_ENDED
     accel, last_tick, fresh = f64_1(sensors, T_ACCEL), i64_1(sensors, T_LAST_TICK), u8_1(sensors, T_FRESH)
     n_floors = accel.shape[0]
     faults = faults_in
@@ -273,7 +278,7 @@ def tick_kernel(tick: int, sensors: np.ndarray, loop: np.ndarray, fis: np.ndarra
     if row_i >= 0:
         _write_row(row_buf[row_i], i64_1(loop, L_OFFSETS), tick, tick * dt_s, lateness_us, have_sensors, accel, age,
                    complete, has_cmd, cmd, out, has_shadow, f64_1(loop, L_SHADOW), faults, state[0], overrun,
-                   rejected_total, swaps, sensors, fis_firing)
+                   swaps, sensors, fis_firing)
     return encoded
 
 
@@ -291,8 +296,8 @@ def _evaluate_fis(x1: np.ndarray, f: np.ndarray) -> None:
 @nb.njit(inline="always")
 def _write_row(row: np.ndarray, o: np.ndarray, tick: int, time_s: float, lateness_us: float, have_sensors: bool,
                accel: np.ndarray, age: int, complete: bool, has_cmd: bool, cmd: np.ndarray, out: np.ndarray,
-               has_shadow: bool, shadow: np.ndarray, faults: int, safe: int, overrun: bool, rejected_total: int,
-               swaps: int, sensors: np.ndarray, firing: np.ndarray) -> None:
+               has_shadow: bool, shadow: np.ndarray, faults: int, safe: int, overrun: bool, swaps: int,
+               sensors: np.ndarray, firing: np.ndarray) -> None:
     """record_schema's row (tick_us and eval_us are the caller's, measured after this call)."""
     n_floors, n_dampers = accel.shape[0], out.shape[0]
     row[o[O_TICK]] = tick
@@ -309,7 +314,7 @@ def _write_row(row: np.ndarray, o: np.ndarray, tick: int, time_s: float, latenes
     row[o[O_FAULTS]] = faults
     row[o[O_SAFE]] = safe
     row[o[O_OVERRUN]] = 1.0 if overrun else 0.0
-    row[o[O_REJECTED]] = rejected_total
+    row[o[O_REJECTED]] = i64_1(sensors, T_REJECTED).sum()  # the reader's, all reasons, after this tick's read
     row[o[O_SWAPS]] = swaps
     ints, scalars = i64_1(sensors, T_INTS), f64_1(sensors, T_SCALARS)
     if not have_sensors or ints[TRUTH_VERSION] == 0:
@@ -379,7 +384,7 @@ def warm(sensors: np.ndarray, guard: SafetyGuard, ring: TickRing, n_floors: int,
     nothing the run sees changes (the scratch tables encode into payloads of their own)."""
     scratch = TickTables(SafetyGuard(guard.cfg), ring.offsets, n_floors)
     tick_kernel(0, sensors, scratch.table, scratch.no_fis, False, False, False, True, 0, 1,
-                np.full((1, ring.width), np.nan), -1, 0.0, False, 0, 0, 0.001, scratch.encodes, False)
+                np.full((1, ring.width), np.nan), -1, 0.0, False, 0, 0.001, scratch.encodes, False)
     tables = TickTables(guard, ring.offsets, n_floors, commands)
     tables.program(slot.active.controller)
     return tables

@@ -8,14 +8,17 @@ Controllers come from the ControllerSlot, whose pending swap is applied between 
 
 Every tick, real time and lockstep alike, is ``_tick``, top to bottom:
 
-1. read: ``reader.read`` (the good frames decoded in compiled code, any other through the codec; a failed read
-   is a bus fault); with a compiled FIS and a ``RecordReader`` only ``reader.receive`` here, the decode inside
-   step 3's call (``accept_pending`` for a frame the codec must see);
-2. update: a swap at the tick boundary, then a Python controller's ``evaluate`` and the shadow's, if any (a
-   compiled FIS is evaluated in step 3); a controller with ``sense_force`` (``core.interfaces.ForceSensing``)
-   first gets the tick's measured damper forces (the reader's ``tables.force``), and its load cells' staleness
-   is a stale-sensor fault (a controller on the accelerations alone never waits for a load cell);
-3. guard + publish: ``runtime.fused_tick.tick_kernel``, one compiled call: (the decode,) staleness, the FIS,
+0. the boundary: a pending swap, shadow or rollback applied (``runtime.controller_slot``);
+1. read: ``reader.read`` (every frame of the tick validated and applied in compiled code,
+   ``drivers.frame_kernel.read_records``; a failed read is a bus fault); when the controller runs compiled (a
+   ``RecordReader``, no shadow) only ``reader.receive`` here, and the same ``read_records`` runs first inside
+   step 3's call; lockstep has read already (``read_lockstep``: waits for the tick's frames, the same compiled
+   decode);
+2. update: a Python controller's ``evaluate`` and the shadow's, if any (a compiled FIS is evaluated in step 3);
+   a controller with ``sense_force`` (``core.interfaces.ForceSensing``) first gets the tick's measured damper
+   forces (the reader's ``tables.force``), and its load cells' staleness is a stale-sensor fault (a controller on
+   the accelerations alone never waits for a load cell);
+3. guard + publish: ``runtime.fused_tick.tick_kernel``, one compiled call: (the read,) staleness, the FIS,
    the guard (faults, safe state, clamp, slew), the command frames and the ring row;
 4. write: ``writer.send_encoded`` (the frames step 3 encoded; a writer without ``CommandTables``:
    ``writer.write(guard.out, tick, mode)``), the heartbeat, the bus health.
@@ -43,12 +46,12 @@ import numpy as np
 
 from core.errors import QuakeloopError
 from core.interfaces import CommandSink, Controller, RecordReader, SensorSource
-from drivers.frame_kernel import CommandTables
+from drivers.frame_kernel import ERR_FRAMES, CommandTables
 from drivers.health import BusHealth
 from drivers.record_ring import RecordRing
 from runtime.controller_slot import ControllerSlot
 from runtime.fixed_rate import FixedRateScheduler, MonotonicClock, configure_realtime
-from runtime.fused_tick import ENCODED, NEEDS_READER, NOT_ENCODED, TickTables, record_schema, tick_kernel, warm
+from runtime.fused_tick import ENCODED, NOT_ENCODED, PLANT_ENDED, TickTables, record_schema, tick_kernel, warm
 from runtime.guard import F_STALE, FAULT_NAMES, SafetyGuard
 from runtime.ring import TickRing
 
@@ -92,7 +95,7 @@ class HILLoop:
                  ring: TickRing, *, rate_hz: float, n_floors: int, n_dampers: int, lockstep: bool = False,
                  lockstep_timeout_s: float = 0.5, lockstep_give_up_s: float = 2.0,
                  lockstep_first_timeout_s: float = 120.0,
-                 scheduler: FixedRateScheduler | None = None, rejected: Callable[[], int] | None = None,
+                 scheduler: FixedRateScheduler | None = None,
                  on_tick_done: Callable[[int], None] | None = None, health: BusHealth | None = None,
                  health_every_ticks: int = 10, heartbeat: Callable[[int, bool, int], None] | None = None,
                  heartbeat_every_ticks: int = 10) -> None:
@@ -105,7 +108,6 @@ class HILLoop:
         self.lockstep_give_up_s = lockstep_give_up_s
         self.lockstep_first_timeout_s = lockstep_first_timeout_s  # the plant may still be compiling its kernels
         self.sched = scheduler or FixedRateScheduler(round(1e9 / self.rate_hz), MonotonicClock())
-        self._rejected = rejected or (lambda: reader.rejected_total)
         self._on_tick_done = on_tick_done
         self.health = health  # drivers.health.BusHealth: interface state, reopen after a fault
         self.health_every_ticks = max(1, health_every_ticks)
@@ -148,9 +150,10 @@ class HILLoop:
         # kernel on a tick whose controller runs there too: receive() here, then read and tick in one call
         self._records: RecordReader | None = reader if isinstance(reader, RecordReader) \
             and isinstance(getattr(reader, "ring", None), RecordRing) else None
-        self._read_in_kernel = self._records is not None
         if self._records is not None:
             self._tables.set_receive_ring(self._records.ring)
+        #: the reader's count of error frames its last read kept for the bus health (reported after the tick)
+        self._error_frames = reader.tables.ints[ERR_FRAMES:ERR_FRAMES + 1]
         slot.prepare = self._tables.program
         self._program_of: Controller | None = None  # the controller whose FIS table _program is (None: not a FIS)
         self._program: np.ndarray | None = None
@@ -183,19 +186,8 @@ class HILLoop:
                 if n_ticks is not None and timing.tick >= n_ticks:
                     self.stop_reason = self.stop_reason or "done"
                     break
-                tick = timing.tick
-                # the read inside the kernel when the active controller runs there and no request is due
-                fused = self._read_in_kernel and self._program is not None \
-                    and self.slot.active.controller is self._program_of and self.slot.shadow is None \
-                    and not self.slot.pending
-                if fused:
-                    read_ok = self._receive(tick)
-                else:
-                    read_ok = self._read(tick)
-                    if self._plant_finished(tick):
-                        break
-                if not self._tick(tick, read_ok, timing.lateness_ns, timing.overrun, timing.start_ns,
-                                  timing.missed_slots, read_in_kernel=fused and read_ok):
+                if not self._tick(timing.tick, timing.lateness_ns, timing.overrun, timing.start_ns,
+                                  timing.missed_slots):
                     break
         finally:
             self.running = False
@@ -265,8 +257,7 @@ class HILLoop:
         else:
             self._timeouts_in_row = 0
             self._frames_seen = self.reader.frames
-        self._tick(tick, read_ok, 0, False, start, 0, stale)
-        return True
+        return self._tick(tick, 0, False, start, 0, stale, read_ok)
 
     def _read(self, tick: int) -> bool:
         """The read stage: False when the reader failed (a bus fault for this tick)."""
@@ -305,38 +296,40 @@ class HILLoop:
         self._event(tick, "stop", self.stop_reason)
         return True
 
-    def _tick(self, tick: int, read_ok: bool, lateness_ns: int, overrun: bool, start_ns: int, missed_slots: int,
-              stale: bool = False, read_in_kernel: bool = False) -> bool:
-        """update -> guard -> publish (one compiled call) -> write, after the caller's read, or with the read's
-        decode inside the same call (read_in_kernel: the caller received). False when the plant said done (the
-        run ends before this tick)."""
+    def _tick(self, tick: int, lateness_ns: int, overrun: bool, start_ns: int, missed_slots: int,
+              stale: bool = False, lockstep_read_ok: bool | None = None) -> bool:
+        """One tick, top to bottom: the boundary (a swap), read, update, guard + publish (one compiled call),
+        write. lockstep_read_ok: lockstep read the tick's frames already (whether that read worked). False when
+        the plant said done (the run ends before this tick)."""
         slot, guard, t = self.slot, self.guard, self._tables
         kind = slot.at_tick_boundary(tick, defer=True)
         if kind is not None:
             self._event(tick, kind, slot.active.hash or slot.active.controller.name)
-        streak = self.sched.overrun_streak
-        if missed_slots or streak or stale or not self.bus_ok:
-            faults = guard.fault_bits(0, self.bus_ok, streak, missed_slots)  # age: in the kernel
-            if stale:
-                faults |= F_STALE
-            if missed_slots > guard.cfg.stale_ticks and not read_in_kernel:
-                self._deadline_lost(tick, missed_slots, lateness_ns)
-        else:  # a healthy tick: fault_bits(0, True, 0, 0) is 0 (the streak threshold is >= 1)
-            faults = 0
-        # update: a compiled FIS runs inside the kernel; any other controller here
         controller = slot.active.controller
         if controller is not self._program_of:  # a swap, rollback or a controller set directly: its table
             self._program, self._program_of = t.program(controller), controller
         fis = self._program
         records = self._records
-        if read_in_kernel and (fis is None or kind is not None or slot.shadow is not None or records is None):
-            # a request came after the caller looked: the read as for any other controller
-            read_in_kernel = False
+        # read: inside the compiled call when the controller runs there too (receive only here), else now
+        read_in_kernel = lockstep_read_ok is None and fis is not None and records is not None \
+            and slot.shadow is None
+        if lockstep_read_ok is not None:
+            read_ok = lockstep_read_ok
+        elif read_in_kernel:
+            read_ok = self._receive(tick)
+            read_in_kernel = read_ok
+        else:
             read_ok = self._read(tick)
             if self._plant_finished(tick):
-                return False
-            if missed_slots > guard.cfg.stale_ticks:
-                self._deadline_lost(tick, missed_slots, lateness_ns)
+                return self._ended(kind)
+        streak = self.sched.overrun_streak
+        if missed_slots or streak or stale or not self.bus_ok:
+            faults = guard.fault_bits(0, self.bus_ok, streak, missed_slots)  # age: in the kernel
+            if stale:
+                faults |= F_STALE
+        else:  # a healthy tick: fault_bits(0, True, 0, 0) is 0 (the streak threshold is >= 1)
+            faults = 0
+        # update: a compiled FIS runs inside the kernel; any other controller here
         if fis is None and read_ok and self._stale_force(tick, controller):
             faults |= F_STALE
         t_eval = time.monotonic_ns()
@@ -350,25 +343,18 @@ class HILLoop:
         buffer = ring.buffer
         row_i = ring.claim()
         sensors = self.reader.tables.table
+        if read_in_kernel and records is not None and records.ring is not t.rx_ring:  # first such tick, or a new bus
+            t.set_receive_ring(records.ring)
+        encoded = tick_kernel(tick, sensors, t.table, t.no_fis if fis is None else fis, fis is not None, has_cmd,
+                              has_shadow, read_ok, faults, guard.cfg.stale_ticks, buffer, row_i, lateness_ns * 1e-3,
+                              overrun, slot.swaps, self.dt_s, t.encodes, read_in_kernel)
         if read_in_kernel and records is not None:
-            if records.ring is not t.rx_ring:  # the first such tick, or a reopened bus
-                t.set_receive_ring(records.ring)
-            encoded = tick_kernel(tick, sensors, t.table, fis, True, False, False, True, faults,
-                                  guard.cfg.stale_ticks, buffer, row_i, lateness_ns * 1e-3, overrun, self._rejected(),
-                                  slot.swaps, self.dt_s, t.encodes, True)
-            if encoded == NEEDS_READER:  # a frame for the reader's reference path: the rest of the read there
-                records.accept_pending(tick)
-                if self._plant_finished(tick):
-                    return False  # the claimed row is never committed
-            if missed_slots > guard.cfg.stale_ticks:
-                self._deadline_lost(tick, missed_slots, lateness_ns)
-        else:
-            encoded = NEEDS_READER
-        if encoded == NEEDS_READER:
-            encoded = tick_kernel(tick, sensors, t.table, t.no_fis if fis is None else fis, fis is not None,
-                                  has_cmd, has_shadow, read_ok, faults, guard.cfg.stale_ticks, buffer, row_i,
-                                  lateness_ns * 1e-3, overrun, self._rejected(), slot.swaps, self.dt_s, t.encodes,
-                                  False)
+            if encoded == PLANT_ENDED and self._plant_finished(tick):
+                return self._ended(kind)  # the claimed row is never committed
+            if self._error_frames[0]:
+                records.report_error_frames()
+        if missed_slots > guard.cfg.stale_ticks:
+            self._deadline_lost(tick, missed_slots, lateness_ns)
         eval_ns = time.monotonic_ns() - t_eval
         self.tick = tick
         # write
@@ -394,6 +380,12 @@ class HILLoop:
             self._on_tick_done(tick)
         return True
 
+    def _ended(self, kind: str | None) -> bool:
+        """The plant ended the run before this tick: a swap applied at its boundary is still answered."""
+        if kind is not None:
+            self.slot.resolve_deferred()
+        return False
+
     def _deadline_lost(self, tick: int, missed_slots: int, lateness_ns: int) -> None:
         """More than stale_ticks periods passed without a tick: the guard goes safe (F_DEADLINE); said here."""
         self.counters.deadlines_lost += 1
@@ -406,8 +398,7 @@ class HILLoop:
         """A force-sensing controller on a load cell older than stale_ticks (counted, one event per streak)."""
         if getattr(controller, "sense_force", None) is None:
             return False
-        age = getattr(self.reader, "force_age_ticks", None)
-        stale = age is not None and age(tick) > self.guard.cfg.stale_ticks
+        stale = self.reader.force_age_ticks(tick) > self.guard.cfg.stale_ticks
         if stale:
             self.counters.force_stale_ticks += 1
             if not self._force_stale:
@@ -511,7 +502,7 @@ class HILLoop:
                        "deadlines_lost": self.counters.deadlines_lost,
                        "force_stale_ticks": self.counters.force_stale_ticks,
                        "errors_by_type": dict(self.counters.errors_by_type), "last_error": self.counters.last_error,
-                       "frames_rejected": self._rejected(),
+                       "frames_rejected": self.reader.rejected_total,
                        "frames_rejected_by_reason": dict(reader_rejected) if isinstance(reader_rejected, dict)
                        else {}},
             "timing": self.timing(),

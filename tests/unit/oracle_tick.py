@@ -14,7 +14,7 @@ import math
 import numpy as np
 
 from core.errors import FrameError
-from drivers.codec import AccelFrame, ForceFrame, PlantStatusFrame, RigCodec, TruthFrame
+from drivers.codec import AccelFrame, ForceFrame, HeartbeatFrame, PlantStatusFrame, RigCodec, TruthFrame
 
 FAULTS = {1: "stale_sensor", 2: "bus_fault", 4: "overrun_streak", 8: "nan_command", 16: "controller_error",
           32: "deadline_lost"}
@@ -41,8 +41,11 @@ class OracleReader:
         self.rejected: dict[str, int] = {r: 0 for r in ("unknown_id", "dlc", "checksum", "range", "error_frame",
                                                           "counter")}
         self.parts: dict[str, tuple[int, object]] = {}
-        self.truth: tuple[int, list[float], list[float], float] | None = None
+        #: the merged truth: (counter, drift per story, force per damper, ground acceleration, force part's time)
+        self.truth: tuple[int, list[float], list[float], float, float] | None = None
         self.plant_status: PlantStatusFrame | None = None
+        self.heartbeat: HeartbeatFrame | None = None
+        self.error_classes: list[int] = []  # each error frame's class bits, in order
 
     def read(self, tick: int) -> None:
         self.fresh = [False] * len(self.fresh)
@@ -51,7 +54,10 @@ class OracleReader:
             try:
                 frame = self.codec.decode(msg)
             except FrameError as exc:
-                self.rejected[getattr(exc, "reason", "range")] += 1
+                reason = getattr(exc, "reason", "range")
+                self.rejected[reason] += 1
+                if reason == "error_frame":
+                    self.error_classes.append(msg.arbitration_id & 0x1FFFFFFF)
                 continue
             if isinstance(frame, AccelFrame):
                 self._accel(frame, tick)
@@ -61,6 +67,8 @@ class OracleReader:
                 self._truth(frame)
             elif isinstance(frame, PlantStatusFrame):
                 self.plant_status = frame
+            elif isinstance(frame, HeartbeatFrame):
+                self.heartbeat = frame
 
     def _accel(self, frame: AccelFrame, tick: int) -> None:
         i = frame.floor_index
@@ -97,7 +105,7 @@ class OracleReader:
             ground = force.ground_accel_mps2  # type: ignore[attr-defined]
             self.truth = (part.counter, [float(v) for v in drift.drift_m],  # type: ignore[attr-defined]
                           [float(v) for v in force.force_N],  # type: ignore[attr-defined]
-                          math.nan if ground is None else float(ground))
+                          math.nan if ground is None else float(ground), float(force.timestamp))  # type: ignore[attr-defined]
 
     def age(self, tick: int) -> int:
         return max(min(tick - t, NEVER) for t in self.last_tick)

@@ -9,6 +9,7 @@ import time
 import can
 import numpy as np
 import pytest
+from oracle_tick import OracleReader
 from traffic import mangled_tick
 
 from core.errors import BusError, ConfigError, FrameError
@@ -176,11 +177,14 @@ def test_health_states_and_virtual_reopen(rig) -> None:
     health = BusHealth("virtual:test-health", rig)
     reader = SensorReader(health.bus, RigCodec(rig), rig, on_error_frame=health.note_error_frame)
     health.attach(reader)
-    health.note_error_frame(can.Message(arbitration_id=CAN_ERR_BUSOFF, is_error_frame=True))
-    assert health.state == "bus-off" and health.bus_off_events == 1
+    peer = InProcessBus(channel="test-health")
+    peer.send(can.Message(arbitration_id=CAN_ERR_BUSOFF, is_error_frame=True))  # through the reader's read
+    reader.read(0)
+    assert health.state == "bus-off" and health.bus_off_events == 1 and reader.rejected["error_frame"] == 1
+    peer.shutdown()
     old = health.bus
     assert health.try_reopen() and health.ok and reader.bus is health.bus is not old and health.reopens == 1
-    health.note_error_frame(can.Message(arbitration_id=CAN_ERR_RESTARTED, is_error_frame=True))
+    health.note_error_frame(CAN_ERR_RESTARTED)
     assert health.check() == "ok" and health.interface_up() is None
     health.bus.shutdown()
 
@@ -242,59 +246,74 @@ def test_reader_turns_a_failed_drain_into_bus_error(pair) -> None:
     assert len(failures) == 1
 
 
-# -- the inline path of SensorReader.poll against the reference path (codec.decode per frame) -----------------
+# -- the compiled read against the oracle reader (RigCodec.decode per frame, its own rules) -------------------
 
 
-class ReferenceReader(SensorReader):
-    """Every frame through _handle (RigCodec.decode, then _accept_accel / _merge_truth): the poll loop as it was
-    before the inline path, to compare with."""
-
-    def accept_pending(self, tick) -> None:
-        self._tick = tick
-        for msg in self.ring.take():
-            self._handle(msg)
-
-
-def _same_state(fast: SensorReader, ref: SensorReader, snap_fast, snap_ref) -> None:
-    assert fast.stats() == ref.stats()
-    assert snap_fast.tick == snap_ref.tick
-    assert np.array_equal(snap_fast.accel_mps2, snap_ref.accel_mps2) and snap_fast.accel_mps2.dtype == np.float64
-    for name in ("age_ticks", "fresh", "counters"):
-        a, b = getattr(snap_fast, name), getattr(snap_ref, name)
-        assert np.array_equal(a, b) and a.dtype == b.dtype, name
-    assert snap_fast.complete == snap_ref.complete and snap_fast.oldest_age_ticks == snap_ref.oldest_age_ticks
-    tf, tr = snap_fast.truth, snap_ref.truth
-    assert (tf is None) == (tr is None)
-    if tf is not None:
-        assert (tf.counter, tf.ground_accel_mps2, tf.timestamp) == (tr.counter, tr.ground_accel_mps2, tr.timestamp)
-        assert np.array_equal(tf.drift_m, tr.drift_m) and np.array_equal(tf.force_N, tr.force_N)
-        assert tf.drift_m.dtype == tr.drift_m.dtype == np.float64 and tf.force_N.dtype == np.float64
-    assert snap_fast.plant_status == snap_ref.plant_status and fast.heartbeat == ref.heartbeat
-    assert fast.truth_seen == ref.truth_seen
-    for name in ("force", "force_last_tick", "force_counter", "force_lost"):  # the load cells' state
-        assert np.array_equal(getattr(fast.tables, name), getattr(ref.tables, name)), name
+def _same_as_oracle(fast: SensorReader, snap, ref: OracleReader, tick: int) -> None:
+    assert fast.stats() | {"rx_dropped": 0} == ref.stats() | {"rx_dropped": fast.ring.dropped}
+    assert snap.tick == tick
+    assert snap.accel_mps2.tolist() == ref.accel and snap.accel_mps2.dtype == np.float64
+    assert snap.age_ticks.tolist() == [min(tick - t, NEVER) for t in ref.last_tick]
+    assert snap.fresh.tolist() == ref.fresh and snap.counters.tolist() == ref.counter
+    truth = snap.truth
+    assert (truth is None) == (ref.truth is None)
+    if truth is not None:
+        counter, drift, force, ground, ts = ref.truth
+        assert (truth.counter, truth.ground_accel_mps2, truth.timestamp) == (counter, ground, ts)
+        assert truth.drift_m.tolist() == drift and truth.force_N.tolist() == force
+    assert snap.plant_status == fast.plant_status == ref.plant_status and fast.heartbeat == ref.heartbeat
+    t = fast.tables  # the load cells' state
+    assert (t.force.tolist(), t.force_last_tick.tolist(), t.force_counter.tolist(), t.force_lost.tolist()) == \
+        (ref.force, ref.force_tick, ref.force_counter, ref.force_lost)
 
 
-def test_inline_poll_path_matches_the_reference_on_random_and_corrupted_frames(rig) -> None:
-    """Same frames into poll (the inline path) and into a reader that decodes every frame with codec.decode:
-    the same accepted values, the same rejections by reason, lost frames, ages, counters, truth, every tick."""
+@pytest.mark.parametrize("seed", [20240611, 7, 99])
+def test_compiled_read_matches_the_oracle_on_random_and_corrupted_frames(rig, seed) -> None:
+    """Same frames into poll (the compiled read) and into a reader that decodes every frame with codec.decode and
+    its own counter rule and truth merge: the same accepted values, the same rejections by reason, lost frames,
+    ages, counters, truth, status, heartbeat and error frames, every tick."""
     codec = RigCodec(rig)
     channel = f"test-inline-{next(_names)}"
     node, fast_bus, ref_bus = (open_bus(f"virtual:{channel}") for _ in range(3))  # no filters: everything arrives
-    errors: list[tuple[str, int]] = []
-    fast = SensorReader(fast_bus, codec, rig, on_error_frame=lambda m: errors.append(("fast", m.arbitration_id)))
-    ref = ReferenceReader(ref_bus, codec, rig, on_error_frame=lambda m: errors.append(("ref", m.arbitration_id)))
-    # all inline: three accelerometers, the two truth frames and the load cell
-    assert (fast.tables.kind_by_id >= 0).sum() == 3 and (fast.tables.kind_by_id < -1).sum() == 3
-    rng = np.random.default_rng(20240611)
+    classes: list[int] = []
+    fast = SensorReader(fast_bus, codec, rig, on_error_frame=classes.append)
+    ref = OracleReader(ref_bus, codec, rig)
+    rng = np.random.default_rng(seed)
     for tick in range(1500):
         for msg in mangled_tick(rng, codec, tick):
             node.send(msg)
-        _same_state(fast, ref, fast.poll(tick), ref.poll(tick))
-    assert [m for k, m in errors if k == "fast"] == [m for k, m in errors if k == "ref"] != []
+        snap = fast.poll(tick)
+        ref.read(tick)
+        _same_as_oracle(fast, snap, ref, tick)
+    assert classes == ref.error_classes != []
     # every reason occurred, and most frames were good ones
     assert all(n > 0 for r, n in fast.rejected.items()), fast.rejected
     assert fast.rejected_total < 0.25 * fast.frames and sum(fast.lost_frames) > 0, (fast.rejected, fast.frames)
+    for bus in (node, fast_bus, ref_bus):
+        bus.shutdown()
+
+
+def test_lockstep_read_matches_the_oracle(rig) -> None:
+    """read_lockstep (waits, then the same compiled read) on corrupted traffic: the oracle's state after each
+    tick's frames, and complete exactly when every floor's frame of the tick's counter was accepted."""
+    codec = RigCodec(rig)
+    channel = f"test-lockstep-{next(_names)}"
+    node, fast_bus, ref_bus = (open_bus(f"virtual:{channel}") for _ in range(3))
+    fast = SensorReader(fast_bus, codec, rig)
+    ref = OracleReader(ref_bus, codec, rig)
+    rng = np.random.default_rng(3)
+    completes = 0
+    for tick in range(300):
+        for msg in mangled_tick(rng, codec, tick):
+            node.send(msg)
+        complete = fast.read_lockstep(tick, tick, 0.0)
+        ref.read(tick)
+        want = [ref.fresh[i] and ref.counter[i] == tick & 0xFF for i in range(rig.n_floors)]
+        assert complete == all(want) and fast.tables.fresh.tolist() == want
+        completes += complete
+        ref.fresh = want
+        _same_as_oracle(fast, fast.snapshot(tick), ref, tick)
+    assert 0 < completes < 300
     for bus in (node, fast_bus, ref_bus):
         bus.shutdown()
 

@@ -164,10 +164,10 @@ def _run(rig, traffic: dict[int, list], controllers: tuple, oracle: bool) -> dic
 
 
 def _count_read_paths(loop: HILLoop, reader: SensorReader) -> dict[str, int]:
-    """How the run's ticks read: the decode inside the compiled call (receive), the reader's own read, and the
-    frames the compiled call left to the reader's reference path (accept_pending), counted by wrapping them."""
-    counts = {"receive": 0, "read": 0, "accept_pending": 0}
-    for owner, name in ((loop, "_receive"), (loop, "_read"), (reader, "accept_pending")):
+    """How the run's ticks read: inside the compiled call (the loop's receive), or the reader's own read, counted
+    by wrapping them."""
+    counts = {"receive": 0, "read": 0}
+    for owner, name in ((loop, "_receive"), (loop, "_read")):
         inner = getattr(owner, name)
 
         def counted(*args: object, _inner: object = inner, _name: str = name) -> object:
@@ -227,10 +227,10 @@ def test_the_tick_matches_the_oracle_tick_for_tick(rig_file: str, seed: int) -> 
         assert reasons[reason] >= 1, (reason, reasons)
     assert got["guard"]["slew_limited_ticks"] > 0 and got["swaps"] == 3 and got["reader"]["rejected_total"] > 0
     assert got["counters"].deadlines_lost == 1 and got["counters"].controller_errors > 0
-    # both reads ran: the FIS's ticks decoded inside the compiled call (and, on refused frames, handed the rest to
-    # the reader's reference path), the Python controller's and the shadow's ticks through the reader's read
+    # both reads ran: the FIS's ticks read inside the compiled call, the Python controller's and the shadow's
+    # ticks through the reader's read (the same compiled read_records)
     paths = got["read_paths"]
-    assert paths["receive"] > N_TICKS // 2 and paths["read"] > 100 and paths["accept_pending"] > 10, paths
+    assert paths["receive"] > N_TICKS // 2 and paths["read"] > 100, paths
     ticks, shadow = got["rows"]["tick"][:, 0], got["rows"]["shadow_cmd_V"]
     on = (ticks >= 1199) & (ticks < 1299)  # requested while the loop slept to tick 1199's and 1299's deadlines
     assert on.sum() > 50 and np.isfinite(shadow[on]).all() and np.isnan(shadow[~on]).all()
