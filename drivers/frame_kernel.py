@@ -9,7 +9,7 @@ or wrong DLC, a bad crc, a value out of range, then the counter rule), and nothi
 
 The checks are ``RigCodec.decode``'s on numbers precomputed from the DBC (``RigCodec.frame_checks``,
 ``accel_wire``, ``force_wire``, ``truth_wire``, ``command_ranges``, ``status_wire``); ``RigCodec.decode`` itself
-is what the tests compare this with (tests/unit/oracle_reader.py, a reader of its own on top of it).
+is what the tests compare this with (``OracleReader`` in tests/unit/oracle_tick.py, a reader of its own on it).
 ``encode_commands`` (the loop's command frames) is ``RigCodec.encode_command`` likewise (tests compare it with
 cantools).
 """

@@ -3,8 +3,8 @@
 ``read(tick)`` (the loop's, every tick) drains what arrived since the last tick without blocking into the
 reader's state arrays (``tables``); ``poll(tick)`` does the same and returns a snapshot. Every frame is validated
 (id, DLC, crc, range; counter continuity per node); a ``SensorSnapshot`` holds the last valid acceleration
-per floor, its age in ticks and whether it is new this tick. ``poll_lockstep`` waits
-(a blocking recv with timeout, never a spin) for one given counter from every floor, which makes a
+per floor, its age in ticks and whether it is new this tick. ``poll_lockstep`` waits (on the socket's or the
+in-process bus's readiness, with a timeout, never a spin) for one given counter from every floor, which makes a
 HIL run against the lockstep plant deterministic.
 
 Counter rule (per node, 8-bit rolling): +1 is normal; a gap of up to ``max_counter_gap`` lost
@@ -19,8 +19,9 @@ needs the force reads the last good value and its age (``force_age_ticks``).
 ``read`` takes every frame in one compiled call (``drivers.frame_kernel.read_records``: the checks of
 ``RigCodec.decode`` from precomputed numbers, the state in arrays), the loop's compiled tick the same call;
 lockstep (``read_lockstep``) waits for frames and applies them with the same compiled code. The frames are
-never decoded in Python here: tests/unit/oracle_reader.py is a reader of its own on ``RigCodec.decode`` that
-tests/unit/test_drivers_sensors.py compares with this one on random and corrupted traffic.
+never decoded in Python here: ``OracleReader`` in tests/unit/oracle_tick.py is a reader of its own on
+``RigCodec.decode`` that tests/unit/test_drivers_sensors.py compares with this one on random and corrupted
+traffic, in real time and in lockstep.
 """
 
 from __future__ import annotations
