@@ -75,7 +75,7 @@ class _Bench:
         if fresh:
             self.sensors.force_last_tick[:] = tick
         tick_kernel(tick, self.sensors.table, self.tables.table, program, True, False, False, True, 0, stale_ticks,
-                    self.row, -1, 0.0, False, 0, 0, 0.001, False, False)
+                    self.row, -1, 0.0, False, 0, 0.001, False, False)
         return self.tables.cmd.copy(), int(self.guard.faults)
 
 
@@ -140,7 +140,7 @@ def test_a_stale_load_cell_is_a_fault_of_the_sourced_fis_only() -> None:
     # without a load cell on the bus the age is 0 (as the reader's force_age_ticks): never stale
     no_cells = TickTables(bench.guard, TickRing(record_schema(3, 1, 0), 2).offsets, 3)
     tick_kernel(111, bench.sensors.table, no_cells.table, no_cells.program(sourced), True, False, False, True, 0, 10,
-                bench.row, -1, 0.0, False, 0, 0, 0.001, False, False)
+                bench.row, -1, 0.0, False, 0, 0.001, False, False)
     assert bench.guard.faults & F_STALE == 0
 
 
