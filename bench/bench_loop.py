@@ -293,11 +293,7 @@ def tick_work_peer(controller: object, ticks: int = 3000, gap_s: float = 0.0009)
                 t0 = time.monotonic_ns()
                 # the loop's tick without its scheduler, as run() does it: with the FIS compiled the receive, then
                 # the decode inside the tick's compiled call; else the read, then update -> guard -> write
-                if compiled:
-                    ok = loop._receive(t)  # noqa: SLF001
-                    loop._tick(t, ok, 0, False, t0, 0, read_in_kernel=ok)  # noqa: SLF001
-                else:
-                    loop._tick(t, loop._read(t), 0, False, t0, 0)  # noqa: SLF001
+                loop._tick(t, 0, False, t0, 0)  # noqa: SLF001
                 work.append(time.monotonic_ns() - t0)
                 node.drain()
                 if len(ring) > 4096:
