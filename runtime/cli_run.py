@@ -263,7 +263,7 @@ def _build_controller(spec: str, system: System, rig: RigConfig) -> Controller:
     if spec in LAWS or spec.endswith(".toml"):
         return build_controller(spec, system)
     if spec.endswith((".json", ".fis")) and Path(spec).is_file():
-        # a FIS on observer states or forces, or with switching outputs, runs in the loop's update stage
+        # a FIS on observer states or forces, or with switching outputs: a FISObserverController (the compiled tick)
         sourced = sourced_fis_controller(spec, system)
         if sourced is not None:
             _check_load_cells(spec, sourced, rig)

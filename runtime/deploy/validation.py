@@ -182,7 +182,7 @@ def _check_outputs(fis: FIS, out_units: list[str], rig: RigFacts) -> list[str]:
 def _check_sourced(fis: FIS, rig: RigFacts) -> list[str]:
     """What a FIS on observer states, forces or accelerations in another order needs from the rig.
 
-    It runs as ``control.fis_observer.FISObserverController`` in the loop's update stage (the observer on the
+    It runs as ``control.fis_observer.FISObserverController`` in the loop's compiled tick (the observer on the
     floor accelerations and the measured forces); a ``force:X`` input needs damper X's load cell on the bus.
     """
     problems = []

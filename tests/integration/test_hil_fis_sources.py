@@ -1,6 +1,6 @@
 """FIS controllers on observer states and load-cell forces, with switching outputs, in a lockstep HIL run.
 
-They are ``ForceSensing`` controllers run in the loop's update stage: the lockstep run must equal, command
+They are ``ForceSensing`` controllers run in the loop's compiled tick: the lockstep run must equal, command
 for command, ``simulate()`` of the same FIS fed the wire's numbers (``test_hil_force_sensing.hil_equals_sim``),
 and the FIS-written clipped-optimal law must command what the Python law commands in the same HIL setting.
 """
