@@ -160,6 +160,10 @@ def test_a_subclass_or_another_rig_keeps_the_python_path() -> None:
     assert tables.program(FISObserverController(model, system)) is not None
     assert tables.program(Tweaked(model, system)) is None and tables.program(Sensing(model, system)) is None
     assert tables.program(_sourced("mimo", "mimo_lyapunov")) is None  # two dampers on a one-damper rig
+    bisector = fis_files.load(STARTER)
+    bisector.defuzz_method = "bisector"  # its curves stay float64: not the types the tick kernel reads
+    assert tables.program(FISController(bisector, 1)) is None
+    assert tables.program(FISController(fis_files.load(STARTER), 1)) is not None
 
 
 def _schedule_sourced(slot: object, tick: int, second: object, first: object, flaky: object) -> None:
