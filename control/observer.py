@@ -82,6 +82,7 @@ class FloorAccelObserver:
 
 @nb.njit(inline="always")
 def _dot_row(M: np.ndarray, r: int, v: np.ndarray) -> float:
+    """Row r of M @ v, summed in index order (numpy's BLAS may sum in another: the two agree to rounding)."""
     acc = 0.0
     for c in range(v.shape[0]):
         acc += M[r, c] * v[c]
