@@ -276,6 +276,17 @@ class TruthWire(NamedTuple):
     ground: tuple[int, int, int, float] | None
 
 
+def _node_value(value: int, spec: _Accel | _Force, name: str, value_format: str, range_text: str) -> tuple[int, int]:
+    """A sensor node's raw value and status byte; FrameError "range" (the value shown with value_format, e.g.
+    "{:.4f} m/s^2", and the range as range_text) when saturated or beyond its range."""
+    raw = _get(value, spec.value)
+    status = (value >> spec.status.start) & 0xFF
+    if status & STATUS_SATURATED or raw > spec.range_raw or raw < -spec.range_raw:
+        raise rejected("range", f"{name}: {value_format.format(raw * spec.value.scale)} (status {status:#04x}) "
+                                f"beyond {range_text}")
+    return raw, status
+
+
 class RigCodec:
     """Frames of one rig: accelerometers, damper commands, heartbeat, plant status and truth."""
 
@@ -528,19 +539,13 @@ class RigCodec:
         return fn(int.from_bytes(data, "little"), spec, msg.timestamp)
 
     def _decode_accel(self, value: int, spec: _Accel, timestamp: float) -> AccelFrame:
-        raw = _get(value, spec.value)
-        status = (value >> spec.status.start) & 0xFF
-        if status & STATUS_SATURATED or raw > spec.range_raw or raw < -spec.range_raw:
-            raise rejected("range", f"ACCEL_F{spec.index + 1}: {raw * spec.value.scale:.4f} m/s^2 (status "
-                                    f"{status:#04x}) beyond the node range +-{spec.range_mps2} m/s^2")
+        raw, status = _node_value(value, spec, f"ACCEL_F{spec.index + 1}",
+                                  "{:.4f} m/s^2", f"the node range +-{spec.range_mps2} m/s^2")
         return AccelFrame(spec.index, raw * spec.value.scale, (value >> spec.counter.start) & 0xFF, status, timestamp)
 
     def _decode_load_cell(self, value: int, spec: _Force, timestamp: float) -> ForceFrame:
-        raw = _get(value, spec.value)
-        status = (value >> spec.status.start) & 0xFF
-        if status & STATUS_SATURATED or raw > spec.range_raw or raw < -spec.range_raw:
-            raise rejected("range", f"DAMPER_FORCE_{spec.name}: {raw * spec.value.scale:.2f} N (status "
-                                    f"{status:#04x}) beyond the load cell's range +-{spec.range_N:g} N")
+        raw, status = _node_value(value, spec, f"DAMPER_FORCE_{spec.name}",
+                                  "{:.2f} N", f"the load cell's range +-{spec.range_N:g} N")
         return ForceFrame(spec.index, raw * spec.value.scale, (value >> spec.counter.start) & 0xFF, status, timestamp)
 
     def _decode_command(self, value: int, spec: _Command, timestamp: float) -> CommandFrame:
