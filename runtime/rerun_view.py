@@ -9,7 +9,8 @@ The 3-D view of the swaying frame is decimated to ``frame_hz``.
 Entity layout (``time`` timeline in seconds of plant time, ``tick`` sequence); each entity holds several
 series (a multi-column Scalars): ``sensors/accel`` (m/s^2, one series per floor), ``truth/ground_accel``
 (m/s^2, shown with the floors), ``truth/drift`` (mm, per story), ``commands/written``,
-``commands/controller``, ``commands/shadow`` (V, per damper), ``forces`` (kN), ``timing`` (us: lateness, tick
+``commands/controller``, ``commands/shadow`` (V, per damper), ``forces`` (kN: the plant's truth, per damper),
+``forces/load_cell`` (kN: what the load cells measured, on a rig that has them), ``timing`` (us: lateness, tick
 work, controller), ``health/safe`` (1 while the safe state holds), ``health/counters`` (fault bits, frames
 rejected), ``events`` (a TextLog: safe state in/out with its reason, faults, deploys and rollbacks with the
 controller's hash), ``fis/firing`` (per rule), ``frame/ground``, ``frame/floors`` (boxes) and ``frame/columns``
@@ -243,7 +244,9 @@ class RerunSink:
         rec.log("commands/controller", rr.SeriesLines(names=[f"{n} controller" for n in self.damper_names]),
                 static=True)
         rec.log("commands/shadow", rr.SeriesLines(names=[f"{n} shadow" for n in self.damper_names]), static=True)
-        rec.log("forces", rr.SeriesLines(names=[f"damper {n}" for n in self.damper_names]), static=True)
+        rec.log("forces", rr.SeriesLines(names=[f"damper {n} truth" for n in self.damper_names]), static=True)
+        rec.log("forces/load_cell", rr.SeriesLines(names=[f"damper {n} load cell" for n in self.damper_names]),
+                static=True)
         rec.log("timing", rr.SeriesLines(names=["lateness", "tick work", "controller"]), static=True)
         # zoomed out, the viewer aggregates samples per pixel: max keeps a short safe stretch or fault visible (an
         # average would draw it as a 0.5 step), and a step line shows a 0/1 state as what it is
@@ -299,6 +302,9 @@ class RerunSink:
             scalars("commands/shadow", batch["shadow_cmd_V"])
         if np.isfinite(batch["truth_force_N"]).any():
             scalars("forces", batch["truth_force_N"] * 1e-3)
+        measured = batch.get("force_N")  # a ring built before the load cells were on the bus has none
+        if measured is not None and np.isfinite(measured).any():
+            scalars("forces/load_cell", measured * 1e-3)
         scalars("timing", np.column_stack([batch["lateness_us"], batch["tick_us"], batch["eval_us"]]))
         scalars("health/safe", batch["safe"])
         scalars("health/counters", np.column_stack([batch["faults"], batch["rejected_total"]]))
@@ -312,7 +318,7 @@ class RerunSink:
 
         for panel, value in (("accel", peak(batch["accel_mps2"], batch["truth_ground_accel_mps2"])),
                              ("drift", peak(batch["truth_drift_m"]) * 1e3),
-                             ("force", peak(batch["truth_force_N"]) * 1e-3)):
+                             ("force", peak(batch["truth_force_N"], batch.get("force_N", np.zeros(0))) * 1e-3)):
             self.peaks[panel] = max(self.peaks[panel], value)
 
     def fitted_ranges(self) -> dict[str, tuple[float, float]]:

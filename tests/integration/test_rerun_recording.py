@@ -16,8 +16,8 @@ from runtime.recording import read_recording
 pytestmark = pytest.mark.timeout(300)
 
 EXPECTED = {"/sensors/accel", "/truth/drift", "/truth/ground_accel", "/commands/written", "/commands/controller",
-            "/forces", "/timing", "/health/safe", "/health/counters", "/fis/firing", "/frame/floors", "/frame/columns",
-            "/frame/ground"}
+            "/forces", "/forces/load_cell", "/timing", "/health/safe", "/health/counters", "/fis/firing",
+            "/frame/floors", "/frame/columns", "/frame/ground"}
 WALL_VIEWS = {"Ground and floor acceleration (m/s²)", "Inter-story drift (mm, plant truth)", "Damper force (kN)",
               "Damper command (V): written, controller, shadow", "Frame (displacement exaggerated; red: safe state)",
               "FIS rule firing strength (0..1)", "Events", "Safe state (1 = safe)", "Fault counters",
@@ -96,6 +96,13 @@ def test_rerun_recording_reads_back_with_the_run_values(tmp_path: Path, telemetr
     assert 0.0 <= cmd.min() and cmd.max() <= 1.2  # the designed FIS, within the damper's range
     _, drift = _scalars(chunks, "/truth/drift")
     np.testing.assert_allclose(drift[1:], rec["truth_drift_m"][1:] * 1e3)  # mm
+    # the damper force panel: the plant's truth and what load cell A measured (the recording's force_N), in kN
+    _, truth_kN = _scalars(chunks, "/forces")
+    np.testing.assert_allclose(truth_kN[1:], rec["truth_force_N"][1:] * 1e-3)
+    measured_ticks, measured_kN = _scalars(chunks, "/forces/load_cell")
+    assert len(measured_ticks) == 1001 and np.isfinite(measured_kN[1:]).all()
+    np.testing.assert_allclose(measured_kN, rec["force_N"] * 1e-3, equal_nan=True)
+    assert not np.allclose(measured_kN[1:], truth_kN[1:])  # measured, quantized on the bus: not the truth
     _, timing = _scalars(chunks, "/timing")
     assert timing.shape[1] == 3 and np.isfinite(timing).all()
 
