@@ -114,13 +114,7 @@ class InProcessBus(can.BusABC):
                 self.check_open()
                 if timeout is not None and timeout <= 0:
                     return None, True
-                self._waiting += 1
-                try:
-                    self._cond.wait_for(lambda: self._pending() or not self._open, timeout)
-                finally:
-                    self._waiting -= 1
-                self.check_open()
-                if not self._pending():
+                if not self._wait_locked(timeout):
                     return None, True
             ring = self._ring
             return (ring.pop() if ring is not None and len(ring) else self._messages.popleft()), True
@@ -180,13 +174,20 @@ class InProcessBus(can.BusABC):
         with self._cond:
             if not self._pending() and timeout > 0:
                 self.check_open()
-                self._waiting += 1
-                try:
-                    self._cond.wait_for(lambda: self._pending() or not self._open, timeout)
-                finally:
-                    self._waiting -= 1
+                return self._wait_locked(timeout)
             self.check_open()
             return self._pending()
+
+    def _wait_locked(self, timeout: float | None) -> bool:
+        """With the condition held: wait until a frame is pending or the bus is shut down (a sender notifies only
+        while someone waits), then check it is open; whether a frame is pending."""
+        self._waiting += 1
+        try:
+            self._cond.wait_for(lambda: self._pending() or not self._open, timeout)
+        finally:
+            self._waiting -= 1
+        self.check_open()
+        return self._pending()
 
     def check_open(self) -> None:
         """Raise CanOperationError if this bus was shut down (a records receiver takes its frames from the ring

@@ -48,6 +48,8 @@ FORCE_GROUND, FORCE_TS, TRUTH_GROUND, TRUTH_TS, PLANT_TS, HB_TS, N_SCALARS = ran
 #: the status layout row (SensorTables.status_i): the state's and flags' start bits of the plant status, the
 #: heartbeat's state and faults start bits, and how many states each has
 S_PLANT_STATE, S_PLANT_FLAGS, S_HB_STATE, S_HB_FAULTS, S_N_PLANT, S_N_HB = range(6)
+#: the plant status codes that end a run against the plant (drivers.codec.PLANT_STATES)
+PLANT_DONE, PLANT_ABORTED = PLANT_STATES.index("done"), PLANT_STATES.index("aborted")
 #: error frames whose class bits a read keeps for the bus health (the rest are counted, not classified)
 ERR_KEEP = 16
 #: age of a floor that never delivered a valid frame (always stale)

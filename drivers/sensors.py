@@ -59,6 +59,8 @@ from drivers.frame_kernel import (
     HB_TS,
     HB_VERSION,
     NEVER,
+    PLANT_ABORTED,
+    PLANT_DONE,
     PLANT_FLAGS,
     PLANT_STATE,
     PLANT_TICK,
@@ -79,8 +81,6 @@ from drivers.rig_config import RigConfig
 #: struct can_frame (linux/can.h): can_id with the EFF/RTR/ERR flag bits, the DLC, 3 pad bytes, 8 data bytes
 CAN_FRAME = struct.Struct("=IB3x8s")
 CAN_MTU, CANFD_MTU = 16, 72
-#: the plant states that end a run against the plant
-PLANT_ENDED_CODES = (PLANT_STATES.index("done"), PLANT_STATES.index("aborted"))
 
 
 def _raw_socket(bus: can.BusABC) -> socket.socket | None:
@@ -314,7 +314,7 @@ class SensorReader:
     @property
     def plant_ended(self) -> bool:
         """The plant said done or aborted (what ends a run against it)."""
-        return int(self._ints[PLANT_STATE]) in PLANT_ENDED_CODES
+        return int(self._ints[PLANT_STATE]) in (PLANT_DONE, PLANT_ABORTED)
 
     @property
     def heartbeat(self) -> HeartbeatFrame | None:

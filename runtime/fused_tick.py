@@ -54,9 +54,11 @@ from core.errors import UsageError
 from core.interfaces import Controller
 from core.numba_cache import tie_cache_to_sources
 from drivers import frame_kernel, record_ring
-from drivers.codec import MODE_NORMAL, MODE_SAFE, PLANT_STATES
+from drivers.codec import MODE_NORMAL, MODE_SAFE
 from drivers.frame_kernel import (
     NEVER,
+    PLANT_ABORTED,
+    PLANT_DONE,
     PLANT_STATE,
     T_ACCEL,
     T_FORCE,
@@ -126,8 +128,6 @@ ENCODED, ENCODE_REFUSED, NOT_ENCODED = 1, -1, 0
 #: tick_kernel's result when it read (read=True) the plant's done or aborted: the run ends before this tick (the
 #: frames are applied, nothing else done)
 PLANT_ENDED = 2
-#: the plant status codes that end a run (drivers.codec.PLANT_STATES)
-_ENDED = (PLANT_STATES.index("done"), PLANT_STATES.index("aborted"))
 #: ring columns the kernel fills (the starts of record_schema's fields), in L_OFFSETS, then the firing width
 ROW_FIELDS = ("tick", "time_s", "lateness_us", "accel_mps2", "age_ticks", "fresh", "cmd_raw_V", "cmd_V",
               "shadow_cmd_V", "faults", "safe", "overrun", "rejected_total", "controller_swaps",
@@ -305,7 +305,7 @@ def tick_kernel(tick: int, sensors: np.ndarray, loop: np.ndarray, fis: np.ndarra
     if read:
         read_records(u8_1(loop, L_RX_RECORDS), i64_1(loop, L_RX_CTR), tick, sensors)
         state = i64_1(sensors, T_INTS)[PLANT_STATE]
-        if state == _ENDED[0] or state == _ENDED[1]:
+        if state == PLANT_DONE or state == PLANT_ABORTED:
             return PLANT_ENDED
     accel, last_tick, fresh = f64_1(sensors, T_ACCEL), i64_1(sensors, T_LAST_TICK), u8_1(sensors, T_FRESH)
     n_floors = accel.shape[0]

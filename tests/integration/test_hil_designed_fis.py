@@ -12,12 +12,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from test_hil_force_sensing import _short, hil_equals_sim
-from test_hil_virtual import DroppingBus, _quiet
+from test_hil_force_sensing import _short, hil_equals_sim, silent_load_cell_plant
+from test_hil_virtual import _quiet
 
-from drivers.bus import open_bus
 from drivers.rig_config import CONFIG_DIR, load_rig
-from runtime.cli_run import PlantHandle, RunOptions, run_hil
+from runtime.cli_run import RunOptions, run_hil
 from runtime.hil_loop import HILLoop
 from runtime.recording import read_recording
 from sim_plant.ground_motion import load_record
@@ -56,17 +55,7 @@ def test_a_silent_load_cell_stops_the_designed_fis_in_the_kernel(tmp_path: Path,
     force_id = rig.dampers[0].force_can_id
     motion = _short(load_record("el_centro", 0.001, 100.0), 1.2)
     holder: dict = {}
-
-    def factory(rig, bus_spec, system, motion, lockstep):  # noqa: ANN001, ANN202
-        from sim_plant.can_node import PlantNode
-
-        inner = open_bus(bus_spec, rig)
-        proxy = DroppingBus(inner, lambda can_id, n: can_id == force_id and 300 <= n < 360)
-        node = PlantNode(rig, proxy, system, motion, lockstep=lockstep, wait_start=True)
-        holder["bus"] = proxy
-        node.start_thread()
-        return PlantHandle(node=node, bus=inner)
-
+    factory = silent_load_cell_plant(force_id, holder)
     opts = RunOptions(rig=str(CONFIG_DIR / "rig.toml"), bus=f"virtual:designed-silent-{tmp_path.name}",
                       controller=DESIGNED, lockstep=True, motion_object=motion, record_dir=str(tmp_path / "rec"),
                       quiet=True, lockstep_timeout_s=10.0, plant_factory=factory)

@@ -12,6 +12,7 @@ default 120 V/s slew is another controller), and the unquantized ``sim`` of the 
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -148,6 +149,23 @@ def test_hil_recording_exports_the_measured_forces(tmp_path: Path) -> None:
         assert not np.array_equal(rec["force_N"][:, j], rec["truth_force_N"][:, j])  # measured, not the truth
 
 
+def silent_load_cell_plant(force_id: int, holder: dict) -> Callable[..., PlantHandle]:
+    """A run's plant factory: the software plant on a bus that drops load cell force_id's frames 300..359 (the
+    dropping bus is left in holder["bus"], with its count)."""
+
+    def factory(rig, bus_spec, system, motion, lockstep):  # noqa: ANN001
+        from sim_plant.can_node import PlantNode
+
+        inner = open_bus(bus_spec, rig)
+        proxy = DroppingBus(inner, lambda can_id, n: can_id == force_id and 300 <= n < 360)
+        node = PlantNode(rig, proxy, system, motion, lockstep=lockstep, wait_start=True)
+        holder["bus"] = proxy
+        node.start_thread()
+        return PlantHandle(node=node, bus=inner)
+
+    return factory
+
+
 def test_a_silent_load_cell_stops_a_force_sensing_law_not_a_fis(tmp_path: Path) -> None:
     """Load cell A silent for 60 ticks: clipped-optimal goes safe (stale sensor, counted) and recovers; the
     accelerations never wait for it, and a controller on the accelerations alone stays armed throughout."""
@@ -157,17 +175,7 @@ def test_a_silent_load_cell_stops_a_force_sensing_law_not_a_fis(tmp_path: Path) 
     results = {}
     for spec in ("clipped-optimal", "0.6"):
         holder: dict = {}
-
-        def factory(rig, bus_spec, system, motion, lockstep, holder=holder):  # noqa: ANN001, ANN202
-            from sim_plant.can_node import PlantNode
-
-            inner = open_bus(bus_spec, rig)
-            proxy = DroppingBus(inner, lambda can_id, n: can_id == force_id and 300 <= n < 360)
-            node = PlantNode(rig, proxy, system, motion, lockstep=lockstep, wait_start=True)
-            holder["bus"] = proxy
-            node.start_thread()
-            return PlantHandle(node=node, bus=inner)
-
+        factory = silent_load_cell_plant(force_id, holder)
         d = tmp_path / spec
         opts = RunOptions(rig=str(CONFIG_DIR / "rig.toml"), bus=f"virtual:silent-{spec}-{tmp_path.name}",
                           controller=spec, lockstep=True, motion_object=motion, record_dir=str(d / "rec"),
