@@ -23,7 +23,7 @@ import numba as nb
 import numpy as np
 
 import fis as fis_files
-from control.observer import FloorAccelObserver, ObserverConfig
+from control.observer import FloorAccelObserver, ObserverConfig, dot_row
 from core.errors import ConfigError
 from fis.compiled import DEFAULT_GRID_POINTS, CompiledFIS
 from fis.model import FIS, parse_source
@@ -70,10 +70,7 @@ def select_inputs(S: np.ndarray, z: np.ndarray, features: np.ndarray) -> None:
     """features = S @ z in compiled code (what evaluate's np.dot computes: each row has at most two non-zeros,
     so the sum is exact in any order)."""
     for i in range(features.shape[0]):
-        acc = 0.0
-        for k in range(z.shape[0]):
-            acc += S[i, k] * z[k]
-        features[i] = acc
+        features[i] = dot_row(S, i, z)
 
 
 def force_sources_without_load_cell(fis: FIS, load_cells: Sequence[str]) -> list[str]:

@@ -81,7 +81,7 @@ class FloorAccelObserver:
 
 
 @nb.njit(inline="always")
-def _dot_row(M: np.ndarray, r: int, v: np.ndarray) -> float:
+def dot_row(M: np.ndarray, r: int, v: np.ndarray) -> float:
     """Row r of M @ v, summed in index order (numpy's BLAS may sum in another: the two agree to rounding)."""
     acc = 0.0
     for c in range(v.shape[0]):
@@ -96,8 +96,8 @@ def observe_step(Ca: np.ndarray, Da: np.ndarray, gain: np.ndarray, Ad: np.ndarra
     """FloorAccelObserver.update on its arrays: x_hat corrected with this tick's measurement, pred the next tick's
     prediction (innovation: a scratch vector of one entry per floor)."""
     for i in range(innovation.shape[0]):
-        innovation[i] = (accel_mps2[i] - _dot_row(Ca, i, pred)) - _dot_row(Da, i, force_N)
+        innovation[i] = (accel_mps2[i] - dot_row(Ca, i, pred)) - dot_row(Da, i, force_N)
     for r in range(x_hat.shape[0]):
-        x_hat[r] = pred[r] + _dot_row(gain, r, innovation)
+        x_hat[r] = pred[r] + dot_row(gain, r, innovation)
     for r in range(pred.shape[0]):
-        pred[r] = _dot_row(Ad, r, x_hat) + _dot_row(Bf, r, force_N)
+        pred[r] = dot_row(Ad, r, x_hat) + dot_row(Bf, r, force_N)
