@@ -92,10 +92,6 @@ class SensorSource(Protocol):
     def read_lockstep(self, tick: int, counter: int, timeout_s: float) -> bool:
         """Wait up to timeout_s for every floor's frame with this counter; True when they all came."""
 
-    def force_age_ticks(self, tick: int) -> int:
-        """The oldest load cell's age in ticks at tick (0 on a rig without load cells): a force-sensing
-        controller's staleness."""
-
 
 class CommandSink(Protocol):
     """The loop's writer: one command per damper a tick, never retried; ``core.errors.BusError`` on a failed

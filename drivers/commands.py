@@ -85,10 +85,21 @@ class CommandWriter:
                 self._failed(i, exc)
             self.sent += 1
 
-    def _failed(self, i: int, exc: BaseException) -> None:
+    def send_heartbeat(self, tick: int, state: str, faults: int) -> None:
+        """The runtime's heartbeat on the commands' bus, failing as a command does: python-can raises
+        CanOperationError (not an OSError) on a down interface, and the loop must see a BusError to go safe
+        rather than die."""
+        msg = self.codec.encode_heartbeat(tick, state, faults)
+        try:
+            self.bus.send(msg)
+        except (can.CanError, OSError) as exc:
+            self._failed("HEARTBEAT", exc)
+
+    def _failed(self, i: int | str, exc: BaseException) -> None:
         self.send_errors += 1
         self.last_error = str(exc)
         if self._on_failure is not None:
             self._on_failure(exc)
-        raise BusError(f"sending DAMPER_CMD_{self.rig.dampers[i].name} on {self.rig.can_channel} failed: "
+        frame = i if isinstance(i, str) else f"DAMPER_CMD_{self.rig.dampers[i].name}"
+        raise BusError(f"sending {frame} on {self.rig.can_channel} failed: "
                        f"{exc}; check `ip link show {self.rig.can_channel}` (the runtime goes safe)") from exc

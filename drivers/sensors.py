@@ -14,7 +14,7 @@ its buffer) or a larger jump is rejected with reason "counter" and the node resy
 Load cells (``DAMPER_FORCE_<X>``, one per damper that has ``force_can_id`` in the rig config) are read and
 checked exactly like the accelerometers (DLC, crc, range and status, counter rule), into their own arrays
 (``tables.force``, ``force_last_tick``): a missing or refused force never holds up the accelerometers; whoever
-needs the force reads the last good value and its age (``force_age_ticks``).
+needs the force reads the last good value; the loop's compiled tick ages them (``force_last_tick``).
 
 ``read`` takes every frame in one compiled call (``drivers.frame_kernel.read_records``: the checks of
 ``RigCodec.decode`` from precomputed numbers, the state in arrays), the loop's compiled tick the same call;
@@ -336,11 +336,6 @@ class SensorReader:
     def rejected_total(self) -> int:
         """Frames rejected, all reasons."""
         return int(self._rejected.sum())
-
-    def force_age_ticks(self, tick: int) -> int:
-        """The oldest load cell's age in ticks at tick (NEVER for one that never delivered; 0 without any)."""
-        last = self.tables.force_last_tick
-        return min(max([tick - int(last[d]) for d in self.force_rows], default=0), NEVER)
 
     # -- receiving ---------------------------------------------------------------------------------
     def _bus_failed(self, exc: BaseException) -> BusError:

@@ -58,7 +58,6 @@ from sim_plant.record_args import RecordSpec, add_record_arguments, record_spec
 if TYPE_CHECKING:
     import can
 
-    from drivers.codec import RigCodec
     from drivers.commands import CommandWriter
     from drivers.sensors import SensorReader
     from sim_plant.can_node import PlantNode
@@ -354,7 +353,7 @@ def run_hil(opts: RunOptions, *, out: Callable[[str], None] = print,
         slot = ControllerSlot(controller, meta, n_inputs=rig.n_floors)
 
         def heartbeat(tick: int, safe: bool, faults: int) -> None:
-            writer.bus.send(codec.encode_heartbeat(tick, "safe" if safe else "ok", faults))
+            writer.send_heartbeat(tick, "safe" if safe else "ok", faults)
 
         # real time starts before the first frame arrives: begin safe, arm after healthy ticks (not an entry)
         guard = SafetyGuard(guard_config(rig), start_safe=not opts.lockstep)
@@ -399,7 +398,7 @@ def run_hil(opts: RunOptions, *, out: Callable[[str], None] = print,
             stack.callback(plant.stop)
             _await_plant(reader, plant, timeout_s=180.0)  # a plant process imports numba, scipy: slow in a VM
             talk.stage(f"starting the plant ({'process' if plant.proc is not None else 'thread'}) and its kernels")
-        stack.callback(_send_stopped, writer, codec, loop)
+        stack.callback(_send_stopped, writer, loop)
         stack.callback(_restore_signal_handlers, _install_signal_handlers(loop))
         stack.callback(sys.setswitchinterval, sys.getswitchinterval())
         if opts.lockstep:
@@ -541,13 +540,11 @@ def _await_plant(reader: SensorReader, plant: PlantHandle, timeout_s: float) -> 
     raise BusError(f"the software plant did not announce itself within {timeout_s:.0f} s")
 
 
-def _send_stopped(writer: CommandWriter, codec: RigCodec, loop: HILLoop) -> None:
+def _send_stopped(writer: CommandWriter, loop: HILLoop) -> None:
     """Tell the plant (and the drivers) the runtime stopped; best effort, the bus may be gone."""
     try:
-        writer.bus.send(codec.encode_heartbeat(max(loop.tick, 0), "stopped", 0))
-    except (OSError, BusError) as exc:
-        log.info("could not send the 'stopped' heartbeat: %s", exc)
-    except Exception as exc:  # noqa: BLE001 - python-can's CanError on a dead bus; shutting down anyway
+        writer.send_heartbeat(max(loop.tick, 0), "stopped", 0)
+    except BusError as exc:
         log.info("could not send the 'stopped' heartbeat: %s", exc)
 
 

@@ -103,25 +103,24 @@ _FIS_INDEX = {name: k for k, (name, _, _) in enumerate(FIS_SPEC)}
 if tuple(name for name, _, _ in FIS_SPEC[:-1]) != KERNEL_ARRAYS:  # pragma: no cover - fis.compiled changed
     raise ImportError("runtime.fused_tick.FIS_SPEC no longer matches fis.compiled.KERNEL_ARRAYS: update FIS_SPEC")
 
-#: a FIS table's arrays after FIS_SPEC's: its kind (KIND_ACCEL or KIND_SOURCED, then 1 when it has an observer),
-#: a sourced FIS's arrays (FISObserverController.tick_arrays: the observer's matrices and state, S, [accel; x_hat;
-#: force], its inputs, switches and output) and the dampers whose load cell is on the bus (1/0 per damper); a FIS
-#: on the accelerations has stand-ins there, never read
+#: a FIS table's arrays after FIS_SPEC's: its kind (KIND_ACCEL or KIND_SOURCED, then 1 when it has an observer)
+#: and a sourced FIS's arrays (FISObserverController.tick_arrays: the observer's matrices and state, S, [accel;
+#: x_hat; force], its inputs, switches and output); a FIS on the accelerations has stand-ins there, never read
 SOURCED_SPEC = (("kind", np.int64, 1), ("Ca", np.float64, 2), ("Da", np.float64, 2), ("gain", np.float64, 2),
                 ("Ad", np.float64, 2), ("Bf", np.float64, 2), ("pred", np.float64, 1), ("x_hat", np.float64, 1),
                 ("innovation", np.float64, 1), ("select", np.float64, 2), ("z", np.float64, 1),
-                ("features", np.float64, 1), ("switches", np.float64, 2), ("out", np.float64, 1),
-                ("load_cells", np.int64, 1))
-(S_KIND, S_CA, S_DA, S_GAIN, S_AD, S_BF, S_PRED, S_X_HAT, S_INNOVATION, S_SELECT, S_Z, S_FEATURES, S_SWITCHES, S_OUT,
- S_LOAD_CELLS) = range(len(FIS_SPEC), len(FIS_SPEC) + len(SOURCED_SPEC))
+                ("features", np.float64, 1), ("switches", np.float64, 2), ("out", np.float64, 1))
+(S_KIND, S_CA, S_DA, S_GAIN, S_AD, S_BF, S_PRED, S_X_HAT, S_INNOVATION, S_SELECT, S_Z, S_FEATURES, S_SWITCHES,
+ S_OUT) = range(len(FIS_SPEC), len(FIS_SPEC) + len(SOURCED_SPEC))
 #: the FIS table's kind: the thesis's form (inputs = the floor accelerations, the output the command), or a FIS on
 #: observer states, load-cell forces and accelerations with outputs that may switch (FISObserverController)
 KIND_ACCEL, KIND_SOURCED = 0, 1
 
-#: the loop table's arrays (TickTables): the guard's state, the row's columns, the Python side's inputs, and the
-#: command frames' layout and payloads (the writer's ``CommandTables``: the kernel encodes what the writer sends)
+#: the loop table's arrays (TickTables): the guard's state, the row's columns, the Python side's inputs, the
+#: command frames' layout and payloads (the writer's ``CommandTables``: the kernel encodes what the writer sends),
+#: the dampers whose load cell is on the bus (1/0) and their oldest age this tick, and the reader's receive ring
 (L_OUT, L_HOLD, L_VMAX, L_STATE, L_PARAMS, L_OFFSETS, L_CMD, L_SHADOW, L_FIRING, L_CMD_LAYOUT, L_CMD_SCALE, L_CMD_CRC,
- L_PAYLOAD, L_RX_RECORDS, L_RX_CTR) = range(15)
+ L_PAYLOAD, L_LOAD_CELLS, L_FORCE_AGE, L_RX_RECORDS, L_RX_CTR) = range(17)
 #: tick_kernel's result: the command frames encoded into the writer's payloads, refused (a value outside
 #: 0..v_max: nothing encoded), or not asked for (a writer without CommandTables encodes in its own write)
 ENCODED, ENCODE_REFUSED, NOT_ENCODED = 1, -1, 0
@@ -160,11 +159,11 @@ def record_schema(n_floors: int, n_dampers: int, n_rules: int) -> dict[str, int]
 class FISTables:
     """A compiled FIS's arrays in one ArrayTable (its work buffers are the controller's own: its ``output`` and
     ``firing`` see every tick; a constant table that is not C-contiguous is viewed through a contiguous copy,
-    kept here), then SOURCED_SPEC's: a sourced FIS's (``sourced``, with ``load_cells``), else stand-ins. Built
-    once per controller (``TickTables.program``)."""
+    kept here), then SOURCED_SPEC's: a sourced FIS's (``sourced``), else stand-ins. Built once per controller
+    (``TickTables.program``)."""
 
     def __init__(self, compiled: CompiledFIS, sourced: dict[str, np.ndarray] | None = None,
-                 observes: bool = False, load_cells: np.ndarray | None = None) -> None:
+                 observes: bool = False) -> None:
         arrays = []
         for name, dtype, ndim in FIS_SPEC:
             a = getattr(compiled, name)
@@ -174,7 +173,7 @@ class FISTables:
                 a = np.zeros(a.shape, dtype=dtype)  # never read by a Sugeno FIS: a stand-in of the kernel's type
             arrays.append(_checked(f"compiled FIS array {name}", a, dtype, ndim))
         self.kind = KIND_ACCEL if sourced is None else KIND_SOURCED
-        extra = _stand_ins() if sourced is None else {**sourced, "load_cells": load_cells}
+        extra = _stand_ins() if sourced is None else dict(sourced)
         extra["kind"] = np.array([self.kind, int(observes)], dtype=np.int64)
         for name, dtype, ndim in SOURCED_SPEC:
             arrays.append(_checked(f"sourced FIS array {name}", extra[name], dtype, ndim))
@@ -213,8 +212,8 @@ class TickTables:
 
     def __init__(self, guard: SafetyGuard, offsets: dict[str, tuple[int, int]], n_floors: int,
                  commands: CommandTables | None = None, load_cells: Sequence[int] = ()) -> None:
-        """load_cells: the dampers whose load cell is on the bus (the reader's ``force_rows``): a sourced FIS
-        run here raises the force-stale fault on their age, as the loop does for a Python force-sensing one."""
+        """load_cells: the dampers whose load cell is on the bus (the reader's ``force_rows``): a tick whose
+        controller senses the forces raises the force-stale fault on their age (``force_age``)."""
         missing = [name for name in ROW_FIELDS if name not in OPTIONAL_FIELDS and name not in offsets]
         if missing:
             raise UsageError(f"tick ring: no column for {', '.join(missing)}; build it from record_schema")
@@ -222,6 +221,8 @@ class TickTables:
         self.n_floors, self.n_dampers = n_floors, n_dampers
         self.load_cells = np.zeros(n_dampers, dtype=np.int64)
         self.load_cells[list(load_cells)] = 1
+        #: the oldest load cell's age at the last tick that sensed the forces (0 without a load cell)
+        self.force_age = np.zeros(1, dtype=np.int64)
         self.n_rules = offsets["firing"][1] - offsets["firing"][0] if "firing" in offsets else 0
         self.offsets = np.array([*(offsets[name][0] if name in offsets else -1 for name in ROW_FIELDS), self.n_rules],
                                 dtype=np.int64)
@@ -236,7 +237,7 @@ class TickTables:
             frames = (np.zeros((n_dampers, 4), dtype=np.int64), np.zeros((n_dampers, 2)), np.zeros(256, dtype=np.uint8),
                       np.zeros((n_dampers, 8), dtype=np.uint8))
         self._arrays = [guard.out, guard.hold, guard.vmax_V, guard.state, guard.params, self.offsets, self.cmd,
-                        self.shadow, self.firing, *frames]
+                        self.shadow, self.firing, *frames, self.load_cells, self.force_age]
         #: the reader's receive ring (a RecordRing) the kernel reads with read=True (set_receive_ring)
         self.rx_ring: object | None = None
         self._build_table((np.zeros(RECORD_SIZE, dtype=np.uint8), np.zeros(3, dtype=np.int64)))
@@ -254,7 +255,7 @@ class TickTables:
         self.arrays = ArrayTable([*self._arrays, *rx],
                                  ["guard.out", "guard.hold", "guard.vmax_V", "guard.state", "guard.params", "offsets",
                                   "cmd", "shadow", "firing", "commands.layout", "commands.scale", "commands.crc",
-                                  "commands.payload", "rx.records", "rx.ctr"])
+                                  "commands.payload", "load_cells", "force_age", "rx.records", "rx.ctr"])
         self.table = self.arrays.table
 
     def program(self, controller: Controller) -> np.ndarray | None:
@@ -276,7 +277,7 @@ class TickTables:
             return FISTables(compiled) if compiled.n_inputs == self.n_floors else None
         if isinstance(controller, FISObserverController) and _runs_as_written(type(controller)) \
                 and controller.system.n_floors == self.n_floors and controller.system.n_dampers == self.n_dampers:
-            return FISTables(compiled, controller.tick_arrays(), controller.observer is not None, self.load_cells)
+            return FISTables(compiled, controller.tick_arrays(), controller.observer is not None)
         return None
 
 
@@ -293,12 +294,13 @@ def _runs_as_written(cls: type) -> bool:
 
 @nb.njit(cache=True)
 def tick_kernel(tick: int, sensors: np.ndarray, loop: np.ndarray, fis: np.ndarray, fis_on: bool, has_cmd: bool,
-                has_shadow: bool, have_sensors: bool, faults_in: int, stale_ticks: int, row_buf: np.ndarray,
-                row_i: int, lateness_us: float, overrun: bool, swaps: int, dt_s: float, encode: bool,
-                read: bool) -> int:
+                has_shadow: bool, have_sensors: bool, senses_force: bool, faults_in: int, stale_ticks: int,
+                row_buf: np.ndarray, row_i: int, lateness_us: float, overrun: bool, swaps: int, dt_s: float,
+                encode: bool, read: bool) -> int:
     """The read (read: the frames waiting in the reader's ring, ``read_records``), staleness, the FIS (fis_on: on
     the accelerations, or a sourced FIS's tick, by the kind in its table) or the command the Python side put in the
-    loop table (has_cmd), the guard, the command frames (encode: the
+    loop table (has_cmd), the load cells' age (senses_force: the controller reads the forces; into the loop
+    table's ``force_age``, stale past stale_ticks), the guard, the command frames (encode: the
     writer's payloads, mode safe while the guard is safe) and the ring row (row_i >= 0); returns ENCODED,
     ENCODE_REFUSED, NOT_ENCODED, or PLANT_ENDED (read: the plant said done or aborted; nothing after the read
     done). have_sensors False: the read failed this tick."""
@@ -323,6 +325,11 @@ def tick_kernel(tick: int, sensors: np.ndarray, loop: np.ndarray, fis: np.ndarra
                 complete = False
         if age > stale_ticks:
             faults |= F_STALE
+        if senses_force:
+            force_age = _load_cell_age(tick, i64_1(sensors, T_FORCE_LAST_TICK), i64_1(loop, L_LOAD_CELLS))
+            i64_1(loop, L_FORCE_AGE)[0] = force_age
+            if force_age > stale_ticks:
+                faults |= F_STALE
     else:
         faults |= F_STALE | F_BUS
     cmd, firing = f64_1(loop, L_CMD), f64_1(loop, L_FIRING)
@@ -333,9 +340,7 @@ def tick_kernel(tick: int, sensors: np.ndarray, loop: np.ndarray, fis: np.ndarra
         if have_sensors:
             kind = i64_1(fis, S_KIND)
             sourced = kind[0] == KIND_SOURCED
-            if sourced:  # the loop's sense_force + evaluate of a FISObserverController, and its load cells' age
-                if _load_cell_age(tick, i64_1(sensors, T_FORCE_LAST_TICK), i64_1(fis, S_LOAD_CELLS)) > stale_ticks:
-                    faults |= F_STALE
+            if sourced:  # the loop's sense_force + evaluate of a FISObserverController
                 _sourced_inputs(accel, f64_1(sensors, T_FORCE), kind[1] != 0, fis, x1)
             else:
                 for i in range(n_floors):
@@ -379,7 +384,7 @@ def _evaluate_fis(x1: np.ndarray, f: np.ndarray) -> None:
 
 @nb.njit(inline="always")
 def _load_cell_age(tick: int, last_tick: np.ndarray, load_cells: np.ndarray) -> int:
-    """The oldest load cell's age in ticks (NEVER at most; 0 without a load cell): the reader's force_age_ticks."""
+    """The oldest load cell's age in ticks (NEVER at most; 0 without a load cell)."""
     age = 0
     for d in range(load_cells.shape[0]):
         if load_cells[d] != 0 and tick - last_tick[d] > age:
@@ -502,7 +507,7 @@ def warm(sensors: np.ndarray, guard: SafetyGuard, ring: TickRing, n_floors: int,
     nothing the run sees changes (the scratch tables encode into payloads of their own). load_cells: the dampers
     whose load cell is on the bus (TickTables)."""
     scratch = TickTables(SafetyGuard(guard.cfg), ring.offsets, n_floors)
-    tick_kernel(0, sensors, scratch.table, scratch.no_fis, False, False, False, True, 0, 1,
+    tick_kernel(0, sensors, scratch.table, scratch.no_fis, False, False, False, True, True, 0, 1,
                 np.full((1, ring.width), np.nan), -1, 0.0, False, 0, 0.001, scratch.encodes, False)
     tables = TickTables(guard, ring.offsets, n_floors, commands, load_cells)
     tables.program(slot.active.controller)

@@ -126,6 +126,7 @@ class HILLoop:
         self._read_failing = False
         self._ctrl_failing = False
         self._force_stale = False
+        self._senses_force = False  # the active controller reads the load cells (its sense_force)
         self.eval_hist_ns = self.sched.lateness.__class__()  # controller evaluate time histogram
         self.tick_hist_ns = self.sched.lateness.__class__()  # whole tick work time histogram
         self._was_safe = guard.safe  # a guard that starts safe (real time) is "arming", not an entry
@@ -309,6 +310,7 @@ class HILLoop:
         controller = slot.active.controller
         if controller is not self._program_of:  # a swap, rollback or a controller set directly: its table
             self._program, self._program_of = t.program(controller), controller
+            self._senses_force = getattr(controller, "sense_force", None) is not None
         fis = self._program
         records = self._records
         # read: inside the compiled call when the controller runs there too (receive only here), else now
@@ -331,8 +333,6 @@ class HILLoop:
         else:  # a healthy tick: fault_bits(0, True, 0, 0) is 0 (the streak threshold is >= 1)
             faults = 0
         # update: a compiled FIS runs inside the kernel; any other controller here
-        if fis is None and read_ok and self._stale_force(tick, controller):
-            faults |= F_STALE
         t_eval = time.monotonic_ns()
         has_cmd = fis is None and read_ok and self._evaluate(tick, controller)
         if fis is None:
@@ -346,9 +346,10 @@ class HILLoop:
         sensors = self.reader.tables.table
         if read_in_kernel and records is not None and records.ring is not t.rx_ring:  # first such tick, or a new bus
             t.set_receive_ring(records.ring)
+        senses_force = self._senses_force
         encoded = tick_kernel(tick, sensors, t.table, t.no_fis if fis is None else fis, fis is not None, has_cmd,
-                              has_shadow, read_ok, faults, guard.cfg.stale_ticks, buffer, row_i, lateness_ns * 1e-3,
-                              overrun, slot.swaps, self.dt_s, t.encodes, read_in_kernel)
+                              has_shadow, read_ok, senses_force, faults, guard.cfg.stale_ticks, buffer, row_i,
+                              lateness_ns * 1e-3, overrun, slot.swaps, self.dt_s, t.encodes, read_in_kernel)
         if read_in_kernel and records is not None:
             if encoded == PLANT_ENDED and self._plant_finished(tick):
                 return self._ended(kind)  # the claimed row is never committed
@@ -356,8 +357,8 @@ class HILLoop:
                 records.report_error_frames()
         if missed_slots > guard.cfg.stale_ticks:
             self._deadline_lost(tick, missed_slots, lateness_ns)
-        if fis is not None and read_ok:  # a sourced FIS: the kernel raised the force-stale fault; counted here
-            self._stale_force(tick, controller)
+        if senses_force and read_ok:  # the kernel raised the force-stale fault on the load cells' age
+            self._count_force_stale(tick, controller, int(t.force_age[0]))
         eval_ns = time.monotonic_ns() - t_eval
         self.tick = tick
         # write
@@ -397,18 +398,16 @@ class HILLoop:
         self._event(tick, "deadline_lost", detail)
         log.warning("tick %d: %s", tick, detail)
 
-    def _stale_force(self, tick: int, controller: Controller) -> bool:
-        """A force-sensing controller on a load cell older than stale_ticks (counted, one event per streak)."""
-        if getattr(controller, "sense_force", None) is None:
-            return False
-        stale = self.reader.force_age_ticks(tick) > self.guard.cfg.stale_ticks
+    def _count_force_stale(self, tick: int, controller: Controller, force_age_ticks: int) -> None:
+        """A force-sensing controller on a load cell older than stale_ticks (the kernel's fault; counted here,
+        one event per streak)."""
+        stale = force_age_ticks > self.guard.cfg.stale_ticks
         if stale:
             self.counters.force_stale_ticks += 1
             if not self._force_stale:
                 self._event(tick, "force_stale", f"{controller.name} reads the damper forces: a load cell sent no "
                                                  f"valid frame for more than {self.guard.cfg.stale_ticks} ticks")
         self._force_stale = stale
-        return stale
 
     def _evaluate(self, tick: int, controller: Controller) -> bool:
         """A Python controller's command into the tick table (a force-sensing one given the tick's measured
@@ -465,9 +464,11 @@ class HILLoop:
         if self.heartbeat is not None and tick % self.heartbeat_every_ticks == 0 and ok:
             try:
                 self.heartbeat(tick, self.guard.safe, self.guard.faults)
-            except (QuakeloopError, OSError) as exc:
+            except (QuakeloopError, OSError) as exc:  # BusError: the interface went down after the commands
                 self.heartbeat_errors += 1
                 self.counters.count("heartbeat", exc)
+                ok = False
+                why = str(exc)
         health = self.health
         if health is not None:
             if not ok or tick % self.health_every_ticks == 0:

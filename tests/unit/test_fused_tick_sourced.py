@@ -69,13 +69,15 @@ class _Bench:
         self.tables = TickTables(self.guard, ring.offsets, rig.n_floors, load_cells=range(rig.n_dampers))
         self.row = np.zeros((1, ring.width))
 
-    def tick(self, tick: int, program: np.ndarray, stale_ticks: int = 10, fresh: bool = True) -> tuple[np.ndarray, int]:
-        """The kernel's command and the guard's faults for this tick's sensors (fresh: the load cells' too)."""
+    def tick(self, tick: int, program: np.ndarray, stale_ticks: int = 10, fresh: bool = True,
+             senses_force: bool = True) -> tuple[np.ndarray, int]:
+        """The kernel's command and the guard's faults for this tick's sensors (fresh: the load cells' too;
+        senses_force: the controller reads the forces, as the loop tells the kernel)."""
         self.sensors.last_tick[:] = tick
         if fresh:
             self.sensors.force_last_tick[:] = tick
-        tick_kernel(tick, self.sensors.table, self.tables.table, program, True, False, False, True, 0, stale_ticks,
-                    self.row, -1, 0.0, False, 0, 0.001, False, False)
+        tick_kernel(tick, self.sensors.table, self.tables.table, program, True, False, False, True, senses_force, 0,
+                    stale_ticks, self.row, -1, 0.0, False, 0, 0.001, False, False)
         return self.tables.cmd.copy(), int(self.guard.faults)
 
 
@@ -128,20 +130,22 @@ def test_the_kernel_steps_a_sourced_fis_as_its_python_evaluate(rig_file: str, sy
     np.testing.assert_allclose(got, python_one.evaluate(accel[0].copy()), rtol=RTOL, atol=ATOL)
 
 
-def test_a_stale_load_cell_is_a_fault_of_the_sourced_fis_only() -> None:
+def test_a_stale_load_cell_is_a_fault_of_a_controller_that_senses_the_forces_only() -> None:
     bench = _Bench("rig.toml")
     sourced, plain = _sourced("miso", "miso_designed"), FISController.from_file(STARTER, 1)
+    assert sourced.sense_force is not None and getattr(plain, "sense_force", None) is None  # what the loop asks
     sourced_program, plain_program = bench.tables.program(sourced), bench.tables.program(plain)
     assert sourced_program is not None and plain_program is not None
     bench.sensors.force_last_tick[:] = 100
     for tick, stale in ((105, False), (110, False), (111, True)):  # stale_ticks = 10: older than 10 ticks
         assert bool(bench.tick(tick, sourced_program, fresh=False)[1] & F_STALE) is stale, tick
-        assert bench.tick(tick, plain_program, fresh=False)[1] & F_STALE == 0
-    # without a load cell on the bus the age is 0 (as the reader's force_age_ticks): never stale
+        assert bench.tables.force_age[0] == tick - 100  # the age the loop counts the stale ticks by
+        assert bench.tick(tick, plain_program, fresh=False, senses_force=False)[1] & F_STALE == 0
+    # without a load cell on the bus the age is 0: never stale
     no_cells = TickTables(bench.guard, TickRing(record_schema(3, 1, 0), 2).offsets, 3)
-    tick_kernel(111, bench.sensors.table, no_cells.table, no_cells.program(sourced), True, False, False, True, 0, 10,
-                bench.row, -1, 0.0, False, 0, 0.001, False, False)
-    assert bench.guard.faults & F_STALE == 0
+    tick_kernel(111, bench.sensors.table, no_cells.table, no_cells.program(sourced), True, False, False, True, True,
+                0, 10, bench.row, -1, 0.0, False, 0, 0.001, False, False)
+    assert bench.guard.faults & F_STALE == 0 and no_cells.force_age[0] == 0
 
 
 def test_a_subclass_or_another_rig_keeps_the_python_path() -> None:

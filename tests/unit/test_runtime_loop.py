@@ -10,12 +10,16 @@ from __future__ import annotations
 
 import math
 
+import can
 import numpy as np
 import pytest
 
 from analysis.simulation import simulate
 from core.errors import BusError
+from drivers.codec import RigCodec
+from drivers.commands import CommandWriter
 from drivers.frame_kernel import TRUTH_GROUND, TRUTH_VERSION, SensorTables
+from drivers.rig_config import load_rig
 from runtime.controller_slot import ControllerSlot
 from runtime.controllers import Controller, Passive
 from runtime.guard import GuardConfig, SafetyGuard
@@ -418,3 +422,38 @@ def test_a_lost_deadline_goes_safe_and_says_so() -> None:
     # a late tick inside the limit is an overrun, not a lost deadline
     assert cfg.stale_ticks == 10 and loop.guard.fault_bits(0, True, 0, missed_slots=10) == 0
     assert loop.guard.fault_bits(0, True, 0, missed_slots=11) == 32
+
+
+class _DownForMessages(can.BusABC):
+    """A bus on which every send fails as python-can's SocketCAN send fails on a down interface."""
+
+    def __init__(self) -> None:
+        super().__init__(channel="down0")
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        raise can.CanOperationError("Failed to transmit: Network is down [Error Code 100]", 100)
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        return None, False
+
+
+def test_a_heartbeat_that_fails_after_the_commands_went_out_is_a_bus_fault_not_the_end(system, motion) -> None:
+    # the interface can go down between a tick's command frames and its heartbeat; python-can then raises
+    # CanOperationError, which is neither an OSError nor ours: the writer turns it into a BusError
+    rig = load_rig()
+    bus = _DownForMessages()
+    writer = CommandWriter(bus, RigCodec(rig), rig)
+    with pytest.raises(BusError, match="HEARTBEAT.*ip link show"):
+        writer.send_heartbeat(0, "ok", 0)
+    plant = DirectPlant(system, motion)
+    loop = _loop(system, plant, Passive(1, 1.2), 300, recover_ticks=10)
+    loop.heartbeat = lambda tick, safe, faults: writer.send_heartbeat(tick, "safe" if safe else "ok", faults)
+    loop.heartbeat_every_ticks = 100
+    loop.run(300)
+    bus.shutdown()
+    assert loop.ticks_run == 300  # the loop ran on
+    assert loop.heartbeat_errors == 3 and loop.counters.errors_by_type == {"heartbeat:BusError": 3}
+    assert writer.send_errors == 4
+    rec = loop.ring.drain()
+    assert rec["safe"][101:111, 0].all()  # the failed heartbeat at tick 100 is a bus fault from tick 101
+    assert "bus_fault" in [e[1] for e in loop.events]
