@@ -98,24 +98,32 @@ def _traffic(codec: RigCodec, n_dampers: int, seed: int) -> dict[int, list]:
     return ticks
 
 
-def _schedule(slot: ControllerSlot, tick: int, second: Controller, first: Controller, flaky: Controller) -> None:
-    if tick == 900:
-        slot.request_swap(second, {"hash": "second"})
-    elif tick == 1200:
-        slot.request_shadow(first, {"hash": "shadow"})
-    elif tick == 1300:
+#: the deploy engineer's requests before a tick's deadline: (what, which controller, its hash)
+SCHEDULE = {900: ("swap", "second", "second"), 1200: ("shadow", "first", "shadow"), 1300: ("clear_shadow", "", ""),
+            2000: ("swap", "flaky", "flaky"), 2300: ("rollback", "", "")}
+
+
+def request(slot: ControllerSlot, tick: int, plan: dict[int, tuple[str, str, str]],
+            controllers: dict[str, Controller]) -> None:
+    """The request plan gives for tick, if any, as the deploy service makes it."""
+    what, which, tag = plan.get(tick, ("", "", ""))
+    if what == "swap":
+        slot.request_swap(controllers[which], {"hash": tag})
+    elif what == "shadow":
+        slot.request_shadow(controllers[which], {"hash": tag})
+    elif what == "clear_shadow":
         slot.request_clear_shadow()
-    elif tick == 2000:
-        slot.request_swap(flaky, {"hash": "flaky"})
-    elif tick == 2300:
+    elif what == "rollback":
         slot.request_rollback()
+    elif what:
+        raise ValueError(f"schedule at tick {tick}: no request {what!r}")
 
 
-def _run(rig, traffic: dict[int, list], controllers: tuple, oracle: bool, schedule: object = None) -> dict:
-    """One run, the loop's or the oracle's; schedule(slot, tick, second, first, flaky): the requests before tick's
-    deadline (default _schedule)."""
+def _run(rig, traffic: dict[int, list], controllers: tuple, oracle: bool,
+         schedule: dict[int, tuple[str, str, str]] = SCHEDULE) -> dict:
+    """One run, the loop's or the oracle's; schedule: the requests before a tick's deadline (``request``)."""
     first, second, flaky = controllers
-    schedule = schedule or _schedule
+    named = {"first": first, "second": second, "flaky": flaky}
     codec = RigCodec(rig)
     channel = f"virtual:test-tick-{next(_names)}"
     runtime_bus, node = open_bus(channel, rig), open_bus(channel)
@@ -124,7 +132,7 @@ def _run(rig, traffic: dict[int, list], controllers: tuple, oracle: bool, schedu
 
     def send_tick(tick: int) -> None:
         sent[tick - 1] = [(m.arbitration_id, bytes(m.data)) for m in node.drain()]  # what the last tick wrote
-        schedule(state["slot"], tick, second, first, flaky)  # type: ignore[operator]
+        request(state["slot"], tick, schedule, named)  # type: ignore[arg-type]
         for m in traffic.get(tick, []):
             node.send(m)
 

@@ -170,24 +170,13 @@ def test_a_subclass_or_another_rig_keeps_the_python_path() -> None:
     assert tables.program(FISController(fis_files.load(STARTER), 1)) is not None
 
 
-def _schedule_sourced(slot: object, tick: int, second: object, first: object, flaky: object) -> None:
-    """The accelerometer-only FIS first, the sourced one from tick 300 (a shadow of the first over 1200..1300, its
-    load cell A silent over 1500..1540: force-stale), back to the first at 1800, the Python controller at 2000, a
-    rollback to the first at 2300 and the sourced one again at 2450."""
-    if tick == 300:
-        slot.request_swap(second, {"hash": "sourced"})
-    elif tick == 1200:
-        slot.request_shadow(first, {"hash": "shadow"})
-    elif tick == 1300:
-        slot.request_clear_shadow()
-    elif tick == 1800:
-        slot.request_swap(first, {"hash": "first-again"})
-    elif tick == 2000:
-        slot.request_swap(flaky, {"hash": "flaky"})
-    elif tick == 2300:
-        slot.request_rollback()
-    elif tick == 2450:
-        slot.request_swap(second, {"hash": "sourced-again"})
+#: the accelerometer-only FIS first, the sourced one ("second") from tick 300 (a shadow of the first over
+#: 1200..1300, its load cell A silent over 1500..1540: force-stale), back to the first at 1800, the Python
+#: controller at 2000, a rollback to the first at 2300 and the sourced one again at 2450
+SCHEDULE_SOURCED = {300: ("swap", "second", "sourced"), 1200: ("shadow", "first", "shadow"),
+                    1300: ("clear_shadow", "", ""), 1800: ("swap", "first", "first-again"),
+                    2000: ("swap", "flaky", "flaky"), 2300: ("rollback", "", ""),
+                    2450: ("swap", "second", "sourced-again")}
 
 
 def _controllers(rig_file: str) -> tuple:
@@ -209,9 +198,9 @@ def test_the_loop_runs_the_sourced_fis_as_the_oracle_tick_for_tick(rig_file: str
     traffic = _traffic(RigCodec(rig), rig.n_dampers, seed)
     python_calls = []
     sourced.evaluate = lambda accel, _inner=sourced.evaluate: python_calls.append(1) or _inner(accel)
-    got = _run(rig, traffic, controllers, oracle=False, schedule=_schedule_sourced)
+    got = _run(rig, traffic, controllers, oracle=False, schedule=SCHEDULE_SOURCED)
     del sourced.evaluate
-    want = _run(rig, traffic, controllers, oracle=True, schedule=_schedule_sourced)
+    want = _run(rig, traffic, controllers, oracle=True, schedule=SCHEDULE_SOURCED)
     # the sourced FIS ran in the kernel: never through its Python evaluate in the loop
     assert python_calls == []
     assert got["ticks"] == want["ticks"]
