@@ -10,7 +10,8 @@ Members are independent, so the result does not depend on the thread count.
 Inputs (``ControllerLayout.sources``, the FIS JSON's ``source`` keys): ``accel:N`` the absolute
 acceleration of floor N; ``drift:N`` / ``drift_vel:N`` story N's drift and drift velocity as estimated by
 the steady-state Kalman filter of ``control.observer.FloorAccelObserver`` (its gain and matrices, computed
-once per design), fed with this tick's accelerations and measured damper forces; ``force:X`` damper X's
+once per design, stepped by the runtime's own ``observe_step``), fed with this tick's accelerations and
+measured damper forces; ``force:X`` damper X's
 measured force. Outputs: Mamdani (min AND, min implication, max aggregation, centroid on the output grid,
 exactly ``population_fis_eval``'s arithmetic) or zero-order Sugeno (weighted average of one constant per
 rule; the middle of the range when nothing fires), optionally switched: the range's upper end when the
@@ -30,6 +31,8 @@ import numpy as np
 from numba import njit, prange
 
 from analysis.design.population_fis import ControllerLayout
+from control import observer as observer_module
+from control.observer import observe_step
 from core.errors import ConfigError
 from core.numba_cache import tie_cache_to_sources
 from fis.compiled import trapezoid_weights
@@ -168,33 +171,6 @@ def _fis_outputs(params, thr, n_in, xin, in_lo, in_hi, sugeno, table, w, wy, out
 
 
 @njit(cache=True, inline="always")
-def _observe(L, oAd, oBf, oCa, oDa, a, f, pred, xh, innov):
-    """One steady-state Kalman step: correct pred with this tick's a and f into xh, predict the next tick."""
-    ns = pred.shape[0]
-    ny = a.shape[0]
-    nd = f.shape[0]
-    for i in range(ny):
-        acc = a[i]
-        for c in range(ns):
-            acc -= oCa[i, c] * pred[c]
-        for j in range(nd):
-            acc -= oDa[i, j] * f[j]
-        innov[i] = acc
-    for r in range(ns):
-        acc = pred[r]
-        for i in range(ny):
-            acc += L[r, i] * innov[i]
-        xh[r] = acc
-    for r in range(ns):
-        acc = 0.0
-        for c in range(ns):
-            acc += oAd[r, c] * xh[c]
-        for j in range(nd):
-            acc += oBf[r, j] * f[j]
-        pred[r] = acc
-
-
-@njit(cache=True, inline="always")
 def _features(src_kind, src_index, a, f, xh, n, xin):
     for i in range(src_kind.shape[0]):
         k = src_kind[i]
@@ -262,7 +238,7 @@ def _run_member(params, thr, src_kind, src_index, in_lo, in_hi, sugeno, grid, w,
                 cmd[j] = ring[slot, j]
         member_sense(x, dst, dpar, story, Ca, Da, f, a, dr)
         if use_obs:
-            _observe(L, oAd, oBf, oCa, oDa, a, f, pred, xh, innov)
+            observe_step(oCa, oDa, L, oAd, oBf, a, f, pred, xh, innov)  # the runtime observer's own step
         _features(src_kind, src_index, a, f, xh, n, xin)
         _fis_outputs(params, thr, n_in, xin, in_lo, in_hi, sugeno, table, w, wy, out_lo, out_hi, fire, agg, y)
         for j in range(nd):
@@ -299,7 +275,8 @@ def run_members(params, thr, src_kind, src_index, in_lo, in_hi, sugeno, grid, w,
 
 
 KERNELS = (_run_member, run_members)
-tie_cache_to_sources(KERNELS, (sys.modules[__name__], plant_module, mr_damper))  # plant steps are inlined
+# the plant's steps and the observer's are inlined
+tie_cache_to_sources(KERNELS, (sys.modules[__name__], plant_module, mr_damper, observer_module))
 
 
 def simulate_members(setup: KernelSetup, layout: ControllerLayout, X: np.ndarray, ag_mps2: np.ndarray,
