@@ -10,7 +10,8 @@ fill. Only C-contiguous arrays of the dtypes below are accepted, checked when th
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from typing import TYPE_CHECKING, Any
 
 import numba as nb
 import numpy as np
@@ -18,6 +19,10 @@ from numba import types
 from numba.extending import intrinsic
 
 from core.errors import UsageError
+
+if TYPE_CHECKING:
+    from llvmlite import ir
+    from numba.core.base import BaseContext
 
 #: a table row: the address, then up to MAX_NDIM extents
 ROW = 1 + 5
@@ -47,13 +52,20 @@ class ArrayTable:
             row[1:1 + a.ndim] = a.shape
 
 
-def _pointer_intrinsic(dtype: types.Type) -> object:
+#: an integer in compiled code: an int64 scalar read from an array or a Python int (numpy's stubs keep them apart)
+Int64 = int | np.int64
+#: a compiled view of array k of table t (``view(t, k)``)
+Viewer = Callable[[np.ndarray, int], np.ndarray]
+
+
+def _pointer_intrinsic(dtype: types.Type) -> Any:
+    """``as_pointer(address)``: a numba intrinsic, callable in compiled code only (numba gives it no public type)."""
     @intrinsic
     def as_pointer(typingctx: object, address: types.Type) -> tuple:
         """The int64 ``address`` as a pointer to ``dtype`` (what ``numba.carray`` views)."""
         sig = types.CPointer(dtype)(types.int64)
 
-        def codegen(context: object, builder: object, signature: object, args: tuple) -> object:
+        def codegen(context: BaseContext, builder: ir.IRBuilder, signature: object, args: tuple) -> ir.Value:
             return builder.inttoptr(args[0], context.get_value_type(types.CPointer(dtype)))
 
         return sig, codegen
@@ -93,7 +105,7 @@ def _shape_5(t: np.ndarray, b: int) -> tuple:
     return (t[b + 1], t[b + 2], t[b + 3], t[b + 4], t[b + 5])
 
 
-def _viewer(as_pointer: object, shape: object) -> object:
+def _viewer(as_pointer: Any, shape: Callable[[np.ndarray, int], tuple]) -> Viewer:
     """A compiled ``view(t, k)``: array k of table t as an array of that dtype and ndim."""
 
     @nb.njit(inline="always")

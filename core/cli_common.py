@@ -16,7 +16,7 @@ import re
 import sys
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
 from core.errors import UsageError
 
@@ -79,7 +79,7 @@ class Parser(argparse.ArgumentParser):
         self.option_names: set[str] = set()
         super().__init__(*args, **kwargs)
 
-    def add_argument(self, *args: Any, **kwargs: Any) -> argparse.Action:  # type: ignore[override]
+    def add_argument(self, *args: Any, **kwargs: Any) -> argparse.Action:
         if kwargs.get("type") is float:
             kwargs["type"] = finite_float
         action = super().add_argument(*args, **kwargs)
@@ -88,7 +88,7 @@ class Parser(argparse.ArgumentParser):
             self.value_options.update(action.option_strings)
         return action
 
-    def error(self, message: str) -> None:  # type: ignore[override]
+    def error(self, message: str) -> NoReturn:
         raise UsageError(f"{message}; see `{self.prog} --help`")
 
     def parse_known_args(self, args: Sequence[str] | None = None,  # type: ignore[override]

@@ -16,6 +16,12 @@ import logging
 from collections.abc import Iterable
 from pathlib import Path
 from types import ModuleType
+from typing import TYPE_CHECKING
+
+from core.errors import UsageError
+
+if TYPE_CHECKING:
+    from numba.core.caching import IndexDataCacheFile
 
 log = logging.getLogger("quakeloop.numba_cache")
 
@@ -23,7 +29,7 @@ log = logging.getLogger("quakeloop.numba_cache")
 NUMBA_HOOK_VERSION = "0.68.1"
 
 
-def _cache_file(kernel: object) -> object | None:
+def _cache_file(kernel: object) -> IndexDataCacheFile | None:
     """The dispatcher's cache file object carrying the source stamp, or None (no cache=True, or another numba)."""
     cache_file = getattr(getattr(kernel, "_cache", None), "_cache_file", None)
     return cache_file if cache_file is not None and hasattr(cache_file, "_source_stamp") else None
@@ -31,7 +37,14 @@ def _cache_file(kernel: object) -> object | None:
 
 def sources_digest(modules: Iterable[ModuleType]) -> bytes:
     """sha256 over the modules' source files, in order."""
-    return hashlib.sha256(b"".join(Path(m.__file__).read_bytes() for m in modules)).digest()  # type: ignore[arg-type]
+    return hashlib.sha256(b"".join(Path(_source_file(m)).read_bytes() for m in modules)).digest()
+
+
+def _source_file(module: ModuleType) -> str:
+    """A module's source file (a namespace package or a built-in module has none to key a cache on)."""
+    if module.__file__ is None:
+        raise UsageError(f"numba cache: module {module.__name__} has no source file to key a kernel cache on")
+    return module.__file__
 
 
 def tie_cache_to_sources(kernels: Iterable[object], modules: Iterable[ModuleType]) -> bytes:

@@ -15,6 +15,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import can
+from can.typechecking import CanFilter
 
 from core.errors import BusError, ConfigError
 from drivers.record_ring import RecordRing, flag_bits, id_word
@@ -42,7 +43,7 @@ def data_frame(can_id: int, data: bytearray, fd: bool = False, brs: bool = False
     return can.Message(arbitration_id=can_id, data=data, is_extended_id=False)
 
 
-def _compile_filters(filters: Sequence[dict] | None) -> tuple[tuple[bool | None, int, int], ...] | None:
+def _compile_filters(filters: Sequence[CanFilter] | None) -> tuple[tuple[bool | None, int, int], ...] | None:
     """python-can filter dicts as (extended or None, can_id, can_mask) tuples: BusABC's matching rule (an id
     matches when ``id & can_mask == can_id & can_mask``), applied when a frame is sent, as a kernel filter is."""
     if filters is None:
@@ -80,7 +81,7 @@ class InProcessBus(can.BusABC):
     ``recv`` waits on a condition, notified only when a receiver waits.
     """
 
-    def __init__(self, channel: str = VIRTUAL_DEFAULT_CHANNEL, can_filters: Sequence[dict] | None = None,
+    def __init__(self, channel: str = VIRTUAL_DEFAULT_CHANNEL, can_filters: Sequence[CanFilter] | None = None,
                  receive_own_messages: bool = False, preserve_timestamps: bool = False, **kwargs: object) -> None:
         self.channel_id = channel
         self.channel_info = f"in-process channel {channel!r}"
@@ -102,7 +103,7 @@ class InProcessBus(can.BusABC):
             _channels[channel] = (*_channels.get(channel, ()), self)
 
     # -- the backend hooks -----------------------------------------------------------------------------------
-    def _apply_filters(self, filters: Sequence[dict] | None) -> None:
+    def _apply_filters(self, filters: Sequence[CanFilter] | None) -> None:
         """set_filters(): applied to frames sent from now on (the sender matches them)."""
         self._compiled = _compile_filters(filters)
         self._takes_id = {}
@@ -199,8 +200,8 @@ class InProcessBus(can.BusABC):
         ring = self._ring
         return bool(self._messages) or (ring is not None and len(ring) > 0)
 
-    def _deliver(self, timestamp: float, can_id: int, ext: bool, rtr: bool, err: bool, dlc: int, data: bytes,
-                 fd: bool, brs: bool, esi: bool) -> None:
+    def _deliver(self, timestamp: float, can_id: int, ext: bool, rtr: bool, err: bool, dlc: int,
+                 data: bytes | bytearray, fd: bool, brs: bool, esi: bool) -> None:
         """The frame to every other open bus of the channel whose filters take it (and to this one if it
         receives its own): a record into a records ring, else a Message of its own."""
         word = -1
@@ -290,7 +291,7 @@ def socketcan_available(channel: str) -> bool:
     return kernel_has_can()
 
 
-def rig_filters(rig: RigConfig | None, ids: Sequence[int] | None = None) -> list[dict] | None:
+def rig_filters(rig: RigConfig | None, ids: Sequence[int] | None = None) -> list[CanFilter] | None:
     """Kernel receive filters: exact ids if given, else the rig's whole id block (so unknown ids of the
     block still reach the reader and are counted, while foreign traffic never wakes us up)."""
     if ids is not None:

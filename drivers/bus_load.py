@@ -32,9 +32,15 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 from core.errors import ConfigError
 from drivers.dbc import load_dbc
+
+if TYPE_CHECKING:  # drivers.rig_config checks a rig's bus load with this module
+    from cantools.database.can import Message
+
+    from drivers.rig_config import RigConfig
 
 #: payload lengths a CAN FD frame can carry
 FD_LENGTHS = (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64)
@@ -133,54 +139,54 @@ def bus_load(frames: list[tuple[str, int, int, float]], timing: BusTiming) -> Bu
                                  for name, can_id, n, rate in frames))
 
 
-def rig_frames(rig: object, where: str = "rig config") -> list[tuple[str, int, int, float]]:
+def rig_frames(rig: RigConfig, where: str = "rig config") -> list[tuple[str, int, int, float]]:
     """The frames a rig config puts on the bus, with their DBC lengths and rates (checked against the rig)."""
-    db = load_dbc(rig.dbc_path)  # type: ignore[attr-defined]
-    period_ms = 1000.0 / rig.rate_hz  # type: ignore[attr-defined]
-    names = [n.message_name for n in rig.floors]  # type: ignore[attr-defined]
-    for d in rig.dampers:  # type: ignore[attr-defined]
+    db = load_dbc(rig.dbc_path)
+    period_ms = 1000.0 / rig.rate_hz
+    names = [n.message_name for n in rig.floors]
+    for d in rig.dampers:
         names.append(d.message_name)
         if d.force_can_id is not None:  # the damper's load cell is on this rig's bus (rig config, [[dampers]])
             names.append(d.force_message_name)
     names += ["SIM_TRUTH_DRIFT", "SIM_TRUTH_FORCE"]
-    out = []
+    out: list[tuple[str, int, int, float]] = []
     for name in names:
         msg = db.get_message_by_name(name)
-        _check_cycle(msg, period_ms, f"{where}: [bus].rate_hz={rig.rate_hz}", rig)  # type: ignore[attr-defined]
-        out.append((name, msg.frame_id, msg.length, rig.rate_hz))  # type: ignore[attr-defined]
+        _check_cycle(msg, period_ms, f"{where}: [bus].rate_hz={rig.rate_hz}", rig)
+        out.append((name, msg.frame_id, msg.length, rig.rate_hz))
     hb = db.get_message_by_name("RUNTIME_HEARTBEAT")
-    hb_ms = period_ms * rig.heartbeat_every_ticks  # type: ignore[attr-defined]
-    _check_cycle(hb, hb_ms, f"{where}: [bus].heartbeat_every_ticks={rig.heartbeat_every_ticks}", rig)  # type: ignore
+    hb_ms = period_ms * rig.heartbeat_every_ticks
+    _check_cycle(hb, hb_ms, f"{where}: [bus].heartbeat_every_ticks={rig.heartbeat_every_ticks}", rig)
     out.append((hb.name, hb.frame_id, hb.length, 1000.0 / hb_ms))
     status = db.get_message_by_name("SIM_PLANT_STATUS")
     if not status.cycle_time:
-        raise ConfigError(f"{where}: {status.name} has no GenMsgCycleTime in {rig.dbc_path}; add one")  # type: ignore
+        raise ConfigError(f"{where}: {status.name} has no GenMsgCycleTime in {rig.dbc_path}; add one")
     out.append((status.name, status.frame_id, status.length, 1000.0 / status.cycle_time))
     return out
 
 
-def _check_cycle(msg: object, expected_ms: float, what: str, rig: object) -> None:
-    cycle = msg.cycle_time  # type: ignore[attr-defined]
+def _check_cycle(msg: Message, expected_ms: float, what: str, rig: RigConfig) -> None:
+    cycle = msg.cycle_time
     if not cycle:
-        raise ConfigError(f"{rig.dbc_path}: {msg.name} has no GenMsgCycleTime; the bus load "  # type: ignore
+        raise ConfigError(f"{rig.dbc_path}: {msg.name} has no GenMsgCycleTime; the bus load "
                           "is computed from it (BA_ \"GenMsgCycleTime\" BO_ <id> <ms>;)")
     if not math.isclose(cycle, expected_ms, rel_tol=1e-9):
-        raise ConfigError(f"{what} sends {msg.name} every {expected_ms:g} ms but {rig.dbc_path.name} "  # type: ignore
+        raise ConfigError(f"{what} sends {msg.name} every {expected_ms:g} ms but {rig.dbc_path.name} "
                           f"says GenMsgCycleTime {cycle} ms; edit one of them so they match")
 
 
-def rig_timing(rig: object) -> BusTiming:
-    return BusTiming(rig.bitrate, bool(rig.fd), rig.data_bitrate)  # type: ignore[attr-defined]
+def rig_timing(rig: RigConfig) -> BusTiming:
+    return BusTiming(rig.bitrate, bool(rig.fd), rig.data_bitrate)
 
 
-def rig_bus_load(rig: object, where: str = "rig config") -> BusLoad:
+def rig_bus_load(rig: RigConfig, where: str = "rig config") -> BusLoad:
     return bus_load(rig_frames(rig, where), rig_timing(rig))
 
 
-def check_rig_bus_load(rig: object, where: str = "rig config") -> BusLoad:
+def check_rig_bus_load(rig: RigConfig, where: str = "rig config") -> BusLoad:
     """The rig's worst-case load; ConfigError when it is above ``[bus] max_load_percent``."""
     load = rig_bus_load(rig, where)
-    limit = rig.max_load_percent  # type: ignore[attr-defined]
+    limit = rig.max_load_percent
     if load.fraction * 100 > limit:
         top = sorted(load.frames, key=lambda f: -f.share)[:3]
         raise ConfigError(f"{where}: [bus] worst-case load {load.fraction:.1%} of {load.timing.describe()} is above "

@@ -17,8 +17,8 @@ Counters are 8 bit rolling (tick mod 256); callers may pass the full tick, it is
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
-from typing import TYPE_CHECKING, NamedTuple
+from collections.abc import Callable, Sequence
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import can
 import numpy as np
@@ -214,7 +214,7 @@ def _saturate(x: float, f: _Field) -> int:
 
 
 class _Accel(NamedTuple):
-    index: int
+    floor_index: int
     can_id: int
     length: int
     value: _Field
@@ -226,7 +226,7 @@ class _Accel(NamedTuple):
 
 
 class _Force(NamedTuple):
-    index: int              # damper index
+    damper_index: int              # damper index
     name: str
     can_id: int
     length: int
@@ -239,7 +239,7 @@ class _Force(NamedTuple):
 
 
 class _Command(NamedTuple):
-    index: int
+    damper_index: int
     can_id: int
     length: int
     value: _Field
@@ -302,7 +302,7 @@ class RigCodec:
                           for i, d in enumerate(rig.dampers))
         self._force = tuple(self._force_spec(i, d.name, d.force_can_id, d.force_scale_N_per_lsb, d.force_range_N)
                             for i, d in enumerate(rig.dampers) if d.force_can_id is not None)
-        self._force_by_damper = {spec.index: spec for spec in self._force}
+        self._force_by_damper = {spec.damper_index: spec for spec in self._force}
         self._hb = self._layouts[rig.heartbeat_id]
         self._status = self._layouts[rig.status_id]
         drift = self._layouts[rig.truth_drift_id]
@@ -312,7 +312,8 @@ class RigCodec:
         self._force_layout = force
         self._force_fields = tuple(force.field(f"force_{d.name}_N") for d in rig.dampers)
         self._ground_field = force.field("ground_accel_mps2")
-        self._handlers = {spec.can_id: (self._decode_accel, spec) for spec in self._accel}
+        self._handlers: dict[int, tuple[Callable[[int, Any, float], Frame], _Accel | _Force | _Command | None]] = {
+            spec.can_id: (self._decode_accel, spec) for spec in self._accel}
         self._handlers.update({spec.can_id: (self._decode_command, spec) for spec in self._cmd})
         self._handlers.update({spec.can_id: (self._decode_load_cell, spec) for spec in self._force})
         self._handlers[rig.heartbeat_id] = (self._decode_heartbeat, None)
@@ -360,8 +361,8 @@ class RigCodec:
         wire = {}
         for spec in self._accel:
             v = spec.value
-            wire[spec.can_id] = AccelWire(spec.index, spec.length, crc_seed(spec.can_id), v.start, v.mask, v.sign_bit,
-                                          v.scale, spec.counter.start, spec.status.start, spec.range_raw)
+            wire[spec.can_id] = AccelWire(spec.floor_index, spec.length, crc_seed(spec.can_id), v.start, v.mask,
+                                          v.sign_bit, v.scale, spec.counter.start, spec.status.start, spec.range_raw)
         return wire
 
     @property
@@ -375,8 +376,8 @@ class RigCodec:
         wire = {}
         for spec in self._force:
             v = spec.value
-            wire[spec.can_id] = AccelWire(spec.index, spec.length, crc_seed(spec.can_id), v.start, v.mask, v.sign_bit,
-                                          v.scale, spec.counter.start, spec.status.start, spec.range_raw)
+            wire[spec.can_id] = AccelWire(spec.damper_index, spec.length, crc_seed(spec.can_id), v.start, v.mask,
+                                          v.sign_bit, v.scale, spec.counter.start, spec.status.start, spec.range_raw)
         return wire
 
     def truth_wire(self) -> dict[int, TruthWire]:
@@ -400,7 +401,7 @@ class RigCodec:
 
     def command_ranges(self) -> dict[int, tuple[int, int, int]]:
         """Per command frame id: (damper index, the value field's mask, the largest raw value ``decode`` takes)."""
-        return {c.can_id: (c.index, c.value.mask, c.v_max_raw) for c in self._cmd}
+        return {c.can_id: (c.damper_index, c.value.mask, c.v_max_raw) for c in self._cmd}
 
     def status_wire(self) -> tuple[int, int, int, int, int, int]:
         """(plant status id, its state's start bit, its flags' start bit, heartbeat id, its state's start bit,
@@ -539,21 +540,23 @@ class RigCodec:
         return fn(int.from_bytes(data, "little"), spec, msg.timestamp)
 
     def _decode_accel(self, value: int, spec: _Accel, timestamp: float) -> AccelFrame:
-        raw, status = _node_value(value, spec, f"ACCEL_F{spec.index + 1}",
+        raw, status = _node_value(value, spec, f"ACCEL_F{spec.floor_index + 1}",
                                   "{:.4f} m/s^2", f"the node range +-{spec.range_mps2} m/s^2")
-        return AccelFrame(spec.index, raw * spec.value.scale, (value >> spec.counter.start) & 0xFF, status, timestamp)
+        return AccelFrame(spec.floor_index, raw * spec.value.scale, (value >> spec.counter.start) & 0xFF, status,
+                          timestamp)
 
     def _decode_load_cell(self, value: int, spec: _Force, timestamp: float) -> ForceFrame:
         raw, status = _node_value(value, spec, f"DAMPER_FORCE_{spec.name}",
                                   "{:.2f} N", f"the load cell's range +-{spec.range_N:g} N")
-        return ForceFrame(spec.index, raw * spec.value.scale, (value >> spec.counter.start) & 0xFF, status, timestamp)
+        return ForceFrame(spec.damper_index, raw * spec.value.scale, (value >> spec.counter.start) & 0xFF, status,
+                          timestamp)
 
     def _decode_command(self, value: int, spec: _Command, timestamp: float) -> CommandFrame:
         raw = value & spec.value.mask
         if raw > spec.v_max_raw:
-            raise rejected("range", f"DAMPER_CMD_{self.rig.dampers[spec.index].name}: {raw * spec.value.scale} V "
-                                    f"beyond v_max {spec.v_max_V} V")
-        return CommandFrame(spec.index, raw * spec.value.scale, (value >> spec.counter.start) & 0xFF,
+            name = self.rig.dampers[spec.damper_index].name
+            raise rejected("range", f"DAMPER_CMD_{name}: {raw * spec.value.scale} V beyond v_max {spec.v_max_V} V")
+        return CommandFrame(spec.damper_index, raw * spec.value.scale, (value >> spec.counter.start) & 0xFF,
                             (value >> spec.mode.start) & 0xFF, timestamp)
 
     def _decode_heartbeat(self, value: int, _spec: None, timestamp: float) -> HeartbeatFrame:

@@ -20,9 +20,12 @@ def _load(path: Path) -> cantools.database.can.Database:
         raise ConfigError(f"DBC file {path} not found; the rig config's `dbc` key names it (default quakeloop.dbc)")
     check_readable(path, "DBC file", ConfigError, MAX_DBC_BYTES)  # a directory, unreadable or huge: one line
     try:
-        return cantools.database.load_file(str(path), database_format="dbc", strict=True)
+        db = cantools.database.load_file(str(path), database_format="dbc", strict=True)
     except (cantools.database.UnsupportedDatabaseFormatError, ValueError) as exc:
         raise ConfigError(f"{path}: not a valid DBC file ({exc})") from None
+    if not isinstance(db, cantools.database.can.Database):  # a diagnostics (CDD) database: not what format=dbc gives
+        raise ConfigError(f"{path}: not a CAN DBC database; the rig config's `dbc` key must name a .dbc file")
+    return db
 
 
 def load_dbc(path: str | Path = DEFAULT_DBC) -> cantools.database.can.Database:

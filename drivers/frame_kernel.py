@@ -22,7 +22,7 @@ import numba as nb
 import numpy as np
 
 from core import array_table
-from core.array_table import ArrayTable, f64_1, i64_1, i64_2, u8_1
+from core.array_table import ArrayTable, Int64, f64_1, i64_1, i64_2, u8_1
 from core.errors import ConfigError
 from core.numba_cache import tie_cache_to_sources
 from drivers import codec as codec_module
@@ -138,21 +138,22 @@ class SensorTables:
             self.lc_i[w.floor_index] = (w.length, w.crc_seed, w.value_start, w.value_mask, w.value_sign_bit,
                                         w.counter_start, w.status_start, w.range_raw)
             self.lc_scale[w.floor_index] = w.scale
-        for can_id, w in codec.truth_wire().items():
-            first = 0 if w.is_drift else n_floors
-            fields = w.fields if w.is_drift else (*w.fields, w.ground)
-            if len(fields) != (n_floors if w.is_drift else n_dampers + 1) or any(f is None for f in fields):
+        for can_id, t in codec.truth_wire().items():
+            first = 0 if t.is_drift else n_floors
+            # a force frame without its ground field is one field short
+            fields = t.fields if t.is_drift or t.ground is None else (*t.fields, t.ground)
+            if len(fields) != (n_floors if t.is_drift else n_dampers + 1):
                 raise ConfigError(f"truth frame {can_id:#x}: {len(fields)} fields for a rig of {n_floors} floors and "
                                   f"{n_dampers} dampers; give the DBC one signal per story (drift) or per damper "
                                   "and the ground (force)")
-            self.kind_by_id[can_id] = K_DRIFT if w.is_drift else K_FORCE
+            self.kind_by_id[can_id] = K_DRIFT if t.is_drift else K_FORCE
             for k, (start, mask, sign, scale) in enumerate(fields):
                 self.tr_i[first + k] = (start, mask, sign)
                 self.tr_scale[first + k] = scale
-            if w.is_drift:
-                self.tr_meta[TM_DRIFT_LEN], self.tr_meta[TM_DRIFT_CTR_START] = w.length, w.counter_start
+            if t.is_drift:
+                self.tr_meta[TM_DRIFT_LEN], self.tr_meta[TM_DRIFT_CTR_START] = t.length, t.counter_start
             else:
-                self.tr_meta[TM_FORCE_LEN], self.tr_meta[TM_FORCE_CTR_START] = w.length, w.counter_start
+                self.tr_meta[TM_FORCE_LEN], self.tr_meta[TM_FORCE_CTR_START] = t.length, t.counter_start
         for can_id, (d, mask, v_max_raw) in codec.command_ranges().items():
             self.kind_by_id[can_id], self.row_by_id[can_id] = K_COMMAND, d
             self.cmd_i[d] = (mask, v_max_raw)
@@ -165,16 +166,16 @@ class SensorTables:
 
 
 @nb.njit(inline="always")
-def _word(rec: np.ndarray, base: int, length: int) -> int:
+def _word(rec: np.ndarray, base: int, length: int) -> Int64:
     """The first length (<= 8) data bytes of a record, little-endian, as an int64 (fields never reach bit 63)."""
-    value = 0
+    value: Int64 = 0
     for j in range(length):
         value |= np.int64(rec[base + 16 + j]) << (8 * j)
     return value
 
 
 @nb.njit(inline="always")
-def _signed(value: int, start: int, mask: int, sign: int) -> int:
+def _signed(value: Int64, start: int, mask: int, sign: int) -> Int64:
     raw = (value >> start) & mask
     return raw - ((raw & sign) << 1)
 
@@ -220,7 +221,7 @@ def accept_records(rec: np.ndarray, start: int, n: int, tick: int, t: np.ndarray
 
 @nb.njit(inline="always")
 def _apply(rec: np.ndarray, base: int, length: int, kind: int, row: int, tick: int, t: np.ndarray,
-           ints: np.ndarray) -> int:
+           ints: np.ndarray) -> Int64:
     """A frame that passed the id, DLC and crc checks, applied by kind; -1, or the reason it is refused."""
     value = _word(rec, base, length)
     if kind == K_ACCEL:
@@ -270,7 +271,8 @@ def _apply(rec: np.ndarray, base: int, length: int, kind: int, row: int, tick: i
 
 
 @nb.njit(inline="always")
-def _node_raw(value: int, lay: np.ndarray, row: int, counter_of: np.ndarray, lost: np.ndarray, max_step: int) -> int:
+def _node_raw(value: Int64, lay: np.ndarray, row: int, counter_of: np.ndarray, lost: np.ndarray,
+              max_step: int) -> Int64:
     """A sensor node's frame (an accelerometer's or a load cell's, layout row of lay): its raw value with the
     node's counter and lost count advanced, or REFUSED - reason (range: nothing changed; counter: a repeat or a
     jump, and the node resynchronises on it)."""
@@ -302,7 +304,7 @@ def read_records(rec: np.ndarray, ctr: np.ndarray, tick: int, t: np.ndarray) -> 
 
 
 @nb.njit(inline="always")
-def _truth_part(t: np.ndarray, drift: bool, value: int, counter: int, ts: float, tr_i: np.ndarray,
+def _truth_part(t: np.ndarray, drift: bool, value: Int64, counter: int, ts: float, tr_i: np.ndarray,
                 tr_scale: np.ndarray, n_floors: int, ints: np.ndarray) -> None:
     """The truth merge: keep the latest part of each kind; both of one counter make the truth."""
     drift_part, force_part = f64_1(t, T_DRIFT_PART), f64_1(t, T_FORCE_PART)

@@ -76,7 +76,7 @@ class RecordRing:
     tick never does, so the in-process traffic creates no Message for it at all (and none is kept alive here
     for the garbage collector to scan)."""
 
-    def __init__(self, capacity: int = 4096, channel: object = None) -> None:
+    def __init__(self, capacity: int = 4096, channel: str | int | None = None) -> None:
         if capacity < 1 or capacity & (capacity - 1):
             raise ValueError(f"RecordRing capacity {capacity} must be a power of two (the kernel masks indices)")
         self.capacity = capacity
@@ -84,7 +84,7 @@ class RecordRing:
         self.buffer = bytearray(capacity * RECORD_SIZE)
         self.array = np.frombuffer(self.buffer, dtype=np.uint8)  # what the compiled code reads
         self.ctr = np.zeros(3, dtype=np.int64)
-        self._c = self.ctr_view = memoryview(self.ctr)  # Python ints from the same memory (no NumPy scalars)
+        self._c = self.ctr_view = self.ctr.data  # Python ints from the same memory (no NumPy scalars)
         self._frames: list[can.Message | None] = [None] * capacity
         self.channel = channel  # the Message.channel of frames built from records
 

@@ -373,7 +373,8 @@ def _check_against_dbc(rig: RigConfig, where: str) -> None:
         if msg.frame_id != can_id:
             raise ConfigError(f"{where}: {key} can_id={can_id:#x} but {rig.dbc_path.name} defines {name} at "
                               f"{msg.frame_id:#x}; edit one of them so they match")
-        if signal is not None and not math.isclose(msg.get_signal_by_name(signal).scale, scale, rel_tol=1e-12):
+        if signal is not None and scale is not None \
+                and not math.isclose(msg.get_signal_by_name(signal).scale, scale, rel_tol=1e-12):
             raise ConfigError(f"{where}: {key} scale {scale} but {rig.dbc_path.name} {name}.{signal} has factor "
                               f"{msg.get_signal_by_name(signal).scale}; edit one of them so they match")
     n_drift = sum(1 for s in db.get_message_by_name(TRUTH_DRIFT_MSG).signals if s.name.startswith("drift_s"))

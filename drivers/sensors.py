@@ -258,7 +258,7 @@ class SensorReader:
             ring = self._own_ring
             ring.consume_to(int(ring.ctr[HEAD]))
         self.ring = ring
-        self._check_open = getattr(bus, "check_open", None)
+        self._check_open: Callable[[], None] | None = getattr(bus, "check_open", None)
         self._wait_frames = getattr(bus, "wait_for_frames", None)
 
     @property
@@ -354,8 +354,8 @@ class SensorReader:
                 push = self.ring.push  # a full ring drops and counts (RecordRing.dropped)
                 for msg in self._pending():
                     push(msg)
-            else:
-                self._check_open()  # type: ignore[misc]
+            elif self._check_open is not None:  # a bus that keeps records (InProcessBus) always has it
+                self._check_open()
         except (can.CanOperationError, OSError) as exc:
             raise self._bus_failed(exc) from exc
 
