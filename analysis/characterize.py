@@ -144,7 +144,7 @@ def parse_structure(text: str) -> tuple[int, int, int]:
         parts = ()
     if len(parts) != 3 or min(parts) < 1 or max(parts) > 9:
         raise UsageError(f"--structure {text!r}: give three MF counts 1-9 for disp-vel-volt, e.g. 2-2-2 or 2-4-3")
-    return parts  # type: ignore[return-value]
+    return parts
 
 
 @dataclass

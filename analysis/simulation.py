@@ -138,7 +138,7 @@ def simulate(system: System, controller: Controller, motion: GroundMotion, progr
         accel, drift, f = plant.outputs(cmd)
         out["accel"][k] = accel[0]
         if senses_force:  # the dampers' load cells, read in the same tick as the accelerometers
-            controller.sense_force(f[0])  # type: ignore[union-attr]
+            controller.sense_force(f[0])
         if cmd is None:  # zero delay: the command of this tick uses this tick's sensors
             cmd = _clamp(controller.evaluate(accel[0]), v_max, controller.name, k, system.dt_s)
         elif constant is None:

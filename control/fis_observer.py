@@ -49,7 +49,7 @@ def feature_matrix(fis: FIS, system: System, where: str = "") -> np.ndarray:
             if index not in names:
                 raise ConfigError(f"{path}={src!r}: system {system.name!r} has dampers {', '.join(names)}; "
                                   f"use force:{names[0]}" + (f" .. force:{names[-1]}" if nd > 1 else ""))
-            S[i, 3 * n + names.index(index)] = 1.0  # type: ignore[arg-type]
+            S[i, 3 * n + names.index(index)] = 1.0
             continue
         if not 1 <= int(index) <= n:
             what = "floors" if kind == "accel" else "stories"

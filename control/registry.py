@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import tomllib
 from pathlib import Path
+from typing import TYPE_CHECKING, TypeVar
 
 from control.base import ObserverController
 from control.clipped_optimal import ClippedOptimal, LQRWeights
@@ -21,6 +22,14 @@ from control.skyhook import Skyhook
 from core.errors import ConfigError
 from runtime.controllers import V_MAX_DEFAULT, Controller, make_controller
 from sim_plant.plant import CONFIG_DIR, System
+
+if TYPE_CHECKING:
+    from _typeshed import DataclassInstance
+
+    from control.fis_observer import FISObserverController
+
+#: a config section's dataclass (ObserverConfig, LQRWeights)
+SectionT = TypeVar("SectionT", bound="DataclassInstance")
 
 CONTROLLERS_DIR = CONFIG_DIR / "controllers"
 LAWS = ("clipped-optimal", "skyhook", "lyapunov")
@@ -33,7 +42,7 @@ def law_config_path(law: str, system: System) -> Path | None:
     return path if path.is_file() else None
 
 
-def _section(data: dict, key: str, cls: type, where: str) -> object:
+def _section(data: dict, key: str, cls: type[SectionT], where: str) -> SectionT:
     values = data.get(key, {})
     if not isinstance(values, dict):
         raise ConfigError(f"{where}: [{key}] must be a table")
@@ -75,13 +84,13 @@ def law_from_config(data: dict, system: System, where: str, law: str | None = No
     observer = _section(data, "observer", ObserverConfig, where)
     if law == "clipped-optimal":
         weights = _section(data, "lqr", LQRWeights, where)
-        return ClippedOptimal(system, v_max, weights, observer)  # type: ignore[arg-type]
+        return ClippedOptimal(system, v_max, weights, observer)
     if law == "skyhook":
         sky = data.get("skyhook", {})
         if set(sky) - {"leak_Hz"}:
             raise ConfigError(f"{where}: [skyhook] knows only leak_Hz")
-        return Skyhook(system, v_max, float(sky.get("leak_Hz", 0.1)), observer)  # type: ignore[arg-type]
-    return Lyapunov(system, v_max, observer)  # type: ignore[arg-type]
+        return Skyhook(system, v_max, float(sky.get("leak_Hz", 0.1)), observer)
+    return Lyapunov(system, v_max, observer)
 
 
 def build_controller(spec: str, system: System) -> Controller:
@@ -99,7 +108,7 @@ def build_controller(spec: str, system: System) -> Controller:
     return make_controller(spec, system.n_dampers)
 
 
-def sourced_fis_controller(path: str | Path, system: System) -> Controller | None:
+def sourced_fis_controller(path: str | Path, system: System) -> FISObserverController | None:
     """The FIS file's controller when it is not the thesis's accelerometer-only form, else None."""
     import fis as fis_files
     from control.fis_observer import FISObserverController

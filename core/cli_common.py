@@ -14,9 +14,9 @@ import math
 import os
 import re
 import sys
-from collections.abc import Sequence
+from collections.abc import Iterable
 from pathlib import Path
-from typing import Any, NoReturn
+from typing import Any, NoReturn, TypeVar, overload
 
 from core.errors import UsageError
 
@@ -66,6 +66,9 @@ def int_in(lo: int, hi: int) -> Any:
 seed_int = int_in(0, 2**32 - 1)
 
 
+NamespaceT = TypeVar("NamespaceT")
+
+
 class Parser(argparse.ArgumentParser):
     """argparse with the project's conventions.
 
@@ -91,8 +94,18 @@ class Parser(argparse.ArgumentParser):
     def error(self, message: str) -> NoReturn:
         raise UsageError(f"{message}; see `{self.prog} --help`")
 
-    def parse_known_args(self, args: Sequence[str] | None = None,  # type: ignore[override]
-                         namespace: argparse.Namespace | None = None) -> tuple[argparse.Namespace, list[str]]:
+    # argparse's three signatures (typeshed's overloads), one body
+    @overload
+    def parse_known_args(self, args: Iterable[str] | None = None,
+                         namespace: None = None) -> tuple[argparse.Namespace, list[str]]: ...
+
+    @overload
+    def parse_known_args(self, args: Iterable[str] | None, namespace: NamespaceT) -> tuple[NamespaceT, list[str]]: ...
+
+    @overload
+    def parse_known_args(self, *, namespace: NamespaceT) -> tuple[NamespaceT, list[str]]: ...
+
+    def parse_known_args(self, args: Iterable[str] | None = None, namespace: Any = None) -> tuple[Any, list[str]]:
         argv = list(sys.argv[1:] if args is None else args)
         return super().parse_known_args(self._join_negative_values(argv), namespace)
 

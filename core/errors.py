@@ -31,6 +31,8 @@ class FISFileError(QuakeloopError, ValueError):
 class FrameError(QuakeloopError, ValueError):
     """A CAN frame failed validation (id, DLC, checksum, counter, range)."""
 
+    reason: str  # machine-readable, one of drivers.codec.REASONS (set by drivers.codec.rejected)
+
 
 class BusError(QuakeloopError, OSError):
     """The CAN bus cannot be opened, went bus-off, or the interface is down."""

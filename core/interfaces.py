@@ -63,6 +63,7 @@ class SensorState(Protocol):
     table: np.ndarray
     accel: np.ndarray  # (n_floors,) last valid absolute acceleration per floor, m/s^2
     force: np.ndarray  # (n_dampers,) last valid measured damper force (load cell), N; 0 before any
+    ints: np.ndarray  # int64 counters and flags, indexed by drivers.frame_kernel's FRAMES .. ERR_FRAMES
 
 
 class SensorSource(Protocol):
@@ -112,6 +113,13 @@ class Clock(Protocol):
 __all__ = ["Clock", "CommandSink", "Controller", "SensorSource", "SensorState"]
 
 
+class ReceiveRing(Protocol):
+    """A ring of frame records that compiled code decodes (``drivers.record_ring.RecordRing``)."""
+
+    array: np.ndarray  # uint8, the records
+    ctr: np.ndarray  # int64, head / tail / dropped
+
+
 @runtime_checkable
 class RecordReader(SensorSource, Protocol):
     """A reader whose frames wait in a ring of ``struct can_frame``-like records (``ring``: its ``array`` and
@@ -121,7 +129,7 @@ class RecordReader(SensorSource, Protocol):
     call."""
 
     @property
-    def ring(self) -> object:
+    def ring(self) -> ReceiveRing:
         """The receive ring (``array``, ``ctr``); a reopened bus may give a new one."""
 
     def receive(self) -> None:

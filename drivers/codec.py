@@ -96,7 +96,7 @@ def frame_crc(can_id: int, payload: bytes | bytearray) -> int:
 def rejected(reason: str, text: str) -> FrameError:
     """A FrameError carrying a machine-readable ``.reason`` (one of REASONS) for the counters."""
     exc = FrameError(text)
-    exc.reason = reason  # type: ignore[attr-defined]
+    exc.reason = reason
     return exc
 
 
@@ -487,7 +487,7 @@ class RigCodec:
                  | ((flags & 0xFF) << f["flags"].start))
         return self._message(lay.frame_id, value, lay.length, True)
 
-    def encode_truth(self, counter: int, drift_m: Sequence[float], force_N: Sequence[float],
+    def encode_truth(self, counter: int, drift_m: Sequence[float] | np.ndarray, force_N: Sequence[float] | np.ndarray,
                      ground_accel_mps2: float) -> tuple[can.Message, can.Message]:
         """The two simulation-only truth frames of one tick (drift; force + ground). Values saturate
         at the field limits (+-131 mm, +-52 kN, +-32 m/s^2): truth beyond them means a collapsed model."""

@@ -334,17 +334,16 @@ def train(model: AnfisModel, X: np.ndarray, y: np.ndarray, epochs: int = 100, st
     if epochs < 1 or not step_size > 0 or not 0 < ss_dec_rate < 1 or not ss_inc_rate > 1:
         raise UsageError(f"epochs={epochs}, step_size={step_size}, ss_dec_rate={ss_dec_rate}, "
                          f"ss_inc_rate={ss_inc_rate}: need epochs >= 1, step > 0, 0 < dec < 1 < inc")
-    has_check = X_check is not None and y_check is not None
-    if has_check:
-        X_check = _as_inputs(X_check, model.n_inputs)
-        y_check = np.asarray(y_check, dtype=float).ravel()
+    check: tuple[np.ndarray, np.ndarray] | None = None  # the checking data, as the training data
+    if X_check is not None and y_check is not None:
+        check = _as_inputs(X_check, model.n_inputs), np.asarray(y_check, dtype=float).ravel()
     hist = TrainingHistory()
     best, best_err = model.copy(), math.inf
     ss, last_change = step_size, 0
     for epoch in range(epochs):
         solve_consequents(model, X, y)
         trn = _rmse(model, X, y)
-        chk = _rmse(model, X_check, y_check) if has_check else None
+        chk = _rmse(model, *check) if check is not None else None
         hist.train_rmse.append(trn)
         hist.step_size.append(ss)
         if chk is not None:

@@ -65,12 +65,14 @@ _OR = {"max": 0, "probor": 1}
 _IMP = {"min": 0, "prod": 1}
 _AGG = {"max": 0, "sum": 1}
 _DEFUZZ = {"centroid": 0, "bisector": 1, "mom": 2, "som": 3, "lom": 4, "wtaver": 5, "wtsum": 6}
+#: a scalar in compiled code: a float64 or a float32 one (the grids are float32)
+Real = float | np.floating
 # ops vector layout
 _OP_KIND, _OP_AND, _OP_OR, _OP_IMP, _OP_AGG, _OP_DEFUZZ, _OP_SAT = range(7)
 
 
 @nb.njit(cache=True, inline="always")
-def _lesser(a: float, b: float) -> float:
+def _lesser(a: Real, b: Real) -> Real:
     """min(a, b) of two non-NaN numbers as a plain compare-and-select.
 
     In the kernel as it was (one large function), numba's builtin min/max of floats were left as calls to
@@ -80,13 +82,13 @@ def _lesser(a: float, b: float) -> float:
 
 
 @nb.njit(cache=True, inline="always")
-def _greater(a: float, b: float) -> float:
+def _greater(a: Real, b: Real) -> Real:
     """max(a, b) of two non-NaN numbers (see _lesser)."""
     return a if a > b else b
 
 
 @nb.njit(cache=True, inline="always", fastmath=_FAST)
-def _mf_value(code: int, p0: float, p1: float, p2: float, p3: float, x: float) -> float:
+def _mf_value(code: int, p0: float, p1: float, p2: float, p3: float, x: float) -> Real:
     """Scalar copy of fis.membership for gbellmf, trimf, trapmf (gaussmf is inlined in _firing)."""
     if code == 1:
         return 1.0 / (1.0 + np.abs((x - p2) / p0) ** (2.0 * p1))
@@ -158,14 +160,14 @@ def _firing(p: int, x: np.ndarray, ops: np.ndarray, in_range: np.ndarray, mf_typ
     or_probor = ops[_OP_OR] == 1
     for r in range(rules.shape[1]):
         if rule_mu[p, r, 0] != 0:
-            e = 0.0
+            e: Real = 0.0
             for i in range(n_in):
                 m = mu[rule_mu[p, r, 1 + i]]
                 e = e + m if and_prod else _greater(e, m)
             fire[r] = np.exp(-e) * rule_w[p, r]
             continue
         is_and = rules[p, r, n_in + n_out] == 1
-        acc = 1.0 if is_and else 0.0
+        acc: Real = 1.0 if is_and else 0.0
         for i in range(n_in):
             k = rules[p, r, i]
             if k == 0:
@@ -284,7 +286,7 @@ def _centroid_max(p: int, o: int, imp_prod: bool, rules: np.ndarray, n_in: int, 
     fires (or zero area): the middle of the range.
     """
     n_cand = 0
-    top = 0.0
+    top: Real = 0.0
     for r in range(rules.shape[1]):
         w = fire[r]
         if rules[p, r, n_in + o] == 0 or w == 0.0:
@@ -318,7 +320,7 @@ def _centroid_max(p: int, o: int, imp_prod: bool, rules: np.ndarray, n_in: int, 
 
 
 @nb.njit(cache=True, inline="always", fastmath=_FAST)
-def _strongest_first(n_cand: int, level: float, act: np.ndarray, order: np.ndarray) -> tuple[int, float]:
+def _strongest_first(n_cand: int, level: Real, act: np.ndarray, order: np.ndarray) -> tuple[int, float]:
     """Sort the candidates (act[1], order[1]) firing >= level into act[0], order[0], strongest first
     (insertion: a handful of rules); returns their number and the sum of the others' firing."""
     n_use = 0
@@ -392,9 +394,9 @@ def _block_moments(p: int, o: int, imp_prod: bool, n_use: int, ws: np.ndarray, r
     for b in range(n_blocks):
         if f0 <= b <= f1:
             continue
-        floor = 0.0
-        up1 = 0.0  # the largest and second largest upper bound, and the rule with the largest
-        up2 = 0.0
+        floor: Real = 0.0
+        up1: Real = 0.0  # the largest and second largest upper bound, and the rule with the largest
+        up2: Real = 0.0
         best = 0
         for j in range(n_use):
             w = ws[j]
@@ -556,7 +558,7 @@ def _defuzz(method: int, y: np.ndarray, tw: np.ndarray, twy: np.ndarray, agg: np
     return total_y / count if method == 2 else best
 
 
-@nb.njit(cache=True, fastmath=_FAST, _nrt=False)
+@nb.njit(cache=True, fastmath=_FAST, _nrt=False)  # type: ignore[call-overload]  # _nrt: an option numba's hints omit
 def _rows_centroid(X: np.ndarray, per_row: bool, t: int, n0: int, n1: int, ops: np.ndarray, in_range: np.ndarray,
                    out_mid: np.ndarray, mf_type: np.ndarray, mf_params: np.ndarray, rules: np.ndarray,
                    rule_w: np.ndarray, rule_mu: np.ndarray, grid: np.ndarray, rule_curve: np.ndarray,
@@ -582,7 +584,7 @@ def _rows_centroid(X: np.ndarray, per_row: bool, t: int, n0: int, n1: int, ops: 
                                     rule_mom, agg[t], act[t], order[t])
 
 
-@nb.njit(cache=True, fastmath=_FAST, _nrt=False)
+@nb.njit(cache=True, fastmath=_FAST, _nrt=False)  # type: ignore[call-overload]  # _nrt: an option numba's hints omit
 def _rows(X: np.ndarray, per_row: bool, t: int, n0: int, n1: int, ops: np.ndarray, in_range: np.ndarray,
           out_mid: np.ndarray, mf_type: np.ndarray, mf_params: np.ndarray, rules: np.ndarray, rule_w: np.ndarray,
           rule_mu: np.ndarray, out_mu: np.ndarray, blocks: np.ndarray, grid: np.ndarray, sugeno: np.ndarray,
@@ -644,7 +646,7 @@ def _chunk(X: np.ndarray, per_row: bool, t: int, n0: int, n1: int, ops: np.ndarr
 # array view (a row, a block's slice of a curve) is a plain struct, while with it every view costs two atomic
 # reference-count updates on the hot path. Every call in the kernels has at most 30
 # arguments: above that, Python 3.11 compiles a call through *args, which numba rejects.
-@nb.njit(cache=True, nogil=True, fastmath=_FAST, _nrt=False)
+@nb.njit(cache=True, nogil=True, fastmath=_FAST, _nrt=False)  # type: ignore[call-overload]  # _nrt: an option numba's hints omit
 def _kernel(X: np.ndarray, per_row: bool, ops: np.ndarray, in_range: np.ndarray, out_mid: np.ndarray,
             mf_type: np.ndarray, mf_params: np.ndarray, rules: np.ndarray, rule_w: np.ndarray, rule_mu: np.ndarray,
             out_mu: np.ndarray, blocks: np.ndarray, grid: np.ndarray, sugeno: np.ndarray, rule_curve: np.ndarray,
@@ -659,7 +661,7 @@ def _kernel(X: np.ndarray, per_row: bool, ops: np.ndarray, in_range: np.ndarray,
             firing[0, r] = fire[0, r]
 
 
-@nb.njit(cache=True, nogil=True, parallel=True, fastmath=_FAST, _nrt=False)
+@nb.njit(cache=True, nogil=True, parallel=True, fastmath=_FAST, _nrt=False)  # type: ignore[call-overload]  # _nrt: an option numba's hints omit
 def _kernel_parallel(X: np.ndarray, per_row: bool, ops: np.ndarray, in_range: np.ndarray, out_mid: np.ndarray,
                      mf_type: np.ndarray, mf_params: np.ndarray, rules: np.ndarray, rule_w: np.ndarray,
                      rule_mu: np.ndarray, out_mu: np.ndarray, blocks: np.ndarray, grid: np.ndarray,
@@ -759,7 +761,7 @@ class CompiledFIS:
         self.saturate_inputs = saturate_inputs
         if threads < 1:
             raise UsageError(f"threads={threads}: use 1 (serial) or more")
-        self.threads = min(int(threads), nb.config.NUMBA_NUM_THREADS)
+        self.threads = min(int(threads), nb.config.NUMBA_NUM_THREADS)  # type: ignore[attr-defined]  # set at import
         self._build(members)
         self._x1 = np.zeros((1, self.n_inputs))
         self._y1 = np.zeros((1, self.n_outputs))

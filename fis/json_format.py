@@ -14,11 +14,11 @@ from __future__ import annotations
 import json
 import math
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal, cast, overload
 
 from core.errors import FISFileError
 from core.textfile import MAX_FIS_BYTES, read_text, short
-from fis.model import FIS, MF, OBSERVER_KEYS, Rule, Variable, parse_source
+from fis.model import FIS, MF, OBSERVER_KEYS, FISType, Rule, Variable, parse_source
 
 FORMAT_NAME = "quakeloop-fis"
 FORMAT_VERSION = 1
@@ -99,7 +99,7 @@ def from_dict(doc: Any, source: str = "<json>") -> FIS:
     reader = _Reader(source)
     fis = FIS(
         name=reader.string(doc, "name", "fis"),
-        type=reader.string(doc, "type"),  # type: ignore[arg-type]
+        type=cast(FISType, reader.string(doc, "type")),  # FIS.validate checks it is one of them
         inputs=[reader.variable(v, f"inputs[{i}]", "input") for i, v in enumerate(reader.array(doc, "inputs"))],
         outputs=[reader.variable(v, f"outputs[{i}]", "output") for i, v in enumerate(reader.array(doc, "outputs"))],
         rules=[reader.rule(r, f"rules[{i}]") for i, r in enumerate(reader.array(doc, "rules"))],
@@ -147,7 +147,13 @@ class _Reader:
             raise self.fail(f"{where}.{key}" if where else key, "must be a list")
         return value
 
-    def numbers(self, obj: dict[str, Any], key: str, where: str, integer: bool = False) -> list[float]:
+    @overload
+    def numbers(self, obj: dict[str, Any], key: str, where: str, integer: Literal[True]) -> list[int]: ...
+
+    @overload
+    def numbers(self, obj: dict[str, Any], key: str, where: str, integer: Literal[False] = False) -> list[float]: ...
+
+    def numbers(self, obj: dict[str, Any], key: str, where: str, integer: bool = False) -> list[int] | list[float]:
         values = self.array(obj, key, where)
         for j, v in enumerate(values):
             ok = isinstance(v, int) if integer else isinstance(v, int | float)

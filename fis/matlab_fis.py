@@ -16,10 +16,11 @@ import math
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import cast
 
 from core.errors import FISFileError
 from core.textfile import MAX_FIS_BYTES, read_bytes, short
-from fis.model import FIS, MF, Rule, Variable, default_source
+from fis.model import FIS, MF, FISType, Rule, Variable, default_source
 
 _SECTION = re.compile(r"^\[(System|Input(\d+)|Output(\d+)|Rules)\]$")
 _KEYVAL = re.compile(r"^([A-Za-z][A-Za-z0-9]*)\s*=\s*(.*)$")
@@ -145,7 +146,7 @@ class _Parser:
         self.lines.update({key: line for key, (_, line) in system.values.items()})
         fis = FIS(
             name=self._string(system, "Name", "Untitled"),
-            type=fis_type,  # type: ignore[arg-type]
+            type=cast(FISType, fis_type),  # FIS.validate checks it is one of them
             inputs=in_vars, outputs=out_vars, rules=rule_list,
             and_method=self._string(system, "AndMethod", "min"),
             or_method=self._string(system, "OrMethod", "max"),

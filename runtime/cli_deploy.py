@@ -12,32 +12,30 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import tomllib
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from core.cli_common import Parser, add_output_options, split_hint
 from core.errors import ConfigError, DeployRejected, FISFileError, UsageError
 from core.textfile import MAX_FIS_BYTES, read_text
 
+if TYPE_CHECKING:
+    from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
-def load_rig_config(path: str) -> tuple[object, dict, Path]:
-    """(rig, [deploy] dict, directory of the rig file): the CAN engineer's loader when it exists."""
+    from drivers.rig_config import RigConfig
+    from runtime.deploy.client import DeployClient
+    from runtime.deploy.zenoh_config import DeployConfig
+
+
+def load_rig_config(path: str) -> tuple[RigConfig, dict, Path]:
+    """(rig, [deploy] dict, directory of the rig file)."""
     p = Path(path)
     if not p.exists():
         raise UsageError(f"--rig {path}: no such file; give the rig config, e.g. configs/rig.toml")
-    try:
-        from drivers.rig_config import load_rig  # type: ignore[import-not-found]
-    except ImportError:
-        load_rig = None
-    if load_rig is not None:
-        rig = load_rig(p)
-        deploy = getattr(rig, "deploy", None)
-    else:
-        try:
-            rig = tomllib.loads(p.read_text())
-        except tomllib.TOMLDecodeError as exc:
-            raise ConfigError(f"{p}: not valid TOML ({exc})") from None
-        deploy = rig.get("deploy")
+    from drivers.rig_config import load_rig  # cantools and the DBC: only for the commands that need a rig
+
+    rig = load_rig(p)
+    deploy = rig.deploy
     if not isinstance(deploy, dict):
         raise ConfigError(f"{p}: no [deploy] section; see runtime/deploy/zenoh_config.py for its keys")
     return rig, deploy, p.resolve().parent
@@ -96,19 +94,21 @@ def _emit(args: argparse.Namespace, obj: dict, text: str) -> None:
     print(json.dumps(obj, indent=None, default=str) if args.json else text)
 
 
-def _client(args: argparse.Namespace, cfg: object, rig_name: str):  # noqa: ANN202
+def _client(args: argparse.Namespace, cfg: DeployConfig, rig_name: str) -> DeployClient:
     from runtime.deploy.client import DeployClient
 
-    cert = args.cert or cfg.client.get("cert")  # type: ignore[attr-defined]
-    cert_key = args.cert_key or cfg.client.get("key")  # type: ignore[attr-defined]
-    return DeployClient(args.endpoint or cfg.endpoint, rig_name, cfg.ca, cert, cert_key,  # type: ignore
+    cert = args.cert or cfg.client.get("cert")
+    cert_key = args.cert_key or cfg.client.get("key")
+    if cfg.ca is None:  # DeployConfig.from_section(need_endpoint=True) requires it
+        raise UsageError("[deploy] ca is missing; make the lab PKI with scripts/make_rig_pki.py")
+    return DeployClient(args.endpoint or cfg.endpoint, rig_name, cfg.ca, cert, cert_key,
                         timeout_s=args.timeout)
 
 
-def _signing_key(args: argparse.Namespace, cfg: object) -> object:
+def _signing_key(args: argparse.Namespace, cfg: DeployConfig) -> Ed25519PrivateKey:
     from runtime.deploy.signing import load_private_key
 
-    path = args.key or cfg.client.get("signing_key")  # type: ignore[attr-defined]
+    path = args.key or cfg.client.get("signing_key")
     if not path:
         raise UsageError("no signing key: pass --key KEYFILE (Ed25519 PEM) or set [deploy.client] signing_key")
     return load_private_key(path)

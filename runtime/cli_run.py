@@ -58,6 +58,7 @@ from sim_plant.record_args import RecordSpec, add_record_arguments, record_spec
 if TYPE_CHECKING:
     import can
 
+    from control.fis_observer import FISObserverController
     from drivers.commands import CommandWriter
     from drivers.sensors import SensorReader
     from sim_plant.can_node import PlantNode
@@ -270,12 +271,12 @@ def _build_controller(spec: str, system: System, rig: RigConfig) -> Controller:
     return make_controller(spec, rig.n_dampers, max(rig.v_max_V))
 
 
-def _check_load_cells(spec: str, controller: Controller, rig: RigConfig) -> None:
+def _check_load_cells(spec: str, controller: FISObserverController, rig: RigConfig) -> None:
     """A FIS reading force:X needs damper X's load cell on the bus; without it the input would be a constant 0."""
     from control.fis_observer import force_sources_without_load_cell
 
     cells = [d.name for d in rig.load_cells]
-    missing = force_sources_without_load_cell(controller.fis, cells)  # type: ignore[attr-defined]
+    missing = force_sources_without_load_cell(controller.fis, cells)
     if missing:
         have = ", ".join(cells) or "no damper"
         raise ConfigError(f"{spec} reads {', '.join(missing)} but rig {rig.name!r} has load cells on the bus for "

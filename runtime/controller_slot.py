@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from core.errors import UsageError
 from core.interfaces import Controller
 
 
@@ -64,7 +65,7 @@ class ControllerSlot:
         self._lock = threading.Lock()
         self.swaps = 0
         self.last_swap_tick: int | None = None
-        self._deferred: list[tuple[Future, object, bool]] = []  # (future, result or exception, is_error)
+        self._deferred: list[tuple[Future, dict | BaseException]] = []  # (future, its result or exception)
         self._defer = False
         #: called with each requested controller in the requesting thread, after warm_up (HILLoop: the compiled
         #: tick's tables for it, Python work that would otherwise fall on the tick after the swap)
@@ -117,18 +118,20 @@ class ControllerSlot:
         if not req.future.set_running_or_notify_cancel():
             return None
         if req.kind == "swap":
-            req.installed.controller.reset()  # type: ignore[union-attr]
-            self.previous, self.active = self.active, req.installed  # type: ignore[assignment]
+            installed = _installed(req)
+            installed.controller.reset()
+            self.previous, self.active = self.active, installed
         elif req.kind == "rollback":
             if self.previous is None:
-                self._settle(req.future, LookupError("no previous controller to roll back to"), True)
+                self._settle(req.future, LookupError("no previous controller to roll back to"))
                 return "rollback_refused"
             self.active.controller.reset()
             self.previous.controller.reset()
             self.previous, self.active = self.active, self.previous
         elif req.kind == "shadow":
-            req.installed.controller.reset()  # type: ignore[union-attr]
-            self.shadow = req.installed
+            installed = _installed(req)
+            installed.controller.reset()
+            self.shadow = installed
         elif req.kind == "clear_shadow":
             self.shadow = None
         if req.kind in ("swap", "rollback"):
@@ -136,22 +139,31 @@ class ControllerSlot:
             self.last_swap_tick = tick
         self._settle(req.future, {"tick": tick, "kind": req.kind, "hash": self.active.hash,
                                   "previous_hash": self.previous.hash if self.previous else None,
-                                  "shadow_hash": self.shadow.hash if self.shadow else None}, False)
+                                  "shadow_hash": self.shadow.hash if self.shadow else None})
         return req.kind
 
-    def _settle(self, future: Future, value: object, is_error: bool) -> None:
+    def _settle(self, future: Future, value: dict | BaseException) -> None:
         if self._defer:
-            self._deferred.append((future, value, is_error))
-        elif is_error:
-            future.set_exception(value)  # type: ignore[arg-type]
+            self._deferred.append((future, value))
         else:
-            future.set_result(value)
+            _resolve(future, value)
 
     def resolve_deferred(self) -> None:
         """Resolve the futures of requests applied with defer=True (the loop, after its tick's write)."""
         while self._deferred:
-            future, value, is_error = self._deferred.pop()
-            if is_error:
-                future.set_exception(value)  # type: ignore[arg-type]
-            else:
-                future.set_result(value)
+            future, value = self._deferred.pop()
+            _resolve(future, value)
+
+
+def _resolve(future: Future, value: dict | BaseException) -> None:
+    if isinstance(value, BaseException):
+        future.set_exception(value)
+    else:
+        future.set_result(value)
+
+
+def _installed(req: _Request) -> Installed:
+    """A swap's or a shadow's controller (request_swap / request_shadow always give one)."""
+    if req.installed is None:
+        raise UsageError(f"a {req.kind} request without a controller")
+    return req.installed

@@ -81,7 +81,7 @@ class Histogram:
         self.counts = np.zeros(span_us + 1, dtype=np.int64)
         # the same int64 bins as Python ints: add() runs up to three times a tick, and a NumPy scalar
         # read-modify-write boxes a NumPy scalar each way where a memoryview reads and writes Python ints
-        self._bins = memoryview(self.counts)
+        self._bins = self.counts.data
         self.n = 0
         self.max_ns = 0
         self.sum_ns = 0
@@ -235,7 +235,7 @@ def children_at_normal_priority() -> Iterator[None]:
     try:
         yield
     finally:
-        if changed:
+        if changed and policy is not None and param is not None:  # changed: both were read
             os.sched_setscheduler(0, policy, param)
 
 

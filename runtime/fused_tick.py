@@ -51,7 +51,7 @@ from core.array_table import (
     u8_2,
 )
 from core.errors import UsageError
-from core.interfaces import Controller
+from core.interfaces import Controller, ReceiveRing
 from core.numba_cache import tie_cache_to_sources
 from drivers import frame_kernel, record_ring
 from drivers.codec import MODE_NORMAL, MODE_SAFE
@@ -231,7 +231,7 @@ class TickTables:
         self.firing = np.full(max(1, self.n_rules), np.nan)
         #: the kernel encodes the command frames (into commands.payload) when the writer gave its tables
         self.encodes = commands is not None and commands.layout.shape[0] == n_dampers
-        if self.encodes:
+        if commands is not None and self.encodes:
             frames = (commands.layout, commands.scale, commands.crc, commands.payload)
         else:  # never read: the writer encodes in its write
             frames = (np.zeros((n_dampers, 4), dtype=np.int64), np.zeros((n_dampers, 2)), np.zeros(256, dtype=np.uint8),
@@ -239,16 +239,16 @@ class TickTables:
         self._arrays = [guard.out, guard.hold, guard.vmax_V, guard.state, guard.params, self.offsets, self.cmd,
                         self.shadow, self.firing, *frames, self.load_cells, self.force_age]
         #: the reader's receive ring (a RecordRing) the kernel reads with read=True (set_receive_ring)
-        self.rx_ring: object | None = None
+        self.rx_ring: ReceiveRing | None = None
         self._build_table((np.zeros(RECORD_SIZE, dtype=np.uint8), np.zeros(3, dtype=np.int64)))
         self.no_fis = np.zeros(1, dtype=np.int64)  # fis_on False: never read
         # id(controller) -> (controller, its FISTables or None); the entry keeps both alive
         self._programs: dict[int, tuple[object, FISTables | None]] = {}
 
-    def set_receive_ring(self, ring: object) -> None:
+    def set_receive_ring(self, ring: ReceiveRing) -> None:
         """The reader's RecordRing (its ``array`` and ``ctr``), read by the kernel when asked (read=True); set again
         when the reader's ring changes (a reopened bus)."""
-        self._build_table((ring.array, ring.ctr))  # type: ignore[attr-defined]
+        self._build_table((ring.array, ring.ctr))
         self.rx_ring = ring
 
     def _build_table(self, rx: tuple[np.ndarray, np.ndarray]) -> None:

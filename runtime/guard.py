@@ -93,7 +93,7 @@ class SafetyGuard:
         self.out = np.zeros(self.n)  # the command written last (reused every tick)
         self.hold = np.zeros(self.n)  # the output when the safe state was entered (hold-ramp)
         self.state = np.zeros(G_N, dtype=np.int64)
-        self._s = memoryview(self.state)  # Python ints from the same memory (no NumPy scalar boxed per read)
+        self._s = self.state.data  # Python ints from the same memory (no NumPy scalar boxed per read)
         ramp_ticks = max(1, round(cfg.hold_ramp_s / cfg.dt_s)) if cfg.hold_ramp_s > 0 else 0
         self.params = np.array([cfg.slew_V_per_s * cfg.dt_s, ramp_ticks, cfg.recover_ticks,
                                 SAFE_STATES.index(cfg.safe_state)], dtype=np.float64)

@@ -271,11 +271,11 @@ class HILLoop:
         self._read_failing = False
         return True
 
-    def _receive(self, tick: int) -> bool:
+    def _receive(self, records: RecordReader, tick: int) -> bool:
         """The read stage's receive (what arrived into the reader's ring; the kernel decodes it): False when it
         failed (a bus fault for this tick)."""
         try:
-            self._records.receive()  # type: ignore[union-attr]  # only called when there is one
+            records.receive()
         except (QuakeloopError, OSError) as exc:
             self._read_error(tick, exc)
             return False
@@ -318,8 +318,8 @@ class HILLoop:
             and slot.shadow is None
         if lockstep_read_ok is not None:
             read_ok = lockstep_read_ok
-        elif read_in_kernel:
-            read_ok = self._receive(tick)
+        elif read_in_kernel and records is not None:  # (read_in_kernel implies a records reader)
+            read_ok = self._receive(records, tick)
             read_in_kernel = read_ok
         else:
             read_ok = self._read(tick)

@@ -363,7 +363,7 @@ def export_table(rec: Recording) -> ExportTable:
     ticks = ticks[first:last + 1]
     grid = np.arange(int(ticks[0]), int(ticks[-1]) + 1)
     slot = ticks - grid[0]
-    out = {"time_s": grid / rate_hz}
+    out: dict[str, np.ndarray] = {"time_s": grid / rate_hz}
     for k, v in cols.items():
         filled = np.full(len(grid), np.nan)
         filled[slot] = v[first:last + 1]
@@ -447,7 +447,7 @@ def _write_mat(path: Path, table: ExportTable) -> None:
     """One variable per column (MATLAB names), plus ``meta_json`` (the sidecar's text) and ``gap_rows``."""
     from scipy.io import savemat
 
-    variables = {k: v.reshape(-1, 1) for k, v in table.columns.items()}
+    variables: dict[str, np.ndarray | str] = {k: v.reshape(-1, 1) for k, v in table.columns.items()}
     variables["meta_json"] = json.dumps(table.meta, default=str)
     savemat(path, variables, do_compression=True)
 

@@ -30,11 +30,15 @@ import sys
 import time
 import uuid
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from core.errors import UsageError
 from runtime.fixed_rate import children_at_normal_priority
+
+if TYPE_CHECKING:  # rerun is imported where a sink opens: a run without one never loads it
+    from rerun.blueprint import Blueprint, ScalarAxis
 
 RERUN_MODES = ("spawn", "connect", "serve", "save")
 STORY_HEIGHT_M = 3.0
@@ -102,7 +106,7 @@ def labelled_range(peak: float) -> tuple[float, float]:
 
 
 def blueprint(n_floors: int, damper_names: tuple[str, ...], has_firing: bool,
-              y_ranges: dict[str, tuple[float, float]] | None = None) -> object:
+              y_ranges: dict[str, tuple[float, float]] | None = None) -> Blueprint:
     """The wall-screen layout: signals left, the frame and rule firing in the middle, the loop's health right.
 
     y_ranges: fixed y scales by FITTED_PANELS name (a saved file's final layout); else the viewer's auto range.
@@ -112,7 +116,7 @@ def blueprint(n_floors: int, damper_names: tuple[str, ...], has_firing: bool,
     legend = rrb.PlotLegend(corner="RightTop", visible=True)
     ranges = y_ranges or {}
 
-    def axis(panel: str) -> object:
+    def axis(panel: str) -> ScalarAxis | None:
         return rrb.ScalarAxis(range=ranges[panel]) if panel in ranges else None
 
     signals = [rrb.TimeSeriesView(origin="/", contents=["/truth/ground_accel", "/sensors/accel"],
@@ -332,7 +336,7 @@ class RerunSink:
             self._ranges_shown = ranges
             self.rec.send_blueprint(self.fitted_blueprint(), make_active=True, make_default=True)
 
-    def fitted_blueprint(self) -> object:
+    def fitted_blueprint(self) -> Blueprint:
         """The layout with y scales fitted to the peaks seen so far (what a saved file opens with)."""
         ranges = self.fitted_ranges()
         return blueprint(self.n_floors, self.damper_names, self.n_rules > 0, ranges)

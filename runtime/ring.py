@@ -73,7 +73,7 @@ class TickRing:
         self.columns: dict[str, np.ndarray] = {name: self.buffer[:, a:b] for name, (a, b) in self.offsets.items()}
         # the counters through a memoryview: the same int64 words, read and written as Python ints (a NumPy
         # scalar read-modify-write boxes NumPy scalars, four of them a tick); replaced with the views (release())
-        self._ctr_view = memoryview(self._ctr)
+        self._ctr_view = self._ctr.data
         # head: next row the producer writes (monotonic; index = head % capacity); tail: next row to drain
         self._claimed = -1
 
@@ -99,7 +99,7 @@ class TickRing:
         self.columns = {}
         self.buffer = np.empty((0, self.width))
         self._ctr = self._ctr.copy()
-        self._ctr_view = memoryview(self._ctr)  # the old view goes with its last reference, as the old array did
+        self._ctr_view = self._ctr.data  # the old view goes with its last reference, as the old array did
 
     # -- producer (tick thread) -------------------------------------------------------------------
     def claim(self) -> int:

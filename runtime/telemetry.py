@@ -20,11 +20,16 @@ import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from runtime.recording import RecordingWriter
 from runtime.ring import TickRing
+
+if TYPE_CHECKING:  # the hints only: a loop without these sinks needs neither module
+    from runtime.rerun_view import RerunSink
+    from runtime.telemetry_process import TelemetryProcess
 
 log = logging.getLogger("quakeloop.runtime")
 
@@ -40,8 +45,8 @@ class Telemetry:
     """Owns the consumer side of the ring; start() / stop() around the loop's run."""
 
     def __init__(self, ring: TickRing, *, events: deque | None = None, recorder: RecordingWriter | None = None,
-                 rerun: object | None = None, period_s: float = 0.02, flush_s: float = 0.2,
-                 process: object | None = None) -> None:
+                 rerun: RerunSink | None = None, period_s: float = 0.02, flush_s: float = 0.2,
+                 process: TelemetryProcess | None = None) -> None:
         if process is not None and (recorder is not None or rerun is not None):
             raise ValueError("with a telemetry process the recording and Rerun belong to the process")
         self.ring = ring
@@ -88,8 +93,8 @@ class Telemetry:
         else:
             self._drain_once()
             self._flush_recording()
-        if self.process is not None and not self.process.closed:  # type: ignore[attr-defined]
-            self.process_stats = self.process.stop()  # type: ignore[attr-defined]
+        if self.process is not None and not self.process.closed:
+            self.process_stats = self.process.stop()
 
     def _run(self) -> None:
         next_flush = time.monotonic() + self.flush_s
@@ -105,7 +110,7 @@ class Telemetry:
         t0 = time.perf_counter()
         events = self._pop_events()
         if self.process is not None:  # the child drains the ring; here: its events, and the taps
-            self.process.send_events(events)  # type: ignore[attr-defined]
+            self.process.send_events(events)
             with self._taps_lock:
                 tapped = bool(self._taps)
             if tapped:
@@ -117,16 +122,16 @@ class Telemetry:
         batch = self.ring.drain()
         if self.recorder is not None and events:
             self._guarded("recording", self.recorder.append_events, events)
-        if self.rerun is not None and events:
+        if (rerun := self.rerun) is not None and events:
             # the method looked up inside the guard: a sink without it is a broken sink, counted, not a dead thread
-            self._guarded("rerun", lambda ev: self.rerun.log_events(ev), events)  # type: ignore[union-attr]
+            self._guarded("rerun", lambda ev: rerun.log_events(ev), events)
         if batch is not None:
             self.rows += len(batch["tick"])
             self.batches += 1
             if self.recorder is not None:
                 self._guarded("recording", self.recorder.append, batch)
             if self.rerun is not None:
-                self._guarded("rerun", self.rerun.send, batch)  # type: ignore[attr-defined]
+                self._guarded("rerun", self.rerun.send, batch)
             self._call_taps(batch)
         self.busy_s += time.perf_counter() - t0
 
@@ -166,8 +171,8 @@ class Telemetry:
             log.warning("telemetry %s sink failed (%d times): %s", sink, self.sink_errors[sink], self.last_error)
 
     def _flush_recording(self) -> None:
-        if self.recorder is not None:
-            self._guarded("recording", lambda _: self.recorder.flush(), None)  # type: ignore[union-attr]
+        if (recorder := self.recorder) is not None:
+            self._guarded("recording", lambda _: recorder.flush(), None)
 
     def stats(self) -> dict:
         if self.process is not None:

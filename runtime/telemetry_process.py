@@ -188,21 +188,21 @@ def child_main(conn: Connection) -> None:
     schema, capacity, sinks = spec["schema"], spec["capacity"], spec["sinks"]
     shm = SharedMemory(name=spec["shm"])
     # the parent created (and will unlink) the block; without this the child's tracker would warn or unlink it
-    resource_tracker.unregister(shm._name, "shared_memory")  # type: ignore[attr-defined]
+    resource_tracker.unregister(shm._name, "shared_memory")  # type: ignore[attr-defined]  # the tracked name
     ring = TickRing(schema, capacity, shared=shm, fresh=False)
     try:
         drainer = _Drainer(ring, sinks)
     except Exception as exc:  # noqa: BLE001 - any failure to open a sink goes back to the parent, named
-        conn.send(("error", {"type": type(exc).__name__, "message": str(exc)}))  # type: ignore[attr-defined]
+        conn.send(("error", {"type": type(exc).__name__, "message": str(exc)}))
         ring.release()
         shm.close()
         return
-    conn.send(("ready", {"rerun_url": drainer.rerun_url, "pid": os.getpid()}))  # type: ignore[attr-defined]
+    conn.send(("ready", {"rerun_url": drainer.rerun_url, "pid": os.getpid()}))
     reason = drainer.serve(conn, parent)
     stats = drainer.close()
     stats["end"] = reason
     try:
-        conn.send(("stats", stats))  # type: ignore[attr-defined]
+        conn.send(("stats", stats))
     except (BrokenPipeError, OSError):
         pass  # the parent is gone; the recording is closed and readable
     ring.release()
@@ -232,21 +232,21 @@ class _Drainer:
         self.sink_errors = {"recording": 0, "rerun": 0}
         self.last_error = ""
 
-    def serve(self, conn: object, parent: int) -> str:
+    def serve(self, conn: Connection, parent: int) -> str:
         next_flush = time.monotonic() + self.cfg.flush_s
         while True:
             try:
-                ready = conn.poll(self.cfg.period_s)  # type: ignore[attr-defined]
-                msg = conn.recv() if ready else None  # type: ignore[attr-defined]
+                ready = conn.poll(self.cfg.period_s)
+                msg = conn.recv() if ready else None
             except (EOFError, OSError):
                 return "parent gone (pipe closed)"
             if msg is not None:
                 kind, payload = msg
                 if kind == "events":
-                    if self.recorder is not None:
-                        self._guarded("recording", lambda p: self.recorder.append_events(p), payload)  # type: ignore[union-attr]
-                    if self.sink is not None:
-                        self._guarded("rerun", lambda p: self.sink.log_events(p), payload)  # type: ignore[union-attr]
+                    if (recorder := self.recorder) is not None:
+                        self._guarded("recording", lambda p: recorder.append_events(p), payload)
+                    if (sink := self.sink) is not None:
+                        self._guarded("rerun", lambda p: sink.log_events(p), payload)
                 elif kind == "stop":
                     return "stop"
             self.drain()
@@ -262,15 +262,15 @@ class _Drainer:
         if batch is not None:
             self.rows += len(batch["tick"])
             self.batches += 1
-            if self.recorder is not None:
-                self._guarded("recording", lambda b: self.recorder.append(b), batch)  # type: ignore[union-attr]
-            if self.sink is not None:
-                self._guarded("rerun", lambda b: self.sink.send(b), batch)  # type: ignore[union-attr]
+            if (recorder := self.recorder) is not None:
+                self._guarded("recording", lambda b: recorder.append(b), batch)
+            if (sink := self.sink) is not None:
+                self._guarded("rerun", lambda b: sink.send(b), batch)
         self.busy_s += time.perf_counter() - t0
 
     def _flush(self) -> None:
-        if self.recorder is not None:
-            self._guarded("recording", lambda _: self.recorder.flush(), None)  # type: ignore[union-attr]
+        if (recorder := self.recorder) is not None:
+            self._guarded("recording", lambda _: recorder.flush(), None)
 
     def _guarded(self, name: str, fn: Callable[[Any], object], arg: object) -> None:
         """Run one sink call; the lookup of the sink's method is inside fn, so a sink without it is counted too."""
@@ -284,10 +284,10 @@ class _Drainer:
 
     def close(self) -> dict:
         self.drain()
-        if self.recorder is not None:
-            self._guarded("recording", lambda _: self.recorder.close(None), None)  # type: ignore[union-attr]
-        if self.sink is not None:
-            self._guarded("rerun", lambda _: self.sink.close(), None)  # type: ignore[union-attr]
+        if (recorder := self.recorder) is not None:
+            self._guarded("recording", lambda _: recorder.close(None), None)
+        if (sink := self.sink) is not None:
+            self._guarded("rerun", lambda _: sink.close(), None)
         return {"rows": self.rows, "batches": self.batches, "sink_errors": dict(self.sink_errors),
                 "busy_s": round(self.busy_s, 3), "last_error": self.last_error, "pid": os.getpid()}
 

@@ -31,7 +31,9 @@ import logging
 import os
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import can
 import numpy as np
@@ -48,6 +50,9 @@ from drivers.codec import (
 from drivers.rig_config import RigConfig
 from sim_plant.ground_motion import GroundMotion
 from sim_plant.plant import SimulatedPlant, System, load_system
+
+if TYPE_CHECKING:
+    from sim_plant.effects import EffectSet
 
 log = logging.getLogger("quakeloop.plant")
 
@@ -82,7 +87,7 @@ class PlantNode:
     """The simulated rig behind a python-can bus (socketcan vcan0, or the in-process virtual bus)."""
 
     def __init__(self, rig: RigConfig, bus: can.BusABC, system: System | None = None,
-                 motion: GroundMotion | None = None, *, lockstep: bool = True, effects: object | None = None,
+                 motion: GroundMotion | None = None, *, lockstep: bool = True, effects: EffectSet | None = None,
                  codec: RigCodec | None = None, lockstep_timeout_s: float = 2.0, max_cmd_timeouts: int = 3,
                  start_timeout_s: float = 60.0, wait_start: bool | None = None,
                  duration_s: float | None = None, phase_s: float | None = None,
@@ -100,14 +105,14 @@ class PlantNode:
             raise ConfigError(f"system {nominal.name} has dampers {nominal.damper_names}, rig {rig.name} drivers "
                               f"{rig.damper_names}; use the rig config of that system")
         self.effects = effects
-        self.system = effects.apply_to_system(nominal) if effects is not None else nominal  # type: ignore[attr-defined]
+        self.system = effects.apply_to_system(nominal) if effects is not None else nominal
         ag = motion.resampled(nominal.dt_s).accel_mps2
         n = len(ag) if duration_s is None else min(len(ag), int(round(duration_s * rig.rate_hz)) + 1)
         if n < 1:
             raise ConfigError(f"duration {duration_s} s leaves no samples of {motion.name}")
         self.motion = motion
         self._ag = ag[:n]
-        self._ag_true = np.asarray(effects.ground_accel(self._ag), dtype=float) if effects is not None else self._ag  # type: ignore[attr-defined]
+        self._ag_true = np.asarray(effects.ground_accel(self._ag), dtype=float) if effects is not None else self._ag
         self.lockstep = lockstep
         self.wait_start = lockstep if wait_start is None else wait_start
         self.lockstep_timeout_s = lockstep_timeout_s
@@ -261,7 +266,7 @@ class PlantNode:
                 if stop:
                     return "stopped", "runtime heartbeat 'stopped'"
             # a copy: pending is overwritten by the command of this tick before the step uses `applied`
-            applied = effects.commands(pending, k) if effects is not None else pending.copy()  # type: ignore[attr-defined]
+            applied = effects.commands(pending, k) if effects is not None else pending.copy()
             accel, drift, force = plant.outputs(applied)
             self._publish(codec, send, plant, tick, k, accel[0], drift[0], force[0])
             res.samples = k + 1
@@ -274,32 +279,32 @@ class PlantNode:
         res.last_cmd_V = [float(v) for v in pending]
         return "done", ""
 
-    def _publish(self, codec: RigCodec, send: object, plant: SimulatedPlant, tick: int, k: int,
+    def _publish(self, codec: RigCodec, send: Callable[[can.Message], None], plant: SimulatedPlant, tick: int, k: int,
                  accel: np.ndarray, drift: np.ndarray, force: np.ndarray) -> None:
         """Truth and load cells first, then the accelerometers: a lockstep reader that has all floors has the
         tick's truth and measured forces too."""
         effects, nf = self.effects, self._nf
         ground = float(self._ag[k])
         if effects is not None:
-            meas = effects.sensors(accel, k)  # type: ignore[attr-defined]
-            disp = [effects.measure(f"disp_{j + 1}_m", float(plant.displacement_m[0, j]), k)  # type: ignore[attr-defined]
+            meas = effects.sensors(accel, k)
+            disp = [effects.measure(f"disp_{j + 1}_m", float(plant.displacement_m[0, j]), k)
                     for j in range(nf)]
             drift = np.diff(np.asarray(disp), prepend=0.0)
-            force = np.array([effects.measure(f"damper_{d}_force_N", float(force[j]), k)  # type: ignore[attr-defined]
+            force = np.array([effects.measure(f"damper_{d}_force_N", float(force[j]), k)
                               for j, d in enumerate(self.rig.damper_names)])
-            ground = float(effects.measure("ground_accel_mps2", ground, k))  # type: ignore[attr-defined]
+            ground = float(effects.measure("ground_accel_mps2", ground, k))
         else:
             meas = accel
         for msg in codec.encode_truth(tick, drift[:nf], force, ground):
-            send(msg)  # type: ignore[operator]
+            send(msg)
         for d in self._load_cells:
             f = float(force[d])
             if f == f:
-                send(codec.encode_force(d, f, tick))  # type: ignore[operator]
+                send(codec.encode_force(d, f, tick))
             else:  # a collapsed model: the load cell reports saturation (the reader refuses it, reason range)
-                send(codec.encode_force(d, 0.0, tick, STATUS_SATURATED))  # type: ignore[operator]
+                send(codec.encode_force(d, 0.0, tick, STATUS_SATURATED))
         for i in range(nf):
-            send(codec.encode_accel(i, float(meas[i]), tick))  # type: ignore[operator]
+            send(codec.encode_accel(i, float(meas[i]), tick))
 
     def _sleep_until(self, deadline_ns: int, period_ns: int) -> int:
         """Sleep to an absolute deadline; returns the shift (ns) to apply to the schedule.

@@ -26,6 +26,7 @@ from sim_plant.record_args import add_record_arguments
 
 if TYPE_CHECKING:
     from sim_plant.can_node import PlantRunResult
+    from sim_plant.effects import EffectSet
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -46,7 +47,7 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
-def _effects(specs: list[str]) -> object | None:
+def _effects(specs: list[str]) -> EffectSet | None:
     if not specs:
         return None
     if importlib.util.find_spec("sim_plant.effects") is None:
@@ -76,7 +77,7 @@ def main(argv: list[str]) -> int:
     return 0 if result.state in ("done", "stopped") else 1
 
 
-def _run(args: argparse.Namespace, rig: RigConfig, effects: object | None, bus: can.BusABC) -> PlantRunResult:
+def _run(args: argparse.Namespace, rig: RigConfig, effects: EffectSet | None, bus: can.BusABC) -> PlantRunResult:
     # numba kernels are imported only once the arguments and the bus are known to be good
     from runtime.gc_pauses import frozen_heap
     from sim_plant.can_node import PlantNode

@@ -35,6 +35,7 @@ import tomllib
 from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -151,8 +152,8 @@ class AugmentedBuilding(ShearBuilding):
     def rayleigh_coefficients(self) -> tuple[float, float]:
         return self._main().rayleigh_coefficients()
 
-    def with_changes(self, **changes: object) -> AugmentedBuilding:
-        return dataclasses.replace(self, **changes)  # type: ignore[arg-type]
+    def with_changes(self, **changes: Any) -> AugmentedBuilding:
+        return dataclasses.replace(self, **changes)
 
 
 def with_secondary_oscillator(building: ShearBuilding, floor: int, hz: float, mass_ratio: float,
@@ -209,10 +210,10 @@ ACTUATOR = ("actuator_delay", "actuator_lag")
 
 
 def change_damper(slot: DamperSlot, param: str, factor: float) -> DamperSlot:
-    if not slot.is_bouc_wen:
+    model = slot.model
+    if not isinstance(model, BoucWenParams):
         raise UsageError(f"damper_model: damper {slot.name} is not a Bouc-Wen model; the effect scales a "
                          "Bouc-Wen parameter")
-    model: BoucWenParams = slot.model  # type: ignore[assignment]
     numeric = [f.name for f in dataclasses.fields(model) if isinstance(getattr(model, f.name), float)]
     if param not in numeric:
         raise UsageError(f"damper_model: param={param!r}; choose one of {', '.join(numeric)}")

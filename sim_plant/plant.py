@@ -105,7 +105,7 @@ class System:
         data = {k: getattr(self, k) for k in ("name", "structure", "dampers", "dt_s", "ground_hold",
                                               "command_delay_ticks", "source")}
         data.update(changes)
-        return System(**data)  # type: ignore[arg-type]
+        return System(**data)
 
 
 def load_damper_model(path: Path) -> BoucWenParams | StatelessDamper:
@@ -404,9 +404,9 @@ class SimulatedPlant:
         self._dpar = np.zeros((nd, 19))
         self._nsub = np.ones(nd, dtype=np.int64)
         for j, slot in enumerate(system.dampers):
-            if slot.is_bouc_wen:
-                self._dpar[j] = slot.model.packed()  # type: ignore[union-attr]
-                self._nsub[j] = slot.model.substeps  # type: ignore[union-attr]
+            if isinstance(slot.model, BoucWenParams):  # slot.is_bouc_wen, in a form that types slot.model
+                self._dpar[j] = slot.model.packed()
+                self._nsub[j] = slot.model.substeps
         n = system.n_floors
         self.x = np.zeros((population, 2 * n))
         self.dst = np.zeros((population, nd, N_STATE))
@@ -432,11 +432,11 @@ class SimulatedPlant:
             cmd = self._cmd if cmd_V is None else np.broadcast_to(cmd_V, self._cmd.shape)
             n = self.system.n_floors
             for j, slot in enumerate(self.system.dampers):
-                if not slot.is_bouc_wen:
+                if not isinstance(slot.model, BoucWenParams):  # not slot.is_bouc_wen: a stateless model
                     s = slot.story
                     lo_d = self.x[:, s - 2] if s >= 2 else 0.0
                     lo_v = self.x[:, n + s - 2] if s >= 2 else 0.0
-                    self._fext[:, j] = slot.model.force_N(self.x[:, s - 1] - lo_d,  # type: ignore[union-attr]
+                    self._fext[:, j] = slot.model.force_N(self.x[:, s - 1] - lo_d,
                                                           self.x[:, n + s - 1] - lo_v, cmd[:, j])
         dm = self._dm
         plant_outputs(self.x, self.dst, self._dpar, self._story, mask, self._fext, dm.Ca, dm.Da,

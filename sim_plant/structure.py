@@ -21,6 +21,7 @@ from __future__ import annotations
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import cast
 
 import numpy as np
 from scipy.linalg import eigh, expm
@@ -175,7 +176,7 @@ class ShearBuilding:
         """A copy with some fields replaced (used by system identification and diagnosis)."""
         data = {f: getattr(self, f) for f in self.__dataclass_fields__}
         data.update(changes)
-        return ShearBuilding(**data)  # type: ignore[arg-type]
+        return ShearBuilding(**data)
 
 
 @dataclass(frozen=True)
@@ -259,7 +260,8 @@ def structure_from_dict(data: dict, where: str = "structure") -> ShearBuilding:
             masses_kg=tuple(float(m) for m in data["masses_kg"]),
             story_stiffness_N_per_m=tuple(float(k) for k in data["story_stiffness_N_per_m"]),
             damping_ratio=float(data.get("damping_ratio", 0.0)),
-            rayleigh_modes=tuple(int(i) for i in data.get("rayleigh_modes", (1, 3))),  # type: ignore[arg-type]
+            # two modes: ShearBuilding unpacks them, another count is the ValueError below
+            rayleigh_modes=cast("tuple[int, int]", tuple(int(i) for i in data.get("rayleigh_modes", (1, 3)))),
             story_height_m=float(data.get("story_height_m", 3.0)),
             name=str(data.get("name", where)),
             damping_ratios=None if ratios is None else tuple(float(z) for z in ratios),

@@ -119,7 +119,7 @@ def render_value(v: object) -> str:
         if all(_is_number(x) or isinstance(x, str) for x in v):
             return ", ".join(render_value(x) for x in v)
         if all(isinstance(x, dict) for x in v):
-            return rows_table(v)  # type: ignore[arg-type]
+            return rows_table(v)
         return "<ol>" + "".join(f"<li>{render_value(x)}</li>" for x in v) + "</ol>"
     return html.escape(str(v))
 

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import zenoh
 from cryptography import x509
+from cryptography.hazmat.primitives.asymmetric import ed25519
 from cryptography.x509.oid import NameOID
 
 from core.errors import ConfigError, DeployRejected
@@ -62,8 +63,9 @@ class DeployClient:
         for reply in replies:
             if reply.ok is not None:
                 return json.loads(reply.ok.payload.to_bytes())
-            raise DeployRejected(f"rig {self.rig_name!r} answered {ke} with an error: "
-                                 f"{reply.err.payload.to_bytes().decode(errors='replace')}")
+            err = reply.err  # a reply is ok or err
+            detail = "" if err is None else err.payload.to_bytes().decode(errors="replace")
+            raise DeployRejected(f"rig {self.rig_name!r} answered {ke} with an error: {detail}")
         raise DeployRejected(f"no answer on {ke} from rig {self.rig_name!r} at {self.endpoint}: the rig is not "
                              f"running a deploy service, or certificate {str(self.cert)!r} is not authorized for "
                              "this key by the rig's access control ([deploy] deployers / monitors)")
@@ -78,12 +80,14 @@ class DeployClient:
         ack["round_trip_ms"] = round((time.perf_counter() - t0) * 1e3, 2)
         return ack
 
-    def sign_and_deploy(self, fis: dict, compat: dict, signing_key: object, mode: str = "swap") -> dict:
+    def sign_and_deploy(self, fis: dict, compat: dict, signing_key: ed25519.Ed25519PrivateKey,
+                        mode: str = "swap") -> dict:
         """Build the artifact with the rig's next sequence, sign it, send it."""
         artifact = build_artifact(fis, compat, mode, sequence=self.next_sequence())
-        return self.deploy(sign_artifact(artifact, signing_key))  # type: ignore[arg-type]
+        return self.deploy(sign_artifact(artifact, signing_key))
 
-    def rollback(self, signing_key: object, expect_hash: str | None = None, sequence: int | None = None) -> dict:
+    def rollback(self, signing_key: ed25519.Ed25519PrivateKey, expect_hash: str | None = None,
+                 sequence: int | None = None) -> dict:
         now = utc_now()
         req = {"schema": ROLLBACK_SCHEMA, "rig": self.rig_name, "requested_by": who_am_i(),
                "requested_at": stamp(now), "expires_at": stamp(now + dt.timedelta(seconds=DEFAULT_TTL_S)),
@@ -91,7 +95,7 @@ class DeployClient:
         if expect_hash:
             req["expect_hash"] = expect_hash
         t0 = time.perf_counter()
-        ack = self.request("rollback", encode(sign_artifact(req, signing_key)))  # type: ignore[arg-type]
+        ack = self.request("rollback", encode(sign_artifact(req, signing_key)))
         ack["round_trip_ms"] = round((time.perf_counter() - t0) * 1e3, 2)
         return ack
 

@@ -17,7 +17,7 @@ from pathlib import Path
 
 from cryptography import x509
 from cryptography.hazmat.primitives import hashes, serialization
-from cryptography.hazmat.primitives.asymmetric import ec, ed25519
+from cryptography.hazmat.primitives.asymmetric import ec, ed448, ed25519, rsa
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
 from core.errors import ConfigError
@@ -80,6 +80,11 @@ def issue(ca: Issued, out: Path, stem: str, cn: str, *, server: bool, hosts: tup
     """A leaf certificate signed by ca: a server one (SANs = hosts) for the rig, a client one otherwise."""
     ca_cert = x509.load_pem_x509_certificate(ca.cert.read_bytes())
     ca_key = serialization.load_pem_private_key(ca.key.read_bytes(), None)
+    # the CA keys the lab PKI makes (EC) and the other usual signing kinds; e.g. an X25519 key cannot sign
+    if not isinstance(ca_key, ec.EllipticCurvePrivateKey | rsa.RSAPrivateKey | ed25519.Ed25519PrivateKey
+                      | ed448.Ed448PrivateKey):
+        raise ConfigError(f"{ca.key}: not a key that can sign certificates; make the lab PKI with "
+                          "scripts/make_rig_pki.py")
     key = ec.generate_private_key(ec.SECP256R1())
     now = dt.datetime.now(dt.UTC)
     sans: list[x509.GeneralName] = []
@@ -96,7 +101,7 @@ def issue(ca: Issued, out: Path, stem: str, cn: str, *, server: bool, hosts: tup
                .add_extension(x509.ExtendedKeyUsage([usage]), critical=False))
     if sans:
         builder = builder.add_extension(x509.SubjectAlternativeName(sans), critical=False)
-    cert = builder.sign(ca_key, hashes.SHA256())  # type: ignore[arg-type]
+    cert = builder.sign(ca_key, hashes.SHA256())
     issued = Issued(out / f"{stem}.pem", out / f"{stem}.key")
     issued.cert.write_bytes(cert.public_bytes(_PEM))
     _write_key(key, issued.key)

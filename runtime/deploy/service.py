@@ -49,6 +49,7 @@ import queue
 import threading
 import time
 from collections.abc import Callable
+from concurrent.futures import Future
 from concurrent.futures import TimeoutError as FutureTimeout
 from pathlib import Path
 
@@ -56,7 +57,7 @@ import numpy as np
 import zenoh
 
 from core.errors import DeployRejected, QuakeloopError
-from runtime.controller_slot import ControllerSlot
+from runtime.controller_slot import ControllerSlot, Installed
 from runtime.deploy.admission import Admission, Policy, admit
 from runtime.deploy.artifact import check_fresh, peek_size
 from runtime.deploy.audit import AuditLog, read_audit
@@ -76,7 +77,7 @@ def _jsonable(obj: object) -> object:
     if isinstance(obj, np.generic):
         return obj.item()
     if hasattr(obj, "__dataclass_fields__"):
-        return {k: getattr(obj, k) for k in obj.__dataclass_fields__}  # type: ignore[attr-defined]
+        return {k: getattr(obj, k) for k in obj.__dataclass_fields__}
     if hasattr(obj, "__dict__"):
         return vars(obj)
     return str(obj)
@@ -104,7 +105,7 @@ class DeployService:
         of a deploy starts after it, so it runs while the loop sleeps."""
         self.cfg, self.facts, self.slot, self.status_fn, self.audit = cfg, facts, slot, status_fn, audit
         self._idle = idle_wait or (lambda: None)
-        self.trusted = load_trusted_keys(cfg.trusted_keys)  # type: ignore[arg-type]
+        self.trusted = load_trusted_keys(cfg.trusted_keys)
         self.key_ids = {cn: tuple(key_id(load_public_key(p)) for p in paths) for cn, paths in cfg.deployers.items()}
         self.counters = {"deploys": 0, "shadows": 0, "rollbacks": 0, "rejected": 0, "refused_busy": 0,
                          "telemetry_sent": 0}
@@ -119,7 +120,7 @@ class DeployService:
         self._pool: VerifierProcess | None = None
         self._session: zenoh.Session | None = None
         self._entities: list = []
-        self._publisher = None
+        self._publisher: zenoh.Publisher | None = None
         # the telemetry thread puts while close() (another thread) may undeclare: zenoh's publisher is not safe
         # to use from both at once (seen: "Already mutably borrowed" raised in the telemetry thread at close)
         self._publisher_lock = threading.Lock()
@@ -132,7 +133,7 @@ class DeployService:
     # -- lifecycle -----------------------------------------------------------------------------------
     def start(self, add_tap: Callable[[Callable[[object], None]], object] | None = None) -> DeployService:
         if self.cfg.verify_in_subprocess:
-            self._pool = VerifierProcess(self.facts, self.cfg.trusted_keys)  # type: ignore[arg-type]
+            self._pool = VerifierProcess(self.facts, self.cfg.trusted_keys)
         warm_up(len(self.facts.dampers))
         try:
             self._session = zenoh.open(server_config(self.cfg, self.facts.name))
@@ -202,11 +203,11 @@ class DeployService:
     def status(self) -> dict:
         slot = self.slot
 
-        def facts(inst: object) -> dict | None:
+        def facts(inst: Installed | None) -> dict | None:
             if inst is None:
                 return None
-            meta = inst.meta  # type: ignore[attr-defined]
-            return {"name": getattr(inst.controller, "name", ""), "hash": meta.get("hash", ""),  # type: ignore
+            meta = inst.meta
+            return {"name": getattr(inst.controller, "name", ""), "hash": meta.get("hash", ""),
                     "deployed_by": meta.get("deployed_by"), "deployed_at": meta.get("deployed_at"),
                     "signer_cn": meta.get("signer_cn"), "key_id": meta.get("key_id")}
 
@@ -230,7 +231,8 @@ class DeployService:
     def _enqueue(self, query: zenoh.Query, cn: str, kind: str, expected: str) -> None:
         """Quick checks before anything is copied or queued; a refusal is answered at once."""
         t_recv = time.perf_counter()
-        size = len(query.payload) if query.payload is not None else 0
+        payload = query.payload
+        size = len(payload) if payload is not None else 0
         try:
             if str(query.key_expr) != expected:  # a wildcard query would reach every deployer's queryable
                 raise DeployRejected(f"query on {query.key_expr} refused: send to {expected} exactly")
@@ -241,7 +243,7 @@ class DeployService:
                     self.counters["refused_busy"] += 1
                     raise DeployRejected(f"rig busy: {self._queue_depth} deploy(s) already wait behind the one being "
                                          "checked; retry in a few seconds")
-            item = (query, cn, kind, query.payload.to_bytes() if size else b"", t_recv)
+            item = (query, cn, kind, payload.to_bytes() if payload is not None and size else b"", t_recv)
             try:
                 (self._work if kind == "deploy" else self._rollbacks).put_nowait(item)
             except queue.Full:
@@ -333,11 +335,11 @@ class DeployService:
                 "previous_hash": result["previous_hash"], "active_hash": result["hash"],
                 "shadow_hash": result["shadow_hash"], "timing": checks["timing"], "cost": cost}
 
-    def _await(self, fut: object, what: str) -> dict:
+    def _await(self, fut: Future, what: str) -> dict:
         try:
-            return fut.result(timeout=self.cfg.swap_timeout_s)  # type: ignore[attr-defined]
+            return fut.result(timeout=self.cfg.swap_timeout_s)
         except FutureTimeout:
-            fut.cancel()  # type: ignore[attr-defined]
+            fut.cancel()
             raise DeployRejected(f"the loop did not reach a tick boundary within {self.cfg.swap_timeout_s} s, so the "
                                  f"{what} was withdrawn; is the run active?") from None
 
@@ -435,7 +437,7 @@ def start_deploy_service(rig: object, slot: ControllerSlot, status_fn: Callable[
                          idle_wait: Callable[[], None] | None = None) -> DeployService:
     """Validate ``rig.deploy``, open the TLS router, serve deploy/rollback/status and publish telemetry."""
     section = rig.get("deploy") if isinstance(rig, dict) else getattr(rig, "deploy", None)
-    cfg = DeployConfig.from_section(section, _base_dir(rig))  # type: ignore[arg-type]
+    cfg = DeployConfig.from_section(section, _base_dir(rig))
     facts = rig_facts(rig, cfg.raw)
     log = AuditLog(cfg.audit_log, facts.name, audit)
     return DeployService(cfg, facts, slot, status_fn, log, idle_wait).start(add_tap)

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import base64
 import hashlib
+from collections.abc import Sequence
 from pathlib import Path
 
 from cryptography.exceptions import InvalidSignature
@@ -46,7 +47,7 @@ def load_public_key(path: str | Path) -> ed25519.Ed25519PublicKey:
     return key
 
 
-def load_trusted_keys(paths: list[str | Path]) -> dict[str, ed25519.Ed25519PublicKey]:
+def load_trusted_keys(paths: Sequence[str | Path]) -> dict[str, ed25519.Ed25519PublicKey]:
     keys = {}
     for p in paths:
         pub = load_public_key(p)

@@ -11,6 +11,7 @@ import re
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -54,7 +55,8 @@ class RigFacts:
                 "v_max_V": self.v_max_V, "rate_hz": self.rate_hz}
 
 
-def _get(obj: object, *names: str, default: object = None) -> object:
+def _get(obj: object, *names: str, default: object = None) -> Any:
+    """The first of names in a rig (a RigConfig's attribute or a plain dict's key): whatever the config holds."""
     for n in names:
         if isinstance(obj, dict) and n in obj:
             return obj[n]
@@ -198,15 +200,15 @@ def _check_sourced(fis: FIS, rig: RigFacts) -> list[str]:
     return problems
 
 
-def validate_structure(doc: object, rig: RigFacts) -> FIS:
+def validate_structure(doc: dict, rig: RigFacts) -> FIS:
     """The engine's validated model of doc, checked against rig; one DeployRejected lists every problem."""
     bad = all_numbers_finite(doc)
     if bad:
         raise DeployRejected(f"FIS has NaN/inf parameters at {', '.join(bad[:8])}{' ...' if len(bad) > 8 else ''}; "
                              "every centre, width and range must be a finite number")
     fis = parse_fis(doc)  # schema, MF types/params, rules referring to existing MFs (the engine's checks)
-    inputs = _check_inputs(fis, units(doc, "inputs"), rig) if fis.is_accel_only else _check_sourced(fis, rig)  # type: ignore[arg-type]
-    problems = inputs + _check_outputs(fis, units(doc, "outputs"), rig)  # type: ignore[arg-type]
+    inputs = _check_inputs(fis, units(doc, "inputs"), rig) if fis.is_accel_only else _check_sourced(fis, rig)
+    problems = inputs + _check_outputs(fis, units(doc, "outputs"), rig)
     if problems:
         raise DeployRejected(f"controller {fis.name!r} does not fit rig {rig.name!r}: " + "; ".join(problems))
     return fis
@@ -382,14 +384,14 @@ class Verdict:
                 "preflight": self.preflight}
 
 
-def validate(fis: object, rig: RigFacts, run_preflight: bool = True, deadline: float | None = None) -> Verdict:
+def validate(fis: dict, rig: RigFacts, run_preflight: bool = True, deadline: float | None = None) -> Verdict:
     """All checks in order (structure, compile, timing, pre-flight); the first failing stage raises.
 
     deadline: a ``time.monotonic`` instant (the rig's validation budget); each stage starts only before it.
     """
     model = validate_structure(fis, rig)
     check_deadline(deadline, "parsing")
-    controller = build_controller(fis, len(rig.dampers), rig.system_name)  # type: ignore[arg-type]
+    controller = build_controller(fis, len(rig.dampers), rig.system_name)
     check_deadline(deadline, "compiling")
     width = model.n_inputs if model.is_accel_only else len(rig.sensors)
     controller.evaluate(np.zeros(width))  # first call: numba dispatch warm-up, not timed

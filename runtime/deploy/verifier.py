@@ -26,13 +26,17 @@ import subprocess
 import sys
 import threading
 import traceback
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import IO, TYPE_CHECKING
 
 from core.errors import DeployRejected, QuakeloopError
 from core.isolated_child import module_argv
 from runtime.deploy.admission import Admission, Policy
 from runtime.fixed_rate import children_at_normal_priority
+
+if TYPE_CHECKING:
+    from runtime.deploy.validation import RigFacts
 
 NICE = 10
 #: the child's start (imports, kernels) and the slack over a request's own budget before it is killed
@@ -43,7 +47,7 @@ BUDGET_MARGIN_S = 5.0
 class VerifierProcess:
     """One long-lived child; ``admit`` is serialized by a lock (the deploy worker is single anyway)."""
 
-    def __init__(self, facts: object, trusted_keys: list[str | Path]) -> None:
+    def __init__(self, facts: RigFacts, trusted_keys: Sequence[str | Path]) -> None:
         """facts: the rig's RigFacts, trusted_keys: the paths of the deployers' keys; both sent once."""
         self._facts, self._keys = facts, [str(p) for p in trusted_keys]
         self._lock = threading.Lock()
@@ -54,18 +58,18 @@ class VerifierProcess:
         with children_at_normal_priority():  # isolated: code planted in the cwd never runs in the verifier
             self._proc = subprocess.Popen(module_argv("runtime.deploy.verifier"), stdin=subprocess.PIPE,
                                           stdout=subprocess.PIPE)
-        self._call({"ping": True, "facts": dataclasses.asdict(self._facts),  # type: ignore[call-overload]
+        self._call({"ping": True, "facts": dataclasses.asdict(self._facts),
                     "trusted_keys": self._keys}, timeout_s=START_TIMEOUT_S)
 
     def _call(self, header: dict, body: bytes = b"", timeout_s: float | None = None) -> tuple[dict, bytes]:
         with self._lock:
             if self._proc.poll() is not None:
                 raise QuakeloopError(f"the deploy verifier process exited (code {self._proc.returncode})")
-            stdin, stdout = self._proc.stdin, self._proc.stdout
+            stdin, stdout = self._pipes()
             try:
-                stdin.write(json.dumps({**header, "size": len(body)}).encode() + b"\n")  # type: ignore[union-attr]
-                stdin.write(body)  # type: ignore[union-attr]
-                stdin.flush()  # type: ignore[union-attr]
+                stdin.write(json.dumps({**header, "size": len(body)}).encode() + b"\n")
+                stdin.write(body)
+                stdin.flush()
             except BrokenPipeError:
                 raise QuakeloopError("the deploy verifier process died while checking an artifact") from None
             # the child writes its reply line in one go after its work: nothing is buffered before it, so select
@@ -75,24 +79,31 @@ class VerifierProcess:
                 self._kill()
                 raise TimedOut(f"the rig's checks did not finish within {timeout_s:.0f} s, so the artifact was "
                                "refused (validation_budget_s); use a smaller controller")
-            line = stdout.readline()  # type: ignore[union-attr]
+            line = stdout.readline()
             if not line:
                 raise QuakeloopError("the deploy verifier process died while checking an artifact")
             reply = json.loads(line)
             size = int(reply.get("size", 0))
-            blob = stdout.read(size)  # type: ignore[union-attr]
+            blob = stdout.read(size)
         if len(blob) != size:
             raise QuakeloopError("the deploy verifier process died while sending a compiled controller")
         if not reply.get("ok"):
             raise DeployRejected(str(reply.get("error")))
         return reply, blob
 
+    def _pipes(self) -> tuple[IO[bytes], IO[bytes]]:
+        """The child's stdin and stdout (it is started with both piped, so neither is None)."""
+        stdin, stdout = self._proc.stdin, self._proc.stdout
+        if stdin is None or stdout is None:
+            raise QuakeloopError("the deploy verifier process was started without its pipes")
+        return stdin, stdout
+
     def _kill(self) -> None:
         self._killed = True
         self._proc.kill()
         self._proc.wait(timeout=5)
-        for pipe in (self._proc.stdin, self._proc.stdout):
-            pipe.close()  # type: ignore[union-attr]
+        for pipe in self._pipes():
+            pipe.close()
 
     def admit(self, payload: bytes, preflight: bool, idle: Callable[[], None] = lambda: None,
               policy: Policy | None = None) -> Admission:
@@ -120,21 +131,22 @@ class VerifierProcess:
         if self._killed:
             return
         if self._proc.poll() is None:
-            self._proc.stdin.close()  # type: ignore[union-attr]
+            self._pipes()[0].close()
             try:
                 self._proc.wait(timeout=5)
             except subprocess.TimeoutExpired:
                 self._proc.kill()
                 self._proc.wait(timeout=5)
-        if not self._proc.stdout.closed:  # type: ignore[union-attr]
-            self._proc.stdout.close()  # type: ignore[union-attr]
+        stdout = self._pipes()[1]
+        if not stdout.closed:
+            stdout.close()
 
 
 class TimedOut(QuakeloopError):
     """The verifier child did not answer in time (it has been killed)."""
 
 
-def _facts(raw: dict) -> object:
+def _facts(raw: dict) -> RigFacts:
     from runtime.deploy.validation import RigFacts
 
     raw["sensors"] = tuple(tuple(s) for s in raw["sensors"])
@@ -160,7 +172,7 @@ def _serve() -> None:
     os.dup2(2, 1)
     stdin = sys.stdin.buffer
     trusted: dict = {}
-    facts = None
+    facts: RigFacts | None = None
     while line := stdin.readline():
         req = json.loads(line)
         body = stdin.read(int(req.get("size", 0)))
@@ -168,12 +180,14 @@ def _serve() -> None:
         try:
             if req.get("ping"):
                 facts = _facts(req["facts"])
-                warm_up(len(facts.dampers))  # type: ignore[attr-defined]
+                warm_up(len(facts.dampers))
                 trusted = load_trusted_keys(req["trusted_keys"])
                 reply: dict = {"ok": True, "result": "pong"}
             else:
                 policy = Policy(**{**req.get("policy", {}), "key_ids": _ids(req.get("policy", {}))})
-                found = admit(body, trusted, facts, bool(req["preflight"]), policy=policy)  # type: ignore[arg-type]
+                if facts is None:
+                    raise QuakeloopError("the deploy verifier was asked to admit before it was given the rig's facts")
+                found = admit(body, trusted, facts, bool(req["preflight"]), policy=policy)
                 blob = pickle.dumps(found.controller, protocol=pickle.HIGHEST_PROTOCOL)
                 reply = {"ok": True, "result": {"meta": found.meta, "checks": found.checks}}
         except (QuakeloopError, LookupError) as exc:

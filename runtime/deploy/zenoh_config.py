@@ -93,7 +93,7 @@ class DeployConfig:
 
     enabled: bool
     endpoint: str
-    ca: Path
+    ca: Path | None
     cert: Path | None
     key: Path | None
     deployers: dict[str, list[Path]]  # CN -> the signing keys that CN may sign with
@@ -156,7 +156,7 @@ class DeployConfig:
         for k in ("cert", "key", "signing_key"):
             if client.get(k) and not Path(client[k]).is_absolute():
                 client[k] = str(base_dir / client[k])
-        return cls(bool(section.get("enabled", False)), endpoint, path("ca", need_endpoint),  # type: ignore[arg-type]
+        return cls(bool(section.get("enabled", False)), endpoint, path("ca", need_endpoint),
                    path("cert", need_server), path("key", need_server), deployers, monitors,
                    path("audit_log", False), _number(section, "telemetry_hz", 50.0, 0.0, 1e6),
                    bool(section.get("server_preflight", False)), _number(section, "swap_timeout_s", 2.0, 0.01, 600),
