@@ -36,6 +36,7 @@ run: install
 
 lint: install-test
 	$(VENV)/bin/ruff check core runtime drivers sim_plant fis analysis control tests bench scripts
+	$(VENV)/bin/mypy
 
 test-unit: install-test
 	$(PY) -m pytest -q -m "not vcan" tests
@@ -49,4 +50,4 @@ bench: install
 	$(PY) bench/run_all.py
 
 clean:
-	rm -rf $(VENV) runs .pytest_cache
+	rm -rf $(VENV) runs .pytest_cache .mypy_cache

@@ -54,8 +54,8 @@ def raw_measures(r: Response | PeakStats, index: int = 0) -> tuple[float, float,
 
 def score(controlled: Response, passive_off: Response) -> Scores:
     c, o = raw_measures(controlled), raw_measures(passive_off)
-    J = [ci / oi if oi > 0 else float("nan") for ci, oi in zip(c, o, strict=True)]
-    return Scores(*J, *c, controlled.peak_force_N())
+    J1, J2, J3, J4 = (ci / oi if oi > 0 else float("nan") for ci, oi in zip(c, o, strict=True))
+    return Scores(J1, J2, J3, J4, *c, controlled.peak_force_N())
 
 
 def score_population(stats: PeakStats, passive_off: tuple[float, float, float, float]) -> np.ndarray:

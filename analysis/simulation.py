@@ -48,7 +48,8 @@ def check_motion(motion: GroundMotion) -> None:
 
 
 def _check_finite(name: str, what: str, values: np.ndarray, dt_s: float) -> None:
-    bad = np.flatnonzero(~np.all(np.isfinite(values.reshape(len(values), -1)), axis=1)) if values.size else []
+    bad: np.ndarray | list[int] = \
+        np.flatnonzero(~np.all(np.isfinite(values.reshape(len(values), -1)), axis=1)) if values.size else []
     if len(bad):
         raise UsageError(f"{name}: non-finite {what} at t = {bad[0] * dt_s:.3f} s (the rig would enter its safe "
                          "state there); check the controller's output universe and the record")
@@ -125,7 +126,7 @@ def simulate(system: System, controller: Controller, motion: GroundMotion, progr
     delay = system.command_delay_ticks
     pending = [np.zeros(nd) for _ in range(delay)]  # commands in flight; 0 V before the first arrives
     bar = _progress(N, f"sim {controller.name}", progress)
-    senses_force = isinstance(controller, ForceSensing)
+    force_sensing = controller if isinstance(controller, ForceSensing) else None
     for k in range(N):
         if bar is not None and k % PROGRESS_TICKS == 0 and k:
             bar.update(PROGRESS_TICKS)
@@ -137,8 +138,8 @@ def simulate(system: System, controller: Controller, motion: GroundMotion, progr
             cmd = pending.pop(0)
         accel, drift, f = plant.outputs(cmd)
         out["accel"][k] = accel[0]
-        if senses_force:  # the dampers' load cells, read in the same tick as the accelerometers
-            controller.sense_force(f[0])
+        if force_sensing is not None:  # the dampers' load cells, read in the same tick as the accelerometers
+            force_sensing.sense_force(f[0])
         if cmd is None:  # zero delay: the command of this tick uses this tick's sensors
             cmd = _clamp(controller.evaluate(accel[0]), v_max, controller.name, k, system.dt_s)
         elif constant is None:

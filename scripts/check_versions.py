@@ -13,7 +13,7 @@ from pathlib import Path
 PINNED = ["numpy", "scipy", "numba", "python-can", "cantools", "eclipse-zenoh", "rerun-sdk",
           "scikit-fuzzy", "matplotlib", "cryptography", "distributed", "pyarrow"]
 #: the test-only extras (``make test``; ``--dev``)
-PINNED_DEV = ["pytest", "pytest-timeout", "ruff", "virtme-ng"]
+PINNED_DEV = ["pytest", "pytest-timeout", "ruff", "mypy", "virtme-ng"]
 
 
 def main() -> int:
