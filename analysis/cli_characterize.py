@@ -80,8 +80,8 @@ def _tests(args: argparse.Namespace) -> tuple[list[DamperTest], list[DamperTest]
     rd1 = dataclasses.replace(ch.RD1, duration_s=args.duration)
     rd2 = dataclasses.replace(ch.RD2, duration_s=args.duration)
     train = ch.run_test_suite(params, rd1, "RD1", fs_hz=args.fs)
-    val = ch.run_test_suite(params, rd2, "RD2", fs_hz=args.fs)
-    return train, val, {"source": "truth model", "damper_config": params.name, "rd1": dataclasses.asdict(rd1),
+    validation = ch.run_test_suite(params, rd2, "RD2", fs_hz=args.fs)
+    return train, validation, {"source": "truth model", "damper_config": params.name, "rd1": dataclasses.asdict(rd1),
                         "rd2": dataclasses.asdict(rd2), "rate_hz": args.fs, "voltages_V": list(ch.VOLTAGES_V)}
 
 

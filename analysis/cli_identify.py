@@ -32,7 +32,7 @@ from core.cli_common import (
     seed_int,
     show_progress,
 )
-from core.errors import UsageError
+from core.errors import DataError, UsageError
 from sim_plant.plant import System, load_system
 from sim_plant.structure import ShearBuilding
 
@@ -123,8 +123,11 @@ def identified_structure(ident: Identification, base: ShearBuilding, name: str) 
     n = len(ident.masses_kg)
     fit = ident.written
     modal = ident.damping_form == "modal"
+    zeta = ident.rayleigh.zeta
+    if not modal and zeta is None:  # a Rayleigh fit always has its ratio
+        raise DataError("the identification's Rayleigh fit has no damping ratio; rerun `quakeloop identify`")
     return ShearBuilding(tuple(float(m) for m in ident.masses_kg), tuple(float(k) for k in fit.k_N_per_m),
-                         0.0 if modal else float(ident.rayleigh.zeta), ident.rayleigh_modes,
+                         0.0 if modal or zeta is None else float(zeta), ident.rayleigh_modes,
                          base.story_height_m if base.n_floors == n else 3.0, name,
                          tuple(float(z) for z in fit.zeta_modes) if modal else None)
 

@@ -48,7 +48,7 @@ class SweepResult:
     def as_dict(self) -> dict:
         rows = []
         for i, v in enumerate(self.volts_V):
-            row = {"volts_V": float(v)}
+            row: dict[str, float | dict[str, float]] = {"volts_V": float(v)}
             row.update({name: float(self.J[i, c]) for c, name in enumerate(J_NAMES)})
             row.update({name: float(self.raw[i, c]) for c, name in enumerate(RAW_NAMES)})
             row["peak_damper_force_N"] = {d: float(self.peak_force_N[i, j]) for j, d in enumerate(self.damper_names)}

@@ -406,7 +406,9 @@ class RerunSink:
                 self._proc.wait(timeout=5)
 
     def _signal_group(self, sig: int) -> None:
+        if self._proc is None:  # called only with the viewer process running
+            return
         try:
-            os.killpg(self._proc.pid, sig)  # type: ignore[union-attr]
+            os.killpg(self._proc.pid, sig)
         except ProcessLookupError:
             pass

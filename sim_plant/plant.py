@@ -42,7 +42,8 @@ CONFIG_DIR = config_path()
 class StatelessDamper(Protocol):
     """A damper force model with no internal state (the thesis's FIS damper models)."""
 
-    name: str
+    @property
+    def name(self) -> str: ...  # read only: a frozen dataclass's field satisfies it
 
     def force_N(self, drift_m: np.ndarray, vel_mps: np.ndarray, cmd_V: np.ndarray) -> np.ndarray:
         """Force on the floor above (N, +x) for arrays of drift, drift velocity and command."""

@@ -24,6 +24,7 @@ from analysis.design.population_fis import GA_GRID_POINTS, ControllerLayout, Pop
 from analysis.design.problem import Problem
 from analysis.evaluation import raw_measures
 from analysis.simulation import simulate_passive_population
+from control.observer import ObserverConfig
 from core.errors import ConfigError
 from core.numba_cache import tie_cache_to_sources
 from sim_plant.ground_motion import GroundMotion
@@ -74,7 +75,7 @@ class MemberSimulator:
     """Raw measures of a population on a record: the member kernel where it applies, else the per-tick path."""
 
     def __init__(self, system: System, layout: ControllerLayout, n_grid: int = GA_GRID_POINTS,
-                 observer_config: object = None) -> None:
+                 observer_config: ObserverConfig | None = None) -> None:
         self.system, self.layout, self.n_grid = system, layout, n_grid
         self.setup: KernelSetup | None = None
         if all(d.is_bouc_wen for d in system.dampers):

@@ -66,7 +66,7 @@ def set_kernel_threads(n_threads: int) -> None:
     """numba threads for the member kernel's prange in this process (at least 1, at most numba's pool)."""
     import numba
 
-    numba.set_num_threads(max(1, min(int(n_threads), numba.config.NUMBA_NUM_THREADS)))
+    numba.set_num_threads(max(1, min(int(n_threads), numba.config.NUMBA_NUM_THREADS)))  # type: ignore[attr-defined]  # set at import
 
 
 def _init_worker(blob: bytes, n_threads: int) -> None:

@@ -32,12 +32,13 @@ from numba import njit, prange
 
 from analysis.design.population_fis import ControllerLayout
 from control import observer as observer_module
-from control.observer import observe_step
+from control.observer import ObserverConfig, observe_step
 from core.errors import ConfigError
 from core.numba_cache import tie_cache_to_sources
 from fis.compiled import trapezoid_weights
 from sim_plant import mr_damper
 from sim_plant import plant as plant_module
+from sim_plant.mr_damper import BoucWenParams
 from sim_plant.plant import System, member_advance, member_sense, member_stats
 
 SOURCE_KINDS = ("accel", "drift", "drift_vel", "force")
@@ -77,10 +78,13 @@ class KernelSetup:
     sugeno: bool
     obs: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]  # gain, Ad, Bf, Ca, Da
     use_obs: bool
-    plant: tuple  # Ad, Bg0, Bg1, Bf, Ca, Da, dpar, story, nsub, dt, delay
+    # Ad, Bg0, Bg1, Bf, Ca, Da, dpar, story, nsub, dt, delay
+    plant: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray,
+                 np.ndarray, float, int]
 
 
-def kernel_setup(system: System, layout: ControllerLayout, n_grid: int, observer_config: object = None) -> KernelSetup:
+def kernel_setup(system: System, layout: ControllerLayout, n_grid: int,
+                 observer_config: ObserverConfig | None = None) -> KernelSetup:
     """Arrays of the system's plant, the layout's sources, universes and output grid, and the observer."""
     if not all(d.is_bouc_wen for d in system.dampers):
         raise ConfigError(f"{system.name}: the member kernel steps Bouc-Wen dampers only; "
@@ -100,24 +104,29 @@ def kernel_setup(system: System, layout: ControllerLayout, n_grid: int, observer
     if use_obs:
         from control.observer import FloorAccelObserver  # analysis may import control (a layer below)
 
-        o = FloorAccelObserver(system, observer_config)  # type: ignore[arg-type]
-        obs = tuple(np.ascontiguousarray(a, dtype=float) for a in (o.gain, o.Ad, o.Bf, o.Ca, o.Da))  # type: ignore[assignment]
+        o = FloorAccelObserver(system, observer_config)
+        gain, Ad, Bf, Ca, Da = (np.ascontiguousarray(a, dtype=float) for a in (o.gain, o.Ad, o.Bf, o.Ca, o.Da))
+        obs = (gain, Ad, Bf, Ca, Da)
     dm = system.discrete()
     dpar = np.zeros((system.n_dampers, 19))
     nsub = np.ones(system.n_dampers, dtype=np.int64)
     for j, slot in enumerate(system.dampers):
-        dpar[j] = slot.model.packed()  # type: ignore[union-attr]
-        nsub[j] = slot.model.substeps  # type: ignore[union-attr]
-    plant = (dm.Ad, dm.Bg0, dm.Bg1, dm.Bf, dm.Ca, dm.Da, dpar, np.array(system.stories, dtype=np.int64), nsub,
-             float(dm.dt_s), int(system.command_delay_ticks))
+        if not isinstance(slot.model, BoucWenParams):
+            raise ConfigError(f"damper {slot.name}: the design kernel steps Bouc-Wen dampers only; give a system "
+                             "whose dampers are Bouc-Wen models")
+        dpar[j] = slot.model.packed()
+        nsub[j] = slot.model.substeps
+    c = np.ascontiguousarray  # what the kernel reads (dpar, the stories and nsub are made contiguous)
+    stories = np.array(system.stories, dtype=np.int64)
+    plant = (c(dm.Ad), c(dm.Bg0), c(dm.Bg1), c(dm.Bf), c(dm.Ca), c(dm.Da), dpar, stories, nsub, float(dm.dt_s),
+             int(system.command_delay_ticks))
     n_out = layout.n_outputs
     w = trapezoid_weights(y)
     return KernelSetup(np.array([k for k, _ in codes], dtype=np.int64), np.array([i for _, i in codes], dtype=np.int64),
                        np.ascontiguousarray(ranges[:, 0]), np.ascontiguousarray(ranges[:, 1]),
                        np.ascontiguousarray(np.tile(y, (n_out, 1))), np.ascontiguousarray(np.tile(w, (n_out, 1))),
                        np.ascontiguousarray(np.tile(w * y, (n_out, 1))), np.full(n_out, lo), np.full(n_out, hi),
-                       layout.output_form == "sugeno", obs, use_obs,
-                       tuple(np.ascontiguousarray(a) if isinstance(a, np.ndarray) else a for a in plant))
+                       layout.output_form == "sugeno", obs, use_obs, plant)
 
 
 @njit(cache=True, inline="always")

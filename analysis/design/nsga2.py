@@ -130,7 +130,7 @@ def crowded_order(rank: np.ndarray, crowd: np.ndarray) -> np.ndarray:
 def _tournament_pick(idx: np.ndarray, crowd: np.ndarray, k: int, rng: np.random.Generator) -> np.ndarray:
     """k of idx (one front) by repeated binary tournaments on crowding distance, without replacement."""
     pool = list(idx)
-    chosen = []
+    chosen: list[int] = []
     while len(chosen) < k:
         if len(pool) == 1:
             chosen.append(pool.pop())

@@ -17,6 +17,7 @@ chosen controller is re-validated with ``fis.controller.FISController`` at its o
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numba import njit
@@ -239,7 +240,7 @@ def individual_to_fis(layout: ControllerLayout, x: np.ndarray, name: str = "ga_d
     plain = layout.is_accel_mamdani
     inputs = []
     for i, (src, rng) in enumerate(zip(layout.input_sources, layout.ranges, strict=True)):
-        extra = {} if plain else {"source": src}
+        extra: dict[str, Any] = {} if plain else {"source": src}
         inputs.append(Variable(source_variable_name(src), rng,
                                [MF(f"r{r + 1}", "gaussmf", (params[r, i, 1], params[r, i, 0]))
                                 for r in range(layout.n_rules)], **extra))
@@ -253,7 +254,7 @@ def individual_to_fis(layout: ControllerLayout, x: np.ndarray, name: str = "ga_d
         extra = {"switch_threshold_V": float(thresholds[o])} if layout.switch else {}
         outputs.append(Variable(f"cmd_{labels[o]}_V", layout.output_range, mfs, **extra))
     rules = [Rule(tuple([r + 1] * layout.n_inputs), tuple([r + 1] * layout.n_outputs)) for r in range(layout.n_rules)]
-    ops = {"defuzz_method": "wtaver"} if sugeno else {}
+    ops: dict[str, Any] = {"defuzz_method": "wtaver"} if sugeno else {}
     return FIS(name, "sugeno" if sugeno else "mamdani", inputs, outputs, rules, description=description,
                **ops).validate()
 

@@ -12,6 +12,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -70,7 +71,7 @@ def run_design(problem: Problem, pop_size: int, n_gen: int, seed: int | None,
                compromise: str = "minmax", progress: Callable[[NSGA2CE], None] | None = None,
                engine: Engine | None = None, checkpoint_path: Path | None = None, resume_path: Path | None = None,
                fingerprint: dict | None = None, pick: Callable[[Population], int] | None = None,
-               **algo_options: object) -> DesignResult:
+               **algo_options: Any) -> DesignResult:
     """NSGA-II CE on the problem; the compromise is picked from the final first front.
 
     engine evaluates each population (default: this process); checkpoint_path is rewritten after
@@ -78,7 +79,7 @@ def run_design(problem: Problem, pop_size: int, n_gen: int, seed: int | None,
     same result an uninterrupted run gives. pick overrides the compromise (index into the final
     population, e.g. the most training cases won by a margin).
     """
-    algo = NSGA2CE(problem, pop_size=pop_size, n_gen=n_gen, seed=seed, **algo_options)  # type: ignore[arg-type]
+    algo = NSGA2CE(problem, pop_size=pop_size, n_gen=n_gen, seed=seed, **algo_options)
     fingerprint = fingerprint or {}
     if resume_path is not None:
         checkpoint.restore(algo, resume_path, fingerprint)

@@ -24,6 +24,7 @@ from analysis.diagnose.model import Context, SensorMap, Variant, peak_drifts_m, 
 from analysis.diagnose.noise import ABOVE_TOP_MODE, propagated_sigma, spectral_sigma, top_mode_hz
 from analysis.diagnose.split import Split, leading
 from analysis.diagnose.static_damper import ViscousCoulombDamper
+from core.errors import UsageError
 from sim_plant.effects import change_structure, n_main_floors
 from sim_plant.mr_damper import BoucWenParams
 
@@ -41,9 +42,10 @@ class Candidate:
     x0: np.ndarray
     lo: np.ndarray
     hi: np.ndarray
-    build: Callable[[np.ndarray], Variant]
+    # each called with x alone; `...`: the builders below bind their loop's values as lambda defaults
+    build: Callable[..., Variant]
     report: Callable[[np.ndarray], dict]
-    effects: Callable[[np.ndarray], list[str]]
+    effects: Callable[..., list[str]]
     sensor_only: bool = False
     x: np.ndarray | None = None
     fit_cost: float = np.inf
@@ -56,6 +58,13 @@ class Candidate:
     @property
     def n_params(self) -> int:
         return len(self.names)
+
+    @property
+    def fitted(self) -> np.ndarray:
+        """x once fitted (every winner and ranked candidate is)."""
+        if self.x is None:
+            raise UsageError(f"candidate {self.cause} at {self.location}: used before it was fitted")
+        return self.x
 
     @property
     def frequency_hz(self) -> float | None:
@@ -292,7 +301,7 @@ def _softening_candidates(ctx: Context, nom: Variant) -> list[Candidate]:
 
 
 def _one_factor(nom: Variant, cause: str, location: str | None, name: str, lo: float, hi: float,
-                make: Callable[[float], Variant], effects: Callable[[float], list[str]]) -> Candidate:
+                make: Callable[..., Variant], effects: Callable[..., list[str]]) -> Candidate:
     return Candidate(cause, location, (name,), np.array([1.0]), np.array([lo]), np.array([hi]),
                      lambda x: make(float(x[0])), lambda x: {name: float(x[0])}, lambda x: effects(float(x[0])))
 

@@ -33,7 +33,7 @@ def nrmse(meas: np.ndarray, pred: np.ndarray) -> float:
     return float(np.sqrt(np.mean((meas - pred) ** 2)) / sd) if sd > 0 else 0.0
 
 
-def mean_nrmse(meas: dict[str, np.ndarray], pred: dict[str, np.ndarray], sl: slice) -> float:
+def mean_nrmse(meas: dict[str, np.ndarray], pred: dict[str, np.ndarray], sl: slice | np.ndarray) -> float:
     return float(np.mean([nrmse(meas[c][sl], pred[c][sl]) for c in meas]))
 
 

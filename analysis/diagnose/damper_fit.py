@@ -17,6 +17,7 @@ import numpy as np
 
 from analysis.diagnose.model import Context, damper_force, simulated_motion
 from analysis.diagnose.static_damper import ViscousCoulombDamper
+from core.errors import DataError
 from sim_plant.mr_damper import BoucWenParams, bw_prescribed
 from sim_plant.plant import DamperSlot, System
 
@@ -36,28 +37,34 @@ def characterization_data(model: BoucWenParams, dt_s: float = 0.001, seconds: fl
         u = np.full(n, volts)
         f = bw_prescribed(model.packed(), x * 100, v * 100, u, dt_s, model.substeps)
         keep = t > 2.0  # the voltage and hysteresis transients of the test start
-        xs.append(x[keep]), vs.append(v[keep]), us.append(u[keep]), fs.append(f[keep])
+        xs.append(x[keep])
+        vs.append(v[keep])
+        us.append(u[keep])
+        fs.append(f[keep])
     return np.concatenate(xs), np.concatenate(vs), np.concatenate(us), np.concatenate(fs)
 
 
 def fit_viscous_coulomb(model: BoucWenParams) -> ViscousCoulombDamper:
     """Least-squares static model of a Bouc-Wen damper (grid over v0, linear in the rest)."""
     x, v, u, f = characterization_data(model)
-    best = None
+    best: tuple[float, np.ndarray, float] | None = None
     for v0 in (0.002, 0.005, 0.01, 0.02, 0.04):
         A = -np.column_stack([v, u * v, np.tanh(v / v0), u * np.tanh(v / v0), x])
         coef, *_ = np.linalg.lstsq(A, f, rcond=None)
         err = float(np.sum((A @ coef - f) ** 2))
         if best is None or err < best[0]:
             best = (err, coef, v0)
+    if best is None:  # the loop above always runs
+        raise DataError("viscous+Coulomb fit: no candidate v0 was tried")
     _, c, v0 = best
-    return ViscousCoulombDamper(*(float(ci) for ci in c), v0_mps=v0)
+    c0, c1, f0, f1, k = (float(ci) for ci in c)
+    return ViscousCoulombDamper(c0, c1, f0, f1, k, v0_mps=v0)
 
 
 def standin_static_system(system: System) -> System:
     """system with every Bouc-Wen damper replaced by a fitted static model (the FIS stand-in)."""
     slots = tuple(DamperSlot(s.name, s.story, fit_viscous_coulomb(s.model), "fitted viscous+Coulomb (FIS stand-in)")
-                  if s.is_bouc_wen else s for s in system.dampers)
+                  if isinstance(s.model, BoucWenParams) else s for s in system.dampers)
     return system.replace(dampers=slots, name=f"{system.name}_static")
 
 

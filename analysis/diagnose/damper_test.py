@@ -130,12 +130,12 @@ def fit_damper_model(test: DamperTest, extra: str | None, x_start: np.ndarray | 
     k = len(FIT_PARAMS)
     lo = [np.log(0.05)] * k + [-np.inf]
     hi = [np.log(20.0)] * k + [np.inf]
-    x0 = list(np.zeros(k)) + [float(np.mean(test.force_N))]
+    start = list(np.zeros(k)) + [float(np.mean(test.force_N))]
     if extra == "actuator_lag":
-        lo, hi, x0 = lo + [np.log(5.0)], hi + [np.log(5e4)], x0 + [np.log(190.0)]
+        lo, hi, start = lo + [np.log(5.0)], hi + [np.log(5e4)], start + [np.log(190.0)]
     elif extra == "actuator_delay":
-        lo, hi, x0 = lo + [0.0], hi + [60.0], x0 + [5.0]
-    x0 = np.array(x0)
+        lo, hi, start = lo + [0.0], hi + [60.0], start + [5.0]
+    x0 = np.array(start)
     if x_start is not None:
         x0[: len(x_start)] = x_start[: len(x0)]
     f_fit = test.force_N[:n_fit]

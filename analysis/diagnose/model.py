@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import sys
 from dataclasses import dataclass, field, replace
+from typing import Any
 
 import numpy as np
 from numba import njit
@@ -62,8 +63,8 @@ class Variant:
     #: softening per main story, story force k d / sqrt(1 + b d^2), b in 1/m^2 (empty: linear stories)
     softening_per_m2: tuple[float, ...] = ()
 
-    def with_(self, **changes: object) -> Variant:
-        return replace(self, **changes)  # type: ignore[arg-type]
+    def with_(self, **changes: Any) -> Variant:
+        return replace(self, **changes)
 
 
 @dataclass
@@ -123,7 +124,11 @@ def channel_names(ctx: Context) -> list[str]:
 # Discretization with first-order hold on every input (or ZOH on the forces).
 
 
-def discretize(structure: ShearBuilding, stories: tuple[int, ...], dt_s: float, force_hold: str):
+#: discretize's (Ad, Bg0, Bg1, Bf0, Bf1, Ca, Da)
+DiscreteModel = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+
+
+def discretize(structure: ShearBuilding, stories: tuple[int, ...], dt_s: float, force_hold: str) -> DiscreteModel:
     """(Ad, Bg0, Bg1, Bf0, Bf1, Ca, Da): x[k+1] = Ad x + Bg0 g[k] + Bg1 g[k+1] + Bf0 f[k] + Bf1 f[k+1]."""
     cm = structure.continuous(stories)
     ns = cm.A.shape[0]
@@ -250,7 +255,7 @@ def predict(ctx: Context, v: Variant, n: int | None = None) -> dict[str, np.ndar
     xs = np.zeros((n, 2 * n_all))
     out: dict[str, np.ndarray] = {}
     if ctx.forced or not stories:
-        f = ctx.force[:n] if ctx.forced else np.zeros((n, 0))
+        f = ctx.force[:n] if ctx.force is not None else np.zeros((n, 0))
         if any(a > 0 for a in v.softening_per_m2):
             _softening_loop(ctx, v, ag, np.ascontiguousarray(f), acc, xs)
         else:
@@ -259,15 +264,15 @@ def predict(ctx: Context, v: Variant, n: int | None = None) -> dict[str, np.ndar
         for j, name in enumerate(ctx.system.damper_names):
             drift, vel = _story_motion(xs, stories[j], n_all)
             out[f"damper_{name}_force_N"] = damper_force(v.dampers[j], drift, vel, cmd[:, j], ctx.dt_s)
-    elif all(isinstance(m, BoucWenParams) for m in v.dampers):
+    elif len(bouc_wen := [m for m in v.dampers if isinstance(m, BoucWenParams)]) == len(v.dampers):
         Ad, Bg0, Bg1, Bf0, _, Ca, Da = discretize(v.structure, stories, ctx.dt_s, "zoh")
-        dpar = np.stack([m.packed() for m in v.dampers])
-        nsub = np.array([m.substeps for m in v.dampers], dtype=np.int64)
+        dpar = np.stack([m.packed() for m in bouc_wen])
+        nsub = np.array([m.substeps for m in bouc_wen], dtype=np.int64)
         force = np.zeros((n, len(stories)))
         _coupled_run(Ad, Bg0, Bg1, Bf0, Ca, Da, dpar, np.array(stories, dtype=np.int64),
                      nsub, ag, np.ascontiguousarray(cmd), ctx.dt_s, acc, xs, force)
-    elif all(isinstance(m, ViscousCoulombDamper) for m in v.dampers):
-        _viscous_coulomb_loop(ctx, v, ag, cmd, acc, xs)
+    elif len(static := [m for m in v.dampers if isinstance(m, ViscousCoulombDamper)]) == len(v.dampers):
+        _viscous_coulomb_loop(ctx, v, static, ag, cmd, acc, xs)
     else:
         _stateless_loop(ctx, v, ag, cmd, acc, xs)
     nf = n_main_floors(v.structure)
@@ -282,7 +287,7 @@ def simulated_motion(ctx: Context, v: Variant, n: int | None) -> list[tuple[np.n
     n = len(ctx.ground) if n is None else n
     n_all = v.structure.n_floors
     acc, xs = np.zeros((n, n_all)), np.zeros((n, 2 * n_all))
-    f = ctx.force[:n] if ctx.forced else np.zeros((n, len(ctx.system.stories)))
+    f = ctx.force[:n] if ctx.force is not None else np.zeros((n, len(ctx.system.stories)))
     mats = discretize(v.structure, ctx.system.stories, ctx.dt_s, ctx.force_hold)
     _linear_run(*mats, np.ascontiguousarray(ctx.ground[:n] * v.ground_scale), np.ascontiguousarray(f), acc, xs)
     return [_story_motion(xs, s, n_all) for s in ctx.system.stories]
@@ -298,13 +303,13 @@ def _story_motion(xs: np.ndarray, story: int, n_all: int) -> tuple[np.ndarray, n
 STATIC_SUBSTEP_S = 2.5e-4
 
 
-def _viscous_coulomb_loop(ctx: Context, v: Variant, ag: np.ndarray, cmd: np.ndarray, acc: np.ndarray,
-                          xs: np.ndarray) -> None:
+def _viscous_coulomb_loop(ctx: Context, v: Variant, dampers: list[ViscousCoulombDamper], ag: np.ndarray,
+                          cmd: np.ndarray, acc: np.ndarray, xs: np.ndarray) -> None:
     """Static viscous+Coulomb dampers stepped with the structure in one compiled loop (substeps, force held)."""
     nsub = max(1, int(np.ceil(ctx.dt_s / STATIC_SUBSTEP_S - 1e-9)))
     Ad, Bg0, Bg1, Bf0, _, Ca, Da = discretize(v.structure, ctx.system.stories, ctx.dt_s / nsub, "zoh")
     par = np.array([[m.c0_Ns_per_m, m.c1_Ns_per_mV, m.f0_N, m.f1_N_per_V, m.k_N_per_m, m.v0_mps]
-                    for m in v.dampers])
+                    for m in dampers])
     _static_run(Ad, Bg0, Bg1, Bf0, Ca, Da, par, np.array(ctx.system.stories, dtype=np.int64), nsub, ag,
                 np.ascontiguousarray(cmd), acc, xs)
 

@@ -16,6 +16,7 @@ import math
 import re
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING, TypeGuard
 
 import matplotlib
 
@@ -24,6 +25,9 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 import analysis.diagnose.compare as compare  # noqa: E402
+
+if TYPE_CHECKING:
+    from analysis.diagnose.run import Diagnosis
 
 #: how a cause reads in the verdict line
 CAUSE_TEXT = {
@@ -95,7 +99,7 @@ def fmt_number(x: float | int) -> str:
     return f"{x:.4g}"
 
 
-def _is_number(v: object) -> bool:
+def _is_number(v: object) -> TypeGuard[int | float]:
     return isinstance(v, int | float) and not isinstance(v, bool)
 
 
@@ -106,7 +110,7 @@ def render_value(v: object) -> str:
     if isinstance(v, bool):
         return "yes" if v else "no"
     if _is_number(v):
-        return fmt_number(v)  # type: ignore[arg-type]
+        return fmt_number(v)
     if isinstance(v, str):
         return html.escape(label(v) if _CHANNEL_RE.fullmatch(v) else v) if v else "—"
     if isinstance(v, dict):
@@ -231,11 +235,11 @@ def render_html(result: dict, figures: Sequence[tuple[str, str, str]] = (), titl
     return "\n".join(out)
 
 
-def write_report(diag: object, out_dir: str | Path, title: str = "quakeloop diagnose") -> Path:
+def write_report(diag: Diagnosis, out_dir: str | Path, title: str = "quakeloop diagnose") -> Path:
     """Write index.html + PNGs + diagnosis.json into out_dir; returns the HTML path."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    result = diag.to_json()  # type: ignore[attr-defined]
+    result = diag.to_json()
     (out / "diagnosis.json").write_text(json.dumps(result, indent=2))
     figures = [
         ("Time histories", _time_histories(diag, out / "time_histories.png").name,
@@ -256,17 +260,17 @@ def write_report(diag: object, out_dir: str | Path, title: str = "quakeloop diag
 
 
 # -- plots -----------------------------------------------------------------------------------------------------------
-def _held(diag: object) -> tuple[slice, np.ndarray]:
-    n = len(diag.ctx.ground)  # type: ignore[attr-defined]
-    t = np.arange(n) * diag.ctx.dt_s  # type: ignore[attr-defined]
-    return slice(diag.n_fit, n), t  # type: ignore[attr-defined]
+def _held(diag: Diagnosis) -> tuple[slice, np.ndarray]:
+    n = len(diag.ctx.ground)
+    t = np.arange(n) * diag.ctx.dt_s
+    return slice(diag.n_fit, n), t
 
 
-def _time_histories(diag: object, path: Path) -> Path:
-    ev, ext = diag.evaluator, diag.extended_pred  # type: ignore[attr-defined]
-    chans = [c for c in diag.ctx.channels if c.startswith(("accel", "disp", "damper"))]  # type: ignore[attr-defined]
+def _time_histories(diag: Diagnosis, path: Path) -> Path:
+    ev, ext = diag.evaluator, diag.extended_pred
+    chans = [c for c in diag.ctx.channels if c.startswith(("accel", "disp", "damper"))]
     sl, t = _held(diag)
-    w = slice(sl.start, min(sl.stop, sl.start + int(4.0 / diag.ctx.dt_s)))  # type: ignore[attr-defined]
+    w = slice(sl.start, min(sl.stop, sl.start + int(4.0 / diag.ctx.dt_s)))
     fig, axes = plt.subplots(len(chans), 1, figsize=(10, 2.1 * len(chans)), sharex=True, squeeze=False)
     for ax, c in zip(axes[:, 0], chans, strict=True):
         ax.plot(t[w], ev.meas[c][w], "k", lw=0.8, label="measured")
@@ -282,10 +286,10 @@ def _time_histories(diag: object, path: Path) -> Path:
     return path
 
 
-def _spectra(diag: object, path: Path) -> Path:
-    ev, ext = diag.evaluator, diag.extended_pred  # type: ignore[attr-defined]
-    fs = 1.0 / diag.ctx.dt_s  # type: ignore[attr-defined]
-    chans = [c for c in diag.ctx.channels if c.startswith("accel")]  # type: ignore[attr-defined]
+def _spectra(diag: Diagnosis, path: Path) -> Path:
+    ev, ext = diag.evaluator, diag.extended_pred
+    fs = 1.0 / diag.ctx.dt_s
+    chans = [c for c in diag.ctx.channels if c.startswith("accel")]
     fig, axes = plt.subplots(1, len(chans), figsize=(4 * len(chans), 3.4), squeeze=False)
     for ax, c in zip(axes[0], chans, strict=True):
         for x, style, lab in ((ev.meas[c], "k", "measured"), (ev.base_full[c], "C0", "simulated (nominal)"),
@@ -305,8 +309,8 @@ def _spectra(diag: object, path: Path) -> Path:
     return path
 
 
-def _transfer(diag: object, path: Path) -> Path:
-    ev, ext, ctx = diag.evaluator, diag.extended_pred, diag.ctx  # type: ignore[attr-defined]
+def _transfer(diag: Diagnosis, path: Path) -> Path:
+    ev, ext, ctx = diag.evaluator, diag.extended_pred, diag.ctx
     fs = 1.0 / ctx.dt_s
     top = f"accel_{ctx.data.n_floors}_mps2"
     fig, (a1, a2) = plt.subplots(2, 1, figsize=(9, 5), sharex=True)
@@ -330,10 +334,10 @@ def _transfer(diag: object, path: Path) -> Path:
     return path
 
 
-def _residuals(diag: object, path: Path) -> Path:
-    ev, ctx = diag.evaluator, diag.ctx  # type: ignore[attr-defined]
+def _residuals(diag: Diagnosis, path: Path) -> Path:
+    ev, ctx = diag.evaluator, diag.ctx
     sl, _ = _held(diag)
-    channels = diag.comparison["channels"]  # type: ignore[attr-defined]
+    channels = diag.comparison["channels"]
     worst = max(ctx.channels, key=lambda c: channels[c]["nrmse_heldout_nominal"])
     inputs = {"ground_accel_mps2": ctx.ground[sl]}
     for j, d in enumerate(ctx.system.damper_names):
@@ -341,7 +345,7 @@ def _residuals(diag: object, path: Path) -> Path:
             inputs[f"damper_{d}_cmd_V"] = ctx.cmd_sent[sl, j]
     fs = 1.0 / ctx.dt_s
     fig, axes = plt.subplots(1, 2, figsize=(11, 3.6))
-    for name, pred, style in (("nominal", ev.base_full, "C0"), ("extended", diag.extended_pred, "C3")):  # type: ignore[attr-defined]
+    for name, pred, style in (("nominal", ev.base_full, "C0"), ("extended", diag.extended_pred, "C3")):
         rt = compare.residual_test(worst, ev.meas[worst][sl] - pred[worst][sl], inputs, fs)
         half = len(rt.lags) // 2
         axes[0].plot(rt.lags[half:], rt.auto[half:], style, lw=0.9, label=f"{name} model")

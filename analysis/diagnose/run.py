@@ -24,6 +24,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field
 from types import SimpleNamespace
+from typing import Any
 
 import numpy as np
 
@@ -83,7 +84,7 @@ class Judgment:
                 "whitened_before": round(self.none_cost, 4), "whitened_after": round(self.final_cost, 4)}
 
     def findings(self) -> list[dict]:
-        return [{"cause": w.cause, "location": w.location, "parameters": w.report(w.x),
+        return [{"cause": w.cause, "location": w.location, "parameters": w.report(w.fitted),
                  "whitened_after": round(w.holdout_cost, 4)} for w in self.winners]
 
     def effects(self) -> list[str]:
@@ -158,11 +159,11 @@ def diagnose(system: System, data: MeasuredData, force_hold: str = "zoh", fit_fr
     if identify:
         ident = refine(S.ev, screen(S.ev, frame_identification(S.ev.nominal)))
         comparison["modes_identified"] = _modes(compare.structure_modes(ident.build(ident.x).structure))
-        comparison["frame_identification"] = {k: round(v, 4) for k, v in ident.report(ident.x).items()}
+        comparison["frame_identification"] = {k: round(v, 4) for k, v in ident.report(ident.fitted).items()}
     warnings = list(data.warnings) + noisy_channels(data) + S.warnings + (D.warnings if D else [])
     return Diagnosis(
         cause=S.cause, location=top.location if top else None, frequency_hz=top.frequency_hz if top else None,
-        parameters=top.report(top.x) if top else {}, evidence=_evidence(S, comparison), ranked=S.ranked,
+        parameters=top.report(top.fitted) if top else {}, evidence=_evidence(S, comparison), ranked=S.ranked,
         gain=S.gain(), effects=S.effects() + (D.effects() if D else []), comparison=comparison, ctx=ctx,
         evaluator=ev_all, winner=top if top else (D.top if D else None), extended_pred=ev_all.final,
         n_fit=sp.last_held_start(), seconds=time.perf_counter() - t0, warnings=warnings, findings=S.findings(),
@@ -209,6 +210,7 @@ def judge(ctx: Context, sp: Split, channels: list[str], stage: str, nominal: Var
     none_cost = ev.cost(ev.base_full, held)
     none_nrmse = compare.mean_nrmse(ev.meas, ev.base_full, held)
     winners: list[Candidate] = []
+    ranked: list[dict[str, Any]]
     cur_ev, cur_cost, cur_nrmse, ranked = ev, none_cost, none_nrmse, []
     for step in range(2):
         taken = {(w.cause, w.location) for w in winners}
@@ -275,7 +277,7 @@ POLISH_NFEV = 120
 
 def _polish(ev: Evaluator, w: Candidate) -> None:
     """A longer least-squares fit of the winner; kept only if it also judges better."""
-    before = (w.x.copy(), w.fit_cost, w.holdout_cost, w.holdout_nrmse)
+    before = (w.fitted.copy(), w.fit_cost, w.holdout_cost, w.holdout_nrmse)
     w.fit_cost = np.inf
     refine(ev, w, max_nfev=POLISH_NFEV)
     pred = ev.run(w.build(w.x), w.sensor_only)
@@ -343,7 +345,7 @@ def unexplained_evidence(ev: Evaluator, pred: dict[str, np.ndarray], sp: Split) 
     fs = 1.0 / ev.ctx.dt_s
     costs = ev.channel_costs(pred, sp.held)
     bad = [c for c, v in sorted(costs.items(), key=lambda kv: -kv[1]) if v > 1.0 + TOL_EXPLAINED]
-    worst = bad[0] if bad else max(costs, key=costs.get)
+    worst = bad[0] if bad else max(costs, key=lambda c: costs[c])
     r = (ev.meas[worst] - pred[worst]) / ev.sigma[worst]
     f, p = compare.welch(r, fs, nperseg_s=min(4.0, 0.25 * len(r) / fs))
     excess = np.clip(p * fs / 2.0 - 1.0, 0.0, None)   # whitened PSD over the white-noise level
@@ -371,7 +373,7 @@ def _bound_warnings(winners: list[Candidate]) -> list[str]:
     out = []
     for w in winners:
         span = w.hi - w.lo
-        for name, x, lo, hi, sp in zip(w.names, w.x, w.lo, w.hi, span, strict=True):
+        for name, x, lo, hi, sp in zip(w.names, w.fitted, w.lo, w.hi, span, strict=True):
             if x <= lo + 1e-3 * sp or x >= hi - 1e-3 * sp:
                 side = "lower" if x <= lo + 1e-3 * sp else "upper"
                 out.append(f"{w.cause} at {w.location}: parameter {name}={x:.4g} is at its {side} search bound "
@@ -401,7 +403,7 @@ def summarize(ev: Evaluator | SimpleNamespace, ext: dict[str, np.ndarray], sp: S
     _, Hn, _ = compare.transfer(ctx.ground, ev.base_full[top], fs)
     inputs = {"ground_accel_mps2": ctx.ground[held]}
     for j, d in enumerate(ctx.system.damper_names):
-        if ctx.forced:
+        if ctx.force is not None:  # ctx.forced
             inputs[f"damper_{d}_force_N"] = ctx.force[held, j]
         if ctx.has_cmd:
             inputs[f"damper_{d}_cmd_V"] = ctx.cmd_sent[held, j]
@@ -434,12 +436,13 @@ def _evidence(J: Judgment, comparison: dict) -> str:
             f"motion energy {sp['heldout_ground_energy_share']:.2f}); worst channel {worst[0]} NRMSE "
             f"{worst[1]['nrmse_heldout_nominal']:.3g}; {comparison['mode']}")
     if not J.winners:
-        if J.cause == "unexplained":
+        if J.cause == "unexplained" and J.unexplained is not None:
             return f"{head}; no extension in the library explains the misfit: {J.unexplained['summary']}"
         return f"{head}; the nominal model explains the judged blocks down to the noise floor"
     parts = []
     for w in J.winners:
-        params = ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in w.report(w.x).items())
+        params = ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}"
+                           for k, v in w.report(w.fitted).items())
         parts.append(f"{w.cause} at {w.location} ({params}) lowers J to {w.holdout_cost:.3g}")
     return f"{head}; " + "; then ".join(parts) + " on the held-out blocks"
 
@@ -447,5 +450,5 @@ def _evidence(J: Judgment, comparison: dict) -> str:
 def _damper_json(D: Judgment, comparison: dict) -> dict:
     top = D.top
     return {"cause": D.cause, "location": top.location if top else None,
-            "parameters": top.report(top.x) if top else {}, "gain": D.gain(), "findings": D.findings(),
+            "parameters": top.report(top.fitted) if top else {}, "gain": D.gain(), "findings": D.findings(),
             "ranked": D.ranked, "unexplained": D.unexplained, "evidence": _evidence(D, comparison)}

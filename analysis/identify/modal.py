@@ -52,7 +52,8 @@ def _unit(v: np.ndarray) -> np.ndarray:
     return v if v[np.argmax(np.abs(v))] >= 0 else -v
 
 
-def transfer_functions(ground: np.ndarray, accel: np.ndarray, dt_s: float) -> tuple[np.ndarray, ...]:
+def transfer_functions(ground: np.ndarray, accel: np.ndarray,
+                       dt_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float]:
     """(f_hz, H_rel (nf, n) ground -> relative floor acceleration, mean coherence, ground PSD, resolution Hz).
 
     One transform of the whole record, zero-padded to twice its length, with the cross- and

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import overload
 
 import numpy as np
 from scipy import signal
@@ -186,6 +187,12 @@ def decimated(data: SysidData, est: ModalEstimate) -> SysidData:
     q = min(q, len(data.ground_accel_mps2) // MIN_DECIMATED_SAMPLES)
     if q < 2:
         return data
+
+    @overload
+    def down(x: np.ndarray) -> np.ndarray: ...
+
+    @overload
+    def down(x: np.ndarray | None) -> np.ndarray | None: ...
 
     def down(x: np.ndarray | None) -> np.ndarray | None:
         return None if x is None else np.ascontiguousarray(signal.resample_poly(x, 1, q, axis=0))
