@@ -44,6 +44,7 @@ from drivers.codec import (
     PLANT_FLAG_LOCKSTEP,
     STATUS_SATURATED,
     CommandFrame,
+    Frame,
     HeartbeatFrame,
     RigCodec,
 )
@@ -170,7 +171,7 @@ class PlantNode:
         except (can.CanOperationError, OSError) as exc:
             raise BusError(f"plant: receive on {self.rig.can_channel} failed: {exc}") from exc
 
-    def _decode(self, msg: can.Message) -> object | None:
+    def _decode(self, msg: can.Message) -> Frame | None:
         try:
             return self.codec.decode(msg)
         except FrameError as exc:
