@@ -21,9 +21,13 @@ import argparse  # noqa: E402
 import json  # noqa: E402
 import sys  # noqa: E402
 from pathlib import Path  # noqa: E402
+from typing import TYPE_CHECKING  # noqa: E402
 
 from core.cli_common import Parser, add_output_options, check_output_dir  # noqa: E402
 from core.errors import ConfigError, DataError, UsageError  # noqa: E402
+
+if TYPE_CHECKING:
+    from analysis.diagnose.run import Diagnosis
 
 #: shortest record a diagnosis is made on (its held-out residual tests need several lags of data)
 MIN_DIAGNOSIS_S = 2.0
@@ -98,7 +102,7 @@ def main(argv: list[str]) -> int:
     return 0
 
 
-def _print_text(diag, report: str | None) -> None:
+def _print_text(diag: Diagnosis, report: str | None) -> None:
     g = diag.gain
     print(f"cause:      {diag.cause}" + (f" ({diag.location})" if diag.location else ""))
     if diag.parameters:

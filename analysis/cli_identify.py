@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from collections.abc import Iterable
 from pathlib import Path
 
 import numpy as np
@@ -132,7 +133,8 @@ def identified_structure(ident: Identification, base: ShearBuilding, name: str) 
                          tuple(float(z) for z in fit.zeta_modes) if modal else None)
 
 
-def write_system(args: argparse.Namespace, ident: Identification, system: System, damper_columns) -> Path:
+def write_system(args: argparse.Namespace, ident: Identification, system: System,
+                 damper_columns: Iterable[str]) -> Path:
     name = f"identified from {args.data.name}"
     dampers = tuple(d for d in system.dampers if d.name in set(damper_columns))
     comment = (f"quakeloop identify {args.data.name} --config {args.config}"

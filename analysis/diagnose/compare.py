@@ -10,11 +10,15 @@ below ~50 Hz; at 1 kHz every lag of a colored residual would sit outside the bou
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 from scipy import signal
 
 from analysis.half_power import half_power_band
+
+if TYPE_CHECKING:
+    from sim_plant.structure import ShearBuilding
 
 Z99 = 2.576
 
@@ -42,7 +46,8 @@ def welch(x: np.ndarray, fs: float, nperseg_s: float = 4.0) -> tuple[np.ndarray,
     return signal.welch(x, fs=fs, nperseg=n)
 
 
-def transfer(u: np.ndarray, y: np.ndarray, fs: float, nperseg_s: float = 4.0):
+def transfer(u: np.ndarray, y: np.ndarray, fs: float,
+             nperseg_s: float = 4.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(f, H1 = Puy/Puu, coherence) of output y to input u (segments zero-padded x8 to place peaks)."""
     n = int(min(len(u) // 2, max(64, nperseg_s * fs)))
     f, puu = signal.welch(u, fs=fs, nperseg=n, nfft=8 * n)
@@ -120,7 +125,7 @@ def residual_test(channel: str, resid: np.ndarray, inputs: dict[str, np.ndarray]
 
 
 
-def structure_modes(structure) -> list[Mode]:
+def structure_modes(structure: ShearBuilding) -> list[Mode]:
     """Damped modes of a structure model (eigenvalues of its continuous state matrix, no dampers)."""
     lam = np.linalg.eigvals(structure.continuous(()).A)
     lam = lam[lam.imag > 0]

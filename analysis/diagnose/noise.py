@@ -11,11 +11,17 @@ a right model scores about 1 per channel (J = 1) whatever the inputs' noise.
 from __future__ import annotations
 
 import copy
+from collections.abc import Callable
+from typing import TYPE_CHECKING
 
 import numpy as np
 from scipy import signal
 
 from analysis.diagnose.compare import noise_sigma
+
+if TYPE_CHECKING:
+    from analysis.diagnose.model import Context, Variant
+    from sim_plant.structure import ShearBuilding
 
 #: band of the spectral noise estimate: above this multiple of the model's top mode, below this part of fs
 ABOVE_TOP_MODE = 1.5
@@ -34,12 +40,13 @@ def spectral_sigma(x: np.ndarray, fs: float, f_lo: float) -> float:
     return float(np.sqrt(np.median(p[band]) * fs / 2.0))
 
 
-def top_mode_hz(structure) -> float:
+def top_mode_hz(structure: ShearBuilding) -> float:
     w = np.linalg.eigvals(structure.continuous(()).A)
     return float(np.max(np.abs(w))) / (2 * np.pi)
 
 
-def propagated_sigma(ctx, variant, base: dict[str, np.ndarray], predict, seed: int = 0) -> dict[str, float]:
+def propagated_sigma(ctx: Context, variant: Variant, base: dict[str, np.ndarray],
+                     predict: Callable[[Context, Variant], dict[str, np.ndarray]], seed: int = 0) -> dict[str, float]:
     """Std of each channel's change when the measured inputs get their own noise once more."""
     fs = 1.0 / ctx.dt_s
     f_lo = ABOVE_TOP_MODE * top_mode_hz(variant.structure)
@@ -48,7 +55,7 @@ def propagated_sigma(ctx, variant, base: dict[str, np.ndarray], predict, seed: i
     f_in = max(f_lo, 0.25 * fs)  # the inputs carry signal up to their own band edge
     sg = spectral_sigma(ctx.ground, fs, f_in)
     noisy.ground = ctx.ground + sg * rng.standard_normal(len(ctx.ground))
-    if ctx.forced:
+    if ctx.force is not None:  # ctx.forced
         sf = np.array([spectral_sigma(ctx.force[:, j], fs, f_in) for j in range(ctx.force.shape[1])])
         noisy.force = ctx.force + sf * rng.standard_normal(ctx.force.shape)
     if ctx.has_cmd and ctx.cmd_sent.size and np.ptp(ctx.cmd_sent) > 0:  # a command read back through a DAQ
