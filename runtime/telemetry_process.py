@@ -188,7 +188,7 @@ def child_main(conn: Connection) -> None:
     schema, capacity, sinks = spec["schema"], spec["capacity"], spec["sinks"]
     shm = SharedMemory(name=spec["shm"])
     # the parent created (and will unlink) the block; without this the child's tracker would warn or unlink it
-    resource_tracker.unregister(shm._name, "shared_memory")  # type: ignore[attr-defined]  # the tracked name
+    resource_tracker.unregister(shm._name, "shared_memory")  # type: ignore[attr-defined]  # private: what was registered
     ring = TickRing(schema, capacity, shared=shm, fresh=False)
     try:
         drainer = _Drainer(ring, sinks)
