@@ -25,6 +25,7 @@ import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from types import ModuleType
 
 import numpy as np
 
@@ -276,7 +277,7 @@ def write_plots(out_dir: Path, name: str, model: AnfisModel, history: TrainingHi
     return paths
 
 
-def _plot_surfaces(plt, path: Path, name: str, model: AnfisModel) -> Path:
+def _plot_surfaces(plt: ModuleType, path: Path, name: str, model: AnfisModel) -> Path:
     (d_lo, d_hi), (v_lo, v_hi), (u_lo, u_hi) = model.input_ranges
     volts = np.linspace(u_lo, u_hi, 3)
     d, v = np.meshgrid(np.linspace(d_lo, d_hi, 41), np.linspace(v_lo, v_hi, 41))
@@ -296,7 +297,7 @@ def _plot_surfaces(plt, path: Path, name: str, model: AnfisModel) -> Path:
     return path
 
 
-def _plot_predictions(plt, path: Path, name: str, model: AnfisModel, tests: Sequence[DamperTest]) -> Path:
+def _plot_predictions(plt: ModuleType, path: Path, name: str, model: AnfisModel, tests: Sequence[DamperTest]) -> Path:
     chosen = [tests[0], tests[-1]] if len(tests) > 1 else list(tests)
     fig, axes = plt.subplots(len(chosen), 3, figsize=(15, 3.6 * len(chosen)), squeeze=False)
     for row, test in zip(axes, chosen, strict=True):
@@ -323,7 +324,7 @@ def _plot_predictions(plt, path: Path, name: str, model: AnfisModel, tests: Sequ
     return path
 
 
-def _plot_history(plt, path: Path, name: str, history: TrainingHistory) -> Path:
+def _plot_history(plt: ModuleType, path: Path, name: str, history: TrainingHistory) -> Path:
     fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(7, 6), sharex=True)
     epochs = np.arange(1, len(history.train_rmse) + 1)
     ax1.plot(epochs, history.train_rmse, label="training")

@@ -11,7 +11,9 @@ import argparse
 import dataclasses
 import json
 import sys
+from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -21,6 +23,9 @@ from core.cli_common import Parser, add_output_options, check_output_dir, check_
 from core.errors import UsageError
 from core.paths import config_path
 from fis.anfis import AnfisModel, TrainingHistory
+
+if TYPE_CHECKING:
+    from sim_plant.mr_damper import BoucWenParams
 
 DAMPER_DIR = config_path("dampers")
 
@@ -51,7 +56,7 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _truth_params(damper: str):
+def _truth_params(damper: str) -> BoucWenParams:
     from sim_plant.mr_damper import load_bouc_wen
 
     if damper.endswith(".toml"):
@@ -85,7 +90,7 @@ def _tests(args: argparse.Namespace) -> tuple[list[DamperTest], list[DamperTest]
                         "rd2": dataclasses.asdict(rd2), "rate_hz": args.fs, "voltages_V": list(ch.VOLTAGES_V)}
 
 
-def _progress(enabled: bool, epochs: int):
+def _progress(enabled: bool, epochs: int) -> tuple[Callable[[int, float, float | None], None] | None, Any]:
     if not enabled:
         return None, None
     from tqdm import tqdm

@@ -28,6 +28,7 @@ from core.errors import ConfigError, DataError, UsageError  # noqa: E402
 
 if TYPE_CHECKING:
     from analysis.diagnose.run import Diagnosis
+    from sim_plant.plant import System
 
 #: shortest record a diagnosis is made on (its held-out residual tests need several lags of data)
 MIN_DIAGNOSIS_S = 2.0
@@ -53,7 +54,7 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
-def load_diagnosis_system(name: str):
+def load_diagnosis_system(name: str) -> tuple[System, list[str]]:
     """A system config by name or path; ``*_fis`` falls back to a fitted static stand-in if the FIS is absent."""
     from sim_plant.plant import load_system
 

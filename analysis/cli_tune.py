@@ -29,7 +29,9 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -154,7 +156,7 @@ def training_setup(args: argparse.Namespace) -> tuple[System, System, GroundMoti
     return system, ga_system, full, train
 
 
-def _progress_bar(n_gen: int, enabled: bool):  # noqa: ANN202 - returns a callback or None
+def _progress_bar(n_gen: int, enabled: bool) -> tuple[Callable[[NSGA2CE], None] | None, Any]:  # tqdm: no hints
     if not enabled:
         return None, None
     from tqdm import tqdm

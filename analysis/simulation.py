@@ -14,6 +14,7 @@ rig would go to its safe state; a NaN J would otherwise print as a result), and 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -55,7 +56,7 @@ def _check_finite(name: str, what: str, values: np.ndarray, dt_s: float) -> None
                          "state there); check the controller's output universe and the record")
 
 
-def _progress(total: int, desc: str, enabled: bool):
+def _progress(total: int, desc: str, enabled: bool) -> Any:  # a tqdm bar (tqdm has no hints) or None
     """A tqdm bar on stderr when enabled (and stderr is a terminal), else None."""
     if not enabled:
         return None

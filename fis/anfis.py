@@ -35,10 +35,14 @@ import itertools
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from core.errors import DataError, UsageError
+
+if TYPE_CHECKING:
+    from fis.model import FIS
 
 #: smallest allowed gbell width a and shape b (keeps the gradient step from inverting an MF)
 MIN_A = 1e-6
@@ -145,7 +149,7 @@ class AnfisModel:
 
     # -- export --------------------------------------------------------------------------------------
 
-    def to_fis(self, name: str = "anfis"):
+    def to_fis(self, name: str = "anfis") -> FIS:
         """The core rules as a ``fis.model.FIS``: first-order Sugeno, gbellmf, prod AND, wtaver."""
         from fis.model import FIS, MF, Rule, Variable
 

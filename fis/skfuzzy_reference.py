@@ -7,6 +7,8 @@ aggregation max); AND/OR methods, negation, don't-care and rule weights are carr
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
 from fis.membership import evaluate_mf
@@ -17,7 +19,7 @@ def _probor(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return a + b - a * b
 
 
-def skfuzzy_simulation(fis: FIS, in_grid: int = 201, out_grid: int = 1001, cache: bool = True):
+def skfuzzy_simulation(fis: FIS, in_grid: int = 201, out_grid: int = 1001, cache: bool = True) -> Any:
     """A ``skfuzzy.control.ControlSystemSimulation`` of fis with MFs sampled on the given grids."""
     from skfuzzy import control as ctrl  # optional heavy import: only the reference needs it
 

@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import math
 import tomllib
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -254,7 +255,8 @@ def bw_prescribed(p: np.ndarray, x_cm: np.ndarray, v_cms: np.ndarray, cmd_V: np.
     return out
 
 
-def bw_rhs(p: np.ndarray, x_fn, v_fn, cmd_fn):
+def bw_rhs(p: np.ndarray, x_fn: Callable[[float], float], v_fn: Callable[[float], float],
+           cmd_fn: Callable[[float], float]) -> Callable[[float, np.ndarray], np.ndarray]:
     """Right-hand side for a reference solver (scipy solve_ivp), same model, for tests and bench."""
 
     def rhs(t: float, s: np.ndarray) -> np.ndarray:

@@ -17,13 +17,16 @@ chosen controller is re-validated with ``fis.controller.FISController`` at its o
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numba import njit
 
 from core.errors import ConfigError
 from fis.compiled import trapezoid_weights
+
+if TYPE_CHECKING:
+    from fis.model import FIS
 
 GA_GRID_POINTS = 101
 OUTPUT_FORMS = ("mamdani", "sugeno")
@@ -224,7 +227,7 @@ class PopulationFIS:
 
 
 def individual_to_fis(layout: ControllerLayout, x: np.ndarray, name: str = "ga_designed",
-                      description: str = "", damper_names: tuple[str, ...] = ()):  # noqa: ANN201 - fis.model.FIS
+                      description: str = "", damper_names: tuple[str, ...] = ()) -> FIS:
     """The fis.model FIS of one chromosome: every variable has one MF per rule (gaussmf [sigma c], or a
     Sugeno constant [c]); inputs carry their source and outputs their switch threshold unless the layout is
     the thesis's accelerometer-only Mamdani form (whose file is the thesis's, unchanged).

@@ -27,6 +27,7 @@ from analysis.diagnose.static_damper import ViscousCoulombDamper
 from core.errors import UsageError
 from sim_plant.effects import change_structure, n_main_floors
 from sim_plant.mr_damper import BoucWenParams
+from sim_plant.structure import ShearBuilding
 
 #: points of the grid a one-parameter candidate starts from
 GRID_POINTS = 9
@@ -143,14 +144,14 @@ def _sense(x: np.ndarray, sm: SensorMap, dt_s: float) -> np.ndarray:
     return sm.gain * x + sm.bias
 
 
-def _fun(ev: Evaluator, cand: Candidate):
+def _fun(ev: Evaluator, cand: Candidate) -> Callable[[np.ndarray], np.ndarray]:
     def fun(x: np.ndarray) -> np.ndarray:
         return ev.residuals(ev.run(cand.build(x), cand.sensor_only), ev.fit)
 
     return fun
 
 
-def _grid_start(fun, cand: Candidate) -> np.ndarray:
+def _grid_start(fun: Callable[[np.ndarray], np.ndarray], cand: Candidate) -> np.ndarray:
     """A one-parameter candidate starts from the best of a grid over its range (the cost is not convex
     there: a frame five times softer is out of reach of a local step from 1)."""
     lo, hi = float(cand.lo[0]), float(cand.hi[0])
@@ -284,11 +285,11 @@ def _softening_candidates(ctx: Context, nom: Variant) -> list[Candidate]:
     peaks = np.maximum(peak_drifts_m(ctx, nom), 1e-9)
     out = []
     for label, idx in [*((f"story {s}", [s - 1]) for s in range(1, n + 1)), ("all stories", list(range(n)))]:
-        def coef(loss: float, idx=idx) -> tuple[float, ...]:
+        def coef(loss: float, idx: list[int] = idx) -> tuple[float, ...]:
             b = 1.0 / (1.0 - loss) ** 2 - 1.0   # secant k / sqrt(1 + b d^2) = (1 - loss) k at the peak drift
             return tuple(b / peaks[i] ** 2 if i in idx else 0.0 for i in range(n))
 
-        def report(x: np.ndarray, idx=idx, coef=coef) -> dict:
+        def report(x: np.ndarray, idx: list[int] = idx, coef: Callable[[float], tuple[float, ...]] = coef) -> dict:
             c = coef(float(x[0]))
             return {"loss_at_peak_drift": float(x[0]), "peak_drift_m": [float(peaks[i]) for i in idx],
                     "coefficient_per_m2": [float(c[i]) for i in idx]}
@@ -314,7 +315,7 @@ def frame_identification(nom: Variant) -> Candidate:
     s0 = nom.structure
     n = n_main_floors(s0)
 
-    def structure(x: np.ndarray):
+    def structure(x: np.ndarray) -> ShearBuilding:
         k = [ki * float(np.exp(xi)) for ki, xi in zip(s0.story_stiffness_N_per_m[:n], x[:n], strict=True)]
         return s0.with_changes(story_stiffness_N_per_m=(*k, *s0.story_stiffness_N_per_m[n:])).with_damping_scaled(
             float(np.exp(x[n])))
@@ -420,7 +421,7 @@ def _actuator_candidates(ctx: Context, nom: Variant) -> list[Candidate]:
     for label, idx in groups:
         loc = "all dampers" if label == "all" else f"damper {label}"
 
-        def delays(x: np.ndarray, idx=idx) -> tuple[float, ...]:
+        def delays(x: np.ndarray, idx: list[int] = idx) -> tuple[float, ...]:
             return tuple(float(x[0]) * 1e-3 if j in idx else 0.0 for j in range(nd))
 
         out.append(Candidate("actuator_delay", loc, ("ms",), np.array([5.0]), np.array([0.0]), np.array([150.0]),

@@ -22,7 +22,8 @@ from sim_plant.mr_damper import BoucWenParams, bw_prescribed
 from sim_plant.plant import DamperSlot, System
 
 
-def characterization_data(model: BoucWenParams, dt_s: float = 0.001, seconds: float = 20.0, seed: int = 3):
+def characterization_data(model: BoucWenParams, dt_s: float = 0.001, seconds: float = 20.0,
+                          seed: int = 3) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Random-displacement tests at constant commands 0, 0.2, ..., 1.2 V (the thesis's RD1 protocol)."""
     rng = np.random.default_rng(seed)
     xs, vs, us, fs = [], [], [], []

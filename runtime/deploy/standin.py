@@ -13,6 +13,9 @@ import sys
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -78,7 +81,7 @@ class StandInLoop:
                     tap(rec)
             time.sleep(0.005)
 
-    def add_tap(self, fn) -> None:  # noqa: ANN001 - the runtime's tap signature: fn(record)
+    def add_tap(self, fn: Callable[[dict], None]) -> None:  # the runtime's tap signature: fn(record)
         self.taps.append(fn)
 
     def status(self) -> dict:
@@ -122,8 +125,8 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def make_lab(directory, rig_name: str = "testrig", port: int | None = None, base_rig: str | None = None,  # noqa: ANN001
-             deployers: tuple[str, ...] = ("deployer",), **deploy_overrides) -> dict:
+def make_lab(directory: str | Path, rig_name: str = "testrig", port: int | None = None, base_rig: str | None = None,
+             deployers: tuple[str, ...] = ("deployer",), **deploy_overrides: Any) -> dict:
     """A throwaway lab in directory: PKI (CA, rig, deployers, monitor, a foreign CA's look-alike deployer,
     a second signing key nobody trusts) and a rig dict with a [deploy] section on 127.0.0.1.
 
