@@ -187,7 +187,8 @@ def _drift(x: np.ndarray, p: int, s: int, n: int) -> tuple[float, float]:
 
 
 @njit(cache=True, inline="always")
-def linear_step(Ad, Bg0, Bg1, Bf, x, g0, g1, u, out):
+def linear_step(Ad: np.ndarray, Bg0: np.ndarray, Bg1: np.ndarray, Bf: np.ndarray, x: np.ndarray, g0: float, g1: float,
+                u: np.ndarray, out: np.ndarray) -> None:
     """out = Ad x + Bg0 g0 + Bg1 g1 + Bf u: the structure's exact discrete step (ground ramp g0 -> g1, inputs u held).
 
     The one state update of every compiled path (the plant, the GA's member kernel, the diagnosis's
@@ -203,7 +204,7 @@ def linear_step(Ad, Bg0, Bg1, Bf, x, g0, g1, u, out):
 
 
 @njit(cache=True, inline="always")
-def linear_output(Ca, Da, x, u, i):
+def linear_output(Ca: np.ndarray, Da: np.ndarray, x: np.ndarray, u: np.ndarray, i: int) -> float:
     """Row i of y = Ca x + Da u: floor i's absolute acceleration from the states and the inputs."""
     acc = 0.0
     for c in range(x.shape[0]):
@@ -214,7 +215,9 @@ def linear_output(Ca, Da, x, u, i):
 
 
 @njit(cache=True)
-def plant_outputs(x, dst, dpar, story, bw_mask, f_ext, Ca, Da, f_out, a_out, d_out):
+def plant_outputs(x: np.ndarray, dst: np.ndarray, dpar: np.ndarray, story: np.ndarray, bw_mask: np.ndarray,
+                  f_ext: np.ndarray, Ca: np.ndarray, Da: np.ndarray, f_out: np.ndarray, a_out: np.ndarray,
+                  d_out: np.ndarray) -> None:
     """Forces, absolute accelerations and drifts at the current tick (writes f_out, a_out, d_out)."""
     P, ns = x.shape
     n = ns // 2
@@ -232,7 +235,9 @@ def plant_outputs(x, dst, dpar, story, bw_mask, f_ext, Ca, Da, f_out, a_out, d_o
 
 
 @njit(cache=True)
-def plant_advance(x, dst, dpar, story, bw_mask, f, Ad, Bg0, Bg1, Bf, ag0, ag1, cmd, dt, nsub, work):
+def plant_advance(x: np.ndarray, dst: np.ndarray, dpar: np.ndarray, story: np.ndarray, bw_mask: np.ndarray,
+                  f: np.ndarray, Ad: np.ndarray, Bg0: np.ndarray, Bg1: np.ndarray, Bf: np.ndarray, ag0: float,
+                  ag1: float, cmd: np.ndarray, dt: float, nsub: np.ndarray, work: np.ndarray) -> None:
     """Structure to the next tick with forces f held, then the Bouc-Wen states over the same step."""
     P, ns = x.shape
     n = ns // 2
@@ -254,7 +259,8 @@ def plant_advance(x, dst, dpar, story, bw_mask, f, Ad, Bg0, Bg1, Bf, ag0, ag1, c
 
 
 @njit(cache=True, inline="always")
-def member_sense(x, dst, dpar, story, Ca, Da, f, a, d):
+def member_sense(x: np.ndarray, dst: np.ndarray, dpar: np.ndarray, story: np.ndarray, Ca: np.ndarray, Da: np.ndarray,
+                 f: np.ndarray, a: np.ndarray, d: np.ndarray) -> None:
     """One rig's damper forces f, absolute floor accelerations a and drifts d at the current tick.
 
     x (2n,), dst (nd, 3): one member's states, every damper Bouc-Wen. The one sensing step of every
@@ -276,7 +282,9 @@ def member_sense(x, dst, dpar, story, Ca, Da, f, a, d):
 
 
 @njit(cache=True, inline="always")
-def member_advance(x, dst, dpar, story, Ad, Bg0, Bg1, Bf, f, ag0, ag1, cmd, dt, nsub, work):
+def member_advance(x: np.ndarray, dst: np.ndarray, dpar: np.ndarray, story: np.ndarray, Ad: np.ndarray, Bg0: np.ndarray,
+                   Bg1: np.ndarray, Bf: np.ndarray, f: np.ndarray, ag0: float, ag1: float, cmd: np.ndarray, dt: float,
+                   nsub: np.ndarray, work: np.ndarray) -> None:
     """One rig to the next tick: the structure with forces f held, then its Bouc-Wen states at commands cmd."""
     ns = x.shape[0]
     n = ns // 2
@@ -295,7 +303,8 @@ def member_advance(x, dst, dpar, story, Ad, Bg0, Bg1, Bf, f, ag0, ag1, cmd, dt, 
 
 
 @njit(cache=True, inline="always")
-def member_stats(d, a, peak_drift, sumsq_drift, peak_acc, sumsq_acc):
+def member_stats(d: np.ndarray, a: np.ndarray, peak_drift: np.ndarray, sumsq_drift: np.ndarray, peak_acc: np.ndarray,
+                 sumsq_acc: np.ndarray) -> None:
     """One rig's running peaks and sums of squares of drift and acceleration per floor (the J statistics)."""
     for i in range(d.shape[0]):
         ad = abs(d[i])
@@ -309,8 +318,11 @@ def member_stats(d, a, peak_drift, sumsq_drift, peak_acc, sumsq_acc):
 
 
 @njit(cache=True)
-def _run_one_constant(x, dst, dpar, story, Ad, Bg0, Bg1, Bf, Ca, Da, ag, cmd, dt, nsub,
-                      peak_drift, sumsq_drift, peak_acc, sumsq_acc, peak_force, k_start, k_stop, hist):
+def _run_one_constant(x: np.ndarray, dst: np.ndarray, dpar: np.ndarray, story: np.ndarray, Ad: np.ndarray,
+                      Bg0: np.ndarray, Bg1: np.ndarray, Bf: np.ndarray, Ca: np.ndarray, Da: np.ndarray, ag: np.ndarray,
+                      cmd: np.ndarray, dt: float, nsub: np.ndarray, peak_drift: np.ndarray, sumsq_drift: np.ndarray,
+                      peak_acc: np.ndarray, sumsq_acc: np.ndarray, peak_force: np.ndarray, k_start: int, k_stop: int,
+                      hist: np.ndarray) -> None:
     """One member of run_constant_command over ticks k_start..k_stop-1 (1-D views of the population arrays).
 
     Same arithmetic, in the same order, as plant_outputs + plant_advance, so the compiled passive
@@ -348,8 +360,11 @@ def _run_one_constant(x, dst, dpar, story, Ad, Bg0, Bg1, Bf, Ca, Da, ag, cmd, dt
 
 
 @njit(cache=True, parallel=True)
-def run_constant_command_span(x, dst, dpar, story, Ad, Bg0, Bg1, Bf, Ca, Da, ag, cmd, dt, nsub,
-                              peak_drift, sumsq_drift, peak_acc, sumsq_acc, peak_force, k_start, k_stop):
+def run_constant_command_span(x: np.ndarray, dst: np.ndarray, dpar: np.ndarray, story: np.ndarray, Ad: np.ndarray,
+                              Bg0: np.ndarray, Bg1: np.ndarray, Bf: np.ndarray, Ca: np.ndarray, Da: np.ndarray,
+                              ag: np.ndarray, cmd: np.ndarray, dt: float, nsub: np.ndarray, peak_drift: np.ndarray,
+                              sumsq_drift: np.ndarray, peak_acc: np.ndarray, sumsq_acc: np.ndarray,
+                              peak_force: np.ndarray, k_start: int, k_stop: int) -> None:
     """Ticks k_start..k_stop-1 of run_constant_command (lets a caller show progress between spans).
 
     Members are independent, so each runs its span in its own cache-resident loop and the
@@ -364,7 +379,9 @@ def run_constant_command_span(x, dst, dpar, story, Ad, Bg0, Bg1, Bf, Ca, Da, ag,
 
 
 @njit(cache=True)
-def run_constant_history(x, dst, dpar, story, Ad, Bg0, Bg1, Bf, Ca, Da, ag, cmd, dt, nsub, hist):
+def run_constant_history(x: np.ndarray, dst: np.ndarray, dpar: np.ndarray, story: np.ndarray, Ad: np.ndarray,
+                         Bg0: np.ndarray, Bg1: np.ndarray, Bf: np.ndarray, Ca: np.ndarray, Da: np.ndarray,
+                         ag: np.ndarray, cmd: np.ndarray, dt: float, nsub: np.ndarray, hist: np.ndarray) -> None:
     """One rig (x: (2n,), dst: (nd, 3), cmd: (nd,)) over the whole record at constant commands,
     recording every tick into hist (N, 4n + nd): [disp, vel, drift, accel, force] (simulate()'s fast path).
     """
@@ -375,8 +392,11 @@ def run_constant_history(x, dst, dpar, story, Ad, Bg0, Bg1, Bf, Ca, Da, ag, cmd,
 
 
 @njit(cache=True)
-def run_constant_command(x, dst, dpar, story, Ad, Bg0, Bg1, Bf, Ca, Da, ag, cmd, dt, nsub,
-                         peak_drift, sumsq_drift, peak_acc, sumsq_acc, peak_force):
+def run_constant_command(x: np.ndarray, dst: np.ndarray, dpar: np.ndarray, story: np.ndarray, Ad: np.ndarray,
+                         Bg0: np.ndarray, Bg1: np.ndarray, Bf: np.ndarray, Ca: np.ndarray, Da: np.ndarray,
+                         ag: np.ndarray, cmd: np.ndarray, dt: float, nsub: np.ndarray, peak_drift: np.ndarray,
+                         sumsq_drift: np.ndarray, peak_acc: np.ndarray, sumsq_acc: np.ndarray,
+                         peak_force: np.ndarray) -> None:
     """Whole record at constant commands (passive), all dampers Bouc-Wen; accumulates peaks and RMS sums.
 
     The GA's and the sweep's fast path: no per-tick Python, a population stepped on all cores.

@@ -130,7 +130,9 @@ def kernel_setup(system: System, layout: ControllerLayout, n_grid: int,
 
 
 @njit(cache=True, inline="always")
-def _fis_outputs(params, thr, n_in, xin, in_lo, in_hi, sugeno, table, w, wy, out_lo, out_hi, fire, agg, y):
+def _fis_outputs(params: np.ndarray, thr: np.ndarray, n_in: int, xin: np.ndarray, in_lo: np.ndarray, in_hi: np.ndarray,
+                 sugeno: bool, table: np.ndarray, w: np.ndarray, wy: np.ndarray, out_lo: np.ndarray, out_hi: np.ndarray,
+                 fire: np.ndarray, agg: np.ndarray, y: np.ndarray) -> None:
     """y[o] = the member's command o for inputs xin (saturated here); table (n_out, R, G) its output MFs."""
     R = params.shape[0]
     n_out = y.shape[0]
@@ -180,7 +182,8 @@ def _fis_outputs(params, thr, n_in, xin, in_lo, in_hi, sugeno, table, w, wy, out
 
 
 @njit(cache=True, inline="always")
-def _features(src_kind, src_index, a, f, xh, n, xin):
+def _features(src_kind: np.ndarray, src_index: np.ndarray, a: np.ndarray, f: np.ndarray, xh: np.ndarray, n: int,
+              xin: np.ndarray) -> None:
     for i in range(src_kind.shape[0]):
         k = src_kind[i]
         s = src_index[i]
@@ -194,9 +197,12 @@ def _features(src_kind, src_index, a, f, xh, n, xin):
 
 
 @njit(cache=True)
-def _run_member(params, thr, src_kind, src_index, in_lo, in_hi, sugeno, grid, w, wy, out_lo, out_hi,
-                L, oAd, oBf, oCa, oDa, use_obs, Ad, Bg0, Bg1, Bf, Ca, Da, dpar, story, nsub, dt, delay, ag,
-                raw, trace):
+def _run_member(params: np.ndarray, thr: np.ndarray, src_kind: np.ndarray, src_index: np.ndarray, in_lo: np.ndarray,
+                in_hi: np.ndarray, sugeno: bool, grid: np.ndarray, w: np.ndarray, wy: np.ndarray, out_lo: np.ndarray,
+                out_hi: np.ndarray, L: np.ndarray, oAd: np.ndarray, oBf: np.ndarray, oCa: np.ndarray, oDa: np.ndarray,
+                use_obs: bool, Ad: np.ndarray, Bg0: np.ndarray, Bg1: np.ndarray, Bf: np.ndarray, Ca: np.ndarray,
+                Da: np.ndarray, dpar: np.ndarray, story: np.ndarray, nsub: np.ndarray, dt: float, delay: int,
+                ag: np.ndarray, raw: np.ndarray, trace: np.ndarray) -> None:
     """One member over the whole record: raw (4,) = max over floors of peak/RMS drift and acceleration.
 
     Tick order as ``controller_problem.simulate_fis_population``: sense, compute the command from this
@@ -269,9 +275,12 @@ def _run_member(params, thr, src_kind, src_index, in_lo, in_hi, sugeno, grid, w,
 
 
 @njit(cache=True, parallel=True)
-def run_members(params, thr, src_kind, src_index, in_lo, in_hi, sugeno, grid, w, wy, out_lo, out_hi,
-                L, oAd, oBf, oCa, oDa, use_obs, Ad, Bg0, Bg1, Bf, Ca, Da, dpar, story, nsub, dt, delay, ag,
-                raw, trace):
+def run_members(params: np.ndarray, thr: np.ndarray, src_kind: np.ndarray, src_index: np.ndarray, in_lo: np.ndarray,
+                in_hi: np.ndarray, sugeno: bool, grid: np.ndarray, w: np.ndarray, wy: np.ndarray, out_lo: np.ndarray,
+                out_hi: np.ndarray, L: np.ndarray, oAd: np.ndarray, oBf: np.ndarray, oCa: np.ndarray, oDa: np.ndarray,
+                use_obs: bool, Ad: np.ndarray, Bg0: np.ndarray, Bg1: np.ndarray, Bf: np.ndarray, Ca: np.ndarray,
+                Da: np.ndarray, dpar: np.ndarray, story: np.ndarray, nsub: np.ndarray, dt: float, delay: int,
+                ag: np.ndarray, raw: np.ndarray, trace: np.ndarray) -> None:
     """Every member (params (P, R, V, 2), thr (P, n_out)) over the record ag; raw (P, 4), trace (P, N, nd) or empty."""
     P = params.shape[0]
     record = trace.shape[0] > 0
@@ -299,6 +308,8 @@ def simulate_members(setup: KernelSetup, layout: ControllerLayout, X: np.ndarray
     raw = np.zeros((P, 4))
     nd = layout.n_outputs
     tr = np.zeros((P, len(ag), nd)) if trace else np.zeros((0, 0, nd))
+    Ad, Bg0, Bg1, Bf, Ca, Da, dpar, story, nsub, dt, delay = setup.plant
     run_members(params, thr, setup.src_kind, setup.src_index, setup.in_lo, setup.in_hi, setup.sugeno, setup.grid,
-                setup.w, setup.wy, setup.out_lo, setup.out_hi, *setup.obs, setup.use_obs, *setup.plant, ag, raw, tr)
+                setup.w, setup.wy, setup.out_lo, setup.out_hi, *setup.obs, setup.use_obs,
+                Ad, Bg0, Bg1, Bf, Ca, Da, dpar, story, nsub, dt, delay, ag, raw, tr)
     return raw, tr

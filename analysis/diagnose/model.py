@@ -149,7 +149,8 @@ def discretize(structure: ShearBuilding, stories: tuple[int, ...], dt_s: float, 
 
 
 @njit(cache=True)
-def _linear_run(Ad, Bg0, Bg1, Bf0, Bf1, Ca, Da, ag, f, acc, xs):
+def _linear_run(Ad: np.ndarray, Bg0: np.ndarray, Bg1: np.ndarray, Bf0: np.ndarray, Bf1: np.ndarray, Ca: np.ndarray,
+                Da: np.ndarray, ag: np.ndarray, f: np.ndarray, acc: np.ndarray, xs: np.ndarray) -> None:
     N = ag.shape[0]
     ns = Ad.shape[0]
     nd = f.shape[1]
@@ -179,7 +180,9 @@ def _linear_run(Ad, Bg0, Bg1, Bf0, Bf1, Ca, Da, ag, f, acc, xs):
 
 
 @njit(cache=True)
-def _coupled_run(Ad, Bg0, Bg1, Bf, Ca, Da, dpar, story, nsub, ag, cmd, dt, acc, xs, force):
+def _coupled_run(Ad: np.ndarray, Bg0: np.ndarray, Bg1: np.ndarray, Bf: np.ndarray, Ca: np.ndarray, Da: np.ndarray,
+                 dpar: np.ndarray, story: np.ndarray, nsub: np.ndarray, ag: np.ndarray, cmd: np.ndarray, dt: float,
+                 acc: np.ndarray, xs: np.ndarray, force: np.ndarray) -> None:
     """The plant's own kernels stepped over a whole record (one rig, Bouc-Wen dampers only)."""
     N = ag.shape[0]
     ns = Ad.shape[0]
@@ -225,7 +228,7 @@ def applied_commands(ctx: Context, v: Variant, n: int) -> np.ndarray:
 
 
 @njit(cache=True)
-def _first_order(u, a):
+def _first_order(u: np.ndarray, a: float) -> np.ndarray:
     y = np.empty_like(u)
     prev = 0.0
     for k in range(u.shape[0]):
@@ -315,7 +318,8 @@ def _viscous_coulomb_loop(ctx: Context, v: Variant, dampers: list[ViscousCoulomb
 
 
 @njit(cache=True)
-def _static_forces(x, par, story, cmd_row, n_all, f):
+def _static_forces(x: np.ndarray, par: np.ndarray, story: np.ndarray, cmd_row: np.ndarray, n_all: int,
+                   f: np.ndarray) -> None:
     for j in range(story.shape[0]):
         s = story[j]
         d = x[s - 1] - (x[s - 2] if s >= 2 else 0.0)
@@ -326,7 +330,9 @@ def _static_forces(x, par, story, cmd_row, n_all, f):
 
 
 @njit(cache=True)
-def _static_run(Ad, Bg0, Bg1, Bf, Ca, Da, par, story, nsub, ag, cmd, acc, xs):
+def _static_run(Ad: np.ndarray, Bg0: np.ndarray, Bg1: np.ndarray, Bf: np.ndarray, Ca: np.ndarray, Da: np.ndarray,
+                par: np.ndarray, story: np.ndarray, nsub: int, ag: np.ndarray, cmd: np.ndarray, acc: np.ndarray,
+                xs: np.ndarray) -> None:
     N = ag.shape[0]
     ns = Ad.shape[0]
     n_all = ns // 2
@@ -367,7 +373,8 @@ def _softening_loop(ctx: Context, v: Variant, ag: np.ndarray, f: np.ndarray, acc
 
 
 @njit(cache=True)
-def _softening_run(Ad, Bg0, Bg1, Bf, Ca, Da, kb, nsub, ag, f, acc, xs):
+def _softening_run(Ad: np.ndarray, Bg0: np.ndarray, Bg1: np.ndarray, Bf: np.ndarray, Ca: np.ndarray, Da: np.ndarray,
+                   kb: np.ndarray, nsub: int, ag: np.ndarray, f: np.ndarray, acc: np.ndarray, xs: np.ndarray) -> None:
     N = ag.shape[0]
     ns = Ad.shape[0]
     nd = f.shape[1]
