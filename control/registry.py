@@ -10,7 +10,6 @@ goes to ``runtime.controllers.make_controller``.
 
 from __future__ import annotations
 
-import tomllib
 from pathlib import Path
 
 from control.base import ObserverController
@@ -19,6 +18,7 @@ from control.lyapunov import Lyapunov
 from control.observer import ObserverConfig
 from control.skyhook import Skyhook
 from core.errors import ConfigError
+from core.textfile import read_toml
 from runtime.controllers import V_MAX_DEFAULT, Controller, make_controller
 from sim_plant.plant import CONFIG_DIR, System
 
@@ -52,12 +52,7 @@ def _section(data: dict, key: str, cls: type, where: str) -> object:
 
 
 def _read(path: Path) -> dict:
-    try:
-        return tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise ConfigError(f"controller config {path} not found") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: not valid TOML ({exc})") from None
+    return read_toml(path, "controller config")
 
 
 def law_from_config(data: dict, system: System, where: str, law: str | None = None) -> ObserverController:

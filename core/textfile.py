@@ -9,6 +9,7 @@ kind (the largest shipped config is a few kB, a 10-minute 1 kHz measured CSV is 
 from __future__ import annotations
 
 import os
+import tomllib
 from pathlib import Path
 
 from core.errors import ConfigError, QuakeloopError
@@ -69,3 +70,12 @@ def read_text(path: str | Path, what: str, error: type[QuakeloopError] = ConfigE
         line = data.count(b"\n", 0, exc.start) + 1
         raise error(f"{what} {path}: not UTF-8 text (byte {data[exc.start]:#04x} on line {line}); "
                     "save the file as UTF-8") from None
+
+
+def read_toml(path: str | Path, what: str, error: type[QuakeloopError] = ConfigError) -> dict:
+    """The file parsed as TOML, after ``read_text``'s checks; a syntax error names the file and TOML's line."""
+    text = read_text(path, what, error)
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise error(f"{what} {path}: not valid TOML ({exc}); fix that line") from None

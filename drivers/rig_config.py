@@ -9,14 +9,13 @@ apart silently. Every error names the file and the key, and says how to fix it.
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from core.errors import ConfigError
 from core.paths import config_dir, find_config
-from core.textfile import read_text
+from core.textfile import read_toml
 
 SAFE_STATES = ("passive-off", "passive-on", "hold-ramp")
 CONFIG_DIR = config_dir()  # the shipped configs as core.paths finds them (the one resolver)
@@ -274,10 +273,7 @@ def _runtime(section: dict, where: str) -> RuntimeSettings:
 def _read_toml(path: Path) -> dict:
     if not path.exists():
         raise ConfigError(f"rig config {path} not found; pass --rig configs/rig.toml (or rig_mimo.toml)")
-    try:
-        return tomllib.loads(read_text(path, "rig config"))
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: not valid TOML ({exc})") from None
+    return read_toml(path, "rig config")
 
 
 def load_rig(path: str | Path = DEFAULT_RIG) -> RigConfig:

@@ -12,12 +12,11 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import tomllib
 from pathlib import Path
 
 from core.cli_common import Parser, add_output_options, split_hint
 from core.errors import ConfigError, DeployRejected, FISFileError, UsageError
-from core.textfile import MAX_FIS_BYTES, read_text
+from core.textfile import MAX_FIS_BYTES, read_text, read_toml
 
 
 def load_rig_config(path: str) -> tuple[object, dict, Path]:
@@ -33,10 +32,7 @@ def load_rig_config(path: str) -> tuple[object, dict, Path]:
         rig = load_rig(p)
         deploy = getattr(rig, "deploy", None)
     else:
-        try:
-            rig = tomllib.loads(p.read_text())
-        except tomllib.TOMLDecodeError as exc:
-            raise ConfigError(f"{p}: not valid TOML ({exc})") from None
+        rig = read_toml(p, "rig config")
         deploy = rig.get("deploy")
     if not isinstance(deploy, dict):
         raise ConfigError(f"{p}: no [deploy] section; see runtime/deploy/zenoh_config.py for its keys")

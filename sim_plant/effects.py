@@ -31,7 +31,6 @@ whole record through the truth plant and returns what a lab would record (the di
 from __future__ import annotations
 
 import dataclasses
-import tomllib
 from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -39,7 +38,7 @@ from pathlib import Path
 import numpy as np
 
 from core.errors import ConfigError, UsageError
-from core.textfile import read_text
+from core.textfile import read_toml
 from sim_plant.mr_damper import BoucWenParams
 from sim_plant.plant import DamperSlot, System
 from sim_plant.structure import ShearBuilding
@@ -361,12 +360,7 @@ def load_extended_system(path: str | Path) -> tuple[System, EffectSet]:
     from sim_plant.plant import load_system
 
     path = Path(path)
-    try:
-        data = tomllib.loads(read_text(path, "extended model"))
-    except FileNotFoundError:
-        raise ConfigError(f"extended model {path} not found") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: not valid TOML ({exc})") from None
+    data = read_toml(path, "extended model")
     if "base" not in data:
         raise ConfigError(f"{path}: missing key 'base' (the nominal system: a name or a .toml path)")
     overrides = {k: str((path.parent / v).resolve()) for k, v in data.get("dampers", {}).items()}

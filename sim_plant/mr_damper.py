@@ -30,7 +30,6 @@ below 5e-4 and checks the order; bench/bench_sim.py times the coupled plant agai
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -38,7 +37,7 @@ import numpy as np
 from numba import njit
 
 from core.errors import ConfigError
-from core.textfile import read_text
+from core.textfile import read_toml
 
 # Index of each parameter in the packed float64 vector the kernels read.
 P_C0A, P_C0B, P_K0, P_C1A, P_C1B, P_K1, P_ALPHA_A, P_ALPHA_B = range(8)
@@ -113,13 +112,7 @@ class BoucWenParams:
 def load_bouc_wen(path: str | Path) -> BoucWenParams:
     """Read configs/dampers/*.toml (``model = "bouc_wen"``); errors name the key."""
     path = Path(path)
-    try:
-        data = tomllib.loads(read_text(path, "damper file"))
-    except FileNotFoundError:
-        raise ConfigError(f"damper file {path} not found") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: not valid TOML ({exc})") from None
-    return bouc_wen_from_dict(data, str(path))
+    return bouc_wen_from_dict(read_toml(path, "damper file"), str(path))
 
 
 def bouc_wen_from_dict(data: dict, where: str = "damper") -> BoucWenParams:

@@ -19,7 +19,6 @@ same arithmetic as ``plant_outputs`` + ``plant_advance``, so every path agrees b
 from __future__ import annotations
 
 import sys
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Protocol
@@ -30,7 +29,7 @@ from numba import njit, prange
 from core.errors import ConfigError
 from core.numba_cache import tie_cache_to_sources
 from core.paths import config_path, find_config
-from core.textfile import read_text
+from core.textfile import read_toml
 from sim_plant import mr_damper
 from sim_plant.mr_damper import N_STATE, BoucWenParams, bw_advance, bw_force, load_bouc_wen
 from sim_plant.structure import DiscreteModel, ShearBuilding, load_structure, structure_from_dict
@@ -135,10 +134,7 @@ def resolve_system_path(name_or_path: str | Path) -> Path:
 def load_system(name_or_path: str | Path, damper_models: dict[str, str] | None = None) -> System:
     """Read a system config (``miso``, ``mimo`` or a path); damper_models overrides model files by name."""
     path = resolve_system_path(name_or_path)
-    try:
-        data = tomllib.loads(read_text(path, "system config"))
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: not valid TOML ({exc})") from None
+    data = read_toml(path, "system config")
     known = {"name", "structure", "dt_s", "ground_hold", "command_delay_ticks", "dampers", "description"}
     unknown = set(data) - known
     if unknown:

@@ -18,7 +18,6 @@ a Rayleigh config of such a frame starts every later comparison from a wrong mod
 
 from __future__ import annotations
 
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -26,7 +25,7 @@ import numpy as np
 from scipy.linalg import eigh, expm
 
 from core.errors import ConfigError
-from core.textfile import read_text
+from core.textfile import read_toml
 
 
 @dataclass(frozen=True)
@@ -234,13 +233,7 @@ class DiscreteModel:
 def load_structure(path: str | Path) -> ShearBuilding:
     """Read a structure TOML (see configs/structures/); errors name the key."""
     path = Path(path)
-    try:
-        data = tomllib.loads(read_text(path, "structure file"))
-    except FileNotFoundError:
-        raise ConfigError(f"structure file {path} not found") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: not valid TOML ({exc})") from None
-    return structure_from_dict(data, str(path))
+    return structure_from_dict(read_toml(path, "structure file"), str(path))
 
 
 def structure_from_dict(data: dict, where: str = "structure") -> ShearBuilding:

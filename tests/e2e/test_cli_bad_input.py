@@ -77,6 +77,32 @@ def test_non_utf8_rig_toml(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -
     bad(["plant", "--rig", str(path)], capsys, "UTF-8", "rig.toml")
 
 
+def test_non_utf8_controller_and_damper_toml(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    law = latin1(tmp_path, "law.toml", CONFIGS / "controllers" / "clipped_optimal_miso.toml")
+    bad(["sim", "--controller", str(law)], capsys, "UTF-8", "law.toml", "controller config")
+    damper = latin1(tmp_path, "damper.toml", CONFIGS / "dampers" / "damper_A.toml")
+    system = tmp_path / "sys.toml"
+    system.write_text((CONFIGS / "systems" / "miso.toml").read_text()
+                      .replace('"../structures/', f'"{CONFIGS / "structures"}/')
+                      .replace('"../dampers/damper_A.toml"', f'"{damper}"'))
+    assert str(damper) in system.read_text()
+    bad(["model", "--config", str(system)], capsys, "UTF-8", "damper.toml", "damper file")
+
+
+@pytest.mark.parametrize(("text", "needles"), [
+    ("law = \n", ("not valid TOML", "line 1")),
+    (None, ("is a directory",)),
+])
+def test_broken_controller_toml(tmp_path: Path, capsys: pytest.CaptureFixture[str], text: str | None,
+                                needles: tuple[str, ...]) -> None:
+    path = tmp_path / "law.toml"
+    if text is None:
+        path.mkdir()
+    else:
+        path.write_text(text)
+    bad(["sim", "--controller", str(path)], capsys, "law.toml", *needles)
+
+
 def test_non_utf8_measured_csv(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     path = tmp_path / "m.csv"
     path.write_bytes(b"# caf\xe9\ntime_s,ground_accel_mps2\n0,0\n")
