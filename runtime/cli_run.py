@@ -643,7 +643,7 @@ def _summary(loop: HILLoop, telemetry: Telemetry, system: System, motion: Ground
         "controller_errors": st["faults"]["controller_errors"],
         "write_errors": st["faults"]["write_errors"],
         "lockstep_timeouts": st["faults"]["lockstep_timeouts"],
-        # ticks a force-sensing controller ran on a load cell older than stale_ticks (safe state, stale_sensor)
+        # ticks a force-sensing controller ran on a load cell older than stale_ticks (safe state, stale_force)
         "force_stale_ticks": st["faults"]["force_stale_ticks"],
         "lost_force_frames": getattr(loop.reader, "lost_force_frames", []),
         "telemetry_dropped": loop.ring.dropped,

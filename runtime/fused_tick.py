@@ -84,7 +84,7 @@ from fis.controller import FISController
 from fis.switch import switch_outputs
 from runtime import guard as guard_module
 from runtime.controller_slot import ControllerSlot
-from runtime.guard import F_BUS, F_STALE, G_SAFE, SafetyGuard, guard_step
+from runtime.guard import F_BUS, F_STALE, F_STALE_FORCE, G_SAFE, SafetyGuard, guard_step
 from runtime.ring import TickRing
 
 #: each FIS array the tick passes to evaluate_kernel: (CompiledFIS attribute, dtype, ndim), in its argument order
@@ -300,7 +300,7 @@ def tick_kernel(tick: int, sensors: np.ndarray, loop: np.ndarray, fis: np.ndarra
     """The read (read: the frames waiting in the reader's ring, ``read_records``), staleness, the FIS (fis_on: on
     the accelerations, or a sourced FIS's tick, by the kind in its table) or the command the Python side put in the
     loop table (has_cmd), the load cells' age (senses_force: the controller reads the forces; into the loop
-    table's ``force_age``, stale past stale_ticks), the guard, the command frames (encode: the
+    table's ``force_age``, F_STALE_FORCE past stale_ticks), the guard, the command frames (encode: the
     writer's payloads, mode safe while the guard is safe) and the ring row (row_i >= 0); returns ENCODED,
     ENCODE_REFUSED, NOT_ENCODED, or PLANT_ENDED (read: the plant said done or aborted; nothing after the read
     done). have_sensors False: the read failed this tick."""
@@ -329,7 +329,7 @@ def tick_kernel(tick: int, sensors: np.ndarray, loop: np.ndarray, fis: np.ndarra
             force_age = _load_cell_age(tick, i64_1(sensors, T_FORCE_LAST_TICK), i64_1(loop, L_LOAD_CELLS))
             i64_1(loop, L_FORCE_AGE)[0] = force_age
             if force_age > stale_ticks:
-                faults |= F_STALE
+                faults |= F_STALE_FORCE
     else:
         faults |= F_STALE | F_BUS
     cmd, firing = f64_1(loop, L_CMD), f64_1(loop, L_FIRING)

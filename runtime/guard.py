@@ -42,8 +42,10 @@ F_OVERRUN = 4
 F_NAN = 8
 F_CONTROLLER = 16
 F_DEADLINE = 32
+#: a controller that reads the damper forces on a load cell older than stale_ticks (the accelerometers may be fine)
+F_STALE_FORCE = 64
 FAULT_NAMES = {F_STALE: "stale_sensor", F_BUS: "bus_fault", F_OVERRUN: "overrun_streak", F_NAN: "nan_command",
-               F_CONTROLLER: "controller_error", F_DEADLINE: "deadline_lost"}
+               F_CONTROLLER: "controller_error", F_DEADLINE: "deadline_lost", F_STALE_FORCE: "stale_force"}
 
 
 @dataclass(frozen=True)

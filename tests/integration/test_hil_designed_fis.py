@@ -3,7 +3,7 @@ measured force, a switching output), in a lockstep HIL run: evaluated inside the
 
 Its command history must equal ``simulate()`` of the same FIS fed the wire's numbers, tick for tick
 (``test_hil_force_sensing.hil_equals_sim``: the offline run steps the controller in Python), and a silent load cell
-must stop it as it stops a force-sensing law in Python: the stale-sensor fault, counted, one event.
+must stop it as it stops a force-sensing law in Python: the stale-force fault, counted, one event.
 """
 
 from __future__ import annotations
@@ -63,7 +63,8 @@ def test_a_silent_load_cell_stops_the_designed_fis_in_the_kernel(tmp_path: Path,
     rec = read_recording(tmp_path / "rec")
     s = result.summary
     assert holder["bus"].dropped == 60 and python_ticks == []
-    assert s["ticks"] == len(motion.accel_mps2) and s["safe_state_entries_by_reason"]["stale_sensor"] == 1, s
+    assert s["ticks"] == len(motion.accel_mps2) and s["safe_state_entries_by_reason"]["stale_force"] == 1, s
+    assert s["safe_state_entries_by_reason"]["stale_sensor"] == 0, s  # the accelerometers never went stale
     stale = result.loop.counters.force_stale_ticks
     assert s["force_stale_ticks"] == stale
     assert 60 - rig.runtime.stale_ticks - 1 <= stale <= 60 - rig.runtime.stale_ticks + 1, stale

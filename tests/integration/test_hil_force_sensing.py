@@ -167,7 +167,7 @@ def silent_load_cell_plant(force_id: int, holder: dict) -> Callable[..., PlantHa
 
 
 def test_a_silent_load_cell_stops_a_force_sensing_law_not_a_fis(tmp_path: Path) -> None:
-    """Load cell A silent for 60 ticks: clipped-optimal goes safe (stale sensor, counted) and recovers; the
+    """Load cell A silent for 60 ticks: clipped-optimal goes safe (stale force, counted) and recovers; the
     accelerations never wait for it, and a controller on the accelerations alone stays armed throughout."""
     rig = load_rig(CONFIG_DIR / "rig.toml")
     force_id = rig.dampers[0].force_can_id
@@ -185,7 +185,8 @@ def test_a_silent_load_cell_stops_a_force_sensing_law_not_a_fis(tmp_path: Path) 
     law, rec, dropped = results["clipped-optimal"]
     assert dropped == 60
     s = law.summary
-    assert s["ticks"] == len(motion.accel_mps2) and s["safe_state_entries_by_reason"]["stale_sensor"] == 1, s
+    assert s["ticks"] == len(motion.accel_mps2) and s["safe_state_entries_by_reason"]["stale_force"] == 1, s
+    assert s["safe_state_entries_by_reason"]["stale_sensor"] == 0, s  # the accelerometers never went stale
     stale = law.loop.counters.force_stale_ticks
     assert s["force_stale_ticks"] == stale and s["lost_force_frames"] == [0]  # 60 lost: beyond the counter gap
     assert 60 - rig.runtime.stale_ticks - 1 <= stale <= 60 - rig.runtime.stale_ticks + 1, stale

@@ -19,7 +19,7 @@ from core.errors import FrameError
 from drivers.codec import AccelFrame, ForceFrame, HeartbeatFrame, PlantStatusFrame, RigCodec, TruthFrame
 
 FAULTS = {1: "stale_sensor", 2: "bus_fault", 4: "overrun_streak", 8: "nan_command", 16: "controller_error",
-          32: "deadline_lost"}
+          32: "deadline_lost", 64: "stale_force"}
 NEVER = 1_000_000_000
 
 
@@ -255,8 +255,8 @@ class OracleLoop:
         self.rows.append(self.row(tick, lateness_ns, overrun, age, cmd, out, shadow, controller))
 
     def force_check(self, tick: int, controller: object) -> int:
-        """A force-sensing controller on a load cell older than stale_ticks: the stale fault (1), counted, one
-        event per streak; 0 for any other controller or fresh load cells."""
+        """A force-sensing controller on a load cell older than stale_ticks: the stale-force fault (64), counted,
+        one event per streak; 0 for any other controller or fresh load cells."""
         if not hasattr(controller, "sense_force"):
             return 0
         stale = self.reader.load_cell_age(tick, self.load_cells) > self.guard.cfg.stale_ticks
@@ -265,7 +265,7 @@ class OracleLoop:
             if not self.force_stale:
                 self.events.append((tick, "force_stale", ""))
         self.force_stale = stale
-        return 1 if stale else 0
+        return 64 if stale else 0
 
     def write(self, tick: int, out: list[float]) -> None:
         mode = 1 if self.guard.safe else 0

@@ -29,7 +29,7 @@ from drivers.codec import RigCodec
 from drivers.rig_config import CONFIG_DIR, load_rig
 from fis.controller import FISController
 from runtime.fused_tick import TickTables, record_schema, tick_kernel
-from runtime.guard import F_STALE, SafetyGuard, guard_config
+from runtime.guard import F_STALE, F_STALE_FORCE, SafetyGuard, guard_config
 from runtime.ring import TickRing
 from sim_plant.plant import load_system
 
@@ -110,7 +110,7 @@ def test_the_kernel_steps_a_sourced_fis_as_its_python_evaluate(rig_file: str, sy
         want = python_one.evaluate(accel[k].copy())
         np.testing.assert_allclose(got, want, rtol=RTOL, atol=ATOL, err_msg=f"tick {k}")
         np.testing.assert_allclose(compiled_one.firing, python_one.firing, rtol=RTOL, atol=ATOL)
-        assert faults & F_STALE == 0
+        assert faults & (F_STALE | F_STALE_FORCE) == 0
         levels.update(np.round(want, 9).tolist())
     # the controller's own state is what the kernel left in it: inputs, [accel; x_hat; force], estimate, output
     np.testing.assert_allclose(compiled_one.features, python_one.features, rtol=RTOL, atol=ATOL)
@@ -138,14 +138,15 @@ def test_a_stale_load_cell_is_a_fault_of_a_controller_that_senses_the_forces_onl
     assert sourced_program is not None and plain_program is not None
     bench.sensors.force_last_tick[:] = 100
     for tick, stale in ((105, False), (110, False), (111, True)):  # stale_ticks = 10: older than 10 ticks
-        assert bool(bench.tick(tick, sourced_program, fresh=False)[1] & F_STALE) is stale, tick
+        faults = bench.tick(tick, sourced_program, fresh=False)[1]
+        assert bool(faults & F_STALE_FORCE) is stale and not faults & F_STALE, tick  # the accelerometers are fresh
         assert bench.tables.force_age[0] == tick - 100  # the age the loop counts the stale ticks by
-        assert bench.tick(tick, plain_program, fresh=False, senses_force=False)[1] & F_STALE == 0
+        assert bench.tick(tick, plain_program, fresh=False, senses_force=False)[1] & F_STALE_FORCE == 0
     # without a load cell on the bus the age is 0: never stale
     no_cells = TickTables(bench.guard, TickRing(record_schema(3, 1, 0), 2).offsets, 3)
     tick_kernel(111, bench.sensors.table, no_cells.table, no_cells.program(sourced), True, False, False, True, True,
                 0, 10, bench.row, -1, 0.0, False, 0, 0.001, False, False)
-    assert bench.guard.faults & F_STALE == 0 and no_cells.force_age[0] == 0
+    assert bench.guard.faults & F_STALE_FORCE == 0 and no_cells.force_age[0] == 0
 
 
 def test_a_subclass_or_another_rig_keeps_the_python_path() -> None:
@@ -225,5 +226,5 @@ def test_the_loop_runs_the_sourced_fis_as_the_oracle_tick_for_tick(rig_file: str
     assert 1 <= len(stale) <= 3 and got["counters"].force_stale_ticks == want["force_stale_ticks"] >= 10
     stale_at = stale[0]
     assert 1500 + rig.runtime.stale_ticks <= stale_at < 1540, stale_at  # the silence, after stale_ticks
-    assert got["swaps"] == 5 and got["guard"]["entries_by_reason"]["stale_sensor"] >= 2
+    assert got["swaps"] == 5 and got["guard"]["entries_by_reason"]["stale_force"] >= 1  # its own reason
 

@@ -309,7 +309,8 @@ def test_real_time_loop_with_a_fake_clock_stale_by_age_and_overrun_streak() -> N
     assert not safe[309] and safe[310] and safe[399] and safe[418] and not safe[419]
     assert sched.overruns == 5 and sched.max_overrun_streak == 5 and sched.skipped_slots == 10
     assert loop.guard.entries_by_reason == {"stale_sensor": 1, "bus_fault": 0, "overrun_streak": 1,
-                                            "nan_command": 0, "controller_error": 0, "deadline_lost": 0}
+                                            "nan_command": 0, "controller_error": 0, "deadline_lost": 0,
+                                            "stale_force": 0}
     assert ticks[-1] == 1499 and len(ticks) == 1500 - 10  # skipped slots are not ticks
     assert loop.stop_reason == "done"
 
