@@ -82,7 +82,7 @@ class CommandWriter:
             try:
                 send_data(can_id, payload[a:b], fd, brs)
             except (can.CanError, OSError) as exc:
-                self._failed(i, exc)
+                self._failed(f"DAMPER_CMD_{self.rig.dampers[i].name}", exc)
             self.sent += 1
 
     def send_heartbeat(self, tick: int, state: str, faults: int) -> None:
@@ -95,11 +95,10 @@ class CommandWriter:
         except (can.CanError, OSError) as exc:
             self._failed("HEARTBEAT", exc)
 
-    def _failed(self, i: int | str, exc: BaseException) -> None:
+    def _failed(self, frame: str, exc: BaseException) -> None:
         self.send_errors += 1
         self.last_error = str(exc)
         if self._on_failure is not None:
             self._on_failure(exc)
-        frame = i if isinstance(i, str) else f"DAMPER_CMD_{self.rig.dampers[i].name}"
         raise BusError(f"sending {frame} on {self.rig.can_channel} failed: "
                        f"{exc}; check `ip link show {self.rig.can_channel}` (the runtime goes safe)") from exc

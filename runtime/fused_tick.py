@@ -230,8 +230,9 @@ class TickTables:
         self.shadow = np.full(n_dampers, np.nan)
         self.firing = np.full(max(1, self.n_rules), np.nan)
         #: the kernel encodes the command frames (into commands.payload) when the writer gave its tables
-        self.encodes = commands is not None and commands.layout.shape[0] == n_dampers
-        if commands is not None and self.encodes:
+        self.encodes = False
+        if commands is not None and commands.layout.shape[0] == n_dampers:
+            self.encodes = True
             frames = (commands.layout, commands.scale, commands.crc, commands.payload)
         else:  # never read: the writer encodes in its write
             frames = (np.zeros((n_dampers, 4), dtype=np.int64), np.zeros((n_dampers, 2)), np.zeros(256, dtype=np.uint8),

@@ -55,7 +55,7 @@ def propagated_sigma(ctx: Context, variant: Variant, base: dict[str, np.ndarray]
     f_in = max(f_lo, 0.25 * fs)  # the inputs carry signal up to their own band edge
     sg = spectral_sigma(ctx.ground, fs, f_in)
     noisy.ground = ctx.ground + sg * rng.standard_normal(len(ctx.ground))
-    if ctx.force is not None:  # ctx.forced
+    if ctx.force is not None:  # ctx.forced: the measured forces drive the dampers (force is None otherwise)
         sf = np.array([spectral_sigma(ctx.force[:, j], fs, f_in) for j in range(ctx.force.shape[1])])
         noisy.force = ctx.force + sf * rng.standard_normal(ctx.force.shape)
     if ctx.has_cmd and ctx.cmd_sent.size and np.ptp(ctx.cmd_sent) > 0:  # a command read back through a DAQ

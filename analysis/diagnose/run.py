@@ -403,7 +403,7 @@ def summarize(ev: Evaluator | SimpleNamespace, ext: dict[str, np.ndarray], sp: S
     _, Hn, _ = compare.transfer(ctx.ground, ev.base_full[top], fs)
     inputs = {"ground_accel_mps2": ctx.ground[held]}
     for j, d in enumerate(ctx.system.damper_names):
-        if ctx.force is not None:  # ctx.forced
+        if ctx.force is not None:  # ctx.forced (force is None otherwise)
             inputs[f"damper_{d}_force_N"] = ctx.force[held, j]
         if ctx.has_cmd:
             inputs[f"damper_{d}_cmd_V"] = ctx.cmd_sent[held, j]
